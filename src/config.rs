@@ -1,0 +1,430 @@
+//! The cell's configuration (`config/sorter.toml`): schema, loading and validation.
+//!
+//! Loading refuses anything it cannot use and names the key and the reason: unknown keys, wrong types, joint
+//! limits out of order, HSV values out of range, a board rotation that is not proper, a bin the arm cannot reach
+//! with the gripper pointing down. Lengths are mm and angles degrees, as people write them.
+
+use crate::kinematics::{Geometry, JointLimits, Joints, Kinematics, Pose, SingularityGuard};
+use crate::trajectory::MotionLimits;
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+/// The whole cell.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub arm: ArmConfig,
+    pub servos: ServoConfig,
+    pub gripper: GripperConfig,
+    pub motion: MotionConfig,
+    pub camera: CameraConfig,
+    pub board: BoardConfig,
+    pub objects: ObjectConfig,
+    pub colors: Vec<ColorConfig>,
+    pub bins: BTreeMap<String, BinConfig>,
+}
+
+/// Arm geometry and hard limits.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ArmConfig {
+    pub base_mm: f64,
+    pub shoulder_mm: f64,
+    pub upper_arm_up_mm: f64,
+    pub upper_arm_forward_mm: f64,
+    pub forearm_mm: f64,
+    pub hand_mm: f64,
+    pub joint_min_deg: [f64; 4],
+    pub joint_max_deg: [f64; 4],
+    pub max_speed_deg_s: [f64; 4],
+    pub max_accel_deg_s2: [f64; 4],
+    pub min_height_mm: f64,
+}
+
+/// The Dynamixel bus.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ServoConfig {
+    pub baud: u32,
+    pub joint_ids: [u8; 4],
+    pub gripper_id: u8,
+}
+
+/// Gripper angles (degrees, servo frame: 0 at raw 2048) and its current limit.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GripperConfig {
+    pub open_deg: f64,
+    pub closed_deg: f64,
+    pub current_limit_ma: f64,
+}
+
+/// What planned motion uses.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MotionConfig {
+    pub speed_deg_s: [f64; 4],
+    pub accel_deg_s2: [f64; 4],
+    pub control_rate_hz: f64,
+    pub singularity_threshold: f64,
+    pub park_deg: [f64; 4],
+}
+
+/// Where the camera and its calibration are.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub calibration: PathBuf,
+    pub extrinsics: PathBuf,
+    pub source: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// The checkerboard and where it lies.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BoardConfig {
+    /// OpenCV's count of inner corners: columns x rows.
+    pub inner_corners: [u32; 2],
+    pub square_mm: f64,
+    pub robot_from_board: RigidConfig,
+}
+
+/// A rigid transform as written in the config.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RigidConfig {
+    pub rotation: [[f64; 3]; 3],
+    pub translation_mm: [f64; 3],
+}
+
+/// Object sizes.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectConfig {
+    pub ball_radius_mm: f64,
+    pub min_radius_px: u32,
+    pub max_radius_px: u32,
+}
+
+/// One colour: its HSV ranges and its bin.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ColorConfig {
+    pub name: String,
+    /// [h_lo, s_lo, v_lo, h_hi, s_hi, v_hi] on OpenCV's scale (H 0..179, S and V 0..255).
+    pub hsv: Vec<[i64; 6]>,
+    pub bin: String,
+}
+
+/// A bin's drop point.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BinConfig {
+    pub position_mm: [f64; 3],
+}
+
+/// A configuration that cannot be used: the file, the key (dotted path) and the reason.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConfigError {
+    pub file: PathBuf,
+    pub key: String,
+    pub reason: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.key.is_empty() {
+            write!(f, "{}: {}", self.file.display(), self.reason)
+        } else {
+            write!(f, "{}: `{}`: {}", self.file.display(), self.key, self.reason)
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// The default config file, relative to the working directory.
+pub const DEFAULT_PATH: &str = "config/sorter.toml";
+
+impl Config {
+    /// Read and validate a config file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            file: path.to_owned(),
+            key: String::new(),
+            reason: format!("cannot read: {e}"),
+        })?;
+        Config::parse(&text, path)
+    }
+
+    /// Parse and validate config text; `file` only names it in errors.
+    pub fn parse(text: &str, file: &Path) -> Result<Config, ConfigError> {
+        let err = |key: String, reason: String| ConfigError { file: file.to_owned(), key, reason };
+        let de = toml::Deserializer::new(text);
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            let inner = e.into_inner();
+            let line = inner.span().map(|s| text[..s.start].matches('\n').count() + 1);
+            let reason = match line {
+                Some(l) => format!("{} (line {l})", inner.message()),
+                None => inner.message().to_owned(),
+            };
+            err(if key == "." { String::new() } else { key }, reason)
+        })?;
+        config.validate().map_err(|(key, reason)| err(key, reason))?;
+        Ok(config)
+    }
+
+    /// Every check that types alone cannot make; the first failure as (key, reason).
+    fn validate(&self) -> Result<(), (String, String)> {
+        let a = &self.arm;
+        let lengths = [
+            ("arm.base_mm", a.base_mm),
+            ("arm.shoulder_mm", a.shoulder_mm),
+            ("arm.upper_arm_up_mm", a.upper_arm_up_mm),
+            ("arm.upper_arm_forward_mm", a.upper_arm_forward_mm),
+            ("arm.forearm_mm", a.forearm_mm),
+            ("arm.hand_mm", a.hand_mm),
+            ("board.square_mm", self.board.square_mm),
+            ("objects.ball_radius_mm", self.objects.ball_radius_mm),
+            ("motion.control_rate_hz", self.motion.control_rate_hz),
+            ("motion.singularity_threshold", self.motion.singularity_threshold),
+        ];
+        for (key, v) in lengths {
+            if !(v.is_finite() && v > 0.0) {
+                return Err((key.into(), format!("must be a positive number, got {v}")));
+            }
+        }
+        for i in 0..4 {
+            let (lo, hi) = (a.joint_min_deg[i], a.joint_max_deg[i]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err((
+                    format!("arm.joint_min_deg[{i}]"),
+                    format!("joint q{} limits out of order: min {lo} deg must be below max {hi} deg", i + 1),
+                ));
+            }
+            if lo < -180.0 || hi > 180.0 {
+                return Err((
+                    format!("arm.joint_min_deg[{i}]"),
+                    format!("joint q{} limits [{lo}, {hi}] deg go past the servo's +-180 deg", i + 1),
+                ));
+            }
+        }
+        let per_joint = [
+            ("arm.max_speed_deg_s", a.max_speed_deg_s),
+            ("arm.max_accel_deg_s2", a.max_accel_deg_s2),
+            ("motion.speed_deg_s", self.motion.speed_deg_s),
+            ("motion.accel_deg_s2", self.motion.accel_deg_s2),
+        ];
+        for (key, values) in per_joint {
+            if let Some(i) = values.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
+                return Err((format!("{key}[{i}]"), format!("must be a positive number, got {}", values[i])));
+            }
+        }
+        for i in 0..4 {
+            if self.motion.speed_deg_s[i] > a.max_speed_deg_s[i] {
+                return Err((
+                    format!("motion.speed_deg_s[{i}]"),
+                    format!(
+                        "{} deg/s is above the hard limit arm.max_speed_deg_s[{i}] = {} deg/s",
+                        self.motion.speed_deg_s[i], a.max_speed_deg_s[i]
+                    ),
+                ));
+            }
+            if self.motion.accel_deg_s2[i] > a.max_accel_deg_s2[i] {
+                return Err((
+                    format!("motion.accel_deg_s2[{i}]"),
+                    format!(
+                        "{} deg/s^2 is above the hard limit arm.max_accel_deg_s2[{i}] = {} deg/s^2",
+                        self.motion.accel_deg_s2[i], a.max_accel_deg_s2[i]
+                    ),
+                ));
+            }
+        }
+        let kin = self.kinematics();
+        let park = Joints::from_deg(self.motion.park_deg);
+        if let Some(v) = kin.limits.violation(&park) {
+            return Err(("motion.park_deg".into(), format!("outside the joint limits: {v}")));
+        }
+        if kin.lowest_point_mm(&park) < a.min_height_mm {
+            return Err((
+                "motion.park_deg".into(),
+                format!("puts the arm below the table ({:.1} mm)", kin.lowest_point_mm(&park)),
+            ));
+        }
+        self.validate_bus()?;
+        self.validate_board()?;
+        self.validate_colors(&kin)
+    }
+
+    fn validate_bus(&self) -> Result<(), (String, String)> {
+        const BAUDS: [u32; 8] = [9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000];
+        if !BAUDS.contains(&self.servos.baud) {
+            return Err((
+                "servos.baud".into(),
+                format!("{} is not an XM430 baud rate (one of {BAUDS:?})", self.servos.baud),
+            ));
+        }
+        let mut ids: Vec<u8> = self.servos.joint_ids.to_vec();
+        ids.push(self.servos.gripper_id);
+        if let Some(id) = ids.iter().find(|&&id| id > 252) {
+            return Err(("servos.joint_ids".into(), format!("servo id {id} is outside 0..=252")));
+        }
+        let mut sorted = ids.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        if sorted.len() != ids.len() {
+            return Err(("servos.joint_ids".into(), format!("servo ids {ids:?} (joints then gripper) repeat")));
+        }
+        let g = &self.gripper;
+        if !(g.open_deg.is_finite() && g.closed_deg.is_finite() && g.open_deg < g.closed_deg) {
+            return Err((
+                "gripper.open_deg".into(),
+                format!("must be below gripper.closed_deg: {} >= {}", g.open_deg, g.closed_deg),
+            ));
+        }
+        if !(g.current_limit_ma > 0.0 && g.current_limit_ma <= 3200.0) {
+            return Err((
+                "gripper.current_limit_ma".into(),
+                format!("{} mA is outside (0, 3200] (XM430 Current Limit 1193 x 2.69 mA)", g.current_limit_ma),
+            ));
+        }
+        Ok(())
+    }
+
+    fn validate_board(&self) -> Result<(), (String, String)> {
+        let [c, r] = self.board.inner_corners;
+        if c < 2 || r < 2 {
+            return Err(("board.inner_corners".into(), format!("{c}x{r}: need at least 2 inner corners each way")));
+        }
+        let m = Matrix3::from_fn(|i, j| self.board.robot_from_board.rotation[i][j]);
+        let det = m.determinant();
+        if (det - 1.0).abs() > 1e-6 {
+            let what = if det < 0.0 { " (a reflection, not a rotation)" } else { "" };
+            return Err((
+                "board.robot_from_board.rotation".into(),
+                format!("is not a proper rotation: determinant {det:.4}{what}, must be +1"),
+            ));
+        }
+        let off = (m.transpose() * m - Matrix3::identity()).amax();
+        if off > 1e-6 {
+            return Err((
+                "board.robot_from_board.rotation".into(),
+                format!("is not orthonormal: R^T R differs from I by {off:.2e}"),
+            ));
+        }
+        if let Some(i) = self.board.robot_from_board.translation_mm.iter().position(|v| !v.is_finite()) {
+            return Err((format!("board.robot_from_board.translation_mm[{i}]"), "must be a finite number".into()));
+        }
+        let o = &self.objects;
+        if o.min_radius_px == 0 || o.min_radius_px >= o.max_radius_px {
+            return Err((
+                "objects.min_radius_px".into(),
+                format!("must be positive and below objects.max_radius_px: {} vs {}", o.min_radius_px, o.max_radius_px),
+            ));
+        }
+        Ok(())
+    }
+
+    fn validate_colors(&self, kin: &Kinematics) -> Result<(), (String, String)> {
+        if self.colors.is_empty() {
+            return Err(("colors".into(), "no colours configured: add at least one [[colors]] table".into()));
+        }
+        for (ci, c) in self.colors.iter().enumerate() {
+            if self.colors[..ci].iter().any(|o| o.name == c.name) {
+                return Err((format!("colors[{ci}].name"), format!("colour `{}` is configured twice", c.name)));
+            }
+            if c.hsv.is_empty() {
+                return Err((format!("colors[{ci}].hsv"), format!("colour `{}` has no HSV range", c.name)));
+            }
+            for (ri, range) in c.hsv.iter().enumerate() {
+                for (k, &v) in range.iter().enumerate() {
+                    let (name, max) = [("hue", 179), ("saturation", 255), ("value", 255)][k % 3];
+                    if !(0..=max).contains(&v) {
+                        return Err((
+                            format!("colors[{ci}].hsv[{ri}][{k}]"),
+                            format!("{name} {v} of colour `{}` is outside 0..={max} (OpenCV's HSV scale)", c.name),
+                        ));
+                    }
+                }
+                if let Some(k) = (0..3).find(|&k| range[k] > range[k + 3]) {
+                    return Err((
+                        format!("colors[{ci}].hsv[{ri}]"),
+                        format!(
+                            "low bound {} is above high bound {} (a wrapping hue needs two ranges)",
+                            range[k],
+                            range[k + 3]
+                        ),
+                    ));
+                }
+            }
+            if !self.bins.contains_key(&c.bin) {
+                return Err((
+                    format!("colors[{ci}].bin"),
+                    format!("bin `{}` of colour `{}` is not defined (add a [bins.{}] table)", c.bin, c.name, c.bin),
+                ));
+            }
+        }
+        for (name, bin) in &self.bins {
+            let [x, y, z] = bin.position_mm;
+            if let Err(e) = kin.ik(&Pose::new(x, y, z, 90.0), &Joints::default()) {
+                return Err((
+                    format!("bins.{name}.position_mm"),
+                    format!("the arm cannot reach this bin with the gripper pointing down: {e}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The arm's kinematic model.
+    pub fn kinematics(&self) -> Kinematics {
+        let a = &self.arm;
+        Kinematics {
+            geometry: Geometry {
+                base_mm: a.base_mm,
+                shoulder_mm: a.shoulder_mm,
+                upper_arm_up_mm: a.upper_arm_up_mm,
+                upper_arm_forward_mm: a.upper_arm_forward_mm,
+                forearm_mm: a.forearm_mm,
+                hand_mm: a.hand_mm,
+            },
+            limits: JointLimits { min: Joints::from_deg(a.joint_min_deg), max: Joints::from_deg(a.joint_max_deg) },
+            min_z_mm: a.min_height_mm,
+        }
+    }
+
+    /// Limits planned moves use.
+    pub fn motion_limits(&self) -> MotionLimits {
+        MotionLimits {
+            velocity_rad_s: self.motion.speed_deg_s.map(f64::to_radians),
+            acceleration_rad_s2: self.motion.accel_deg_s2.map(f64::to_radians),
+        }
+    }
+
+    /// Hard limits nothing may exceed.
+    pub fn hard_limits(&self) -> MotionLimits {
+        MotionLimits {
+            velocity_rad_s: self.arm.max_speed_deg_s.map(f64::to_radians),
+            acceleration_rad_s2: self.arm.max_accel_deg_s2.map(f64::to_radians),
+        }
+    }
+
+    /// The singularity guard; DLS damping at the singularity is one hand length.
+    pub fn singularity_guard(&self) -> SingularityGuard {
+        SingularityGuard { threshold: self.motion.singularity_threshold, max_damping_mm: self.arm.hand_mm }
+    }
+
+    /// The board's pose in the robot frame (validated proper on load).
+    pub fn robot_from_board(&self) -> Isometry3<f64> {
+        let rb = &self.board.robot_from_board;
+        let m = Matrix3::from_fn(|i, j| rb.rotation[i][j]);
+        let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(m));
+        Isometry3::from_parts(Translation3::from(Vector3::from(rb.translation_mm)), rotation)
+    }
+}

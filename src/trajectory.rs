@@ -1,0 +1,290 @@
+//! Smooth motion: cubic and quintic polynomial segments, rest-to-rest moves in joint space and straight lines in
+//! task space, time-scaled to joint velocity and acceleration limits, and sampled at a fixed control rate.
+//!
+//! Pure math, no I/O; radians, seconds and millimetres.
+
+use crate::kinematics::{IkError, Joints, Kinematics, Pose};
+use nalgebra::Vector3;
+use std::fmt;
+
+/// A polynomial of degree at most five in time: p(t) = c0 + c1 t + ... + c5 t^5.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Polynomial {
+    pub coefficients: [f64; 6],
+}
+
+impl Polynomial {
+    /// The cubic from position p0 and velocity v0 at t = 0 to p1, v1 at t = duration.
+    pub fn cubic(p0: f64, v0: f64, p1: f64, v1: f64, duration: f64) -> Self {
+        let t = duration;
+        let d = p1 - p0;
+        let c2 = (3.0 * d - (2.0 * v0 + v1) * t) / (t * t);
+        let c3 = (-2.0 * d + (v0 + v1) * t) / (t * t * t);
+        Polynomial { coefficients: [p0, v0, c2, c3, 0.0, 0.0] }
+    }
+
+    /// The quintic from (position, velocity, acceleration) `start` at t = 0 to `end` at t = duration.
+    pub fn quintic(start: [f64; 3], end: [f64; 3], duration: f64) -> Self {
+        let [p0, v0, a0] = start;
+        let [p1, v1, a1] = end;
+        let t = duration;
+        let (t2, t3) = (t * t, t * t * t);
+        let (t4, t5) = (t3 * t, t3 * t2);
+        let d = p1 - p0 - v0 * t - 0.5 * a0 * t2;
+        let dv = v1 - v0 - a0 * t;
+        let da = a1 - a0;
+        let c3 = (10.0 * d - 4.0 * dv * t + 0.5 * da * t2) / t3;
+        let c4 = (-15.0 * d + 7.0 * dv * t - da * t2) / t4;
+        let c5 = (6.0 * d - 3.0 * dv * t + 0.5 * da * t2) / t5;
+        Polynomial { coefficients: [p0, v0, 0.5 * a0, c3, c4, c5] }
+    }
+
+    /// Position, velocity and acceleration at time t.
+    pub fn eval(&self, t: f64) -> [f64; 3] {
+        let c = &self.coefficients;
+        let p = c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))));
+        let v = c[1] + t * (2.0 * c[2] + t * (3.0 * c[3] + t * (4.0 * c[4] + t * 5.0 * c[5])));
+        let a = 2.0 * c[2] + t * (6.0 * c[3] + t * (12.0 * c[4] + t * 20.0 * c[5]));
+        [p, v, a]
+    }
+}
+
+/// How a rest-to-rest move is timed: the normalised progress s(tau) from 0 to 1 as tau goes from 0 to 1.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Profile {
+    /// 3 tau^2 - 2 tau^3: starts and ends at rest, with a jump in acceleration at both ends.
+    Cubic,
+    /// 10 tau^3 - 15 tau^4 + 6 tau^5: also zero acceleration at both ends; the report found it smoother.
+    Quintic,
+}
+
+impl Profile {
+    fn polynomial(self) -> Polynomial {
+        match self {
+            Profile::Cubic => Polynomial::cubic(0.0, 0.0, 1.0, 0.0, 1.0),
+            Profile::Quintic => Polynomial::quintic([0.0; 3], [1.0, 0.0, 0.0], 1.0),
+        }
+    }
+
+    /// Peak |ds/dtau| over the move (exact): 3/2 for the cubic, 15/8 for the quintic.
+    pub fn peak_velocity(self) -> f64 {
+        match self {
+            Profile::Cubic => 1.5,
+            Profile::Quintic => 1.875,
+        }
+    }
+
+    /// Peak |d2s/dtau2| over the move (exact): 6 for the cubic, 10/sqrt(3) for the quintic.
+    pub fn peak_acceleration(self) -> f64 {
+        match self {
+            Profile::Cubic => 6.0,
+            Profile::Quintic => 10.0 / 3f64.sqrt(),
+        }
+    }
+
+    /// (s, ds/dtau, d2s/dtau2) at tau in [0, 1].
+    pub fn eval(self, tau: f64) -> [f64; 3] {
+        self.polynomial().eval(tau.clamp(0.0, 1.0))
+    }
+}
+
+/// Per-joint speed and acceleration limits for planning.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MotionLimits {
+    pub velocity_rad_s: [f64; 4],
+    pub acceleration_rad_s2: [f64; 4],
+}
+
+/// One control-cycle setpoint.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Setpoint {
+    /// Seconds since the start of the move.
+    pub t_s: f64,
+    pub joints: Joints,
+    /// Joint velocities (rad/s).
+    pub velocity: Joints,
+}
+
+/// Why a move could not be planned.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PlanError {
+    /// A point along a task-space line has no IK solution.
+    Unreachable { fraction: f64, source: IkError },
+    /// Consecutive IK solutions along a line jump (a singularity or a change of posture on it): the line cannot
+    /// be followed at bounded joint speed.
+    Discontinuous { fraction: f64, at_mm: Vector3<f64>, joint: usize, jump_rad: f64 },
+}
+
+impl fmt::Display for PlanError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            PlanError::Unreachable { fraction, source } => {
+                write!(f, "straight line is not reachable {:.0}% of the way: {source}", fraction * 100.0)
+            }
+            PlanError::Discontinuous { fraction, at_mm, joint, jump_rad } => write!(
+                f,
+                "straight line needs a {:.1} deg jump of q{} at ({:.1}, {:.1}, {:.1}) mm, {:.0}% of the way: \
+                 a singularity or a change of posture lies on it",
+                jump_rad.to_degrees(),
+                joint + 1,
+                at_mm.x,
+                at_mm.y,
+                at_mm.z,
+                fraction * 100.0
+            ),
+        }
+    }
+}
+
+impl std::error::Error for PlanError {}
+
+/// Number of geometry samples taken along a task-space line to find its joint-space path and its peaks.
+const LINE_SAMPLES: usize = 256;
+
+/// The shape of a move: joint positions as a function of progress s in [0, 1].
+#[derive(Clone, Debug, PartialEq)]
+enum Path {
+    /// Straight in joint space.
+    Joint { from: Joints, to: Joints },
+    /// Straight in task space, through IK; `samples` is q at tau = k / LINE_SAMPLES, seeding each IK call.
+    Line { from: Pose, to: Pose, kin: Kinematics, samples: Vec<Joints> },
+}
+
+/// A time-scaled move from rest to rest.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Trajectory {
+    path: Path,
+    profile: Profile,
+    duration_s: f64,
+}
+
+/// Shortest duration whose peaks stay within limits, given per-joint peak |dq/dtau| (for T = 1) and
+/// peak |d2q/dtau2|: velocity scales as 1/T and acceleration as 1/T^2.
+fn shortest_duration(peak_v: [f64; 4], peak_a: [f64; 4], limits: &MotionLimits) -> f64 {
+    (0..4)
+        .map(|i| {
+            let tv = peak_v[i] / limits.velocity_rad_s[i];
+            let ta = (peak_a[i] / limits.acceleration_rad_s2[i]).sqrt();
+            tv.max(ta)
+        })
+        .fold(0.0, f64::max)
+}
+
+impl Trajectory {
+    /// A rest-to-rest move straight in joint space, in the shortest time the limits allow (at least `min_s`).
+    pub fn joint(from: Joints, to: Joints, profile: Profile, limits: &MotionLimits, min_s: f64) -> Self {
+        let d = [0, 1, 2, 3].map(|i| (to.0[i] - from.0[i]).abs());
+        let duration = shortest_duration(
+            d.map(|x| x * profile.peak_velocity()),
+            d.map(|x| x * profile.peak_acceleration()),
+            limits,
+        );
+        Trajectory { path: Path::Joint { from, to }, profile, duration_s: duration.max(min_s) }
+    }
+
+    /// A rest-to-rest straight line of the grasp point (and linear pitch change) from `from` to `to`, starting in
+    /// configuration `start` (which should solve `from`), in the shortest time the limits allow (at least `min_s`).
+    ///
+    /// The joint path is solved by IK at `LINE_SAMPLES` + 1 instants evenly spaced in normalised time tau, each
+    /// seeded by the last; with tau = t / T, dq/dt = (dq/dtau) / T and d2q/dt2 = (d2q/dtau2) / T^2, so T follows
+    /// exactly from the peaks of the finite differences, with 1% margin for the sampling.
+    pub fn line(
+        kin: &Kinematics,
+        start: Joints,
+        from: Pose,
+        to: Pose,
+        profile: Profile,
+        limits: &MotionLimits,
+        min_s: f64,
+    ) -> Result<Self, PlanError> {
+        let n = LINE_SAMPLES;
+        let mut samples = Vec::with_capacity(n + 1);
+        let mut prev = start;
+        for k in 0..=n {
+            let s = profile.eval(k as f64 / n as f64)[0];
+            let pose = lerp_pose(&from, &to, s);
+            let q = kin.ik(&pose, &prev).map_err(|source| PlanError::Unreachable { fraction: s, source })?;
+            // A smooth line moves no joint by anything near 0.1 rad in 1/256 of its duration.
+            let (joint, jump) =
+                (0..4).map(|j| (j, (q.0[j] - prev.0[j]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            if k > 0 && jump > 0.1 {
+                return Err(PlanError::Discontinuous { fraction: s, at_mm: pose.position_mm, joint, jump_rad: jump });
+            }
+            samples.push(q);
+            prev = q;
+        }
+        let h = 1.0 / n as f64;
+        let mut peak_v = [0.0f64; 4];
+        let mut peak_a = [0.0f64; 4];
+        // At the ends the move is at rest; its acceleration there is dq/ds * s''(0) (non-zero for the cubic).
+        let (s1, s_last) = (profile.eval(h)[0], profile.eval(1.0 - h)[0]);
+        let end_accel = profile.eval(0.0)[2].abs();
+        for j in 0..4 {
+            let start_slope = (samples[1].0[j] - samples[0].0[j]) / s1;
+            let end_slope = (samples[n].0[j] - samples[n - 1].0[j]) / (1.0 - s_last);
+            peak_a[j] = start_slope.abs().max(end_slope.abs()) * end_accel;
+            for k in 1..n {
+                let (a, b, c) = (samples[k - 1].0[j], samples[k].0[j], samples[k + 1].0[j]);
+                peak_v[j] = peak_v[j].max(((c - a) / (2.0 * h)).abs());
+                peak_a[j] = peak_a[j].max(((c - 2.0 * b + a) / (h * h)).abs());
+            }
+        }
+        let duration = shortest_duration(peak_v.map(|v| v * 1.01), peak_a.map(|a| a * 1.01), limits);
+        Ok(Trajectory { path: Path::Line { from, to, kin: *kin, samples }, profile, duration_s: duration.max(min_s) })
+    }
+
+    /// The move's duration (s).
+    pub fn duration_s(&self) -> f64 {
+        self.duration_s
+    }
+
+    /// Joint positions at normalised time tau in [0, 1].
+    fn at(&self, tau: f64) -> Joints {
+        let tau = tau.clamp(0.0, 1.0);
+        let s = self.profile.eval(tau)[0];
+        match &self.path {
+            Path::Joint { from, to } => from.lerp(to, s),
+            Path::Line { from, to, kin, samples } => {
+                let x = tau * LINE_SAMPLES as f64;
+                let k = (x.floor() as usize).min(LINE_SAMPLES - 1);
+                let between = samples[k].lerp(&samples[k + 1], x - k as f64);
+                // Every sample solved at planning time; an instant between two of them that does not (at the very
+                // edge of the workspace) takes the joint-space interpolation of its neighbours instead.
+                kin.ik(&lerp_pose(from, to, s), &between).unwrap_or(between)
+            }
+        }
+    }
+
+    /// The setpoint at time t (clamped to the move); its velocity by a central difference in time.
+    pub fn sample(&self, t_s: f64) -> Setpoint {
+        let t = t_s.clamp(0.0, self.duration_s);
+        if self.duration_s <= 0.0 {
+            return Setpoint { t_s: t, joints: self.at(1.0), velocity: Joints::default() };
+        }
+        let tau = t / self.duration_s;
+        // dq/dt = dq/ds * s'(tau) / T: the path's slope by a difference quotient, the profile's rate exactly, so
+        // the velocity is exactly zero at both ends.
+        let eps = 1e-5;
+        let (lo, hi) = ((tau - eps).max(0.0), (tau + eps).min(1.0));
+        let ds = self.profile.eval(hi)[0] - self.profile.eval(lo)[0];
+        let rate = self.profile.eval(tau)[1] / self.duration_s;
+        let (a, b) = (self.at(lo), self.at(hi));
+        let velocity = Joints(std::array::from_fn(|i| if ds > 0.0 { (b.0[i] - a.0[i]) / ds * rate } else { 0.0 }));
+        Setpoint { t_s: t, joints: self.at(tau), velocity }
+    }
+
+    /// Setpoints at a fixed control rate, from t = 0 to the end inclusive (the last one exactly at the target).
+    pub fn sample_at_rate(&self, rate_hz: f64) -> Vec<Setpoint> {
+        let dt = 1.0 / rate_hz;
+        let n = (self.duration_s / dt).ceil() as usize;
+        (0..=n).map(|k| self.sample((k as f64 * dt).min(self.duration_s))).collect()
+    }
+}
+
+/// Linear interpolation between two poses.
+fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
+    Pose {
+        position_mm: a.position_mm + (b.position_mm - a.position_mm) * s,
+        pitch_rad: a.pitch_rad + (b.pitch_rad - a.pitch_rad) * s,
+    }
+}
