@@ -4,5 +4,7 @@
 //! `design.md`. Pure math (kinematics, trajectories) has no I/O.
 
 pub mod config;
+pub mod dynamixel;
 pub mod kinematics;
+pub mod sim;
 pub mod trajectory;

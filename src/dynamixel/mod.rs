@@ -1,0 +1,12 @@
+//! Dynamixel Protocol 2.0: the packet codec, the client over a byte transport, the XM430-W350
+//! control table, and the device side of the codec used by the simulator.
+
+pub mod client;
+pub mod control_table;
+pub mod device;
+pub mod packet;
+pub mod transport;
+
+pub use client::{Client, ClientConfig, ClientStats, Error, PingInfo};
+pub use packet::{Decoder, ErrorByte, ErrorCode, FrameError, Packet, Status};
+pub use transport::Transport;

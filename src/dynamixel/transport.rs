@@ -1,0 +1,46 @@
+//! The byte transport under the client: a serial port, a pseudo-terminal, or anything else that
+//! moves bytes with a read deadline.
+
+use std::io::{self, Read, Write};
+use std::time::Instant;
+
+use serialport::{ClearBuffer, SerialPort, TTYPort};
+
+/// A half-duplex byte link to the bus.
+pub trait Transport: Send {
+    /// Sends every byte.
+    fn send(&mut self, bytes: &[u8]) -> io::Result<()>;
+    /// Reads whatever is available into `buf`, waiting at most until `deadline`; `Ok(0)` means
+    /// nothing arrived in time.
+    fn receive(&mut self, buf: &mut [u8], deadline: Instant) -> io::Result<usize>;
+    /// Throws away input received and not yet read.
+    fn discard_input(&mut self) -> io::Result<()>;
+    /// The line's baud rate as the port reports it (a pseudo-terminal reports whatever was set).
+    fn baud(&self) -> io::Result<u32>;
+}
+
+/// Implements [`Transport`] for serial-port types through their `SerialPort` methods.
+macro_rules! serial_transport {
+    ($($port:ty),*) => {$(
+        impl Transport for $port {
+            fn send(&mut self, bytes: &[u8]) -> io::Result<()> {
+                self.write_all(bytes)
+            }
+            fn receive(&mut self, buf: &mut [u8], deadline: Instant) -> io::Result<usize> {
+                self.set_timeout(deadline.saturating_duration_since(Instant::now()))?;
+                match self.read(buf) {
+                    Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock) => Ok(0),
+                    other => other,
+                }
+            }
+            fn discard_input(&mut self) -> io::Result<()> {
+                Ok(self.clear(ClearBuffer::Input)?)
+            }
+            fn baud(&self) -> io::Result<u32> {
+                Ok(self.baud_rate()?)
+            }
+        }
+    )*};
+}
+
+serial_transport!(Box<dyn SerialPort>, TTYPort);

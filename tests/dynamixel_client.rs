@@ -1,0 +1,190 @@
+//! The client against the simulated bus over a real pseudo-terminal.
+
+use std::time::{Duration, Instant};
+
+use serialport::TTYPort;
+use sorter::dynamixel::control_table as ct;
+use sorter::dynamixel::packet::{ErrorCode, FactoryReset};
+use sorter::dynamixel::{Client, ClientConfig, Error};
+use sorter::sim::servos::{SimBus, SimHandle};
+
+const ARM: [u8; 5] = [11, 12, 13, 14, 15];
+
+fn start(bus: SimBus, config: ClientConfig) -> (SimHandle, Client<TTYPort>) {
+    let sim = bus.spawn().expect("spawn the simulated bus");
+    let port = sim.open(config.baud).expect("open the pty");
+    (sim, Client::new(port, config))
+}
+
+/// The arm at factory settings. The margin is wider than the default 3 ms: on a loaded
+/// two-core test runner a pty thread's scheduling jitter exceeds a USB adapter's latency, and
+/// these tests are about behaviour, not timing (the timing tests set their own).
+fn arm() -> (SimHandle, Client<TTYPort>) {
+    let margin = Duration::from_millis(20);
+    start(SimBus::default(), ClientConfig { margin, ..ClientConfig::default() })
+}
+
+#[test]
+fn ping_scan_read_write() {
+    let (sim, mut c) = arm();
+    let p = c.ping(13).unwrap();
+    assert_eq!((p.id, p.model, p.firmware, p.alert), (13, 1020, 48, false));
+    let found = c.scan().unwrap();
+    assert_eq!(found.iter().map(|p| p.id).collect::<Vec<_>>(), ARM);
+    assert!(found.iter().all(|p| p.model == 1020));
+    assert_eq!(c.read_u16(11, 0).unwrap(), 1020);
+    assert_eq!(c.read_u8(11, ct::RETURN_DELAY_TIME.address).unwrap(), 250);
+    assert_eq!(c.read_u32(11, ct::PRESENT_POSITION.address).unwrap(), 2048);
+    assert_eq!(c.read(11, 132, 4).unwrap(), 2048u32.to_le_bytes());
+    c.write_u8(12, ct::LED.address, 1).unwrap();
+    c.write_u16(12, ct::POSITION_P_GAIN.address, 640).unwrap();
+    c.write_u32(12, ct::PROFILE_VELOCITY.address, 77).unwrap();
+    c.write_register(12, &ct::HOMING_OFFSET, -5).unwrap();
+    assert_eq!(c.read_u16(12, ct::POSITION_P_GAIN.address).unwrap(), 640);
+    assert_eq!(c.read_register(12, &ct::HOMING_OFFSET).unwrap(), -5);
+    let s = sim.lock();
+    let servo = s.servo(12).unwrap();
+    assert_eq!((servo.get(&ct::LED), servo.get(&ct::PROFILE_VELOCITY)), (1, 77));
+    drop(s);
+    // The pty path is a real device node; the timeout is computed, not a flat pad.
+    assert!(sim.path().starts_with("/dev/"));
+    // 14 bytes out, 15 back (+1 worst-case stuffing) at 10 bits/byte at 1 Mbps = 300 us,
+    // + 500 us return delay, + the margin.
+    let t = c.reply_timeout(14, 1, 4) - c.config().margin;
+    assert_eq!(t, Duration::from_micros(300 + 500));
+    assert!(c.stats().transactions >= 10);
+    sim.stop();
+}
+
+#[test]
+fn reg_write_action_reboot_factory_reset_clear() {
+    let (sim, mut c) = arm();
+    c.reg_write(11, ct::LED.address, &[1]).unwrap();
+    assert_eq!(c.read_u8(11, ct::REGISTERED_INSTRUCTION.address).unwrap(), 1);
+    assert_eq!(c.read_u8(11, ct::LED.address).unwrap(), 0);
+    c.action(11).unwrap();
+    assert_eq!(c.read_u8(11, ct::LED.address).unwrap(), 1);
+    c.reboot(11).unwrap();
+    assert_eq!(c.read_u8(11, ct::LED.address).unwrap(), 0);
+    c.write_u8(14, ct::RETURN_DELAY_TIME.address, 3).unwrap();
+    c.factory_reset(14, FactoryReset::KeepId).unwrap();
+    assert_eq!(c.read_u8(14, ct::RETURN_DELAY_TIME.address).unwrap(), 250);
+    c.clear_multi_turn(13).unwrap();
+    match c.action(12) {
+        Err(Error::Servo { id: 12, code: ErrorCode::Instruction, .. }) => {}
+        other => panic!("{other:?}"),
+    }
+    drop(sim);
+}
+
+#[test]
+fn sync_and_bulk_transfers() {
+    let (sim, mut c) = arm();
+    c.write(0xFE, ct::RETURN_DELAY_TIME.address, &[0]).unwrap();
+    c.config_mut().return_delay = Duration::ZERO;
+    c.sync_write(ct::TORQUE_ENABLE.address, 1, &ARM.map(|id| (id, [1u8]))).unwrap();
+    c.sync_write_i32(116, &[(11, 2100), (12, 2000), (13, 2048), (14, 1900), (15, 2300)]).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(c.sync_read_i32(132, &[15, 11, 14]).unwrap(), [2300, 2100, 1900]);
+    let raw = c.sync_read(116, 4, &ARM).unwrap();
+    assert_eq!(raw[1], 2000u32.to_le_bytes());
+    c.bulk_write(&[(11, 65, &[1][..]), (13, 116, &2500i32.to_le_bytes()[..])]).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let got = c.bulk_read(&[(13, 132, 4), (11, 65, 1), (12, 0, 2)]).unwrap();
+    assert_eq!(got, [2500u32.to_le_bytes().to_vec(), vec![1], vec![0xFC, 0x03]]);
+    assert!(matches!(c.sync_write(116, 4, &[(11, [0u8; 2])]), Err(Error::InvalidArgument(_))));
+    drop(sim);
+}
+
+#[test]
+fn a_silent_servo_is_named_within_the_computed_timeout() {
+    let bus = SimBus::default().with_faults("silent=13".parse().unwrap());
+    // A wider margin than the default keeps the test honest on a loaded two-core runner.
+    let margin = Duration::from_millis(10);
+    let (sim, mut c) = start(bus, ClientConfig { read_retries: 0, margin, ..ClientConfig::default() });
+    let timeout = c.reply_timeout(19, 5, 20);
+    let t0 = Instant::now();
+    let err = c.sync_read_i32(132, &ARM).unwrap_err();
+    let elapsed = t0.elapsed();
+    // Replies come in order, so 14's status already proves 13 silent: no need to wait it out.
+    assert!(elapsed < timeout + Duration::from_millis(40), "{elapsed:?} vs {timeout:?}");
+    assert!(matches!(&err, Error::NoStatus { ids, .. } if ids == &[13]), "{err:?}");
+    let text = err.to_string();
+    assert!(
+        text.starts_with("no status from servo 13 within ")
+            && text.ends_with("ms (sync read of 4 bytes at 132 from ids [11, 12, 13, 14, 15])"),
+        "{text}"
+    );
+    // Silent last in line: the whole computed timeout passes, and not much more.
+    let t0 = Instant::now();
+    let err = c.sync_read_i32(132, &[11, 12, 14, 15, 13]).unwrap_err();
+    let elapsed = t0.elapsed();
+    assert!(elapsed >= timeout && elapsed < timeout + Duration::from_millis(40), "{elapsed:?} vs {timeout:?}");
+    assert!(err.to_string().starts_with("no status from servo 13 within 13.5 ms"), "{err}");
+    // With retries, only the silent servo is asked again; still named; retries counted.
+    c.config_mut().read_retries = 2;
+    let t0 = Instant::now();
+    let err = c.read_u8(13, 65).unwrap_err();
+    assert!(t0.elapsed() < 3 * c.reply_timeout(14, 1, 1) + Duration::from_millis(50));
+    assert!(err.to_string().contains("servo 13"), "{err}");
+    assert_eq!(c.stats().retries, 2);
+    assert!(c.ping(12).is_ok());
+    drop(sim);
+}
+
+#[test]
+fn servo_errors_are_typed_and_named() {
+    let (sim, mut c) = arm();
+    c.write_u8(11, ct::TORQUE_ENABLE.address, 1).unwrap();
+    let e = c.write_u8(11, ct::RETURN_DELAY_TIME.address, 0).unwrap_err();
+    assert!(matches!(e, Error::Servo { id: 11, code: ErrorCode::Access, alert: false, .. }), "{e:?}");
+    assert!(e.to_string().starts_with("servo 11 reports access error"), "{e}");
+    let e = c.write_u32(11, ct::GOAL_POSITION.address, 5000).unwrap_err();
+    assert!(matches!(e, Error::Servo { id: 11, code: ErrorCode::DataLimit, .. }), "{e:?}");
+    assert!(e.to_string().contains("write of 4 bytes at 116 to servo 11"), "{e}");
+    // A hardware error: the Alert bit is its own error; the error status reads; reboot clears.
+    sim.lock().servo_mut(14).unwrap().inject_hardware_error(ct::HardwareErrors::OVERHEATING);
+    let e = c.sync_read_i32(132, &ARM).unwrap_err();
+    assert!(matches!(e, Error::Alert { id: 14, .. }), "{e:?}");
+    assert!(!e.is_transient());
+    assert!(c.ping(14).unwrap().alert);
+    assert_eq!(c.hardware_errors(14).unwrap().to_string(), "overheating");
+    assert!(matches!(c.read_u8(14, 64), Err(Error::Alert { id: 14, .. })));
+    c.reboot(14).unwrap();
+    assert_eq!(c.hardware_errors(14).unwrap(), ct::HardwareErrors(0));
+    assert_eq!(c.sync_read_i32(132, &ARM).unwrap().len(), 5);
+    drop(sim);
+}
+
+#[test]
+fn streaming_through_a_corrupting_line_succeeds_with_retries() {
+    let bus = SimBus::default().with_faults("corrupt=0.01,seed=7".parse().unwrap());
+    let config = ClientConfig { read_retries: 12, return_delay: Duration::ZERO, ..ClientConfig::default() };
+    let (sim, mut c) = start(bus, config);
+    for id in ARM {
+        sim.lock().servo_mut(id).unwrap().put(&ct::RETURN_DELAY_TIME, 0);
+    }
+    // Torque on, robustly (a corrupted write is simply sent again).
+    while c.sync_read(64, 1, &ARM).map(|v| v.iter().any(|b| b[0] == 0)).unwrap_or(true) {
+        c.sync_write(64, 1, &ARM.map(|id| (id, [1u8]))).unwrap();
+    }
+    let t0 = Instant::now();
+    let mut last = Vec::new();
+    for _ in 0..2000 {
+        // A slow sine on every joint: under 1 rad/s, inside every limit.
+        let t = t0.elapsed().as_secs_f64();
+        let goal = 2048 + (300.0 * (2.0 * t).sin()) as i32;
+        c.sync_write_i32(116, &ARM.map(|id| (id, goal))).unwrap();
+        last = c.sync_read_i32(132, &ARM).expect("sync read with retries");
+    }
+    let stats = c.stats();
+    let s = sim.lock();
+    let faults = s.fault_stats();
+    println!("{stats:?} {faults:?} in {:?}", t0.elapsed());
+    assert!(faults.corrupted > 500, "{faults:?}");
+    assert!(stats.retries > 100, "{stats:?}");
+    assert!(stats.frame_errors > 0, "{stats:?}");
+    assert!(s.violations().is_empty(), "{:?}", s.violations());
+    assert!(last.iter().all(|p| (1700..=2400).contains(p)), "{last:?}");
+    assert!(s.goal_log(11).unwrap().len() > 1000);
+}
