@@ -51,6 +51,9 @@ pub struct ServoConfig {
     pub baud: u32,
     pub joint_ids: [u8; 4],
     pub gripper_id: u8,
+    /// Bus Watchdog window while streaming (ms, multiple of 20, up to 2540): the servos stop by themselves
+    /// when no instruction reaches them for this long.
+    pub watchdog_ms: u64,
 }
 
 /// Gripper angles (degrees, servo frame: 0 at raw 2048) and its current limit.
@@ -71,6 +74,8 @@ pub struct MotionConfig {
     pub control_rate_hz: f64,
     pub singularity_threshold: f64,
     pub park_deg: [f64; 4],
+    /// Largest tolerated lag of a joint behind its goal while streaming.
+    pub max_following_error_deg: f64,
 }
 
 /// Where the camera and its calibration are.
@@ -148,6 +153,9 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// The highest angle a servo position can encode (4095 counts).
+const SERVO_MAX_DEG: f64 = 4095.0 * 360.0 / 4096.0 - 180.0;
+
 /// The default config file, relative to the working directory.
 pub const DEFAULT_PATH: &str = "config/sorter.toml";
 
@@ -194,6 +202,7 @@ impl Config {
             ("objects.ball_radius_mm", self.objects.ball_radius_mm),
             ("motion.control_rate_hz", self.motion.control_rate_hz),
             ("motion.singularity_threshold", self.motion.singularity_threshold),
+            ("motion.max_following_error_deg", self.motion.max_following_error_deg),
         ];
         for (key, v) in lengths {
             if !(v.is_finite() && v > 0.0) {
@@ -208,10 +217,14 @@ impl Config {
                     format!("joint q{} limits out of order: min {lo} deg must be below max {hi} deg", i + 1),
                 ));
             }
-            if lo < -180.0 || hi > 180.0 {
+            // The servo encodes -180 deg as 0 and 179.91 deg as 4095: 180 itself does not exist.
+            if lo < -180.0 || hi > SERVO_MAX_DEG {
                 return Err((
                     format!("arm.joint_min_deg[{i}]"),
-                    format!("joint q{} limits [{lo}, {hi}] deg go past the servo's +-180 deg", i + 1),
+                    format!(
+                        "joint q{} limits [{lo}, {hi}] deg go past the servo's range [-180, {SERVO_MAX_DEG}] deg",
+                        i + 1
+                    ),
                 ));
             }
         }
@@ -280,6 +293,10 @@ impl Config {
         sorted.dedup();
         if sorted.len() != ids.len() {
             return Err(("servos.joint_ids".into(), format!("servo ids {ids:?} (joints then gripper) repeat")));
+        }
+        let w = self.servos.watchdog_ms;
+        if w == 0 || w > 2540 || w % 20 != 0 {
+            return Err(("servos.watchdog_ms".into(), format!("{w} ms is not a multiple of 20 ms in 20..=2540")));
         }
         let g = &self.gripper;
         if !(g.open_deg.is_finite() && g.closed_deg.is_finite() && g.open_deg < g.closed_deg) {

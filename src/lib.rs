@@ -3,8 +3,22 @@
 //! The data flow is camera frame -> vision -> cell -> motion (kinematics + trajectory) -> arm -> dynamixel; see
 //! `design.md`. Pure math (kinematics, trajectories) has no I/O.
 
+pub mod arm;
 pub mod config;
 pub mod dynamixel;
 pub mod kinematics;
 pub mod sim;
 pub mod trajectory;
+
+/// Input that cannot be used: a bad argument, file, port or target (exit status 2), as opposed to a failure while
+/// running (exit status 1). The message names the thing and the reason.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct InputError(pub String);
+
+impl std::fmt::Display for InputError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for InputError {}

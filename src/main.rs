@@ -1,12 +1,21 @@
 //! The `sorter` command line: argument parsing and output formatting only.
 
-use anyhow::{Context, Result};
-use clap::{Args, Parser, Subcommand};
+use anyhow::{bail, Context, Result};
+use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
 use serde_json::json;
+use sorter::arm::{self, Arm, ArmError, ArmSpec};
 use sorter::config::{Config, ConfigError, DEFAULT_PATH};
+use sorter::dynamixel::{Client, ClientConfig};
 use sorter::kinematics::{rows, IkError, Joints, Pose};
+use sorter::sim::servos::Faults;
+use sorter::InputError;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Set by Ctrl-C: long-running commands stop cleanly (a move holds position).
+static STOP: AtomicBool = AtomicBool::new(false);
 
 /// Vision-guided colour sorting on an OpenManipulator-X.
 #[derive(Parser)]
@@ -24,6 +33,66 @@ enum Command {
     /// Kinematics by hand: forward, inverse, Jacobian.
     #[command(subcommand)]
     Kin(Kin),
+    /// The Dynamixel bus: find servos, serve a simulated arm, time the control cycle.
+    #[command(subcommand)]
+    Bus(Bus),
+    /// One smooth move: reads where the arm is, enables torque and streams a quintic to the target.
+    #[command(group(ArgGroup::new("target").required(true).args(["joints", "pose"])))]
+    Move {
+        /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
+        #[arg(long)]
+        port: String,
+        /// Target joint angles (degrees).
+        #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true)]
+        joints: Option<Vec<f64>>,
+        /// Target grasp point (mm) and pitch (degrees, 90 = pointing down).
+        #[arg(long, num_args = 4, value_names = ["X", "Y", "Z", "PITCH"], allow_negative_numbers = true)]
+        pose: Option<Vec<f64>>,
+        /// Open or close the gripper after the move.
+        #[arg(long)]
+        gripper: Option<GripperArg>,
+        /// Take at least this long (seconds); by default as fast as the configured limits allow.
+        #[arg(long, default_value_t = 0.0)]
+        duration: f64,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum GripperArg {
+    Open,
+    Closed,
+}
+
+#[derive(Subcommand)]
+enum Bus {
+    /// Find servos: id, model and firmware of every servo that answers a broadcast ping.
+    Scan {
+        #[arg(long)]
+        port: String,
+        /// Baud rate (default: the config's).
+        #[arg(long)]
+        baud: Option<u32>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Serve a simulated arm (the config's five XM430-W350s) on a pseudo-terminal until interrupted.
+    Sim {
+        /// Also make a symlink at this path to the pseudo-terminal, for a stable name.
+        #[arg(long)]
+        link: Option<PathBuf>,
+        /// Faults to inject, e.g. `drop=0.01,corrupt=0.01,delay=0.02:3ms,silent=13,seed=7`.
+        #[arg(long)]
+        faults: Option<String>,
+    },
+    /// Control-cycle timing: sync write of goals (the present positions: nothing moves) + sync read of positions.
+    Bench {
+        #[arg(long)]
+        port: String,
+        #[arg(long, default_value_t = 1000)]
+        cycles: usize,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -80,7 +149,12 @@ fn main() -> ExitCode {
         Err(e) => {
             eprintln!("error: {e:#}");
             // Input that cannot be used exits 2; failures while running exit 1 (design.md).
-            let bad_input = e.chain().any(|c| c.is::<ConfigError>() || c.is::<IkError>());
+            let bad_input = e.chain().any(|c| {
+                c.is::<ConfigError>()
+                    || c.is::<IkError>()
+                    || c.is::<InputError>()
+                    || matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Refused { .. }))
+            });
             ExitCode::from(if bad_input { 2 } else { 1 })
         }
     }
@@ -88,9 +162,169 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     let config = Config::load(&cli.config)?;
+    ctrlc::set_handler(|| STOP.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
     match cli.command {
         Command::Kin(k) => kin(&config, k),
+        Command::Bus(b) => bus(&config, b),
+        Command::Move { port, joints, pose, gripper, duration } => {
+            move_arm(&config, &port, joints, pose, gripper, duration)
+        }
     }
+}
+
+/// Connects to the arm on `port`, warning about a slow FTDI latency timer.
+fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> {
+    let spec = ArmSpec::from_config(config);
+    if let Some(w) = arm::latency_warning(port) {
+        eprintln!("{w}");
+    }
+    let link = arm::open_port(port, spec.baud)?;
+    Arm::connect(link, spec).with_context(|| format!("connecting to the arm on {port}"))
+}
+
+fn bus(config: &Config, command: Bus) -> Result<()> {
+    match command {
+        Bus::Scan { port, baud, json } => {
+            let baud = baud.unwrap_or(config.servos.baud);
+            if let Some(w) = arm::latency_warning(&port) {
+                eprintln!("{w}");
+            }
+            let link = arm::open_port(&port, baud)?;
+            let mut client = Client::new(link, ClientConfig { baud, ..ClientConfig::default() });
+            let found = client.scan().with_context(|| format!("scanning {port}"))?;
+            if json {
+                print_json(json!({
+                    "port": port,
+                    "baud": baud,
+                    "servos": found.iter().map(|s| json!({"id": s.id, "model": s.model, "firmware": s.firmware}))
+                        .collect::<Vec<_>>(),
+                }))?;
+            } else {
+                for s in &found {
+                    let alert = if s.alert { "  ALERT: hardware error" } else { "" };
+                    println!("id {:3}  model {:5}  firmware {}{alert}", s.id, s.model, s.firmware);
+                }
+            }
+            if found.is_empty() {
+                bail!(
+                    "no servo answered at {baud} baud on {port}: check power and cable, try the factory rate \
+                     (--baud 57600) or the others (9600, 115200, 2000000...), and on a U2D2 the latency timer"
+                );
+            }
+            eprintln!("{} servo(s) at {baud} baud on {port}", found.len());
+            Ok(())
+        }
+        Bus::Sim { link, faults } => {
+            let faults: Faults = match faults {
+                Some(spec) => spec.parse().map_err(|e| InputError(format!("--faults: {e}")))?,
+                None => Faults::default(),
+            };
+            let handle =
+                sorter::sim::arm_bus(config).with_faults(faults).spawn().context("starting the simulated bus")?;
+            let path = match &link {
+                Some(l) => {
+                    if l.symlink_metadata().is_ok() {
+                        std::fs::remove_file(l).with_context(|| format!("replacing {}", l.display()))?;
+                    }
+                    std::os::unix::fs::symlink(handle.path(), l)
+                        .with_context(|| format!("linking {} to {}", l.display(), handle.path()))?;
+                    l.display().to_string()
+                }
+                None => handle.path().to_owned(),
+            };
+            let ids = ArmSpec::from_config(config).ids();
+            println!("{path}");
+            eprintln!("simulated arm: XM430-W350 ids {ids:?} on {path}; Ctrl-C to stop");
+            while !STOP.load(Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            let violations = handle.lock().violations().to_vec();
+            handle.stop();
+            if let Some(l) = &link {
+                let _ = std::fs::remove_file(l);
+            }
+            eprintln!("stopped; the safety monitor saw {} violation(s)", violations.len());
+            for v in violations.iter().take(20) {
+                eprintln!("  {:.3} s: {}", v.time_s, v.text);
+            }
+            Ok(())
+        }
+        Bus::Bench { port, cycles, json } => {
+            if cycles == 0 {
+                return Err(InputError("--cycles must be at least 1".into()).into());
+            }
+            let mut arm = connect(config, &port)?;
+            match arm.configure() {
+                Ok(()) => {}
+                Err(e @ ArmError::TorqueOn { .. }) => eprintln!("warning: not configured, timing as is: {e}"),
+                Err(e) => return Err(e.into()),
+            }
+            let r = arm.bench(cycles)?;
+            if json {
+                return print_json(json!({
+                    "cycles": r.cycles,
+                    "hz": r.hz,
+                    "cycle_us": {"p50": r.p50_us, "p99": r.p99_us, "max": r.max_us},
+                    "wire_us": r.wire_us,
+                    "wire_limit_hz": 1e6 / r.wire_us,
+                    "baud": config.servos.baud,
+                }));
+            }
+            println!("{} cycles of sync write + sync read, 5 servos: {:.0} Hz", r.cycles, r.hz);
+            println!("cycle time: p50 {:.0} us, p99 {:.0} us, max {:.0} us", r.p50_us, r.p99_us, r.max_us);
+            println!(
+                "wire time at {} baud: {:.0} us per cycle, so at most {:.0} Hz on a real bus",
+                config.servos.baud,
+                r.wire_us,
+                1e6 / r.wire_us
+            );
+            Ok(())
+        }
+    }
+}
+
+fn move_arm(
+    config: &Config,
+    port: &str,
+    joints: Option<Vec<f64>>,
+    pose: Option<Vec<f64>>,
+    gripper: Option<GripperArg>,
+    duration: f64,
+) -> Result<()> {
+    if !(duration.is_finite() && duration >= 0.0) {
+        return Err(InputError(format!("--duration {duration}: must be a number of seconds >= 0")).into());
+    }
+    let kin = config.kinematics();
+    let mut arm = connect(config, port)?;
+    let here = arm.read_state()?.joints;
+    let target = match (joints, pose) {
+        (Some(q), _) => {
+            let q = Joints::from_deg([q[0], q[1], q[2], q[3]]);
+            if let Some(v) = kin.limits.violation(&q) {
+                return Err(InputError(format!("--joints: outside the joint limits: {v}")).into());
+            }
+            q
+        }
+        (None, Some(p)) => kin.ik(&Pose::new(p[0], p[1], p[2], p[3]), &here)?,
+        (None, None) => unreachable!("clap requires --joints or --pose"),
+    };
+    arm.configure()?;
+    let report = arm.move_to(target, &config.motion_limits(), duration, &STOP)?;
+    if let Some(g) = gripper {
+        arm.gripper(matches!(g, GripperArg::Open))?;
+    }
+    let end = arm.read_state()?;
+    let p = kin.fk(&end.joints);
+    println!(
+        "moved in {:.2} s ({} setpoints, max following error {:.2} deg, {} retries)",
+        report.duration_s,
+        report.setpoints,
+        report.max_following_error_rad.to_degrees(),
+        report.retries
+    );
+    println!("joints ({}) deg", fmt3(&end.joints.to_deg()));
+    println!("grasp point ({}) mm, pitch {:.1} deg", fmt3(p.position_mm.as_slice()), p.pitch_rad.to_degrees());
+    Ok(())
 }
 
 /// A number for people: three decimals, and no "-0.000" for rounding noise.

@@ -1,1 +1,42 @@
+//! The simulated cell: servos behind a pseudo-terminal (with fault injection and an independent safety monitor),
+//! and, in later parts, the world and the camera.
+
 pub mod servos;
+
+use crate::config::Config;
+use crate::dynamixel::control_table as ct;
+use crate::kinematics::Joints;
+use servos::{JointLimit, MonitorConfig, SimBus, Xm430};
+
+/// The simulated OpenManipulator-X bus a config describes: its five servos, joints at the init pose (q = 0) and
+/// the gripper open, watched by a monitor that knows the config's joint limits and hard speed limit, and checks
+/// with forward kinematics that no goal vector puts any part of the arm below the table.
+pub fn arm_bus(config: &Config) -> SimBus {
+    let kin = config.kinematics();
+    let ids = config.servos.joint_ids;
+    let joints = (0..4)
+        .map(|j| JointLimit {
+            id: ids[j],
+            min: ct::rad_to_counts(kin.limits.min.0[j]),
+            max: ct::rad_to_counts(kin.limits.max.0[j]),
+        })
+        .collect();
+    let max_speed = config.hard_limits().velocity_rad_s.iter().copied().fold(f64::INFINITY, f64::min);
+    let monitor = MonitorConfig { joints, max_speed_rad_s: max_speed, ..MonitorConfig::default() };
+    let gripper = config.servos.gripper_id;
+    let mut servos: Vec<Xm430> = ids.iter().map(|&id| Xm430::new(id)).collect();
+    servos.push(Xm430::new(gripper).with_position(ct::rad_to_counts(config.gripper.open_deg.to_radians())));
+    let mut bus = SimBus::new(servos, monitor).with_gripper(gripper);
+    bus.add_check(Box::new(move |goals: &[(u8, i32)]| {
+        let q = Joints(std::array::from_fn(|j| ct::counts_to_rad(goals[j].1)));
+        let low = kin.lowest_point_mm(&q);
+        (low < kin.min_z_mm).then(|| {
+            let d = q.to_deg();
+            format!(
+                "goals ({:.1}, {:.1}, {:.1}, {:.1}) deg put the arm at {low:.1} mm, below the table ({:.1} mm)",
+                d[0], d[1], d[2], d[3], kin.min_z_mm
+            )
+        })
+    }));
+    bus
+}

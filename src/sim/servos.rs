@@ -54,7 +54,8 @@ pub struct Xm430 {
     last_instruction: f64,
     registered: Option<(u16, Vec<u8>)>,
     current_override: Option<i16>,
-    obstacle: Option<i32>,
+    /// An obstacle's position (counts) and the side the servo is on (-1 below it, +1 above).
+    obstacle: Option<(i32, f64)>,
     blocked: bool,
 }
 
@@ -162,7 +163,7 @@ impl Xm430 {
     /// An obstacle at raw position `counts`: motion that would cross it stops there and the servo
     /// pushes with its current limit (Goal Current in current-based position mode).
     pub fn set_obstacle(&mut self, counts: Option<i32>) {
-        self.obstacle = counts;
+        self.obstacle = counts.map(|c| (c, if self.pos <= f64::from(c) { -1.0 } else { 1.0 }));
         self.blocked = false;
     }
 
@@ -243,9 +244,10 @@ impl Xm430 {
         } else {
             self.pos = next;
         }
-        if let Some(ob) = self.obstacle.map(f64::from) {
-            let before = ob - (self.pos - self.vel * dt);
-            if before != 0.0 && before * (ob - self.pos) <= 0.0 {
+        // A wall: the servo stays on the side of the obstacle it was on when the obstacle appeared.
+        if let Some((ob, side)) = self.obstacle {
+            let ob = f64::from(ob);
+            if (self.pos - ob) * side < 0.0 {
                 self.pos = ob;
                 self.vel = 0.0;
                 self.blocked = true;

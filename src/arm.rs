@@ -1,0 +1,583 @@
+//! The OpenManipulator-X on a Dynamixel bus: connect, configure, torque, joint state, streaming setpoints at a
+//! fixed control rate with safety checks, and the gripper.
+//!
+//! Every setpoint is checked before it reaches the wire (joint limits, the table, speed); a move whose plan breaks
+//! any check sends nothing. While streaming, the servos' Bus Watchdog is on (they stop by themselves if this
+//! process dies), the following error is watched, an Alert bit is decoded from Hardware Error Status, and a lost
+//! reply stops the move naming the servo.
+
+use crate::config::Config;
+use crate::dynamixel::control_table::{self as ct, Area, HardwareErrors, Register};
+use crate::dynamixel::{Client, ClientConfig, Error as BusError, Transport};
+use crate::kinematics::{Joints, Kinematics, LimitViolation};
+use crate::trajectory::{Profile, Setpoint, Trajectory};
+use std::fmt;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Model number of the XM430-W350.
+pub const XM430_W350: u16 = 1020;
+
+/// Oldest firmware with the Bus Watchdog (e-manual).
+pub const MIN_FIRMWARE: u8 = 38;
+
+/// What the arm layer needs of the config, in radians and servo terms.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ArmSpec {
+    pub joint_ids: [u8; 4],
+    pub gripper_id: u8,
+    pub baud: u32,
+    pub kinematics: Kinematics,
+    /// Hard per-joint speed limit (rad/s): no streamed step may imply more.
+    pub max_speed_rad_s: [f64; 4],
+    pub gripper_open_rad: f64,
+    pub gripper_closed_rad: f64,
+    pub gripper_current_limit_ma: f64,
+    /// Largest tolerated difference between the last goal and the present position while streaming.
+    pub max_following_error_rad: f64,
+    /// Bus Watchdog window while streaming.
+    pub watchdog: Duration,
+    pub control_rate_hz: f64,
+}
+
+impl ArmSpec {
+    /// The arm as the config describes it.
+    pub fn from_config(c: &Config) -> Self {
+        ArmSpec {
+            joint_ids: c.servos.joint_ids,
+            gripper_id: c.servos.gripper_id,
+            baud: c.servos.baud,
+            kinematics: c.kinematics(),
+            max_speed_rad_s: c.hard_limits().velocity_rad_s,
+            gripper_open_rad: c.gripper.open_deg.to_radians(),
+            gripper_closed_rad: c.gripper.closed_deg.to_radians(),
+            gripper_current_limit_ma: c.gripper.current_limit_ma,
+            max_following_error_rad: c.motion.max_following_error_deg.to_radians(),
+            watchdog: Duration::from_millis(c.servos.watchdog_ms),
+            control_rate_hz: c.motion.control_rate_hz,
+        }
+    }
+
+    /// All five ids, joints then gripper.
+    pub fn ids(&self) -> [u8; 5] {
+        let j = self.joint_ids;
+        [j[0], j[1], j[2], j[3], self.gripper_id]
+    }
+}
+
+/// Why a setpoint was refused before it reached the wire.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Unsafe {
+    Limit(LimitViolation),
+    BelowTable { height_mm: f64, min_mm: f64 },
+    TooFast { joint: usize, rad_s: f64, limit_rad_s: f64 },
+    Gripper { rad: f64, open_rad: f64, closed_rad: f64 },
+}
+
+impl fmt::Display for Unsafe {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Unsafe::Limit(v) => write!(f, "outside the joint limits: {v}"),
+            Unsafe::BelowTable { height_mm, min_mm } => {
+                write!(f, "part of the arm would be at {height_mm:.1} mm, below the table limit {min_mm:.1} mm")
+            }
+            Unsafe::TooFast { joint, rad_s, limit_rad_s } => write!(
+                f,
+                "q{} would turn at {:.1} deg/s > {:.1} deg/s limit",
+                joint + 1,
+                rad_s.to_degrees(),
+                limit_rad_s.to_degrees()
+            ),
+            Unsafe::Gripper { rad, open_rad, closed_rad } => write!(
+                f,
+                "gripper angle {:.1} deg outside [{:.1}, {:.1}] deg",
+                rad.to_degrees(),
+                open_rad.to_degrees(),
+                closed_rad.to_degrees()
+            ),
+        }
+    }
+}
+
+/// What stopped the arm, or kept it from starting.
+#[derive(Debug)]
+pub enum ArmError {
+    /// The bus failed (the message names the servo, e.g. a lost reply).
+    Bus(BusError),
+    /// Servos that did not answer a ping, with a hint.
+    Silent { missing: Vec<u8>, found: Vec<u8>, baud: u32 },
+    /// A servo that is not an XM430-W350 or whose firmware lacks the Bus Watchdog.
+    WrongServo { id: u8, model: u16, firmware: u8 },
+    /// A servo raised its Alert bit; its Hardware Error Status decoded.
+    Hardware { id: u8, errors: HardwareErrors },
+    /// A setpoint refused before the wire; nothing of the move was sent.
+    Refused { index: usize, joints: Joints, reason: Unsafe },
+    /// A joint lagged too far behind its goal; the arm was told to hold.
+    Following { id: u8, joint: usize, goal_rad: f64, present_rad: f64, limit_rad: f64 },
+    /// Stopped on request (Ctrl-C); the arm holds where it was.
+    Interrupted,
+    /// An EEPROM value needs changing but torque is on (turning it off would drop the arm).
+    TorqueOn { id: u8, register: &'static str, now: i64, wanted: i64 },
+}
+
+impl fmt::Display for ArmError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ArmError::Bus(e) => write!(f, "{e}"),
+            ArmError::Silent { missing, found, baud } => {
+                let list = |v: &[u8]| v.iter().map(u8::to_string).collect::<Vec<_>>().join(", ");
+                write!(f, "no answer from servo(s) {} at {baud} baud", list(missing))?;
+                if found.is_empty() {
+                    write!(
+                        f,
+                        "; nothing answered: check the power and the cable, the baud rate (the factory rate is 57600: \
+                         `sorter bus scan --baud 57600`), and on a U2D2 the FTDI latency timer"
+                    )
+                } else {
+                    write!(
+                        f,
+                        " (found {}): check the ids in the config against `sorter bus scan`, and that a servo was not \
+                         left at another baud rate",
+                        list(found)
+                    )
+                }
+            }
+            ArmError::WrongServo { id, model, firmware } => write!(
+                f,
+                "servo {id} is model {model} firmware {firmware}; expected an XM430-W350 (model {XM430_W350}) with \
+                 firmware >= {MIN_FIRMWARE}"
+            ),
+            ArmError::Hardware { id, errors } => {
+                write!(f, "servo {id} shut down with a hardware error: {errors}; power-cycle or reboot it")
+            }
+            ArmError::Refused { index, joints, reason } => {
+                let q = joints.to_deg();
+                write!(
+                    f,
+                    "move refused before sending anything: setpoint {index} ({:.1}, {:.1}, {:.1}, {:.1}) deg is {reason}",
+                    q[0], q[1], q[2], q[3]
+                )
+            }
+            ArmError::Following { id, joint, goal_rad, present_rad, limit_rad } => write!(
+                f,
+                "servo {id} (q{}) lags its goal by {:.1} deg > {:.1} deg (goal {:.1}, present {:.1}): blocked or overloaded; \
+                 holding",
+                joint + 1,
+                (goal_rad - present_rad).abs().to_degrees(),
+                limit_rad.to_degrees(),
+                goal_rad.to_degrees(),
+                present_rad.to_degrees()
+            ),
+            ArmError::Interrupted => write!(f, "interrupted: streaming stopped, the arm holds its position"),
+            ArmError::TorqueOn { id, register, now, wanted } => write!(
+                f,
+                "servo {id} needs {register} = {wanted} (now {now}), which it accepts only with torque off, and its \
+                 torque is on: turning it off would drop the arm. Support the arm, power-cycle the servos (they start \
+                 with torque off) and run again"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for ArmError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ArmError::Bus(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+impl From<BusError> for ArmError {
+    fn from(e: BusError) -> Self {
+        ArmError::Bus(e)
+    }
+}
+
+/// Checks a planned move before anything is sent: every setpoint within the joint limits and above the table,
+/// and no step from `start` through the setpoints faster than the speed limits at `rate_hz`.
+pub fn check_setpoints(spec: &ArmSpec, start: &Joints, setpoints: &[Setpoint], rate_hz: f64) -> Result<(), ArmError> {
+    let kin = &spec.kinematics;
+    let dt = 1.0 / rate_hz;
+    let mut prev = *start;
+    for (index, sp) in setpoints.iter().enumerate() {
+        let q = sp.joints;
+        let refuse = |reason| ArmError::Refused { index, joints: q, reason };
+        if let Some(v) = kin.limits.violation(&q) {
+            return Err(refuse(Unsafe::Limit(v)));
+        }
+        let low = kin.lowest_point_mm(&q);
+        if low < kin.min_z_mm {
+            return Err(refuse(Unsafe::BelowTable { height_mm: low, min_mm: kin.min_z_mm }));
+        }
+        for j in 0..4 {
+            let rad_s = (q.0[j] - prev.0[j]).abs() / dt;
+            // One encoder count of slack: the start is a measured position.
+            let limit = spec.max_speed_rad_s[j] + ct::counts_to_rad(ct::CENTER_COUNTS + 1) / dt;
+            if rad_s > limit {
+                return Err(refuse(Unsafe::TooFast { joint: j, rad_s, limit_rad_s: spec.max_speed_rad_s[j] }));
+            }
+        }
+        prev = q;
+    }
+    Ok(())
+}
+
+/// Joint state from one sync read.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArmState {
+    pub joints: Joints,
+    /// rad/s
+    pub velocity: Joints,
+    pub current_ma: [f64; 4],
+    pub gripper_rad: f64,
+    pub gripper_current_ma: f64,
+}
+
+/// What a streamed move did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StreamReport {
+    pub setpoints: usize,
+    pub duration_s: f64,
+    /// Largest |goal - present| seen (rad).
+    pub max_following_error_rad: f64,
+    /// Largest lateness of a control cycle behind its schedule.
+    pub max_late: Duration,
+    /// Read retries the bus needed.
+    pub retries: u64,
+}
+
+/// Control-cycle timing of `bench`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchReport {
+    pub cycles: usize,
+    pub hz: f64,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+    /// The bytes on the wire per cycle at the port's baud, as time: the fastest any controller could cycle.
+    pub wire_us: f64,
+}
+
+/// Present-state block read in one sync read: Present Current (126, 2), Velocity (128, 4), Position (132, 4).
+const STATE_ADDR: u16 = 126;
+const STATE_LEN: u16 = 10;
+
+/// The arm on a bus.
+pub struct Arm<T: Transport> {
+    client: Client<T>,
+    spec: ArmSpec,
+}
+
+impl<T: Transport> Arm<T> {
+    /// Pings every servo and checks model and firmware; nothing is written.
+    pub fn connect(port: T, spec: ArmSpec) -> Result<Self, ArmError> {
+        // Every write the arm makes sets a register to a value, so repeating one after a lost status is safe.
+        let config = ClientConfig { baud: spec.baud, retry_writes: true, ..ClientConfig::default() };
+        let mut client = Client::new(port, config);
+        let (mut found, mut missing) = (Vec::new(), Vec::new());
+        for id in spec.ids() {
+            match client.ping(id) {
+                Ok(info) => {
+                    if info.model != XM430_W350 || info.firmware < MIN_FIRMWARE {
+                        return Err(ArmError::WrongServo { id, model: info.model, firmware: info.firmware });
+                    }
+                    if info.alert {
+                        return Err(ArmError::Hardware { id, errors: client.hardware_errors(id)? });
+                    }
+                    found.push(id);
+                }
+                Err(BusError::NoStatus { .. }) => missing.push(id),
+                Err(e) => return Err(e.into()),
+            }
+        }
+        if !missing.is_empty() {
+            return Err(ArmError::Silent { missing, found, baud: spec.baud });
+        }
+        Ok(Arm { client, spec })
+    }
+
+    /// The spec the arm was connected with.
+    pub fn spec(&self) -> &ArmSpec {
+        &self.spec
+    }
+
+    /// The bus client, for diagnostics.
+    pub fn client_mut(&mut self) -> &mut Client<T> {
+        &mut self.client
+    }
+
+    /// Sets the servos up for streaming: return delay 0, joints in position mode with the config's limits in the
+    /// servos' own limit registers and the speed limit as Velocity Limit, the gripper in current-based position
+    /// mode with the current limit, profiles off (the stream is the profile), watchdog off until a stream starts.
+    ///
+    /// Only values that differ are written. EEPROM values are writable only with torque off, and turning torque
+    /// off drops a real arm, so if one needs changing while torque is on this refuses and says what to do.
+    pub fn configure(&mut self) -> Result<(), ArmError> {
+        let spec = self.spec.clone();
+        let kin = &spec.kinematics;
+        let mut wanted: Vec<(u8, &'static Register, i64)> = Vec::new();
+        for id in spec.ids() {
+            wanted.push((id, &ct::BUS_WATCHDOG, 0));
+            wanted.push((id, &ct::RETURN_DELAY_TIME, 0));
+        }
+        for (j, &id) in spec.joint_ids.iter().enumerate() {
+            let v = ct::rad_s_to_velocity(spec.max_speed_rad_s[j]).clamp(1, 1023);
+            wanted.extend([
+                (id, &ct::OPERATING_MODE, 3),
+                (id, &ct::MIN_POSITION_LIMIT, i64::from(ct::rad_to_counts(kin.limits.min.0[j]).max(0))),
+                (id, &ct::MAX_POSITION_LIMIT, i64::from(ct::rad_to_counts(kin.limits.max.0[j]).min(4095))),
+                (id, &ct::VELOCITY_LIMIT, i64::from(v)),
+            ]);
+        }
+        let g = spec.gripper_id;
+        let slack = 5f64.to_radians();
+        let current = i64::from(ct::ma_to_current(spec.gripper_current_limit_ma));
+        wanted.extend([
+            (g, &ct::OPERATING_MODE, 5),
+            (g, &ct::CURRENT_LIMIT, current),
+            (g, &ct::MIN_POSITION_LIMIT, i64::from(ct::rad_to_counts(spec.gripper_open_rad - slack))),
+            (g, &ct::MAX_POSITION_LIMIT, i64::from(ct::rad_to_counts(spec.gripper_closed_rad + slack))),
+            (g, &ct::GOAL_CURRENT, current),
+        ]);
+        for id in spec.ids() {
+            wanted.push((id, &ct::PROFILE_ACCELERATION, 0));
+            wanted.push((id, &ct::PROFILE_VELOCITY, 0));
+        }
+        for (id, reg, value) in wanted {
+            let now = self.client.read_register(id, reg)?;
+            if now == value {
+                continue;
+            }
+            if reg.area == Area::Eeprom && self.client.read_register(id, &ct::TORQUE_ENABLE)? == 1 {
+                return Err(ArmError::TorqueOn { id, register: reg.name, now, wanted: value });
+            }
+            self.client.write_register(id, reg, value)?;
+        }
+        // Every servo now answers without delay: timeouts can be tighter.
+        self.client.config_mut().return_delay = Duration::ZERO;
+        Ok(())
+    }
+
+    /// Torque on or off for all five servos.
+    pub fn torque(&mut self, on: bool) -> Result<(), ArmError> {
+        for id in self.spec.ids() {
+            self.client.write_register(id, &ct::TORQUE_ENABLE, i64::from(on))?;
+        }
+        Ok(())
+    }
+
+    /// Reads an error from the bus into an arm error, decoding a hardware error behind an Alert bit.
+    fn explain(&mut self, e: BusError) -> ArmError {
+        let id = match &e {
+            BusError::Alert { id, .. } => Some(*id),
+            BusError::Servo { id, alert: true, .. } => Some(*id),
+            _ => None,
+        };
+        match id.map(|id| (id, self.client.hardware_errors(id))) {
+            Some((id, Ok(errors))) => ArmError::Hardware { id, errors },
+            _ => ArmError::Bus(e),
+        }
+    }
+
+    /// Position, velocity and current of every servo, in one sync read.
+    pub fn read_state(&mut self) -> Result<ArmState, ArmError> {
+        let ids = self.spec.ids();
+        let mut buf = [0u8; 5 * STATE_LEN as usize];
+        if let Err(e) = self.client.sync_read_into(STATE_ADDR, STATE_LEN, &ids, &mut buf) {
+            return Err(self.explain(e));
+        }
+        let field = |k: usize, at: usize, n: usize| {
+            let b = &buf[k * STATE_LEN as usize + at..][..n];
+            if n == 2 {
+                i32::from(i16::from_le_bytes([b[0], b[1]]))
+            } else {
+                i32::from_le_bytes([b[0], b[1], b[2], b[3]])
+            }
+        };
+        let position = |k| ct::counts_to_rad(field(k, 6, 4));
+        let velocity = |k| ct::velocity_to_rad_s(field(k, 2, 4));
+        let current = |k| ct::current_to_ma(field(k, 0, 2) as i16);
+        Ok(ArmState {
+            joints: Joints(std::array::from_fn(position)),
+            velocity: Joints(std::array::from_fn(velocity)),
+            current_ma: std::array::from_fn(current),
+            gripper_rad: position(4),
+            gripper_current_ma: current(4),
+        })
+    }
+
+    fn write_goals(&mut self, q: &Joints) -> Result<(), ArmError> {
+        let ids = self.spec.joint_ids;
+        let items: [(u8, i32); 4] = std::array::from_fn(|j| (ids[j], ct::rad_to_counts(q.0[j])));
+        self.client.sync_write_i32(ct::GOAL_POSITION.address, &items)?;
+        Ok(())
+    }
+
+    fn set_watchdog(&mut self, window: Duration) -> Result<(), ArmError> {
+        let units = (window.as_millis() / 20).clamp(0, 127) as i64;
+        for id in self.spec.joint_ids {
+            self.client.write_register(id, &ct::BUS_WATCHDOG, units)?;
+        }
+        Ok(())
+    }
+
+    /// Holds the arm where it is now (goal := present).
+    pub fn hold(&mut self) -> Result<Joints, ArmError> {
+        let q = self.read_state()?.joints;
+        self.write_goals(&q)?;
+        Ok(q)
+    }
+
+    /// Streams `setpoints` at the control rate: checks all of them first (a refused plan sends nothing), then
+    /// per cycle a sync write of the goals and a sync read of the state, watching the following error, with the
+    /// Bus Watchdog on. `stop` (set by Ctrl-C) ends the stream and holds position.
+    pub fn stream(&mut self, setpoints: &[Setpoint], stop: &AtomicBool) -> Result<StreamReport, ArmError> {
+        let rate = self.spec.control_rate_hz;
+        let start_state = self.read_state()?;
+        check_setpoints(&self.spec, &start_state.joints, setpoints, rate)?;
+        let retries_before = self.client.stats().retries;
+        self.set_watchdog(self.spec.watchdog)?;
+        let result = self.stream_checked(setpoints, stop, rate);
+        // Whatever happened, leave the watchdog off so the idle arm keeps accepting goals.
+        let off = self.set_watchdog(Duration::ZERO);
+        let mut report = result?;
+        off?;
+        report.retries = self.client.stats().retries - retries_before;
+        Ok(report)
+    }
+
+    fn stream_checked(
+        &mut self,
+        setpoints: &[Setpoint],
+        stop: &AtomicBool,
+        rate: f64,
+    ) -> Result<StreamReport, ArmError> {
+        let period = Duration::from_secs_f64(1.0 / rate);
+        let t0 = Instant::now();
+        let mut report = StreamReport { setpoints: setpoints.len(), ..Default::default() };
+        let mut last_goal: Option<Joints> = None;
+        for (k, sp) in setpoints.iter().enumerate() {
+            if stop.load(Ordering::Relaxed) {
+                self.hold()?;
+                return Err(ArmError::Interrupted);
+            }
+            let due = t0 + period * k as u32;
+            let now = Instant::now();
+            if now < due {
+                std::thread::sleep(due - now);
+            } else {
+                report.max_late = report.max_late.max(now - due);
+            }
+            self.write_goals(&sp.joints)?;
+            let state = self.read_state()?;
+            // The goal sent one cycle ago is what the servo has been chasing.
+            if let Some(goal) = last_goal {
+                for j in 0..4 {
+                    let err = (goal.0[j] - state.joints.0[j]).abs();
+                    report.max_following_error_rad = report.max_following_error_rad.max(err);
+                    if err > self.spec.max_following_error_rad {
+                        self.hold()?;
+                        return Err(ArmError::Following {
+                            id: self.spec.joint_ids[j],
+                            joint: j,
+                            goal_rad: goal.0[j],
+                            present_rad: state.joints.0[j],
+                            limit_rad: self.spec.max_following_error_rad,
+                        });
+                    }
+                }
+            }
+            last_goal = Some(sp.joints);
+        }
+        report.duration_s = t0.elapsed().as_secs_f64();
+        Ok(report)
+    }
+
+    /// Plans and streams a quintic from where the arm is to `target` at the motion limits (at least
+    /// `min_duration_s`), torque on first.
+    pub fn move_to(
+        &mut self,
+        target: Joints,
+        limits: &crate::trajectory::MotionLimits,
+        min_duration_s: f64,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
+        let here = self.read_state()?.joints;
+        let plan = Trajectory::joint(here, target, Profile::Quintic, limits, min_duration_s);
+        let setpoints = plan.sample_at_rate(self.spec.control_rate_hz);
+        check_setpoints(&self.spec, &here, &setpoints, self.spec.control_rate_hz)?;
+        self.torque(true)?;
+        self.stream(&setpoints, stop)
+    }
+
+    /// Opens or closes the gripper (current-based position: it stops on an object at the current limit).
+    pub fn gripper(&mut self, open: bool) -> Result<(), ArmError> {
+        let rad = if open { self.spec.gripper_open_rad } else { self.spec.gripper_closed_rad };
+        let id = self.spec.gripper_id;
+        self.client.write_register(id, &ct::GOAL_POSITION, i64::from(ct::rad_to_counts(rad)))?;
+        Ok(())
+    }
+
+    /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's present
+    /// position back as its goal so nothing moves.
+    pub fn bench(&mut self, cycles: usize) -> Result<BenchReport, ArmError> {
+        let ids = self.spec.ids();
+        let present = self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
+        let goals: Vec<(u8, i32)> = ids.iter().copied().zip(present).collect();
+        let mut times = Vec::with_capacity(cycles);
+        let t0 = Instant::now();
+        for _ in 0..cycles {
+            let t = Instant::now();
+            self.client.sync_write_i32(ct::GOAL_POSITION.address, &goals)?;
+            self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
+            times.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        let total = t0.elapsed().as_secs_f64();
+        times.sort_by(f64::total_cmp);
+        let pct = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
+        Ok(BenchReport {
+            cycles,
+            hz: cycles as f64 / total,
+            p50_us: pct(0.5),
+            p99_us: pct(0.99),
+            max_us: *times.last().unwrap_or(&0.0),
+            wire_us: cycle_wire_us(ids.len(), self.spec.baud),
+        })
+    }
+}
+
+/// Wire time (us) of one control cycle for `servos` servos at `baud`: a sync write of 4-byte goals, a sync read
+/// of 4-byte positions and one 15-byte status per servo, 10 bits per byte, no return delay.
+pub fn cycle_wire_us(servos: usize, baud: u32) -> f64 {
+    let mut tx = Vec::new();
+    let ids: Vec<u8> = (1..=servos as u8).collect();
+    crate::dynamixel::packet::sync_write(&mut tx, 116, 4, ids.iter().map(|&id| (id, [0u8; 4])));
+    crate::dynamixel::packet::sync_read(&mut tx, 132, 4, &ids);
+    let bytes = tx.len() + servos * (crate::dynamixel::client::STATUS_OVERHEAD + 4);
+    (bytes * 10) as f64 * 1e6 / f64::from(baud)
+}
+
+/// On Linux, for an FTDI port (`/dev/ttyUSB*`), a warning with the fix when its latency timer is above 1 ms.
+pub fn latency_warning(port: &str) -> Option<String> {
+    let real = std::fs::canonicalize(port).ok()?;
+    let name = real.file_name()?.to_str()?.to_owned();
+    if !name.starts_with("ttyUSB") {
+        return None;
+    }
+    let file = format!("/sys/bus/usb-serial/devices/{name}/latency_timer");
+    let ms: u32 = std::fs::read_to_string(&file).ok()?.trim().parse().ok()?;
+    (ms > 1).then(|| {
+        format!(
+            "warning: {port}'s FTDI latency timer is {ms} ms, so every reply waits up to {ms} ms; set it to 1: \
+             `echo 1 | sudo tee {file}`, or for good with the udev rule in README (Real hardware)"
+        )
+    })
+}
+
+/// Opens the bus's serial port at `baud`; a port that cannot be opened is bad input, named with the reason.
+pub fn open_port(path: &str, baud: u32) -> Result<serialport::TTYPort, crate::InputError> {
+    serialport::new(path, baud)
+        .open_native()
+        .map_err(|e| crate::InputError(format!("cannot open serial port {path}: {e}")))
+}

@@ -1,0 +1,213 @@
+//! The arm layer against the simulated servos over a real pseudo-terminal: configuration, streaming, and every
+//! way a move must stop or never start.
+
+use sorter::arm::{check_setpoints, Arm, ArmError, ArmSpec};
+use sorter::config::Config;
+use sorter::dynamixel::control_table as ct;
+use sorter::dynamixel::Error as BusError;
+use sorter::kinematics::{Joints, Pose};
+use sorter::sim::servos::{Faults, SimHandle};
+use sorter::trajectory::{Profile, Trajectory};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+fn config() -> Config {
+    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
+}
+
+fn sim(faults: &str) -> SimHandle {
+    let faults: Faults = faults.parse().unwrap();
+    sorter::sim::arm_bus(&config()).with_faults(faults).spawn().unwrap()
+}
+
+fn connect(sim: &SimHandle) -> Result<Arm<serialport::TTYPort>, ArmError> {
+    let spec = ArmSpec::from_config(&config());
+    Arm::connect(sim.open(spec.baud).unwrap(), spec)
+}
+
+fn ready(sim: &SimHandle) -> Arm<serialport::TTYPort> {
+    let mut arm = connect(sim).unwrap();
+    arm.configure().unwrap();
+    arm.torque(true).unwrap();
+    arm
+}
+
+#[test]
+fn configure_sets_the_servos_up_and_a_move_reaches_its_target() {
+    let sim = sim("");
+    let mut arm = ready(&sim);
+    {
+        let bus = sim.lock();
+        for id in 11..=14 {
+            let s = bus.servo(id).unwrap();
+            assert_eq!(s.get(&ct::RETURN_DELAY_TIME), 0);
+            assert_eq!(s.get(&ct::OPERATING_MODE), 3);
+        }
+        let g = bus.servo(15).unwrap();
+        assert_eq!(g.get(&ct::OPERATING_MODE), 5, "gripper in current-based position mode");
+        assert_eq!(g.get(&ct::CURRENT_LIMIT), i64::from(ct::ma_to_current(300.0)));
+        // The config's q2 limits are in servo 12's own limit registers.
+        let s12 = bus.servo(12).unwrap();
+        assert_eq!(s12.get(&ct::MIN_POSITION_LIMIT), i64::from(ct::rad_to_counts((-117.4f64).to_radians())));
+        assert_eq!(s12.get(&ct::MAX_POSITION_LIMIT), i64::from(ct::rad_to_counts(89.9f64.to_radians())));
+    }
+    let c = config();
+    let target = c.kinematics().ik(&Pose::new(200.0, 50.0, 30.0, 90.0), &Joints::default()).unwrap();
+    let stop = AtomicBool::new(false);
+    let report = arm.move_to(target, &c.motion_limits(), 0.0, &stop).unwrap();
+    assert!(report.setpoints > 10);
+    std::thread::sleep(Duration::from_millis(100));
+    let end = arm.read_state().unwrap().joints;
+    assert!(end.max_abs_diff(&target) < 0.003, "{:?} vs {:?}", end.to_deg(), target.to_deg());
+    let p = c.kinematics().fk(&end).position_mm;
+    assert!((p - nalgebra::Vector3::new(200.0, 50.0, 30.0)).norm() < 1.0, "{p}");
+    arm.gripper(false).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let g = arm.read_state().unwrap().gripper_rad;
+    assert!((g - 50f64.to_radians()).abs() < 0.01, "gripper at {} deg", g.to_degrees());
+    assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
+}
+
+#[test]
+fn a_refused_plan_sends_nothing() {
+    let sim = sim("");
+    let mut arm = ready(&sim);
+    let spec = arm.spec().clone();
+    let logged = |sim: &SimHandle| (11..=14).map(|id| sim.lock().goal_log(id).map_or(0, |l| l.len())).sum::<usize>();
+    let before = logged(&sim);
+    let here = arm.read_state().unwrap().joints;
+    // Through q4's limit (the hand tilting back past 114.5 deg).
+    let past = Joints::from_deg([0.0, 0.0, 0.0, 120.0]);
+    let limits = config().motion_limits();
+    let plan = Trajectory::joint(here, past, Profile::Quintic, &limits, 0.0).sample_at_rate(100.0);
+    let e = arm.stream(&plan, &AtomicBool::new(false)).unwrap_err();
+    assert!(matches!(e, ArmError::Refused { .. }), "{e}");
+    assert!(
+        e.to_string().contains("outside the joint limits: q4 =") && e.to_string().contains("> 114.5 deg max"),
+        "{e}"
+    );
+    // Too fast: 6 rad/s planned where the hard limit is 275 deg/s (4.8 rad/s).
+    let far = Joints::from_deg([90.0, 0.0, 0.0, 0.0]);
+    let fast = sorter::trajectory::MotionLimits { velocity_rad_s: [6.0; 4], acceleration_rad_s2: [200.0; 4] };
+    let plan = Trajectory::joint(here, far, Profile::Quintic, &fast, 0.0).sample_at_rate(100.0);
+    let e = check_setpoints(&spec, &here, &plan, 100.0).unwrap_err();
+    assert!(e.to_string().contains("deg/s > 275.0 deg/s limit"), "{e}");
+    assert!(arm.stream(&plan, &AtomicBool::new(false)).is_err());
+    // Into the table: the hand pointing down from a low shoulder.
+    let low = Joints::from_deg([0.0, 80.0, 30.0, 60.0]);
+    let plan = Trajectory::joint(here, low, Profile::Quintic, &limits, 0.0).sample_at_rate(100.0);
+    let e = arm.stream(&plan, &AtomicBool::new(false)).unwrap_err();
+    assert!(e.to_string().contains("below the table"), "{e}");
+    assert_eq!(logged(&sim), before, "a refused move wrote goals");
+}
+
+#[test]
+fn a_silent_servo_is_named_at_connect() {
+    let sim = sim("silent=13");
+    let e = connect(&sim).err().unwrap();
+    let msg = e.to_string();
+    assert!(matches!(e, ArmError::Silent { ref missing, .. } if missing == &[13]), "{msg}");
+    assert!(msg.contains("servo(s) 13") && msg.contains("found 11, 12, 14, 15"), "{msg}");
+}
+
+/// Streams a 3 s move in a thread while `interfere` acts on the simulator after `after_ms`.
+fn stream_with(faults: &str, after_ms: u64, interfere: impl FnOnce(&SimHandle, &AtomicBool)) -> (ArmError, SimHandle) {
+    let sim = sim(faults);
+    let mut arm = ready(&sim);
+    let here = arm.read_state().unwrap().joints;
+    let c = config();
+    let plan =
+        Trajectory::joint(here, Joints::from_deg([40.0, 20.0, 10.0, 30.0]), Profile::Quintic, &c.motion_limits(), 3.0)
+            .sample_at_rate(100.0);
+    let stop = AtomicBool::new(false);
+    let err = std::thread::scope(|s| {
+        let h = s.spawn(|| arm.stream(&plan, &stop));
+        std::thread::sleep(Duration::from_millis(after_ms));
+        interfere(&sim, &stop);
+        h.join().unwrap().unwrap_err()
+    });
+    (err, sim)
+}
+
+#[test]
+fn an_alert_stops_the_move_with_the_decoded_hardware_error() {
+    let (e, _sim) = stream_with("", 200, |sim, _| sim.lock().servo_mut(12).unwrap().inject_hardware_error(0x04));
+    assert!(matches!(e, ArmError::Hardware { id: 12, .. }), "{e}");
+    assert!(e.to_string().contains("overheating"), "{e}");
+}
+
+#[test]
+fn a_lost_reply_stops_the_move_naming_the_servo() {
+    let start = Instant::now();
+    let (e, _sim) = stream_with("", 200, |sim, _| sim.lock().faults_mut().silent.push(14));
+    assert!(matches!(e, ArmError::Bus(BusError::NoStatus { ref ids, .. }) if ids == &[14]), "{e}");
+    assert!(e.to_string().contains("servo 14"), "{e}");
+    assert!(start.elapsed() < Duration::from_secs(2), "stopped only after {:?}", start.elapsed());
+}
+
+#[test]
+fn ctrl_c_stops_streaming_and_holds_position() {
+    let (e, sim) = stream_with("", 1500, |_, stop| stop.store(true, Ordering::Relaxed));
+    assert!(matches!(e, ArmError::Interrupted), "{e}");
+    std::thread::sleep(Duration::from_millis(200));
+    let bus = sim.lock();
+    for id in 11..=14 {
+        let s = bus.servo(id).unwrap();
+        // Stopped mid-move, holding: the goal is where it is, not the move's end.
+        assert!((f64::from(s.goal()) - s.position()).abs() < 30.0, "servo {id}: goal {} at {}", s.goal(), s.position());
+        assert!(!s.moving(), "servo {id} still moving");
+    }
+    // Half way through the 0 -> 40 deg move.
+    let q1 = ct::counts_to_rad(bus.servo(11).unwrap().goal()).to_degrees();
+    assert!(q1 > 10.0 && q1 < 30.0, "q1 held at {q1} deg");
+}
+
+#[test]
+fn a_blocked_joint_stops_on_the_following_error() {
+    let (e, _sim) = stream_with("", 200, |sim, _| {
+        let mut bus = sim.lock();
+        let s = bus.servo_mut(11).unwrap();
+        let here = s.position().round() as i32;
+        s.set_obstacle(Some(here + 5));
+    });
+    assert!(matches!(e, ArmError::Following { id: 11, .. }), "{e}");
+    assert!(e.to_string().contains("lags its goal"), "{e}");
+}
+
+#[test]
+fn eeprom_changes_with_torque_on_are_refused_not_forced() {
+    let sim = sim("");
+    let mut arm = connect(&sim).unwrap();
+    arm.torque(true).unwrap();
+    let e = arm.configure().unwrap_err();
+    assert!(matches!(e, ArmError::TorqueOn { .. }), "{e}");
+    assert!(e.to_string().contains("would drop the arm"), "{e}");
+    assert!(sim.lock().servo(11).unwrap().torque(), "torque was turned off");
+}
+
+#[test]
+fn a_thirty_second_stream_survives_one_percent_corruption_both_ways() {
+    let sim = sim("corrupt=0.01,seed=11");
+    let spec = ArmSpec::from_config(&config());
+    let mut arm = Arm::connect(sim.open(spec.baud).unwrap(), spec).unwrap();
+    // At 1% per byte a 94-byte cycle fails more often than not: allow retries enough for the odd bad run.
+    arm.client_mut().config_mut().read_retries = 12;
+    arm.configure().unwrap();
+    arm.torque(true).unwrap();
+    let c = config();
+    let stop = AtomicBool::new(false);
+    let a = Joints::from_deg([-40.0, 10.0, 20.0, 40.0]);
+    let b = Joints::from_deg([40.0, 30.0, -10.0, 60.0]);
+    let mut total = 0.0;
+    let mut retries = 0;
+    for target in [a, b, a] {
+        let r = arm.move_to(target, &c.motion_limits(), 10.0, &stop).unwrap();
+        total += r.duration_s;
+        retries += r.retries;
+    }
+    assert!(total >= 30.0, "{total}");
+    assert!(retries > 100, "only {retries} retries: were faults injected?");
+    assert!(sim.lock().fault_stats().corrupted > 1000);
+    assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
+}
