@@ -275,6 +275,8 @@ pub struct Client<T: Transport> {
     decoder: Decoder,
     stats: ClientStats,
     last_deadline: Instant,
+    /// The last exchange failed, so late or stray bytes may be waiting.
+    dirty: bool,
 }
 
 impl<T: Transport> Client<T> {
@@ -288,6 +290,7 @@ impl<T: Transport> Client<T> {
             decoder: Decoder::new(),
             stats: ClientStats::default(),
             last_deadline: Instant::now(),
+            dirty: true,
         }
     }
 
@@ -325,8 +328,21 @@ impl<T: Transport> Client<T> {
         self.port.send(&self.tx).map_err(|source| Error::Io { context: op.to_string(), source })
     }
 
-    /// Sends `self.tx` and collects the expected statuses, handing each one's data to `on_reply`.
+    /// Sends `self.tx` and collects the expected statuses, handing each one's data to `on_reply`; a failure
+    /// leaves the line marked dirty so the next exchange first discards what may still arrive.
     fn exchange(
+        &mut self,
+        op: Op<'_>,
+        expect: &Expect<'_>,
+        on_reply: &mut dyn FnMut(usize, &Status<'_>),
+    ) -> Result<(), Error> {
+        let result = self.exchange_once(op, expect, on_reply);
+        self.dirty |= result.is_err();
+        result
+    }
+
+    /// One exchange: send, then collect statuses until all came or the deadline passed.
+    fn exchange_once(
         &mut self,
         op: Op<'_>,
         expect: &Expect<'_>,
@@ -334,7 +350,11 @@ impl<T: Transport> Client<T> {
     ) -> Result<(), Error> {
         let io_err = |source| Error::Io { context: op.to_string(), source };
         self.decoder.clear();
-        self.port.discard_input().map_err(io_err)?;
+        // Stale input (late replies) exists only after an exchange that failed; skip the syscall otherwise.
+        if self.dirty {
+            self.port.discard_input().map_err(io_err)?;
+            self.dirty = false;
+        }
         self.send(op)?;
         let timeout = self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes);
         let deadline = Instant::now() + timeout;

@@ -1091,18 +1091,24 @@ fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
         // Bad frames are ignored, as a servo ignores an instruction with a bad CRC.
         let packets: Vec<Packet> = decoder.by_ref().filter_map(Result::ok).collect();
         drop(sim);
+        // Replies due at once go out in one write, as they would follow each other on a real bus.
+        let mut outbound = Vec::new();
         for p in packets {
             let replies = lock(bus).handle_packet(&p);
             for mut r in replies {
                 if !r.delay.is_zero() {
+                    if master.write_all(&outbound).is_err() {
+                        break;
+                    }
+                    outbound.clear();
                     std::thread::sleep(r.delay);
                 }
                 lock(bus).mangle(&mut r.bytes);
-                if master.write_all(&r.bytes).is_err() {
-                    break;
-                }
+                outbound.extend_from_slice(&r.bytes);
             }
         }
+        // A failed write means the controller closed its end; the next read notices.
+        let _ = master.write_all(&outbound);
     }
 }
 
