@@ -31,12 +31,8 @@ pub struct Config {
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ArmConfig {
-    pub base_mm: f64,
-    pub shoulder_mm: f64,
-    pub upper_arm_up_mm: f64,
-    pub upper_arm_forward_mm: f64,
-    pub forearm_mm: f64,
-    pub hand_mm: f64,
+    /// Link lengths, `[arm.links]`.
+    pub links: Geometry,
     pub joint_min_deg: [f64; 4],
     pub joint_max_deg: [f64; 4],
     pub max_speed_deg_s: [f64; 4],
@@ -191,13 +187,14 @@ impl Config {
     /// Every check that types alone cannot make; the first failure as (key, reason).
     fn validate(&self) -> Result<(), (String, String)> {
         let a = &self.arm;
+        let g = &a.links;
         let lengths = [
-            ("arm.base_mm", a.base_mm),
-            ("arm.shoulder_mm", a.shoulder_mm),
-            ("arm.upper_arm_up_mm", a.upper_arm_up_mm),
-            ("arm.upper_arm_forward_mm", a.upper_arm_forward_mm),
-            ("arm.forearm_mm", a.forearm_mm),
-            ("arm.hand_mm", a.hand_mm),
+            ("arm.links.base_mm", g.base_mm),
+            ("arm.links.shoulder_mm", g.shoulder_mm),
+            ("arm.links.upper_arm_up_mm", g.upper_arm_up_mm),
+            ("arm.links.upper_arm_forward_mm", g.upper_arm_forward_mm),
+            ("arm.links.forearm_mm", g.forearm_mm),
+            ("arm.links.hand_mm", g.hand_mm),
             ("board.square_mm", self.board.square_mm),
             ("objects.ball_radius_mm", self.objects.ball_radius_mm),
             ("motion.control_rate_hz", self.motion.control_rate_hz),
@@ -239,23 +236,15 @@ impl Config {
                 return Err((format!("{key}[{i}]"), format!("must be a positive number, got {}", values[i])));
             }
         }
-        for i in 0..4 {
-            if self.motion.speed_deg_s[i] > a.max_speed_deg_s[i] {
+        let within = [
+            ("speed_deg_s", "deg/s", self.motion.speed_deg_s, "max_speed_deg_s", a.max_speed_deg_s),
+            ("accel_deg_s2", "deg/s^2", self.motion.accel_deg_s2, "max_accel_deg_s2", a.max_accel_deg_s2),
+        ];
+        for (key, unit, planned, hard_key, hard) in within {
+            if let Some(i) = (0..4).find(|&i| planned[i] > hard[i]) {
                 return Err((
-                    format!("motion.speed_deg_s[{i}]"),
-                    format!(
-                        "{} deg/s is above the hard limit arm.max_speed_deg_s[{i}] = {} deg/s",
-                        self.motion.speed_deg_s[i], a.max_speed_deg_s[i]
-                    ),
-                ));
-            }
-            if self.motion.accel_deg_s2[i] > a.max_accel_deg_s2[i] {
-                return Err((
-                    format!("motion.accel_deg_s2[{i}]"),
-                    format!(
-                        "{} deg/s^2 is above the hard limit arm.max_accel_deg_s2[{i}] = {} deg/s^2",
-                        self.motion.accel_deg_s2[i], a.max_accel_deg_s2[i]
-                    ),
+                    format!("motion.{key}[{i}]"),
+                    format!("{} {unit} is above the hard limit arm.{hard_key}[{i}] = {} {unit}", planned[i], hard[i]),
                 ));
             }
         }
@@ -403,14 +392,7 @@ impl Config {
     pub fn kinematics(&self) -> Kinematics {
         let a = &self.arm;
         Kinematics {
-            geometry: Geometry {
-                base_mm: a.base_mm,
-                shoulder_mm: a.shoulder_mm,
-                upper_arm_up_mm: a.upper_arm_up_mm,
-                upper_arm_forward_mm: a.upper_arm_forward_mm,
-                forearm_mm: a.forearm_mm,
-                hand_mm: a.hand_mm,
-            },
+            geometry: a.links,
             limits: JointLimits { min: Joints::from_deg(a.joint_min_deg), max: Joints::from_deg(a.joint_max_deg) },
             min_z_mm: a.min_height_mm,
         }
@@ -434,7 +416,7 @@ impl Config {
 
     /// The singularity guard; DLS damping at the singularity is one hand length.
     pub fn singularity_guard(&self) -> SingularityGuard {
-        SingularityGuard { threshold: self.motion.singularity_threshold, max_damping_mm: self.arm.hand_mm }
+        SingularityGuard { threshold: self.motion.singularity_threshold, max_damping_mm: self.arm.links.hand_mm }
     }
 
     /// The board's pose in the robot frame (validated proper on load).

@@ -50,8 +50,9 @@ impl Pose {
     }
 }
 
-/// Link lengths of the arm (mm), as in the report's Table I.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// Link lengths of the arm (mm), as in the report's Table I (`[arm.links]` in the config).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Geometry {
     /// L0: table to the first joint's plate.
     pub base_mm: f64,

@@ -90,7 +90,7 @@ fn a_bad_config_exits_2_naming_the_key() {
     let out = sorter(&["--config", bad.to_str().unwrap(), "kin", "fk", "0", "0", "0", "0"]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8(out.stderr).unwrap();
-    assert!(err.contains("`arm.hand_mm`"), "{err}");
+    assert!(err.contains("`arm.links.hand_mm`"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -52,10 +52,10 @@ fn the_shipped_config_loads_and_describes_the_reports_cell() {
 #[test]
 fn unknown_keys_are_refused_by_name() {
     let e = refused(|v| {
-        at(v, &["arm"]).as_table_mut().unwrap().insert("elbow_mm".into(), Value::Float(1.0));
+        at(v, &["arm", "links"]).as_table_mut().unwrap().insert("elbow_mm".into(), Value::Float(1.0));
     });
     assert!(e.reason.contains("unknown field `elbow_mm`"), "{e}");
-    assert!(e.key.starts_with("arm"), "{e}");
+    assert_eq!(e.key, "arm.links.elbow_mm", "{e}");
     let e = refused(|v| {
         v.as_table_mut().unwrap().insert("extra".into(), Value::Table(Default::default()));
     });
