@@ -83,6 +83,9 @@ pub struct CameraConfig {
     pub source: String,
     pub width: u32,
     pub height: u32,
+    /// Roughly where the camera is, in the robot frame (mm): registration uses it to tell which end of a
+    /// symmetric board is its origin.
+    pub position_hint_mm: [f64; 3],
 }
 
 /// The checkerboard and where it lies.
