@@ -1,6 +1,7 @@
 //! The simulated cell: servos behind a pseudo-terminal (with fault injection and an independent safety monitor),
 //! and, in later parts, the world and the camera.
 
+pub mod render;
 pub mod servos;
 
 use crate::config::Config;
