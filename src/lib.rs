@@ -7,8 +7,10 @@ pub mod arm;
 pub mod config;
 pub mod dynamixel;
 pub mod kinematics;
+pub mod projection;
 pub mod sim;
 pub mod trajectory;
+pub mod vision;
 
 /// Input that cannot be used: a bad argument, file, port or target (exit status 2), as opposed to a failure while
 /// running (exit status 1). The message names the thing and the reason.

@@ -1,0 +1,136 @@
+//! The checkerboard in photos: its object points, finding its inner corners (OpenCV's sector-based detector, the
+//! classic one with sub-pixel refinement as fallback), and reading photos.
+
+use crate::InputError;
+use anyhow::{Context, Result};
+use nalgebra::{Point2, Point3};
+use opencv::core::{Mat, Point2f, Size, TermCriteria, TermCriteria_Type, Vector};
+use opencv::prelude::*;
+use opencv::{calib3d, imgcodecs, imgproc};
+use std::path::{Path, PathBuf};
+
+/// A checkerboard pattern: inner corners counted as OpenCV does (columns x rows) and the square size.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pattern {
+    pub cols: u32,
+    pub rows: u32,
+    pub square_mm: f64,
+}
+
+impl Pattern {
+    /// The inner corners in the board frame, in OpenCV's order: corner (i, j) at (i * s, j * s, 0), row by row.
+    pub fn object_points(&self) -> Vec<Point3<f64>> {
+        let s = self.square_mm;
+        (0..self.rows)
+            .flat_map(|j| (0..self.cols).map(move |i| Point3::new(f64::from(i) * s, f64::from(j) * s, 0.0)))
+            .collect()
+    }
+
+    /// Number of inner corners.
+    pub fn len(&self) -> usize {
+        (self.cols * self.rows) as usize
+    }
+
+    /// Whether the pattern has no corners (never for a valid pattern).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// A pattern whose counts are both even or both odd looks the same turned 180 degrees: a detector may report
+    /// its corners starting from either end.
+    pub fn is_symmetric(&self) -> bool {
+        self.cols % 2 == self.rows % 2
+    }
+
+    fn size(&self) -> Size {
+        Size::new(self.cols as i32, self.rows as i32)
+    }
+}
+
+impl std::fmt::Display for Pattern {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.cols, self.rows)
+    }
+}
+
+/// Which detector found the corners.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Detector {
+    /// `findChessboardCornersSB`: sub-pixel accurate by construction.
+    Sector,
+    /// `findChessboardCorners` + `cornerSubPix`.
+    Classic,
+}
+
+/// The inner corners found in one photo, in OpenCV's order (pixels).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Corners {
+    pub points: Vec<Point2<f64>>,
+    pub detector: Detector,
+}
+
+/// Finds the pattern's inner corners in a grayscale photo, or None.
+pub fn find_corners(gray: &Mat, pattern: &Pattern) -> Result<Option<Corners>> {
+    let mut found = Vector::<Point2f>::new();
+    let flags = calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE | calib3d::CALIB_CB_ACCURACY;
+    if calib3d::find_chessboard_corners_sb(gray, pattern.size(), &mut found, flags)? && found.len() == pattern.len() {
+        return Ok(Some(Corners { points: to_points(&found), detector: Detector::Sector }));
+    }
+    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;
+    let mut found = Vector::<Point2f>::new();
+    if !calib3d::find_chessboard_corners(gray, pattern.size(), &mut found, flags)? || found.len() != pattern.len() {
+        return Ok(None);
+    }
+    let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 50, 1e-3)?;
+    imgproc::corner_sub_pix(gray, &mut found, Size::new(5, 5), Size::new(-1, -1), criteria)?;
+    Ok(Some(Corners { points: to_points(&found), detector: Detector::Classic }))
+}
+
+/// Whether the pattern is in the photo at all (the fast check only, no refinement): for suggesting sizes.
+pub fn has_pattern(gray: &Mat, pattern: &Pattern) -> Result<bool> {
+    let mut found = Vector::<Point2f>::new();
+    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_FAST_CHECK;
+    Ok(calib3d::find_chessboard_corners(gray, pattern.size(), &mut found, flags)?)
+}
+
+/// Common checkerboard sizes (inner corners) to try when the configured one is found nowhere.
+pub const COMMON_PATTERNS: [(u32, u32); 10] =
+    [(9, 6), (10, 4), (8, 6), (7, 6), (10, 7), (7, 5), (6, 4), (11, 8), (8, 5), (5, 4)];
+
+fn to_points(v: &Vector<Point2f>) -> Vec<Point2<f64>> {
+    v.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y))).collect()
+}
+
+/// Points as OpenCV wants them.
+pub fn to_cv_points(points: &[Point2<f64>]) -> Vector<Point2f> {
+    points.iter().map(|p| Point2f::new(p.x as f32, p.y as f32)).collect()
+}
+
+/// Reads a photo as 8-bit grayscale; a file that cannot be read or decoded is named.
+pub fn load_gray(path: &Path) -> Result<Mat> {
+    let name = path.to_str().with_context(|| format!("{}: path is not UTF-8", path.display()))?;
+    let img = imgcodecs::imread(name, imgcodecs::IMREAD_GRAYSCALE)?;
+    if img.empty() {
+        return Err(InputError(format!("{}: cannot read it as an image", path.display())).into());
+    }
+    Ok(img)
+}
+
+/// The image files in a folder (by extension), sorted by name; a folder without any is an error.
+pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let entries =
+        std::fs::read_dir(dir).map_err(|e| InputError(format!("{}: cannot list the folder: {e}", dir.display())))?;
+    let mut files: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                ["png", "jpg", "jpeg", "bmp", "tif", "tiff"].contains(&e.to_ascii_lowercase().as_str())
+            })
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(InputError(format!("{}: no images (.png, .jpg, .bmp, .tif) in the folder", dir.display())).into());
+    }
+    Ok(files)
+}

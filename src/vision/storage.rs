@@ -1,0 +1,177 @@
+//! Calibration files in OpenCV FileStorage YAML (readable by OpenCV and the usual tools), written atomically: the
+//! file is written beside its destination and renamed over it, so a crash never leaves half a calibration.
+
+use crate::projection::{Distortion, Intrinsics};
+use crate::InputError;
+use anyhow::{bail, Context, Result};
+use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
+use opencv::core::{self, FileNodeTraitConst, FileStorage, FileStorageTrait, FileStorageTraitConst, Mat};
+use opencv::prelude::*;
+use std::path::Path;
+
+/// A camera calibration as stored in `camera.yml`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraFile {
+    pub intrinsics: Intrinsics,
+    pub avg_reprojection_error: f64,
+    /// Per-view RMS errors (px), with the photos' file names.
+    pub per_view_errors: Vec<(String, f64)>,
+}
+
+/// A registration as stored in `extrinsics.yml`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExtrinsicsFile {
+    pub camera_from_board: Isometry3<f64>,
+    pub reprojection_error: f64,
+}
+
+fn mat_from_rows<const R: usize, const C: usize>(rows: [[f64; C]; R]) -> Result<Mat> {
+    Ok(Mat::from_slice_2d(&rows)?)
+}
+
+fn mat_to_vec(m: &Mat) -> Result<Vec<f64>> {
+    let mut m64 = Mat::default();
+    m.convert_to(&mut m64, core::CV_64F, 1.0, 0.0)?;
+    let flat = m64.reshape(1, 1)?;
+    Ok(flat.data_typed::<f64>()?.to_vec())
+}
+
+/// Writes a FileStorage YAML at `path` atomically; `fill` writes the keys.
+fn write_atomically(path: &Path, fill: impl FnOnce(&mut FileStorage) -> Result<()>) -> Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let name =
+        path.file_name().and_then(|n| n.to_str()).with_context(|| format!("{}: no file name", path.display()))?;
+    // FileStorage picks the format from the extension: keep .yml at the end of the temporary name.
+    let tmp = dir.join(format!(".{}.{}.tmp.yml", name, std::process::id()));
+    let result = (|| {
+        let mut fs =
+            FileStorage::new_def(tmp.to_str().context("path is not UTF-8")?, core::FileStorage_Mode::WRITE as i32)?;
+        if !fs.is_opened()? {
+            bail!("cannot write {}", tmp.display());
+        }
+        fill(&mut fs)?;
+        fs.release()?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+fn open_read(path: &Path) -> Result<FileStorage> {
+    if !path.exists() {
+        return Err(InputError(format!("{}: no such file", path.display())).into());
+    }
+    let fs = FileStorage::new_def(path.to_str().context("path is not UTF-8")?, core::FileStorage_Mode::READ as i32)
+        .map_err(|e| InputError(format!("{}: not an OpenCV FileStorage file: {e}", path.display())))?;
+    if !fs.is_opened()? {
+        return Err(InputError(format!("{}: cannot open it", path.display())).into());
+    }
+    Ok(fs)
+}
+
+fn required(fs: &FileStorage, path: &Path, key: &str) -> Result<core::FileNode> {
+    let node = fs.get(key)?;
+    if node.empty()? || node.is_none()? {
+        return Err(InputError(format!("{}: missing key `{key}`", path.display())).into());
+    }
+    Ok(node)
+}
+
+/// Writes `camera.yml` (design.md's keys) atomically.
+pub fn save_camera(path: &Path, cam: &CameraFile) -> Result<()> {
+    let i = &cam.intrinsics;
+    write_atomically(path, |fs| {
+        core::write_mat(fs, "camera_matrix", &mat_from_rows(i.camera_matrix())?)?;
+        let d = i.distortion.coefficients();
+        core::write_mat(fs, "distortion_coefficients", &Mat::from_slice_2d(&[d.as_slice()])?)?;
+        let model = match i.distortion {
+            Distortion::Pinhole { .. } => "pinhole",
+            Distortion::Fisheye { .. } => "fisheye",
+        };
+        core::write_str(fs, "distortion_model", model)?;
+        core::write_i32(fs, "image_width", i.width as i32)?;
+        core::write_i32(fs, "image_height", i.height as i32)?;
+        core::write_f64(fs, "avg_reprojection_error", cam.avg_reprojection_error)?;
+        let errors: Vec<f64> = cam.per_view_errors.iter().map(|(_, e)| e).copied().collect();
+        core::write_mat(fs, "per_view_errors", &Mat::from_slice(&errors)?.try_clone()?)?;
+        let names: Vec<&str> = cam.per_view_errors.iter().map(|(n, _)| n.as_str()).collect();
+        core::write_str(fs, "views", &names.join(" "))?;
+        Ok(())
+    })
+}
+
+/// Reads `camera.yml`.
+pub fn load_camera(path: &Path) -> Result<CameraFile> {
+    let fs = open_read(path)?;
+    let k = mat_to_vec(&required(&fs, path, "camera_matrix")?.mat()?)?;
+    let d = mat_to_vec(&required(&fs, path, "distortion_coefficients")?.mat()?)?;
+    let model = required(&fs, path, "distortion_model")?.to_string()?;
+    let distortion = match (model.as_str(), d.len()) {
+        ("pinhole", 5) => Distortion::Pinhole { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] },
+        ("fisheye", 4) => Distortion::Fisheye { k1: d[0], k2: d[1], k3: d[2], k4: d[3] },
+        _ => {
+            return Err(InputError(format!(
+                "{}: distortion_model `{model}` with {} coefficients (need pinhole with 5 or fisheye with 4)",
+                path.display(),
+                d.len()
+            ))
+            .into())
+        }
+    };
+    if k.len() != 9 {
+        return Err(InputError(format!("{}: camera_matrix is not 3x3", path.display())).into());
+    }
+    let intrinsics = Intrinsics {
+        fx: k[0],
+        fy: k[4],
+        cx: k[2],
+        cy: k[5],
+        width: required(&fs, path, "image_width")?.to_i32()? as u32,
+        height: required(&fs, path, "image_height")?.to_i32()? as u32,
+        distortion,
+    };
+    let errors = fs.get("per_view_errors")?;
+    let per_view = if errors.empty()? { Vec::new() } else { mat_to_vec(&errors.mat()?)? };
+    let names_node = fs.get("views")?;
+    let names: Vec<String> =
+        if names_node.empty()? { Vec::new() } else { names_node.to_string()?.split(' ').map(str::to_owned).collect() };
+    Ok(CameraFile {
+        intrinsics,
+        avg_reprojection_error: required(&fs, path, "avg_reprojection_error")?.real()?,
+        per_view_errors: names.into_iter().zip(per_view).collect(),
+    })
+}
+
+/// Writes `extrinsics.yml` atomically.
+pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
+    let m = e.camera_from_board.to_homogeneous();
+    let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
+    write_atomically(path, |fs| {
+        core::write_mat(fs, "camera_from_board", &mat_from_rows(rows)?)?;
+        core::write_f64(fs, "reprojection_error", e.reprojection_error)?;
+        Ok(())
+    })
+}
+
+/// Reads `extrinsics.yml`; the rotation must be proper.
+pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile> {
+    let fs = open_read(path)?;
+    let v = mat_to_vec(&required(&fs, path, "camera_from_board")?.mat()?)?;
+    if v.len() != 16 {
+        return Err(InputError(format!("{}: camera_from_board is not 4x4", path.display())).into());
+    }
+    let m = Matrix4::from_row_slice(&v);
+    let r = Matrix3::from_fn(|i, j| m[(i, j)]);
+    if (r.determinant() - 1.0).abs() > 1e-6 || (r.transpose() * r - Matrix3::identity()).amax() > 1e-6 {
+        return Err(InputError(format!("{}: camera_from_board's rotation is not proper", path.display())).into());
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let t = Translation3::from(Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]));
+    Ok(ExtrinsicsFile {
+        camera_from_board: Isometry3::from_parts(t, rotation),
+        reprojection_error: required(&fs, path, "reprojection_error")?.real()?,
+    })
+}
