@@ -9,7 +9,7 @@
 use crate::config::Config;
 use crate::dynamixel::control_table::{self as ct, Area, HardwareErrors, Register};
 use crate::dynamixel::{Client, ClientConfig, Error as BusError, Transport};
-use crate::kinematics::{Joints, Kinematics, LimitViolation};
+use crate::kinematics::{Joints, Kinematics, Refusal};
 use crate::trajectory::{Profile, Setpoint, Trajectory};
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -68,32 +68,23 @@ impl ArmSpec {
 /// Why a setpoint was refused before it reached the wire.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Unsafe {
-    Limit(LimitViolation),
-    BelowTable { height_mm: f64, min_mm: f64 },
+    /// Outside the joint limits (or not a number), or part of the arm below the table.
+    Pose(Refusal),
+    /// A step faster than the joint's speed limit.
     TooFast { joint: usize, rad_s: f64, limit_rad_s: f64 },
-    Gripper { rad: f64, open_rad: f64, closed_rad: f64 },
 }
 
 impl fmt::Display for Unsafe {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Unsafe::Limit(v) => write!(f, "outside the joint limits: {v}"),
-            Unsafe::BelowTable { height_mm, min_mm } => {
-                write!(f, "part of the arm would be at {height_mm:.1} mm, below the table limit {min_mm:.1} mm")
-            }
+            Unsafe::Pose(r @ Refusal::Limit(_)) => write!(f, "outside the joint limits: {r}"),
+            Unsafe::Pose(r) => write!(f, "unsafe: {r}"),
             Unsafe::TooFast { joint, rad_s, limit_rad_s } => write!(
                 f,
                 "q{} would turn at {:.1} deg/s > {:.1} deg/s limit",
                 joint + 1,
                 rad_s.to_degrees(),
                 limit_rad_s.to_degrees()
-            ),
-            Unsafe::Gripper { rad, open_rad, closed_rad } => write!(
-                f,
-                "gripper angle {:.1} deg outside [{:.1}, {:.1}] deg",
-                rad.to_degrees(),
-                open_rad.to_degrees(),
-                closed_rad.to_degrees()
             ),
         }
     }
@@ -203,18 +194,14 @@ pub fn check_setpoints(spec: &ArmSpec, start: &Joints, setpoints: &[Setpoint], r
     for (index, sp) in setpoints.iter().enumerate() {
         let q = sp.joints;
         let refuse = |reason| ArmError::Refused { index, joints: q, reason };
-        if let Some(v) = kin.limits.violation(&q) {
-            return Err(refuse(Unsafe::Limit(v)));
-        }
-        let low = kin.lowest_point_mm(&q);
-        if low < kin.min_z_mm {
-            return Err(refuse(Unsafe::BelowTable { height_mm: low, min_mm: kin.min_z_mm }));
+        if let Some(r) = kin.refusal(&q) {
+            return Err(refuse(Unsafe::Pose(r)));
         }
         for j in 0..4 {
             let rad_s = (q.0[j] - prev.0[j]).abs() / dt;
-            // One encoder count of slack: the start is a measured position.
-            let limit = spec.max_speed_rad_s[j] + ct::counts_to_rad(ct::CENTER_COUNTS + 1) / dt;
-            if rad_s > limit {
+            // The first step starts from a measured position: one encoder count of slack there.
+            let slack = if index == 0 { ct::counts_to_rad(ct::CENTER_COUNTS + 1) / dt } else { 0.0 };
+            if rad_s.is_nan() || rad_s > spec.max_speed_rad_s[j] + slack {
                 return Err(refuse(Unsafe::TooFast { joint: j, rad_s, limit_rad_s: spec.max_speed_rad_s[j] }));
             }
         }
@@ -437,9 +424,8 @@ impl<T: Transport> Arm<T> {
         let start_state = self.read_state()?;
         check_setpoints(&self.spec, &start_state.joints, setpoints, rate)?;
         let retries_before = self.client.stats().retries;
-        self.set_watchdog(self.spec.watchdog)?;
-        let result = self.stream_checked(setpoints, stop, rate);
-        // Whatever happened, leave the watchdog off so the idle arm keeps accepting goals.
+        let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(setpoints, stop, rate));
+        // Whatever happened (even a watchdog only partly set), leave it off so the idle arm keeps taking goals.
         let off = self.set_watchdog(Duration::ZERO);
         let mut report = result?;
         off?;
@@ -454,7 +440,7 @@ impl<T: Transport> Arm<T> {
         rate: f64,
     ) -> Result<StreamReport, ArmError> {
         let period = Duration::from_secs_f64(1.0 / rate);
-        let t0 = Instant::now();
+        let mut t0 = Instant::now();
         let mut report = StreamReport { setpoints: setpoints.len(), ..Default::default() };
         let mut last_goal: Option<Joints> = None;
         for (k, sp) in setpoints.iter().enumerate() {
@@ -467,7 +453,10 @@ impl<T: Transport> Arm<T> {
             if now < due {
                 std::thread::sleep(due - now);
             } else {
+                // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
+                // the backlog at once would step faster than planned).
                 report.max_late = report.max_late.max(now - due);
+                t0 += now - due;
             }
             self.write_goals(&sp.joints)?;
             let state = self.read_state()?;
@@ -519,12 +508,12 @@ impl<T: Transport> Arm<T> {
         Ok(())
     }
 
-    /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's present
-    /// position back as its goal so nothing moves.
+    /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal
+    /// Position back to it so nothing changes (not even the grip of a closed gripper).
     pub fn bench(&mut self, cycles: usize) -> Result<BenchReport, ArmError> {
         let ids = self.spec.ids();
-        let present = self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
-        let goals: Vec<(u8, i32)> = ids.iter().copied().zip(present).collect();
+        let goal = self.client.sync_read_i32(ct::GOAL_POSITION.address, &ids)?;
+        let goals: Vec<(u8, i32)> = ids.iter().copied().zip(goal).collect();
         let mut times = Vec::with_capacity(cycles);
         let t0 = Instant::now();
         for _ in 0..cycles {

@@ -4,7 +4,7 @@
 //! limits out of order, HSV values out of range, a board rotation that is not proper, a bin the arm cannot reach
 //! with the gripper pointing down. Lengths are mm and angles degrees, as people write them.
 
-use crate::kinematics::{Geometry, JointLimits, Joints, Kinematics, Pose, SingularityGuard};
+use crate::kinematics::{Geometry, JointLimits, Joints, Kinematics, Pose, Refusal, SingularityGuard};
 use crate::trajectory::MotionLimits;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
@@ -209,6 +209,9 @@ impl Config {
                 return Err((key.into(), format!("must be a positive number, got {v}")));
             }
         }
+        if !a.min_height_mm.is_finite() {
+            return Err(("arm.min_height_mm".into(), format!("must be a finite number, got {}", a.min_height_mm)));
+        }
         for i in 0..4 {
             let (lo, hi) = (a.joint_min_deg[i], a.joint_max_deg[i]);
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
@@ -253,14 +256,12 @@ impl Config {
         }
         let kin = self.kinematics();
         let park = Joints::from_deg(self.motion.park_deg);
-        if let Some(v) = kin.limits.violation(&park) {
-            return Err(("motion.park_deg".into(), format!("outside the joint limits: {v}")));
-        }
-        if kin.lowest_point_mm(&park) < a.min_height_mm {
-            return Err((
-                "motion.park_deg".into(),
-                format!("puts the arm below the table ({:.1} mm)", kin.lowest_point_mm(&park)),
-            ));
+        match kin.refusal(&park) {
+            Some(r @ Refusal::Limit(_)) => {
+                return Err(("motion.park_deg".into(), format!("outside the joint limits: {r}")))
+            }
+            Some(r) => return Err(("motion.park_deg".into(), r.to_string())),
+            None => {}
         }
         self.validate_bus()?;
         self.validate_board()?;
@@ -290,11 +291,32 @@ impl Config {
         if w == 0 || w > 2540 || w % 20 != 0 {
             return Err(("servos.watchdog_ms".into(), format!("{w} ms is not a multiple of 20 ms in 20..=2540")));
         }
+        // The servos must hear from the controller several times per window, retries included.
+        let period_ms = 1000.0 / self.motion.control_rate_hz;
+        if (w as f64) < 3.0 * period_ms + 10.0 {
+            return Err((
+                "servos.watchdog_ms".into(),
+                format!(
+                    "{w} ms is too short for motion.control_rate_hz (need at least 3 periods + 10 ms = {:.0} ms)",
+                    3.0 * period_ms + 10.0
+                ),
+            ));
+        }
         let g = &self.gripper;
         if !(g.open_deg.is_finite() && g.closed_deg.is_finite() && g.open_deg < g.closed_deg) {
             return Err((
                 "gripper.open_deg".into(),
                 format!("must be below gripper.closed_deg: {} >= {}", g.open_deg, g.closed_deg),
+            ));
+        }
+        // The gripper's position limits are set 5 deg outside its angles, within the servo's range.
+        if g.open_deg - 5.0 < -180.0 || g.closed_deg + 5.0 > SERVO_MAX_DEG {
+            return Err((
+                "gripper.open_deg".into(),
+                format!(
+                    "[{}, {}] deg leaves no 5 deg margin inside the servo's [-180, {SERVO_MAX_DEG:.2}] deg",
+                    g.open_deg, g.closed_deg
+                ),
             ));
         }
         if !(g.current_limit_ma > 0.0 && g.current_limit_ma <= 3200.0) {

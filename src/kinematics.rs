@@ -124,11 +124,11 @@ impl JointLimits {
     pub const ROBOTIS: JointLimits =
         JointLimits { min: Joints([-PI, -2.05, -1.57, -1.8]), max: Joints([PI, 1.57, 1.53, 2.0]) };
 
-    /// The first joint outside its limits, if any.
+    /// The first joint outside its limits, if any; a NaN angle is outside every range.
     pub fn violation(&self, q: &Joints) -> Option<LimitViolation> {
         (0..4).find_map(|i| {
             let v = q.0[i];
-            (v < self.min.0[i] || v > self.max.0[i]).then_some(LimitViolation {
+            (!(v >= self.min.0[i] && v <= self.max.0[i])).then_some(LimitViolation {
                 joint: i,
                 value_rad: v,
                 min_rad: self.min.0[i],
@@ -151,7 +151,9 @@ pub struct LimitViolation {
 impl fmt::Display for LimitViolation {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let (v, lo, hi) = (self.value_rad.to_degrees(), self.min_rad.to_degrees(), self.max_rad.to_degrees());
-        if v < lo {
+        if v.is_nan() {
+            write!(f, "q{} is not a number", self.joint + 1)
+        } else if v < lo {
             write!(f, "q{} = {v:.1} deg < {lo:.1} deg min", self.joint + 1)
         } else {
             write!(f, "q{} = {v:.1} deg > {hi:.1} deg max", self.joint + 1)
@@ -176,12 +178,32 @@ impl fmt::Display for Branch {
     }
 }
 
-/// One closed-form IK candidate and whether the joint limits allow it.
+/// Why an IK candidate cannot be used.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Refusal {
+    /// A joint outside its limits.
+    Limit(LimitViolation),
+    /// A part of the arm under the lowest allowed height.
+    BelowTable { part: &'static str, z_mm: f64, min_z_mm: f64 },
+}
+
+impl fmt::Display for Refusal {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Refusal::Limit(v) => write!(f, "{v}"),
+            Refusal::BelowTable { part, z_mm, min_z_mm } => {
+                write!(f, "the {part} would be at z = {z_mm:.1} mm < {min_z_mm:.1} mm (below the table)")
+            }
+        }
+    }
+}
+
+/// One closed-form IK candidate and why it cannot be used, if it cannot.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Candidate {
     pub branch: Branch,
     pub joints: Joints,
-    pub violation: Option<LimitViolation>,
+    pub refusal: Option<Refusal>,
 }
 
 /// Why a pose cannot be reached; every variant carries the numbers a person needs.
@@ -195,8 +217,8 @@ pub enum IkError {
     WristTooClose { target_mm: Vector3<f64>, pitch_rad: f64, distance_mm: f64, min_mm: f64 },
     /// The target is below the lowest height the tool may go.
     BelowTable { target_mm: Vector3<f64>, min_z_mm: f64 },
-    /// Geometry allows it, but every solution breaks a joint limit.
-    JointLimits { target_mm: Vector3<f64>, candidates: Vec<Candidate> },
+    /// Geometry allows it, but every solution breaks a joint limit or puts the arm under the table.
+    NoValidSolution { target_mm: Vector3<f64>, candidates: Vec<Candidate> },
     /// A coordinate is NaN or infinite.
     NotFinite,
 }
@@ -237,10 +259,10 @@ impl fmt::Display for IkError {
                 fmt_point(target_mm),
                 target_mm.z
             ),
-            IkError::JointLimits { target_mm, candidates } => {
+            IkError::NoValidSolution { target_mm, candidates } => {
                 let why: Vec<String> =
-                    candidates.iter().filter_map(|c| c.violation.map(|v| format!("{}: {v}", c.branch))).collect();
-                write!(f, "target {} breaks joint limits in every solution: {}", fmt_point(target_mm), why.join("; "))
+                    candidates.iter().filter_map(|c| c.refusal.map(|r| format!("{}: {r}", c.branch))).collect();
+                write!(f, "target {} has no valid solution: {}", fmt_point(target_mm), why.join("; "))
             }
             IkError::NotFinite => write!(f, "target has a coordinate that is not a finite number"),
         }
@@ -316,9 +338,21 @@ impl Kinematics {
         Pose { position_mm: Vector3::new(r * c1, r * s1, z), pitch_rad }
     }
 
-    /// The lowest height (mm) of any joint or the grasp point: below the table means a collision.
-    pub fn lowest_point_mm(&self, q: &Joints) -> f64 {
-        self.frames(q)[2..].iter().map(|f| f[(2, 3)]).fold(f64::INFINITY, f64::min)
+    /// The lowest of the elbow, wrist and grasp point (the shoulder never moves): its name and height (mm). A NaN
+    /// height counts as lowest.
+    pub fn lowest_point(&self, q: &Joints) -> (&'static str, f64) {
+        let f = self.frames(q);
+        let parts = [("elbow", f[3][(2, 3)]), ("wrist", f[4][(2, 3)]), ("grasp point", f[5][(2, 3)])];
+        parts.into_iter().fold(("elbow", f64::INFINITY), |low, p| if p.1.is_nan() || p.1 < low.1 { p } else { low })
+    }
+
+    /// Why the arm may not be at `q`: a joint outside its limits, or a part of it below the table.
+    pub fn refusal(&self, q: &Joints) -> Option<Refusal> {
+        if let Some(v) = self.limits.violation(q) {
+            return Some(Refusal::Limit(v));
+        }
+        let (part, z_mm) = self.lowest_point(q);
+        (z_mm.is_nan() || z_mm < self.min_z_mm).then_some(Refusal::BelowTable { part, z_mm, min_z_mm: self.min_z_mm })
     }
 
     /// All closed-form solutions for a pose (up to four: base forward or turned around, elbow up or down), each
@@ -384,7 +418,7 @@ impl Kinematics {
                 if delta_abs == 0.0 && !elbow_up {
                     continue; // stretched elbow: both branches coincide
                 }
-                out.push(Candidate { branch, joints, violation: self.limits.violation(&joints) });
+                out.push(Candidate { branch, joints, refusal: self.refusal(&joints) });
             }
         }
         if out.is_empty() {
@@ -393,8 +427,8 @@ impl Kinematics {
         Ok(out)
     }
 
-    /// Inverse kinematics: the solution within joint limits nearest to `current` (largest per-joint difference,
-    /// then sum of squares), or why there is none.
+    /// Inverse kinematics: the solution within joint limits and above the table nearest to `current` (largest
+    /// per-joint difference, then sum of squares), or why there is none.
     pub fn ik(&self, target: &Pose, current: &Joints) -> Result<Joints, IkError> {
         let candidates = self.ik_candidates(target, current)?;
         let cost = |q: &Joints| {
@@ -403,10 +437,10 @@ impl Kinematics {
         };
         candidates
             .iter()
-            .filter(|c| c.violation.is_none())
+            .filter(|c| c.refusal.is_none())
             .min_by(|a, b| cost(&a.joints).partial_cmp(&cost(&b.joints)).expect("finite costs"))
             .map(|c| c.joints)
-            .ok_or(IkError::JointLimits { target_mm: target.position_mm, candidates })
+            .ok_or(IkError::NoValidSolution { target_mm: target.position_mm, candidates })
     }
 
     /// The geometric Jacobian (6x4): rows vx, vy, vz (mm/rad) then wx, wy, wz (rad/rad), one column per joint.
@@ -432,8 +466,10 @@ impl Kinematics {
     }
 
     /// The 4x4 task Jacobian for (x, y, z, pitch): the Jacobian's linear rows and the pitch rate, which is the
-    /// angular velocity about the pitch axis (the axis of joints 2..4). The pitch row is scaled by the hand length
-    /// so that every entry is in mm/rad and manipulability does not depend on the choice of angle unit.
+    /// angular velocity about the pitch axis (the axis of joints 2..4), i.e. the rate of q2 + q3 + q4. That is the
+    /// rate of design.md's pitch with the base facing the target; reaching over the back, design.md's pitch is
+    /// 180 deg - (q2 + q3 + q4) and its rate is the negative. The pitch row is scaled by the hand length so that
+    /// every entry is in mm/rad and manipulability does not depend on the choice of angle unit.
     pub fn task_jacobian(&self, q: &Joints) -> Matrix4<f64> {
         let j = self.jacobian(q);
         let (s1, c1) = q.0[0].sin_cos();

@@ -7,9 +7,15 @@ use sorter::arm::{self, Arm, ArmError, ArmSpec};
 use sorter::config::{Config, ConfigError, DEFAULT_PATH};
 use sorter::dynamixel::{Client, ClientConfig};
 use sorter::kinematics::{rows, IkError, Joints, Pose};
+use sorter::sim::photos::{self, Lens, PhotoRequest};
+use sorter::sim::scenario::Scenario;
 use sorter::sim::servos::Faults;
+use sorter::vision::board::{self, Pattern};
+use sorter::vision::calibration::{self, Model};
+use sorter::vision::registration;
+use sorter::vision::storage::{self, CameraFile, ExtrinsicsFile};
 use sorter::InputError;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -36,6 +42,40 @@ enum Command {
     /// The Dynamixel bus: find servos, serve a simulated arm, time the control cycle.
     #[command(subcommand)]
     Bus(Bus),
+    /// Camera intrinsics from photos of the checkerboard; writes calib/camera.yml and a coverage picture.
+    Calibrate {
+        /// Folder of photos of the board in varied poses.
+        #[arg(long)]
+        images: PathBuf,
+        /// Inner corners as OpenCV counts them, COLSxROWS (default: the config's board).
+        #[arg(long)]
+        pattern: Option<String>,
+        /// Square size in mm (default: the config's).
+        #[arg(long)]
+        square_mm: Option<f64>,
+        #[arg(long, value_enum, default_value_t = ModelArg::Pinhole)]
+        model: ModelArg,
+        /// Where to write the calibration (default: the config's camera.calibration).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The camera's pose from one photo of the board on the table; writes calib/extrinsics.yml.
+    Register {
+        image: PathBuf,
+        /// The camera calibration (default: the config's camera.calibration).
+        #[arg(long)]
+        calib: Option<PathBuf>,
+        /// Where to write the registration (default: the config's camera.extrinsics).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The simulated cell: rendered photos.
+    #[command(subcommand)]
+    Sim(Sim),
     /// One smooth move: reads where the arm is, enables torque and streams a quintic to the target.
     #[command(group(ArgGroup::new("target").required(true).args(["joints", "pose"])))]
     Move {
@@ -54,6 +94,38 @@ enum Command {
         /// Take at least this long (seconds); by default as fast as the configured limits allow.
         #[arg(long, default_value_t = 0.0)]
         duration: f64,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ModelArg {
+    Pinhole,
+    Fisheye,
+}
+
+#[derive(Subcommand)]
+enum Sim {
+    /// Write rendered frames of a scenario from the cell camera, with their ground truth (truth.json), and with
+    /// --calibration-views, photos of a hand-held board for `calibrate`.
+    Render {
+        /// The objects (default: none, an empty board).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Frames of the scenario, 1/fps apart from t = 0.
+        #[arg(long, default_value_t = 1)]
+        frames: usize,
+        #[arg(long, default_value_t = 10.0)]
+        fps: f64,
+        /// Also this many photos of a hand-held board in varied poses.
+        #[arg(long, default_value_t = 0)]
+        calibration_views: usize,
+        /// The simulated camera's lens.
+        #[arg(long, value_enum, default_value_t = ModelArg::Pinhole)]
+        lens: ModelArg,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
 }
 
@@ -169,7 +241,181 @@ fn run(cli: Cli) -> Result<()> {
         Command::Move { port, joints, pose, gripper, duration } => {
             move_arm(&config, &port, joints, pose, gripper, duration)
         }
+        Command::Calibrate { images, pattern, square_mm, model, out, json } => {
+            calibrate(&config, &images, pattern.as_deref(), square_mm, model, out, json)
+        }
+        Command::Register { image, calib, out, json } => register(&config, &image, calib, out, json),
+        Command::Sim(Sim::Render { scenario, out, frames, fps, calibration_views, lens, seed }) => {
+            if !(fps.is_finite() && fps > 0.0) {
+                return Err(InputError(format!("--fps {fps}: must be above 0")).into());
+            }
+            let scenario = match scenario {
+                Some(path) => Scenario::load(&path, &config)?,
+                None => Scenario::default(),
+            };
+            let lens = match lens {
+                ModelArg::Pinhole => Lens::Pinhole,
+                ModelArg::Fisheye => Lens::Fisheye,
+            };
+            let req = PhotoRequest { frames, fps, calibration_views, lens, seed };
+            let truth = photos::render_photos(&config, &scenario, &out, &req)?;
+            let n = |k: &str| truth[k].as_array().map_or(0, Vec::len);
+            println!(
+                "wrote {} frame(s) and {} calibration photo(s) with truth.json to {}",
+                n("frames"),
+                n("calibration_views"),
+                out.display()
+            );
+            Ok(())
+        }
     }
+}
+
+/// "10x4" as a pattern of the config's square size (or `square_mm`).
+fn pattern_arg(config: &Config, text: Option<&str>, square_mm: Option<f64>) -> Result<Pattern> {
+    let [cols, rows] = match text {
+        None => config.board.inner_corners,
+        Some(t) => {
+            let bad = || InputError(format!("--pattern {t}: expected COLSxROWS inner corners, e.g. 10x4"));
+            let (c, r) = t.split_once(['x', 'X']).ok_or_else(bad)?;
+            let (c, r): (u32, u32) = (c.trim().parse().map_err(|_| bad())?, r.trim().parse().map_err(|_| bad())?);
+            if c < 2 || r < 2 {
+                return Err(bad().into());
+            }
+            [c, r]
+        }
+    };
+    let square_mm = square_mm.unwrap_or(config.board.square_mm);
+    if !(square_mm.is_finite() && square_mm > 0.0) {
+        return Err(InputError(format!("--square-mm {square_mm}: must be above 0")).into());
+    }
+    Ok(Pattern { cols, rows, square_mm })
+}
+
+/// A one-line progress bar on stderr, when stderr is a terminal.
+fn progress(label: &str, i: usize, n: usize, item: &Path) {
+    use std::io::{IsTerminal, Write};
+    let mut err = std::io::stderr();
+    if !err.is_terminal() {
+        return;
+    }
+    let width = 30;
+    let done = (i + 1) * width / n.max(1);
+    let name = item.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+    let _ = write!(err, "\r{label} [{}{}] {}/{n} {name:<30}", "#".repeat(done), ".".repeat(width - done), i + 1);
+    if i + 1 == n {
+        let _ = writeln!(err);
+    }
+    let _ = err.flush();
+}
+
+fn calibrate(
+    config: &Config,
+    images: &Path,
+    pattern: Option<&str>,
+    square_mm: Option<f64>,
+    model: ModelArg,
+    out: Option<PathBuf>,
+    json: bool,
+) -> Result<()> {
+    let pattern = pattern_arg(config, pattern, square_mm)?;
+    let model = match model {
+        ModelArg::Pinhole => Model::Pinhole,
+        ModelArg::Fisheye => Model::Fisheye,
+    };
+    let out = out.unwrap_or_else(|| config.camera.calibration.clone());
+    let files = board::image_files(images)?;
+    let n = files.len();
+    let detection = calibration::detect(&files, &pattern, |i, f| progress("finding corners", i, n, f))?;
+    let (width, height) = (detection.width, detection.height);
+    let cal = calibration::calibrate(detection, &pattern, model)?;
+    let file = CameraFile {
+        intrinsics: cal.intrinsics,
+        avg_reprojection_error: cal.rms_px,
+        per_view_errors: cal.per_view.clone(),
+    };
+    storage::save_camera(&out, &file)?;
+    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "camera".into());
+    let coverage = out.with_file_name(format!("{stem}_coverage.png"));
+    let picture = calibration::coverage_picture(&cal.views, width, height)?;
+    let path = coverage.to_str().context("coverage path is not UTF-8")?;
+    anyhow::ensure!(opencv::imgcodecs::imwrite(path, &picture, &opencv::core::Vector::new())?, "writing {path}");
+    let i = &cal.intrinsics;
+    let (sector, classic) = calibration::detector_counts(&cal.views);
+    if json {
+        return print_json(json!({
+            "rms_px": cal.rms_px,
+            "images_used": cal.views.len(),
+            "images_rejected": cal.rejected.iter().map(|r| json!({"file": r.file, "reason": r.reason})).collect::<Vec<_>>(),
+            "per_view_errors": cal.per_view.iter().map(|(f, e)| json!({"file": f, "error_px": e})).collect::<Vec<_>>(),
+            "camera_matrix": i.camera_matrix(),
+            "distortion": i.distortion.coefficients(),
+            "distortion_model": match model { Model::Pinhole => "pinhole", Model::Fisheye => "fisheye" },
+            "image_size": [width, height],
+            "output": out,
+            "coverage": coverage,
+        }));
+    }
+    println!(
+        "calibrated from {} of {n} photos ({sector} by the sector detector, {classic} by the classic one)",
+        cal.views.len()
+    );
+    println!("rms reprojection error {:.3} px", cal.rms_px);
+    println!("fx {:.2}  fy {:.2}  cx {:.2}  cy {:.2} px ({width}x{height})", i.fx, i.fy, i.cx, i.cy);
+    println!(
+        "distortion ({}) {}",
+        match model {
+            Model::Pinhole => "k1 k2 p1 p2 k3",
+            Model::Fisheye => "k1 k2 k3 k4",
+        },
+        fmt3(&i.distortion.coefficients())
+    );
+    for (f, e) in &cal.per_view {
+        println!("  {f:<28} {e:.3} px");
+    }
+    for r in &cal.rejected {
+        println!("  {:<28} rejected: {}", r.file, r.reason);
+    }
+    println!("wrote {} and the coverage picture {}", out.display(), coverage.display());
+    Ok(())
+}
+
+fn register(config: &Config, image: &Path, calib: Option<PathBuf>, out: Option<PathBuf>, json: bool) -> Result<()> {
+    let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
+    let out = out.unwrap_or_else(|| config.camera.extrinsics.clone());
+    let camera = storage::load_camera(&calib)?;
+    let gray = board::load_gray(image)?;
+    let pattern = pattern_arg(config, None, None)?;
+    let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
+    let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
+        .with_context(|| format!("registering {}", image.display()))?;
+    storage::save_extrinsics(
+        &out,
+        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
+    )?;
+    let p = reg.camera_in_robot_mm;
+    if json {
+        return print_json(json!({
+            "camera_from_board": rows(&reg.camera_from_board.to_homogeneous()),
+            "reprojection_error_px": reg.rms_px,
+            "camera_position_robot_mm": [p.x, p.y, p.z],
+            "reordered": reg.reordered,
+            "hint_distance_mm": reg.hint_distance_mm,
+            "output": out,
+        }));
+    }
+    println!("camera at ({}) mm in the robot frame, reprojection error {:.3} px", fmt3(&[p.x, p.y, p.z]), reg.rms_px);
+    if reg.reordered {
+        println!("note: the detector listed the corners from the board's far end; reordered to match the config");
+    }
+    if reg.hint_distance_mm > 150.0 {
+        eprintln!(
+            "warning: that is {:.0} mm from camera.position_hint_mm; check the board's pose in the config",
+            reg.hint_distance_mm
+        );
+    }
+    println!("wrote {}", out.display());
+    Ok(())
 }
 
 /// Connects to the arm on `port`, warning about a slow FTDI latency timer.
@@ -359,7 +605,7 @@ fn kin(config: &Config, command: Kin) -> Result<()> {
             let pose = kin.fk(&q);
             let frames = kin.frames(&q);
             let transform = rows(&frames[5]);
-            let limit = kin.limits.violation(&q).map(|v| v.to_string());
+            let refused = kin.refusal(&q).map(|r| r.to_string());
             if json {
                 return print_json(json!({
                     "joints_deg": q.to_deg(),
@@ -367,7 +613,7 @@ fn kin(config: &Config, command: Kin) -> Result<()> {
                     "pitch_deg": pose.pitch_rad.to_degrees(),
                     "transform": transform,
                     "frames_mm": frames.iter().map(|f| [f[(0, 3)], f[(1, 3)], f[(2, 3)]]).collect::<Vec<_>>(),
-                    "outside_limits": limit,
+                    "refused": refused,
                 }));
             }
             println!("position  ({}) mm", fmt3(pose.position_mm.as_slice()));
@@ -379,8 +625,8 @@ fn kin(config: &Config, command: Kin) -> Result<()> {
             for r in transform {
                 println!("  [{}]", fmt_row(&r));
             }
-            if let Some(l) = limit {
-                println!("warning: outside the joint limits: {l}");
+            if let Some(r) = refused {
+                println!("warning: the arm may not be here: {r}");
             }
             Ok(())
         }
@@ -395,7 +641,7 @@ fn kin(config: &Config, command: Kin) -> Result<()> {
                     "solutions": candidates.iter().map(|c| json!({
                         "branch": c.branch.to_string(),
                         "joints_deg": c.joints.to_deg(),
-                        "outside_limits": c.violation.map(|v| v.to_string()),
+                        "refused": c.refusal.map(|r| r.to_string()),
                     })).collect::<Vec<_>>(),
                 }));
             }
@@ -403,7 +649,7 @@ fn kin(config: &Config, command: Kin) -> Result<()> {
             println!("solutions:");
             for c in &candidates {
                 let mark = if c.joints == q { "*" } else { " " };
-                let note = c.violation.map(|v| format!("  outside limits: {v}")).unwrap_or_default();
+                let note = c.refusal.map(|r| format!("  refused: {r}")).unwrap_or_default();
                 println!("{mark} {:<32} ({}) deg{note}", c.branch.to_string(), fmt3(&c.joints.to_deg()));
             }
             Ok(())

@@ -110,6 +110,8 @@ pub struct Setpoint {
 pub enum PlanError {
     /// A point along a task-space line has no IK solution.
     Unreachable { fraction: f64, source: IkError },
+    /// The start configuration does not solve the line's first pose (it is on another branch, or elsewhere).
+    StartMismatch { jump_rad: f64 },
     /// Consecutive IK solutions along a line jump (a singularity or a change of posture on it): the line cannot
     /// be followed at bounded joint speed.
     Discontinuous { fraction: f64, at_mm: Vector3<f64>, joint: usize, jump_rad: f64 },
@@ -121,6 +123,12 @@ impl fmt::Display for PlanError {
             PlanError::Unreachable { fraction, source } => {
                 write!(f, "straight line is not reachable {:.0}% of the way: {source}", fraction * 100.0)
             }
+            PlanError::StartMismatch { jump_rad } => write!(
+                f,
+                "straight line's start pose is {:.1} deg (in some joint) from the arm's configuration: plan from \
+                 where the arm is",
+                jump_rad.to_degrees()
+            ),
             PlanError::Discontinuous { fraction, at_mm, joint, jump_rad } => write!(
                 f,
                 "straight line needs a {:.1} deg jump of q{} at ({:.1}, {:.1}, {:.1}) mm, {:.0}% of the way: \
@@ -207,6 +215,9 @@ impl Trajectory {
             // A smooth line moves no joint by anything near 0.1 rad in 1/256 of its duration.
             let (joint, jump) =
                 (0..4).map(|j| (j, (q.0[j] - prev.0[j]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            if k == 0 && jump > 1e-6 {
+                return Err(PlanError::StartMismatch { jump_rad: jump });
+            }
             if k > 0 && jump > 0.1 {
                 return Err(PlanError::Discontinuous { fraction: s, at_mm: pose.position_mm, joint, jump_rad: jump });
             }

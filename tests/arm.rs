@@ -211,3 +211,24 @@ fn a_thirty_second_stream_survives_one_percent_corruption_both_ways() {
     assert!(sim.lock().fault_stats().corrupted > 1000);
     assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
 }
+
+#[test]
+fn a_refused_setpoint_that_is_not_a_number_never_reaches_the_wire() {
+    let spec = ArmSpec::from_config(&config());
+    let here = Joints::default();
+    let bad = sorter::trajectory::Setpoint { t_s: 0.0, joints: Joints([f64::NAN, 0.0, 0.0, 0.0]), velocity: here };
+    let e = check_setpoints(&spec, &here, &[bad], 100.0).unwrap_err();
+    assert!(e.to_string().contains("q1 is not a number"), "{e}");
+}
+
+#[test]
+fn the_bench_changes_no_goal_not_even_a_closed_grip() {
+    let sim = sim("");
+    let mut arm = ready(&sim);
+    arm.gripper(false).unwrap();
+    let goals = |sim: &SimHandle| (11..=15).map(|id| sim.lock().servo(id).unwrap().goal()).collect::<Vec<_>>();
+    let before = goals(&sim);
+    let r = arm.bench(200).unwrap();
+    assert_eq!(r.cycles, 200);
+    assert_eq!(goals(&sim), before);
+}

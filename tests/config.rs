@@ -130,3 +130,13 @@ fn a_missing_file_is_named() {
     let e = Config::load(Path::new("/nonexistent/sorter.toml")).unwrap_err();
     assert!(e.to_string().starts_with("/nonexistent/sorter.toml: cannot read"), "{e}");
 }
+
+#[test]
+fn values_that_would_break_safety_later_are_refused_now() {
+    let e = refused(|v| *at(v, &["arm", "min_height_mm"]) = Value::Float(f64::NAN));
+    assert_names(&e, "arm.min_height_mm", "finite");
+    let e = refused(|v| *at(v, &["servos", "watchdog_ms"]) = Value::Integer(20));
+    assert_names(&e, "servos.watchdog_ms", "too short for motion.control_rate_hz");
+    let e = refused(|v| *at(v, &["gripper", "open_deg"]) = Value::Float(-178.0));
+    assert_names(&e, "gripper.open_deg", "5 deg margin");
+}

@@ -20,7 +20,7 @@ fn unlimited() -> Kinematics {
 fn random_reachable(kin: &Kinematics, rng: &mut SmallRng) -> Joints {
     loop {
         let q = Joints(std::array::from_fn(|i| rng.gen_range(kin.limits.min.0[i]..=kin.limits.max.0[i])));
-        if kin.lowest_point_mm(&q) >= 0.0 {
+        if kin.refusal(&q).is_none() {
             return q;
         }
     }
@@ -145,7 +145,7 @@ fn unreachable_targets_say_which_limit_with_numbers() {
     // Reachable in geometry, but q3 would have to fold past its limit.
     let folded = k.ik(&Pose::new(50.0, 0.0, 150.0, 0.0), &Joints::default()).unwrap_err();
     let msg = folded.to_string();
-    assert!(matches!(folded, IkError::JointLimits { .. }), "{msg}");
+    assert!(matches!(folded, IkError::NoValidSolution { .. }), "{msg}");
     assert!(msg.contains("deg max") || msg.contains("deg min"), "{msg}");
     assert!(k.ik(&Pose::new(f64::NAN, 0.0, 0.0, 0.0), &Joints::default()).is_err());
 }
@@ -222,4 +222,22 @@ fn damped_least_squares_tracks_away_from_singularities_and_stays_bounded_at_them
     let straight = Joints::from_deg([0.0, 20.0, -79.3803, 10.0]);
     let dq = k.dls_joint_velocity(&straight, &Vector4::new(50.0, 0.0, 0.0, 0.0), &guard);
     assert!(dq.0.iter().all(|v| v.is_finite() && v.abs() < 5.0), "{:?}", dq.0);
+}
+
+#[test]
+fn ik_refuses_solutions_that_put_the_arm_under_the_table_naming_the_part() {
+    let k = kin();
+    // The grasp point is above the table, but reaching this far out, pointing up, drops the wrist below it.
+    let e = k.ik(&Pose::new(300.0, 0.0, 5.0, -20.0), &Joints::default()).unwrap_err();
+    let msg = e.to_string();
+    assert!(msg.contains("the wrist would be at z = -") && msg.contains("below the table"), "{msg}");
+}
+
+#[test]
+fn not_a_number_is_outside_every_limit() {
+    let k = kin();
+    let q = Joints([f64::NAN, 0.0, 0.0, 0.0]);
+    let v = k.limits.violation(&q).expect("NaN is refused");
+    assert_eq!(v.to_string(), "q1 is not a number");
+    assert!(k.refusal(&Joints([0.0, 0.0, 0.0, f64::NAN])).is_some());
 }

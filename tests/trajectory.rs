@@ -158,3 +158,13 @@ fn a_line_through_unreachable_space_is_refused_with_where() {
     let msg = Trajectory::line(&kin, start, from, to, Profile::Quintic, &LIMITS, 0.0).unwrap_err().to_string();
     assert!(msg.contains("a singularity or a change of posture"), "{msg}");
 }
+
+#[test]
+fn a_line_from_a_configuration_that_is_not_at_its_start_is_refused() {
+    let kin = Kinematics::default();
+    let from = Pose::new(200.0, 0.0, 40.0, 90.0);
+    let elsewhere = kin.ik(&Pose::new(150.0, 50.0, 40.0, 90.0), &Joints::default()).unwrap();
+    let e = Trajectory::line(&kin, elsewhere, from, Pose::new(200.0, 0.0, 10.0, 90.0), Profile::Quintic, &LIMITS, 0.0)
+        .unwrap_err();
+    assert!(e.to_string().contains("plan from where the arm is"), "{e}");
+}

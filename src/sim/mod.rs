@@ -1,7 +1,9 @@
 //! The simulated cell: servos behind a pseudo-terminal (with fault injection and an independent safety monitor),
-//! and, in later parts, the world and the camera.
+//! the renderer that stands in for the camera, scenarios, and rendered photos with their ground truth.
 
+pub mod photos;
 pub mod render;
+pub mod scenario;
 pub mod servos;
 
 use crate::config::Config;
@@ -30,11 +32,11 @@ pub fn arm_bus(config: &Config) -> SimBus {
     let mut bus = SimBus::new(servos, monitor).with_gripper(gripper);
     bus.add_check(Box::new(move |goals: &[(u8, i32)]| {
         let q = Joints(std::array::from_fn(|j| ct::counts_to_rad(goals[j].1)));
-        let low = kin.lowest_point_mm(&q);
+        let (part, low) = kin.lowest_point(&q);
         (low < kin.min_z_mm).then(|| {
             let d = q.to_deg();
             format!(
-                "goals ({:.1}, {:.1}, {:.1}, {:.1}) deg put the arm at {low:.1} mm, below the table ({:.1} mm)",
+                "goals ({:.1}, {:.1}, {:.1}, {:.1}) deg put the {part} at {low:.1} mm, below the table ({:.1} mm)",
                 d[0], d[1], d[2], d[3], kin.min_z_mm
             )
         })

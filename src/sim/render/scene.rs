@@ -2,6 +2,7 @@
 
 use super::geometry::Solid;
 use crate::kinematics::{Joints, Kinematics};
+use crate::vision::board::Pattern;
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 
 /// An 8-bit sRGB colour (albedo of a surface as the camera sees it under unit light).
@@ -73,11 +74,15 @@ impl Board {
     /// The report's board: 10 x 4 inner corners (11 x 5 squares) of 25 mm, one square of white border.
     pub const DEFAULT_CELL: Board = Board { inner_corners: [10, 4], square_mm: 25.0, border_squares: 1.0 };
 
+    /// The pattern a detector looks for.
+    pub fn pattern(&self) -> Pattern {
+        let [cols, rows] = self.inner_corners;
+        Pattern { cols, rows, square_mm: self.square_mm }
+    }
+
     /// The inner corners in the board frame in OpenCV's object-point order: (i s, j s, 0), i fastest.
     pub fn object_points(&self) -> Vec<Point3<f64>> {
-        let [cols, rows] = self.inner_corners;
-        let s = self.square_mm;
-        (0..rows).flat_map(|j| (0..cols).map(move |i| Point3::new(i as f64 * s, j as f64 * s, 0.0))).collect()
+        self.pattern().object_points()
     }
 
     /// The board's outline (white border included) in the board frame: min and max corners in x and y.
