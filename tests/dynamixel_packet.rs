@@ -278,3 +278,16 @@ fn a_five_servo_cycle_round_trips_through_the_decoder() {
         assert!(statuses.iter().all(|s| s.params == (c as u32).to_le_bytes()));
     }
 }
+
+#[test]
+fn stuffing_spans_the_instruction_byte() {
+    // Found by the fuzzer: an FF instruction followed by FF FD is an FF FF FD run, stuffed on the way out and so
+    // unstuffed on the way in.
+    let mut buf = Vec::new();
+    packet::encode(&mut buf, 1, 0xFF, &[0xFF, 0xFD, 0xFD, 0x00]);
+    assert_eq!(&buf[7..12], &[0xFF, 0xFF, 0xFD, 0xFD, 0xFD]);
+    let mut d = Decoder::new();
+    d.push(&buf);
+    let p = d.next_packet().unwrap().unwrap();
+    assert_eq!((p.instruction, p.params.as_slice()), (0xFF, &[0xFF, 0xFD, 0xFD, 0x00][..]));
+}

@@ -313,7 +313,12 @@ pub fn stuff_into(out: &mut Vec<u8>, body: &[u8]) {
 
 /// Appends `stuffed` with stuffing removed (the `FD` after each `FF FF FD` dropped).
 pub fn unstuff_into(out: &mut Vec<u8>, stuffed: &[u8]) {
-    let mut run = 0u8;
+    unstuff_after(out, 0, stuffed);
+}
+
+/// [`unstuff_into`] continuing after `run` bytes of `FF FF FD` already seen (0..=2): stuffing spans the
+/// instruction byte and the parameters, so parameters after an `FF` instruction start with a run of one.
+fn unstuff_after(out: &mut Vec<u8>, mut run: u8, stuffed: &[u8]) {
     for &b in stuffed {
         if run == 3 {
             run = 0;
@@ -585,7 +590,7 @@ impl Decoder {
         }
         let instruction = avail[PREFIX_LEN];
         let mut params = Vec::with_capacity(total - PREFIX_LEN - 3);
-        unstuff_into(&mut params, &avail[PREFIX_LEN + 1..total - 2]);
+        unstuff_after(&mut params, u8::from(instruction == 0xFF), &avail[PREFIX_LEN + 1..total - 2]);
         self.pos += total;
         Some(Ok(Packet { id, instruction, params }))
     }

@@ -56,7 +56,7 @@ impl std::fmt::Display for Pattern {
 /// Which detector found the corners.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Detector {
-    /// `findChessboardCornersSB`: sub-pixel accurate by construction.
+    /// `findChessboardCornersSB`, refined by `cornerSubPix`.
     Sector,
     /// `findChessboardCorners` + `cornerSubPix`.
     Classic,
@@ -69,29 +69,86 @@ pub struct Corners {
     pub detector: Detector,
 }
 
-/// Finds the pattern's inner corners in a grayscale photo, or None.
+/// Finds the pattern's inner corners in a grayscale photo, or None: the sector-based detector where it works,
+/// the classic one as fallback.
 pub fn find_corners(gray: &Mat, pattern: &Pattern) -> Result<Option<Corners>> {
+    match find_corners_sector(gray, pattern)? {
+        Some(c) => Ok(Some(c)),
+        None => find_corners_classic(gray, pattern),
+    }
+}
+
+/// `findChessboardCornersSB`, refined by `cornerSubPix` (on steep views that halves its error).
+pub fn find_corners_sector(gray: &Mat, pattern: &Pattern) -> Result<Option<Corners>> {
     let mut found = Vector::<Point2f>::new();
     let flags = calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE | calib3d::CALIB_CB_ACCURACY;
     if calib3d::find_chessboard_corners_sb(gray, pattern.size(), &mut found, flags)? && found.len() == pattern.len() {
+        refine(gray, pattern, &mut found)?;
         return Ok(Some(Corners { points: to_points(&found), detector: Detector::Sector }));
     }
-    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE;
+    Ok(None)
+}
+
+/// `cornerSubPix` with a search window reaching at most 40% of the way to the nearest neighbouring corner, so
+/// that small, distant squares are refined without their neighbours pulling.
+fn refine(gray: &Mat, pattern: &Pattern, found: &mut Vector<Point2f>) -> Result<()> {
+    let pts: Vec<Point2f> = found.to_vec();
+    let cols = pattern.cols as usize;
+    let dist = |a: Point2f, b: Point2f| f64::from((a.x - b.x).hypot(a.y - b.y));
+    let mut spacing = f64::INFINITY;
+    for k in 0..pts.len() {
+        if (k + 1) % cols != 0 {
+            spacing = spacing.min(dist(pts[k], pts[k + 1]));
+        }
+        if k + cols < pts.len() {
+            spacing = spacing.min(dist(pts[k], pts[k + cols]));
+        }
+    }
+    let window = (0.4 * spacing).clamp(2.0, 11.0) as i32;
+    let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 50, 1e-3)?;
+    imgproc::corner_sub_pix(gray, found, Size::new(window, window), Size::new(-1, -1), criteria)?;
+    Ok(())
+}
+
+/// `findChessboardCorners` + `cornerSubPix`.
+pub fn find_corners_classic(gray: &Mat, pattern: &Pattern) -> Result<Option<Corners>> {
+    // The classic detector's quad search grows with the pixel count and takes seconds on a large photo of a
+    // board of another size: search a copy at most CLASSIC_WIDTH wide, then refine at full size. FAST_CHECK
+    // skips photos with no board at all.
+    let scale = (f64::from(CLASSIC_WIDTH) / f64::from(gray.cols())).min(1.0);
+    let small = if scale < 1.0 {
+        let mut small = Mat::default();
+        imgproc::resize(gray, &mut small, Size::default(), scale, scale, imgproc::INTER_AREA)?;
+        small
+    } else {
+        gray.clone()
+    };
+    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_FAST_CHECK;
     let mut found = Vector::<Point2f>::new();
-    if !calib3d::find_chessboard_corners(gray, pattern.size(), &mut found, flags)? || found.len() != pattern.len() {
+    if !calib3d::find_chessboard_corners(&small, pattern.size(), &mut found, flags)? || found.len() != pattern.len() {
         return Ok(None);
     }
-    let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 50, 1e-3)?;
-    imgproc::corner_sub_pix(gray, &mut found, Size::new(5, 5), Size::new(-1, -1), criteria)?;
+    // Back to full-size pixels: OpenCV's pixel centres are at integers, so (x + 0.5) / scale - 0.5.
+    let mut found: Vector<Point2f> = found
+        .iter()
+        .map(|p| {
+            let up = |v: f32| ((f64::from(v) + 0.5) / scale - 0.5) as f32;
+            Point2f::new(up(p.x), up(p.y))
+        })
+        .collect();
+    refine(gray, pattern, &mut found)?;
     Ok(Some(Corners { points: to_points(&found), detector: Detector::Classic }))
 }
 
-/// Whether the pattern is in the photo at all (the fast check only, no refinement): for suggesting sizes.
+/// Whether the pattern is in the photo at all, for suggesting sizes: the sector detector without refinement
+/// (the classic one spends seconds on every size that is almost right).
 pub fn has_pattern(gray: &Mat, pattern: &Pattern) -> Result<bool> {
     let mut found = Vector::<Point2f>::new();
-    let flags = calib3d::CALIB_CB_ADAPTIVE_THRESH | calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_FAST_CHECK;
-    Ok(calib3d::find_chessboard_corners(gray, pattern.size(), &mut found, flags)?)
+    Ok(calib3d::find_chessboard_corners_sb(gray, pattern.size(), &mut found, calib3d::CALIB_CB_NORMALIZE_IMAGE)?)
 }
+
+/// Width (px) of the copy the classic detector searches.
+const CLASSIC_WIDTH: i32 = 640;
 
 /// Common checkerboard sizes (inner corners) to try when the configured one is found nowhere.
 pub const COMMON_PATTERNS: [(u32, u32); 10] =

@@ -30,6 +30,9 @@ fn mat_from_rows<const R: usize, const C: usize>(rows: [[f64; C]; R]) -> Result<
 }
 
 fn mat_to_vec(m: &Mat) -> Result<Vec<f64>> {
+    if m.empty() {
+        return Ok(Vec::new());
+    }
     let mut m64 = Mat::default();
     m.convert_to(&mut m64, core::CV_64F, 1.0, 0.0)?;
     let flat = m64.reshape(1, 1)?;

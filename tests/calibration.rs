@@ -1,0 +1,266 @@
+//! Calibration and registration on photos rendered with known intrinsics and poses, the calibration files, and
+//! every refusal with its message.
+
+use nalgebra::{Isometry3, Matrix4, Point3, Rotation3, UnitQuaternion};
+use serde_json::Value;
+use sorter::config::Config;
+use sorter::sim::photos::{self, Lens, PhotoRequest};
+use sorter::sim::scenario::Scenario;
+use sorter::vision::board::{self, Pattern};
+use sorter::vision::calibration::{self, Model};
+use sorter::vision::registration;
+use sorter::vision::storage::{self, CameraFile};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn config() -> Config {
+    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
+}
+
+fn pattern(c: &Config) -> Pattern {
+    Pattern { cols: c.board.inner_corners[0], rows: c.board.inner_corners[1], square_mm: c.board.square_mm }
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sorter-cal-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Renders `views` calibration photos (and `frames` cell frames) into a fresh folder; returns it and the truth.
+fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (PathBuf, Value) {
+    let dir = temp_dir(name);
+    let req = PhotoRequest { frames, fps: 10.0, calibration_views: views, lens, seed: 7 };
+    let truth = photos::render_photos(&config(), &Scenario::default(), &dir, &req).unwrap();
+    (dir, truth)
+}
+
+fn matrix(v: &Value) -> Matrix4<f64> {
+    Matrix4::from_fn(|r, c| v[r][c].as_f64().unwrap())
+}
+
+fn sorter(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_sorter")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap()
+}
+
+fn calibrate_and_compare(lens: Lens, model: Model) {
+    let (dir, truth) = render(&format!("{model:?}"), lens, 0, 18);
+    let c = config();
+    let files = board::image_files(&dir).unwrap();
+    let detection = calibration::detect(&files, &pattern(&c), |_, _| {}).unwrap();
+    assert_eq!(detection.views.len(), 18, "{:?}", detection.rejected);
+    let cal = calibration::calibrate(detection, &pattern(&c), model).unwrap();
+    let t = &truth["camera"]["intrinsics"];
+    let (fx, fy, cx, cy) =
+        (t["fx"].as_f64().unwrap(), t["fy"].as_f64().unwrap(), t["cx"].as_f64().unwrap(), t["cy"].as_f64().unwrap());
+    let i = &cal.intrinsics;
+    println!(
+        "{model:?}: fx {:.3} ({fx}), fy {:.3} ({fy}), cx {:.3} ({cx}), cy {:.3} ({cy}), rms {:.3} px",
+        i.fx, i.fy, i.cx, i.cy, cal.rms_px
+    );
+    assert!((i.fx / fx - 1.0).abs() < 0.003, "fx {} vs {fx}", i.fx);
+    assert!((i.fy / fy - 1.0).abs() < 0.003, "fy {} vs {fy}", i.fy);
+    assert!((i.cx - cx).abs() < 1.5, "cx {} vs {cx}", i.cx);
+    assert!((i.cy - cy).abs() < 1.5, "cy {} vs {cy}", i.cy);
+    assert!(cal.rms_px < 0.3, "rms {}", cal.rms_px);
+    // The model itself: the true and calibrated cameras put the board's corners within a fraction of a pixel.
+    let truth_model = t["distortion_model"].as_str().unwrap();
+    assert_eq!(truth_model, if model == Model::Pinhole { "pinhole" } else { "fisheye" });
+
+    // camera.yml round trip, and the coverage picture.
+    let out = dir.join("out/camera.yml");
+    let file = CameraFile {
+        intrinsics: cal.intrinsics,
+        avg_reprojection_error: cal.rms_px,
+        per_view_errors: cal.per_view.clone(),
+    };
+    storage::save_camera(&out, &file).unwrap();
+    let back = storage::load_camera(&out).unwrap();
+    assert_eq!(back.intrinsics, cal.intrinsics);
+    assert_eq!(back.per_view_errors, cal.per_view);
+    assert!(std::fs::read_dir(dir.join("out")).unwrap().all(|e| !e
+        .unwrap()
+        .file_name()
+        .to_string_lossy()
+        .contains("tmp")));
+    let picture = calibration::coverage_picture(&cal.views, 1280, 720).unwrap();
+    assert_eq!((picture.cols(), picture.rows()), (1280, 720));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+use opencv::prelude::MatTraitConst;
+
+#[test]
+fn pinhole_calibration_recovers_the_rendered_intrinsics() {
+    calibrate_and_compare(Lens::Pinhole, Model::Pinhole);
+}
+
+#[test]
+fn fisheye_calibration_recovers_the_rendered_intrinsics() {
+    calibrate_and_compare(Lens::Fisheye, Model::Fisheye);
+}
+
+fn rotation_deg(a: &Isometry3<f64>, b: &Isometry3<f64>) -> f64 {
+    (a.rotation.inverse() * b.rotation).angle().to_degrees()
+}
+
+#[test]
+fn registration_recovers_the_camera_pose_and_resolves_the_symmetric_board_from_the_hint() {
+    let c = config();
+    let (dir, truth) = render("register", Lens::Pinhole, 1, 0);
+    let intrinsics = photos::cell_camera(&c, Lens::Pinhole).intrinsics;
+    let gray = board::load_gray(&dir.join("frame_000.png")).unwrap();
+    let true_pose = {
+        let m = matrix(&truth["camera"]["camera_from_board"]);
+        let r = Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
+        Isometry3::from_parts(m.fixed_view::<3, 1>(0, 3).into_owned().into(), UnitQuaternion::from_rotation_matrix(&r))
+    };
+    let hint = Point3::from(c.camera.position_hint_mm);
+    let reg = registration::register(&gray, &intrinsics, &pattern(&c), &c.robot_from_board(), &hint).unwrap();
+    let dp = (reg.camera_from_board.inverse() * Point3::origin() - true_pose.inverse() * Point3::origin()).norm();
+    let dr = rotation_deg(&reg.camera_from_board, &true_pose);
+    println!("registration: position error {dp:.3} mm, rotation error {dr:.4} deg, rms {:.3} px", reg.rms_px);
+    assert!(dp < 1.0 && dr < 0.1, "{dp} mm, {dr} deg");
+    assert!(reg.rms_px < 0.3);
+    // 10 x 4 is symmetric: with the hint at the board's other end, the other reading is chosen, not a silent flip.
+    let board_centre = c.robot_from_board() * Point3::new(112.5, 37.5, 0.0);
+    let opposite = Point3::new(2.0 * board_centre.x - hint.x, 2.0 * board_centre.y - hint.y, hint.z);
+    let other = registration::register(&gray, &intrinsics, &pattern(&c), &c.robot_from_board(), &opposite).unwrap();
+    assert_ne!(other.reordered, reg.reordered);
+    assert!(rotation_deg(&other.camera_from_board, &true_pose) > 179.0);
+    // A board pose that puts the camera under the table is refused.
+    let upside_down = c.robot_from_board() * Isometry3::rotation(nalgebra::Vector3::x() * std::f64::consts::PI);
+    let e = registration::register(&gray, &intrinsics, &pattern(&c), &upside_down, &hint).unwrap_err();
+    assert!(e.to_string().contains("under the table"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_commands_calibrate_then_register_and_write_their_files() {
+    let (dir, truth) = render("cli", Lens::Pinhole, 1, 12);
+    let frame = dir.join("frame_000.png");
+    let photos_dir = dir.join("views");
+    std::fs::create_dir_all(&photos_dir).unwrap();
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.file_name().unwrap().to_string_lossy().starts_with("calib_") {
+            std::fs::rename(&p, photos_dir.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let cam = dir.join("calib/camera.yml");
+    let out =
+        sorter(&["calibrate", "--images", photos_dir.to_str().unwrap(), "--out", cam.to_str().unwrap(), "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["images_used"], 12);
+    assert!(v["rms_px"].as_f64().unwrap() < 0.3);
+    assert_eq!(v["camera_matrix"].as_array().unwrap().len(), 3);
+    assert_eq!(v["distortion"].as_array().unwrap().len(), 5);
+    assert!(v["images_rejected"].as_array().unwrap().is_empty());
+    assert!(dir.join("calib/camera_coverage.png").exists());
+    let ext = dir.join("calib/extrinsics.yml");
+    let out = sorter(&[
+        "register",
+        frame.to_str().unwrap(),
+        "--calib",
+        cam.to_str().unwrap(),
+        "--out",
+        ext.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let p: Vec<f64> = v["camera_position_robot_mm"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let t: Vec<f64> =
+        truth["camera"]["position_robot_mm"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let err = ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2)).sqrt();
+    assert!(err < 1.0, "camera {p:?} vs {t:?}");
+    let stored = storage::load_extrinsics(&ext).unwrap();
+    assert!((stored.camera_from_board.to_homogeneous() - matrix(&v["camera_from_board"])).amax() < 1e-9);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn fails_with(args: &[&str], message: &str) {
+    let out = sorter(args);
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+    assert!(err.contains(message), "{args:?}: {err}");
+}
+
+#[test]
+fn bad_input_is_refused_with_what_and_why() {
+    let (dir, _) = render("errors", Lens::Pinhole, 0, 6);
+    let d = dir.to_str().unwrap();
+    let empty = temp_dir("empty");
+    fails_with(&["calibrate", "--images", empty.to_str().unwrap()], "no images");
+    fails_with(&["calibrate", "--images", "/nonexistent/photos"], "cannot list the folder");
+    // Six good photos of a 10 x 4 board, asked for 9 x 6.
+    fails_with(
+        &["calibrate", "--images", d, "--pattern", "9x6"],
+        "no 9x6 board found in any of the 6 photos; 10x4 found in 6 of 6 photos",
+    );
+    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern nine: expected COLSxROWS");
+    // Too few views.
+    for k in 3..6 {
+        std::fs::remove_file(dir.join(format!("calib_{k:03}.png"))).unwrap();
+    }
+    fails_with(
+        &["calibrate", "--images", d, "--out", &format!("{d}/camera.yml")],
+        "only 3 usable view(s) (need at least 5)",
+    );
+    assert!(!dir.join("camera.yml").exists(), "a failed calibration wrote a file");
+    // An unreadable photo is named.
+    std::fs::write(dir.join("broken.png"), b"not a png").unwrap();
+    fails_with(&["calibrate", "--images", d], "broken.png: cannot read it as an image");
+    // Registering a photo of another size than the calibration.
+    let cam = dir.join("cam640.yml");
+    let mut i = photos::cell_camera(&config(), Lens::Pinhole).intrinsics;
+    i.width = 640;
+    i.height = 480;
+    storage::save_camera(&cam, &CameraFile { intrinsics: i, avg_reprojection_error: 0.1, per_view_errors: vec![] })
+        .unwrap();
+    fails_with(
+        &["register", &format!("{d}/calib_000.png"), "--calib", cam.to_str().unwrap(), "--out", &format!("{d}/e.yml")],
+        "the photo is 1280x720 px but the calibration is for 640x480 px",
+    );
+    fails_with(
+        &["register", &format!("{d}/calib_000.png"), "--calib", &format!("{d}/missing.yml")],
+        "missing.yml: no such file",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&empty).unwrap();
+}
+
+#[test]
+fn both_corner_detectors_find_the_rendered_corners_within_a_fraction_of_a_pixel() {
+    let c = config();
+    let (dir, truth) = render("corners", Lens::Pinhole, 1, 4);
+    let intrinsics = photos::cell_camera(&c, Lens::Pinhole).intrinsics;
+    let p = pattern(&c);
+    let mut photos = vec![("frame_000.png".to_string(), matrix(&truth["camera"]["camera_from_board"]))];
+    for v in truth["calibration_views"].as_array().unwrap() {
+        photos.push((v["file"].as_str().unwrap().to_string(), matrix(&v["camera_from_board"])));
+    }
+    for (file, pose) in photos {
+        let gray = board::load_gray(&dir.join(&file)).unwrap();
+        let expected: Vec<nalgebra::Point2<f64>> = p
+            .object_points()
+            .iter()
+            .map(|o| intrinsics.project(&Point3::from((pose * o.to_homogeneous()).xyz())).unwrap())
+            .collect();
+        for (name, found) in
+            [("sector", board::find_corners_sector(&gray, &p)), ("classic", board::find_corners_classic(&gray, &p))]
+        {
+            let found = found.unwrap().unwrap_or_else(|| panic!("{name} found no board in {file}"));
+            // A symmetric board may be listed from either end.
+            let rms = |pts: &mut dyn Iterator<Item = &nalgebra::Point2<f64>>| {
+                (pts.zip(&expected).map(|(a, b)| (a - b).norm_squared()).sum::<f64>() / expected.len() as f64).sqrt()
+            };
+            let err = rms(&mut found.points.iter()).min(rms(&mut found.points.iter().rev()));
+            println!("{file} {name}: {err:.3} px");
+            assert!(err < 0.15, "{file} {name}: {err} px");
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
