@@ -153,7 +153,7 @@ fn stuffing_round_trips_random_payloads() {
         assert_eq!(stuffed.len(), body.len() + runs);
         assert!(!stuffed.windows(4).any(|w| w == packet::HEADER), "header survived stuffing: {body:02X?}");
         let mut back = Vec::new();
-        packet::unstuff_into(&mut back, &stuffed);
+        assert!(packet::unstuff_into(&mut back, &stuffed));
         assert_eq!(back, body);
         // Through a whole packet, with the LEN field counting the stuffed bytes.
         let bytes = encoded(|b| packet::encode(b, 7, 0x03, &body));
@@ -290,4 +290,23 @@ fn stuffing_spans_the_instruction_byte() {
     d.push(&buf);
     let p = d.next_packet().unwrap().unwrap();
     assert_eq!((p.instruction, p.params.as_slice()), (0xFF, &[0xFF, 0xFD, 0xFD, 0x00][..]));
+}
+
+#[test]
+fn an_unstuffed_header_pattern_in_a_body_is_a_framing_error() {
+    // Found by the fuzzer: FF FF FD followed by anything but FD cannot come from a sender; such a body would
+    // re-encode longer. A packet with a valid CRC around it is still refused, and the decoder resyncs after it.
+    let body = [0x03, 0xFF, 0xFF, 0xFD, 0x01];
+    let mut raw = vec![0xFF, 0xFF, 0xFD, 0x00, 0x07, (body.len() + 2) as u8, 0x00];
+    raw.extend_from_slice(&body);
+    let crc = packet::crc16(&raw);
+    raw.extend_from_slice(&crc.to_le_bytes());
+    let mut good = Vec::new();
+    packet::ping(&mut good, 9);
+    raw.extend_from_slice(&good);
+    let mut d = Decoder::new();
+    d.push(&raw);
+    let items: Vec<_> = d.by_ref().collect();
+    assert!(matches!(items[0], Err(sorter::dynamixel::FrameError::Stuffing { id: 7 })), "{items:?}");
+    assert_eq!(items.last().unwrap().as_ref().unwrap().id, 9);
 }

@@ -311,20 +311,22 @@ pub fn stuff_into(out: &mut Vec<u8>, body: &[u8]) {
     }
 }
 
-/// Appends `stuffed` with stuffing removed (the `FD` after each `FF FF FD` dropped).
-pub fn unstuff_into(out: &mut Vec<u8>, stuffed: &[u8]) {
-    unstuff_after(out, 0, stuffed);
+/// Appends `stuffed` with stuffing removed (the `FD` after each `FF FF FD` dropped). Returns false if an `FF FF FD`
+/// is not followed by its stuffing `FD`: no sender makes that, so the bytes are corrupt.
+pub fn unstuff_into(out: &mut Vec<u8>, stuffed: &[u8]) -> bool {
+    unstuff_after(out, 0, stuffed)
 }
 
 /// [`unstuff_into`] continuing after `run` bytes of `FF FF FD` already seen (0..=2): stuffing spans the
 /// instruction byte and the parameters, so parameters after an `FF` instruction start with a run of one.
-fn unstuff_after(out: &mut Vec<u8>, mut run: u8, stuffed: &[u8]) {
+fn unstuff_after(out: &mut Vec<u8>, mut run: u8, stuffed: &[u8]) -> bool {
     for &b in stuffed {
         if run == 3 {
             run = 0;
-            if b == 0xFD {
-                continue;
+            if b != 0xFD {
+                return false;
             }
+            continue;
         }
         out.push(b);
         run = match (run, b) {
@@ -333,6 +335,8 @@ fn unstuff_after(out: &mut Vec<u8>, mut run: u8, stuffed: &[u8]) {
             _ => 0,
         };
     }
+    // A body may not end in an FF FF FD whose stuffing byte is missing either.
+    run != 3
 }
 
 /// One decoded packet: its ID, instruction code and unstuffed parameters. For a status packet
@@ -487,6 +491,11 @@ pub enum FrameError {
         /// The LEN field.
         len: u16,
     },
+    /// An `FF FF FD` in the body without its stuffing `FD` (the CRC matched by chance or the sender is broken).
+    Stuffing {
+        /// The packet's ID field.
+        id: u8,
+    },
 }
 
 impl fmt::Display for FrameError {
@@ -498,6 +507,7 @@ impl fmt::Display for FrameError {
             FrameError::Length { id, len } => {
                 write!(f, "impossible length {len} in packet header for id {id}")
             }
+            FrameError::Stuffing { id } => write!(f, "unstuffed FF FF FD in the body of a packet from id {id}"),
         }
     }
 }
@@ -590,7 +600,10 @@ impl Decoder {
         }
         let instruction = avail[PREFIX_LEN];
         let mut params = Vec::with_capacity(total - PREFIX_LEN - 3);
-        unstuff_after(&mut params, u8::from(instruction == 0xFF), &avail[PREFIX_LEN + 1..total - 2]);
+        if !unstuff_after(&mut params, u8::from(instruction == 0xFF), &avail[PREFIX_LEN + 1..total - 2]) {
+            self.skip(1);
+            return Some(Err(FrameError::Stuffing { id }));
+        }
         self.pos += total;
         Some(Ok(Packet { id, instruction, params }))
     }
