@@ -264,3 +264,83 @@ fn both_corner_detectors_find_the_rendered_corners_within_a_fraction_of_a_pixel(
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// OpenCV's sample photos of a 9 x 6 board (installed by `scripts/setup --test`).
+const OPENCV_PHOTOS: &str = "/usr/share/doc/opencv-doc/examples/data";
+
+#[test]
+fn real_photos_calibrate_in_agreement_with_opencv_itself() {
+    let src = Path::new(OPENCV_PHOTOS);
+    assert!(src.join("left01.jpg").exists(), "no {OPENCV_PHOTOS}/left01.jpg: run scripts/setup --test");
+    let dir = temp_dir("real");
+    // left01..left14 and left.jpg, a photo of another size that must be rejected, not trusted.
+    for e in std::fs::read_dir(src).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with("left") && name.ends_with(".jpg") {
+            std::fs::copy(&p, dir.join(&name)).unwrap();
+        }
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/real/opencv_calibrate.py");
+    let out = Command::new("/usr/bin/python3").arg(&script).arg(&dir).args(["9", "6", "25"]).output().unwrap();
+    assert!(out.status.success(), "OpenCV's calibration: {}", String::from_utf8_lossy(&out.stderr));
+    let cv: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let cam = dir.join("out/camera.yml");
+    let out = sorter(&[
+        "calibrate",
+        "--images",
+        dir.to_str().unwrap(),
+        "--pattern",
+        "9x6",
+        "--square-mm",
+        "25",
+        "--out",
+        cam.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let ours: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let k = |v: &Value, r: usize, c: usize| v["camera_matrix"][r][c].as_f64().unwrap();
+    println!(
+        "OpenCV {}: fx {:.2} fy {:.2} cx {:.2} cy {:.2} rms {:.3} px from {} photos",
+        cv["opencv"],
+        k(&cv, 0, 0),
+        k(&cv, 1, 1),
+        k(&cv, 0, 2),
+        k(&cv, 1, 2),
+        cv["rms_px"].as_f64().unwrap(),
+        cv["images_used"].as_array().unwrap().len()
+    );
+    println!(
+        "sorter:      fx {:.2} fy {:.2} cx {:.2} cy {:.2} rms {:.3} px from {} photos",
+        k(&ours, 0, 0),
+        k(&ours, 1, 1),
+        k(&ours, 0, 2),
+        k(&ours, 1, 2),
+        ours["rms_px"].as_f64().unwrap(),
+        ours["images_used"]
+    );
+    for (r, c) in [(0, 0), (1, 1)] {
+        assert!(
+            (k(&ours, r, c) / k(&cv, r, c) - 1.0).abs() < 0.01,
+            "focal length {} vs OpenCV {}",
+            k(&ours, r, c),
+            k(&cv, r, c)
+        );
+    }
+    for (r, c) in [(0, 2), (1, 2)] {
+        assert!(
+            (k(&ours, r, c) - k(&cv, r, c)).abs() < 3.0,
+            "principal point {} vs OpenCV {}",
+            k(&ours, r, c),
+            k(&cv, r, c)
+        );
+    }
+    assert!(ours["rms_px"].as_f64().unwrap() <= cv["rms_px"].as_f64().unwrap());
+    let rejected = ours["images_rejected"].as_array().unwrap();
+    assert!(
+        rejected.iter().any(|r| r["file"] == "left.jpg" && r["reason"].as_str().unwrap().contains("612x459")),
+        "{rejected:?}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -68,40 +68,46 @@ fn file_name(p: &Path) -> String {
     p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
 }
 
-/// Finds the board in every photo. `progress(i, file)` is called before each. All photos must have one size (the
-/// first one's); a photo of another size, or without the board, is rejected with the reason. If the board is found
-/// in none, the error says which common pattern size was found instead, if any.
+/// Finds the board in every photo. `progress(i, file)` is called before each. The photos must share one size: the
+/// most common one wins, and a photo of another size is rejected, as is one without the board, with the reason. If
+/// the board is found in none, the error says which common pattern size was found instead, if any.
 pub fn detect(files: &[PathBuf], pattern: &Pattern, mut progress: impl FnMut(usize, &Path)) -> Result<Detection> {
+    let grays: Vec<Mat> = files.iter().map(|f| board::load_gray(f)).collect::<Result<_>>()?;
+    let size_of = |g: &Mat| (g.cols() as u32, g.rows() as u32);
+    let mut sizes: Vec<((u32, u32), usize)> = Vec::new();
+    for g in &grays {
+        match sizes.iter_mut().find(|(s, _)| *s == size_of(g)) {
+            Some((_, n)) => *n += 1,
+            None => sizes.push((size_of(g), 1)),
+        }
+    }
+    let (width, height) = sizes.iter().max_by_key(|(_, n)| *n).map(|(s, _)| *s).expect("at least one file");
     let mut views = Vec::new();
     let mut rejected = Vec::new();
-    let mut size: Option<(u32, u32)> = None;
-    for (i, file) in files.iter().enumerate() {
+    for (i, (file, gray)) in files.iter().zip(&grays).enumerate() {
         progress(i, file);
-        let gray = board::load_gray(file)?;
-        let this = (gray.cols() as u32, gray.rows() as u32);
         let name = file_name(file);
-        let (w, h) = *size.get_or_insert(this);
-        if this != (w, h) {
-            let reason = format!("is {}x{} px, the first photo {w}x{h}", this.0, this.1);
+        let (w, h) = size_of(gray);
+        if (w, h) != (width, height) {
+            let reason = format!("is {w}x{h} px, the other photos {width}x{height}");
             rejected.push(Rejected { file: name, reason });
             continue;
         }
-        match board::find_corners(&gray, pattern)? {
+        match board::find_corners(gray, pattern)? {
             Some(corners) => views.push(View { file: name, corners }),
             None => rejected.push(Rejected { file: name, reason: format!("no {pattern} board found") }),
         }
     }
-    let (width, height) = size.expect("at least one file");
     if views.is_empty() {
-        return Err(InputError(no_board_message(files, pattern)?).into());
+        let same_size: Vec<&Mat> = grays.iter().filter(|g| size_of(g) == (width, height)).collect();
+        return Err(InputError(no_board_message(&same_size, pattern)?).into());
     }
     Ok(Detection { views, rejected, width, height })
 }
 
 /// "no 9x6 board found in any of the 14 photos; 10x4 found in 12 of 14 photos".
-fn no_board_message(files: &[PathBuf], pattern: &Pattern) -> Result<String> {
-    let mut msg = format!("no {pattern} board found in any of the {} photos", files.len());
-    let grays: Vec<Mat> = files.iter().map(|f| board::load_gray(f)).collect::<Result<_>>()?;
+fn no_board_message(grays: &[&Mat], pattern: &Pattern) -> Result<String> {
+    let mut msg = format!("no {pattern} board found in any of the {} photos", grays.len());
     let mut best: Option<(Pattern, usize)> = None;
     for (cols, rows) in board::COMMON_PATTERNS {
         let other = Pattern { cols, rows, ..*pattern };
@@ -109,7 +115,7 @@ fn no_board_message(files: &[PathBuf], pattern: &Pattern) -> Result<String> {
             continue;
         }
         let mut n = 0;
-        for g in &grays {
+        for g in grays {
             n += usize::from(board::has_pattern(g, &other)?);
         }
         if n > 0 && best.is_none_or(|(_, m)| n > m) {
@@ -117,7 +123,7 @@ fn no_board_message(files: &[PathBuf], pattern: &Pattern) -> Result<String> {
         }
     }
     if let Some((other, n)) = best {
-        msg += &format!("; {other} found in {n} of {} photos (--pattern {other})", files.len());
+        msg += &format!("; {other} found in {n} of {} photos (--pattern {other})", grays.len());
     }
     Ok(msg)
 }
