@@ -2,25 +2,16 @@
 //! it, at 640x480 and 1280x720.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion};
-use sorter::kinematics::{Joints, Kinematics, Pose};
-use sorter::sim::render::{
-    default_cell_camera, ArmState, Bin, Board, CellRenderer, CellScene, NamedColor, Object, Shape,
-};
-
-/// The default cell of config/sorter.toml.
-fn scene() -> CellScene {
-    let rotation = Rotation3::from_matrix_unchecked(Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0));
-    let robot_from_board =
-        Isometry3::from_parts(Translation3::new(113.0, -83.0, 0.0), UnitQuaternion::from_rotation_matrix(&rotation));
-    let bins = [[0.0, 200.0], [0.0, -200.0], [-120.0, 160.0], [-120.0, -160.0]]
-        .map(|[x, y]| Bin::under_drop_point(&Point3::new(x, y, 40.0)))
-        .to_vec();
-    CellScene { robot_from_board, board: Board::DEFAULT_CELL, bins, kinematics: Kinematics::default() }
-}
+use nalgebra::Point3;
+use sorter::config::Config;
+use sorter::kinematics::{Joints, Pose};
+use sorter::sim::photos;
+use sorter::sim::render::{default_cell_camera, ArmState, CellRenderer, NamedColor, Object, Shape};
+use std::path::Path;
 
 fn frames(c: &mut Criterion) {
-    let scene = scene();
+    let config = Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap();
+    let scene = photos::cell_scene(&config);
     let objects: Vec<Object> = (0..8)
         .map(|i| {
             let board = Point3::new(12.5 + 25.0 * (i % 4) as f64 * 2.5, 12.5 + 25.0 * (i / 4) as f64 * 2.0, 0.0);
@@ -30,7 +21,7 @@ fn frames(c: &mut Criterion) {
         })
         .collect();
     let over = scene.robot_from_board * Point3::new(112.5, 25.0, 0.0);
-    let joints = Kinematics::default().ik(&Pose::new(over.x, over.y, 50.0, 90.0), &Joints::default()).unwrap();
+    let joints = config.kinematics().ik(&Pose::new(over.x, over.y, 50.0, 90.0), &Joints::default()).unwrap();
     let arm = ArmState { joints, gripper_opening_mm: 30.0 };
     for (w, h) in [(640, 480), (1280, 720)] {
         let renderer = CellRenderer::new(default_cell_camera(&scene.robot_from_board, w, h), scene.clone());

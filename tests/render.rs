@@ -1,14 +1,16 @@
 //! The renderer against OpenCV: rendered boards are found with sub-pixel accurate corners, rendered balls have the
 //! configured colours (and nothing else does), frames are deterministic, the arm occludes.
 
-use nalgebra::{Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point2, Point3, Vector3};
 use opencv::core::{Mat, Point2f, Size, TermCriteria, Vector};
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
+use sorter::config::Config;
 use sorter::kinematics::{Joints, Kinematics, Pose};
 use sorter::projection::{Distortion, Intrinsics};
+use sorter::sim::photos;
 use sorter::sim::render::{
-    calibration_poses, default_cell_camera, ArmState, Bin, Board, BoardViewRenderer, CellRenderer, CellScene, Image,
+    calibration_poses, default_cell_camera, ArmState, Board, BoardViewRenderer, CellRenderer, CellScene, Image,
     NamedColor, Object, Shape,
 };
 use std::path::PathBuf;
@@ -21,53 +23,10 @@ struct Cell {
 }
 
 fn cell() -> Cell {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sorter.toml");
-    let config: toml::Value = std::fs::read_to_string(&path).unwrap().parse().unwrap();
-    let floats = |v: &toml::Value| -> Vec<f64> {
-        v.as_array().unwrap().iter().map(|x| x.as_float().or(x.as_integer().map(|i| i as f64)).unwrap()).collect()
-    };
-    let board_cfg = &config["board"];
-    let rows: Vec<Vec<f64>> =
-        board_cfg["robot_from_board"]["rotation"].as_array().unwrap().iter().map(floats).collect();
-    let t = floats(&board_cfg["robot_from_board"]["translation_mm"]);
-    let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_fn(|r, c| rows[r][c]));
-    let robot_from_board =
-        Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_rotation_matrix(&rotation));
-    let corners = floats(&board_cfg["inner_corners"]);
-    let board = Board {
-        inner_corners: [corners[0] as u32, corners[1] as u32],
-        square_mm: board_cfg["square_mm"].as_float().unwrap(),
-        border_squares: 1.0,
-    };
-    let bins = config["bins"]
-        .as_table()
-        .unwrap()
-        .values()
-        .map(|b| Bin::under_drop_point(&Point3::from_slice(&floats(&b["position_mm"]))))
-        .collect();
-    let ranges = config["colors"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|c| {
-            let hsv = c["hsv"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|r| {
-                    let v = floats(r);
-                    std::array::from_fn(|i| v[i] as u8)
-                })
-                .collect();
-            (c["name"].as_str().unwrap().to_owned(), hsv)
-        })
-        .collect();
-    let ball_radius_mm = config["objects"]["ball_radius_mm"].as_float().unwrap();
-    Cell {
-        scene: CellScene { robot_from_board, board, bins, kinematics: Kinematics::default() },
-        ranges,
-        ball_radius_mm,
-    }
+    let config = Config::load(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sorter.toml")).unwrap();
+    let ranges =
+        config.colors.iter().map(|c| (c.name.clone(), c.hsv.iter().map(|r| r.map(|v| v as u8)).collect())).collect();
+    Cell { scene: photos::cell_scene(&config), ranges, ball_radius_mm: config.objects.ball_radius_mm }
 }
 
 fn in_range(hsv: [u8; 3], ranges: &[[u8; 6]]) -> bool {
