@@ -37,6 +37,8 @@ pub struct ArmSpec {
     pub max_following_error_rad: f64,
     /// Bus Watchdog window while streaming.
     pub watchdog: Duration,
+    /// Slack added to every computed reply timeout.
+    pub reply_margin: Duration,
     pub control_rate_hz: f64,
 }
 
@@ -54,6 +56,7 @@ impl ArmSpec {
             gripper_current_limit_ma: c.gripper.current_limit_ma,
             max_following_error_rad: c.motion.max_following_error_deg.to_radians(),
             watchdog: Duration::from_millis(c.servos.watchdog_ms),
+            reply_margin: Duration::from_secs_f64(c.servos.reply_margin_ms / 1e3),
             control_rate_hz: c.motion.control_rate_hz,
         }
     }
@@ -107,6 +110,8 @@ pub enum ArmError {
     Following { id: u8, joint: usize, goal_rad: f64, present_rad: f64, limit_rad: f64 },
     /// Stopped on request (Ctrl-C); the arm holds where it was.
     Interrupted,
+    /// A servo's Bus Watchdog fired: no valid instruction reached it for its window, so it stopped.
+    WatchdogFired { id: u8, window: Duration },
     /// An EEPROM value needs changing but torque is on (turning it off would drop the arm).
     TorqueOn { id: u8, register: &'static str, now: i64, wanted: i64 },
 }
@@ -160,6 +165,12 @@ impl fmt::Display for ArmError {
                 present_rad.to_degrees()
             ),
             ArmError::Interrupted => write!(f, "interrupted: streaming stopped, the arm holds its position"),
+            ArmError::WatchdogFired { id, window } => write!(
+                f,
+                "servo {id} stopped: its Bus Watchdog fired ({} ms without a valid instruction); the bus is losing \
+                 too many packets or this process stalled",
+                window.as_millis()
+            ),
             ArmError::TorqueOn { id, register, now, wanted } => write!(
                 f,
                 "servo {id} needs {register} = {wanted} (now {now}), which it accepts only with torque off, and its \
@@ -260,7 +271,8 @@ impl<T: Transport> Arm<T> {
     /// Pings every servo and checks model and firmware; nothing is written.
     pub fn connect(port: T, spec: ArmSpec) -> Result<Self, ArmError> {
         // Every write the arm makes sets a register to a value, so repeating one after a lost status is safe.
-        let config = ClientConfig { baud: spec.baud, retry_writes: true, ..ClientConfig::default() };
+        let config =
+            ClientConfig { baud: spec.baud, margin: spec.reply_margin, retry_writes: true, ..ClientConfig::default() };
         let mut client = Client::new(port, config);
         let (mut found, mut missing) = (Vec::new(), Vec::new());
         for id in spec.ids() {
@@ -466,6 +478,11 @@ impl<T: Transport> Arm<T> {
                     let err = (goal.0[j] - state.joints.0[j]).abs();
                     report.max_following_error_rad = report.max_following_error_rad.max(err);
                     if err > self.spec.max_following_error_rad {
+                        let id = self.spec.joint_ids[j];
+                        // A servo that heard no valid instruction for a watchdog window stops and refuses goals.
+                        if self.client.read_register(id, &ct::BUS_WATCHDOG)? == i64::from(ct::BUS_WATCHDOG_ERROR) {
+                            return Err(ArmError::WatchdogFired { id, window: self.spec.watchdog });
+                        }
                         self.hold()?;
                         return Err(ArmError::Following {
                             id: self.spec.joint_ids[j],

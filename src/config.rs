@@ -50,6 +50,8 @@ pub struct ServoConfig {
     /// Bus Watchdog window while streaming (ms, multiple of 20, up to 2540): the servos stop by themselves
     /// when no instruction reaches them for this long.
     pub watchdog_ms: u64,
+    /// Slack added to every computed reply timeout (ms): the USB adapter's latency and the OS scheduler.
+    pub reply_margin_ms: f64,
 }
 
 /// Gripper angles (degrees, servo frame: 0 at raw 2048) and its current limit.
@@ -286,6 +288,10 @@ impl Config {
         sorted.dedup();
         if sorted.len() != ids.len() {
             return Err(("servos.joint_ids".into(), format!("servo ids {ids:?} (joints then gripper) repeat")));
+        }
+        let m = self.servos.reply_margin_ms;
+        if !(m.is_finite() && (0.5..=100.0).contains(&m)) {
+            return Err(("servos.reply_margin_ms".into(), format!("{m} ms is outside 0.5..=100 ms")));
         }
         let w = self.servos.watchdog_ms;
         if w == 0 || w > 2540 || w % 20 != 0 {

@@ -341,8 +341,12 @@ impl Kinematics {
     /// The lowest of the elbow, wrist and grasp point (the shoulder never moves): its name and height (mm). A NaN
     /// height counts as lowest.
     pub fn lowest_point(&self, q: &Joints) -> (&'static str, f64) {
-        let f = self.frames(q);
-        let parts = [("elbow", f[3][(2, 3)]), ("wrist", f[4][(2, 3)]), ("grasp point", f[5][(2, 3)])];
+        // The heights in the arm's vertical plane, as in `fk` (IK checks every candidate with this: keep it cheap).
+        let g = &self.geometry;
+        let elbow = g.shoulder_height_mm() - g.upper_arm_mm() * (q.0[1] - g.beta_rad()).sin();
+        let wrist = elbow - g.forearm_mm * (q.0[1] + q.0[2]).sin();
+        let tool = wrist - g.hand_mm * (q.0[1] + q.0[2] + q.0[3]).sin();
+        let parts = [("elbow", elbow), ("wrist", wrist), ("grasp point", tool)];
         parts.into_iter().fold(("elbow", f64::INFINITY), |low, p| if p.1.is_nan() || p.1 < low.1 { p } else { low })
     }
 

@@ -436,7 +436,8 @@ fn bus(config: &Config, command: Bus) -> Result<()> {
                 eprintln!("{w}");
             }
             let link = arm::open_port(&port, baud)?;
-            let mut client = Client::new(link, ClientConfig { baud, ..ClientConfig::default() });
+            let margin = Duration::from_secs_f64(config.servos.reply_margin_ms / 1e3);
+            let mut client = Client::new(link, ClientConfig { baud, margin, ..ClientConfig::default() });
             let found = client.scan().with_context(|| format!("scanning {port}"))?;
             if json {
                 print_json(json!({

@@ -21,8 +21,13 @@ fn sim(faults: &str) -> SimHandle {
     sorter::sim::arm_bus(&config()).with_faults(faults).spawn().unwrap()
 }
 
+/// The arm's spec, with a reply margin for a loaded machine (tests run side by side on two cores).
+fn spec() -> ArmSpec {
+    ArmSpec { reply_margin: Duration::from_millis(20), ..ArmSpec::from_config(&config()) }
+}
+
 fn connect(sim: &SimHandle) -> Result<Arm<serialport::TTYPort>, ArmError> {
-    let spec = ArmSpec::from_config(&config());
+    let spec = spec();
     Arm::connect(sim.open(spec.baud).unwrap(), spec)
 }
 
@@ -189,6 +194,8 @@ fn eeprom_changes_with_torque_on_are_refused_not_forced() {
 #[test]
 fn a_thirty_second_stream_survives_one_percent_corruption_both_ways() {
     let sim = sim("corrupt=0.01,seed=11");
+    // The config's own reply margin: retries must be quick enough that the Bus Watchdog (100 ms) keeps hearing
+    // valid instructions while a third of the packets arrive corrupted.
     let spec = ArmSpec::from_config(&config());
     let mut arm = Arm::connect(sim.open(spec.baud).unwrap(), spec).unwrap();
     // At 1% per byte a 94-byte cycle fails more often than not: allow retries enough for the odd bad run.
@@ -214,7 +221,7 @@ fn a_thirty_second_stream_survives_one_percent_corruption_both_ways() {
 
 #[test]
 fn a_refused_setpoint_that_is_not_a_number_never_reaches_the_wire() {
-    let spec = ArmSpec::from_config(&config());
+    let spec = spec();
     let here = Joints::default();
     let bad = sorter::trajectory::Setpoint { t_s: 0.0, joints: Joints([f64::NAN, 0.0, 0.0, 0.0]), velocity: here };
     let e = check_setpoints(&spec, &here, &[bad], 100.0).unwrap_err();
@@ -231,4 +238,13 @@ fn the_bench_changes_no_goal_not_even_a_closed_grip() {
     let r = arm.bench(200).unwrap();
     assert_eq!(r.cycles, 200);
     assert_eq!(goals(&sim), before);
+}
+
+#[test]
+fn a_fired_bus_watchdog_is_named_not_mistaken_for_a_blocked_joint() {
+    let (e, _sim) = stream_with("", 300, |sim, _| {
+        sim.lock().servo_mut(11).unwrap().put(&ct::BUS_WATCHDOG, i64::from(ct::BUS_WATCHDOG_ERROR));
+    });
+    assert!(matches!(e, ArmError::WatchdogFired { id: 11, .. }), "{e}");
+    assert!(e.to_string().contains("Bus Watchdog fired"), "{e}");
 }

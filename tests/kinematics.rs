@@ -42,6 +42,9 @@ fn fk_matches_the_dh_chain() {
         let t = k.tool_transform(&q);
         let p = k.fk(&q).position_mm;
         assert!((Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]) - p).norm() < 1e-9);
+        let f = k.frames(&q);
+        let lowest = f[3..].iter().map(|m| m[(2, 3)]).fold(f64::INFINITY, f64::min);
+        assert!((k.lowest_point(&q).1 - lowest).abs() < 1e-9);
     }
 }
 
