@@ -187,12 +187,8 @@ fn solve(views: &[View], pattern: &Pattern, model: Model, size: (u32, u32)) -> R
             if let Err(e) = calib3d::calibrate(
                 &objects, &images, image_size, &mut k, &mut d, &mut rvecs, &mut tvecs, flags, criteria,
             ) {
-                // OpenCV: "CALIB_CHECK_COND - Ill-conditioned matrix for input array N".
-                let bad = e.message.rsplit("input array ").next().and_then(|s| s.trim().parse::<usize>().ok());
-                return match bad {
-                    Some(i) if e.message.contains("Ill-conditioned") && i < views.len() => {
-                        Ok(Solved::IllConditioned(i))
-                    }
+                return match ill_conditioned_view(&e.message) {
+                    Some(i) if i < views.len() => Ok(Solved::IllConditioned(i)),
                     _ => Err(e).context("fisheye calibration"),
                 };
             }
@@ -205,6 +201,14 @@ fn solve(views: &[View], pattern: &Pattern, model: Model, size: (u32, u32)) -> R
         Intrinsics { fx: km[0], fy: km[4], cx: km[2], cy: km[5], width: size.0, height: size.1, distortion };
     let poses = rvecs.iter().zip(tvecs.iter()).map(|(r, t)| pose(&r, &t)).collect::<Result<_>>()?;
     Ok(Solved::Solution(intrinsics, poses))
+}
+
+/// The view OpenCV's fisheye calibration names in its error "CALIB_CHECK_COND - Ill-conditioned matrix for input
+/// array N" (the text in OpenCV 4.6's fisheye.cpp), if that is the error.
+fn ill_conditioned_view(message: &str) -> Option<usize> {
+    let (_, rest) = message.split_once("Ill-conditioned matrix for input array ")?;
+    let digits: String = rest.chars().take_while(char::is_ascii_digit).collect();
+    digits.parse().ok()
 }
 
 fn mat_f64(m: &Mat) -> Result<Vec<f64>> {
@@ -350,4 +354,17 @@ fn hsv_to_bgr(h: f64) -> Scalar {
         _ => (1.0, 0.0, 1.0 - f),
     };
     Scalar::new(b * 255.0, g * 255.0, r * 255.0, 0.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ill_conditioned_view;
+
+    #[test]
+    fn the_ill_conditioned_view_is_read_from_opencvs_message() {
+        let m = "OpenCV(4.6.0) ./modules/calib3d/src/fisheye.cpp:1411: error: (-3:Internal error) CALIB_CHECK_COND - \
+                 Ill-conditioned matrix for input array 12 in function 'CalibrateExtrinsics'";
+        assert_eq!(ill_conditioned_view(m), Some(12));
+        assert_eq!(ill_conditioned_view("OpenCV(4.6.0) some other error"), None);
+    }
 }
