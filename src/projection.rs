@@ -133,26 +133,22 @@ impl Intrinsics {
                 if target < 1e-300 {
                     return Ok(Vector3::z_axis());
                 }
-                let mut theta = target.min(1.5);
-                let mut residual = f64::INFINITY;
-                for _ in 0..MAX_NEWTON_ITERATIONS {
-                    let (td, dtd) = self.fisheye_theta_d(theta);
-                    residual = td - target;
-                    if residual.abs() < UNDISTORT_TOLERANCE {
-                        break;
-                    }
-                    if dtd <= 0.0 {
-                        return Err(ProjectionError::OutsideValidRegion { normalized });
-                    }
-                    theta = (theta - residual / dtd).clamp(0.0, std::f64::consts::PI);
-                }
-                if residual.abs() >= UNDISTORT_TOLERANCE {
-                    return Err(ProjectionError::NoConvergence { normalized, residual: residual.abs() });
-                }
-                // Beyond the fold (theta_d no longer increasing) or at 90 degrees and more the model does not apply.
-                if self.fisheye_theta_d(theta).1 <= 0.0 || theta >= std::f64::consts::FRAC_PI_2 {
+                // theta_d rises from 0 up to its fold (or 90 degrees): bisection there finds the one physical
+                // solution, wherever Newton would start badly.
+                let limit = first_fold(|t| self.fisheye_theta_d(t).1, std::f64::consts::FRAC_PI_2);
+                if target >= self.fisheye_theta_d(limit).0 {
                     return Err(ProjectionError::OutsideValidRegion { normalized });
                 }
+                let (mut lo, mut hi) = (0.0, limit);
+                while hi - lo > 1e-15 {
+                    let mid = 0.5 * (lo + hi);
+                    if self.fisheye_theta_d(mid).0 < target {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                let theta = 0.5 * (lo + hi);
                 let (s, c) = theta.sin_cos();
                 let dir = d / target * s;
                 Ok(Unit::new_unchecked(Vector3::new(dir.x, dir.y, c)))
@@ -293,6 +289,31 @@ fn pinhole_distort([k1, k2, p1, p2, k3]: [f64; 5], p: Vector2<f64>) -> (Vector2<
     (Vector2::new(xd, yd), j)
 }
 
+/// The first x in (0, max] where `slope(x)` (positive at 0) stops being positive, or `max`: the edge of the region
+/// where a radial distortion is monotonic. Sampled geometrically, then bisected.
+fn first_fold(slope: impl Fn(f64) -> f64, max: f64) -> f64 {
+    let mut prev = 0.0;
+    let mut x = 1e-3 * max;
+    while prev < max {
+        let x_here = x.min(max);
+        if slope(x_here) <= 0.0 {
+            let (mut lo, mut hi) = (prev, x_here);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if slope(mid) > 0.0 {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            return lo;
+        }
+        prev = x_here;
+        x *= 1.25;
+    }
+    max
+}
+
 /// Newton inversion of the pinhole distortion, refusing solutions where the map folds over.
 fn undistort_pinhole(k: [f64; 5], d: Vector2<f64>) -> Result<Vector2<f64>, ProjectionError> {
     let normalized = [d.x, d.y];
@@ -303,12 +324,13 @@ fn undistort_pinhole(k: [f64; 5], d: Vector2<f64>) -> Result<Vector2<f64>, Proje
         let e = f - d;
         residual = e.norm();
         if residual < UNDISTORT_TOLERANCE {
-            // Converged, but only a solution where the map is locally one-to-one and orientation-preserving,
-            // and does not send the point through the centre to the other side, is the physical one.
+            // Converged, but only a solution inside the radius where the radial map r (1 + k1 r^2 + ...) folds
+            // over, where it is locally one-to-one and orientation-preserving, is the physical one.
             let [k1, k2, _, _, k3] = k;
             let r2 = p.norm_squared();
             let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-            if j.determinant() <= 0.0 || j.trace() <= 0.0 || radial <= 0.0 {
+            let fold = first_fold(|r| 1.0 + r * r * (3.0 * k1 + r * r * (5.0 * k2 + r * r * 7.0 * k3)), 100.0);
+            if j.determinant() <= 0.0 || j.trace() <= 0.0 || radial <= 0.0 || r2.sqrt() >= fold {
                 return Err(ProjectionError::OutsideValidRegion { normalized });
             }
             return Ok(p);

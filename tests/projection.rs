@@ -133,3 +133,20 @@ fn pixel_rays_meet_planes_at_the_projected_points() {
     assert_eq!(camera.intersect_plane(up, &table), Err(ProjectionError::MissesPlane));
     assert!(camera.intersect_plane(Point2::new(640.0, 700.0), &table).is_ok());
 }
+
+#[test]
+fn undistortion_finds_the_physical_solution_or_none_near_a_fold() {
+    // Pinhole with a fold at r = 1 (distorted radius peaks at 0.6, then rises again past r = 1.29): a distorted
+    // radius of 0.62 has no physical solution, only one past the fold.
+    let folded = intrinsics(Distortion::Pinhole { k1: -0.5, k2: 0.1, p1: 0.0, p2: 0.0, k3: 0.0 });
+    assert!(matches!(folded.undistort(Vector2::new(0.62, 0.0)), Err(ProjectionError::OutsideValidRegion { .. })));
+    let inside = folded.distort(Vector2::new(0.7, 0.0));
+    assert!((folded.undistort(inside).unwrap() - Vector2::new(0.7, 0.0)).norm() < 1e-9);
+    // A fisheye whose theta_d folds at 1.429 rad: angles short of it unproject exactly, wherever Newton would start.
+    let fisheye = intrinsics(Distortion::Fisheye { k1: 0.1107, k2: 0.0215, k3: -0.0003, k4: -0.0135 });
+    for theta in [0.2f64, 0.9, 1.2414, 1.30, 1.40] {
+        let ray = Vector3::new(theta.sin(), 0.0, theta.cos());
+        let got = fisheye.undistort_ray(fisheye.distort(Vector2::new(ray.x / ray.z, 0.0))).unwrap();
+        assert!((got.into_inner() - ray).norm() < 1e-9, "theta {theta}: {got:?}");
+    }
+}
