@@ -265,6 +265,10 @@ impl Config {
             Some(r) => return Err(("motion.park_deg".into(), r.to_string())),
             None => {}
         }
+        let (w, h) = (self.camera.width, self.camera.height);
+        if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+            return Err(("camera.width".into(), format!("{w}x{h} px is not a camera resolution (16..8192 each way)")));
+        }
         self.validate_bus()?;
         self.validate_board()?;
         self.validate_colors(&kin)

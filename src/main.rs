@@ -334,12 +334,16 @@ fn calibrate(
         avg_reprojection_error: cal.rms_px,
         per_view_errors: cal.per_view.clone(),
     };
-    storage::save_camera(&out, &file)?;
+    // The picture first: if it cannot be written, the old calibration stays as it was.
     let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "camera".into());
     let coverage = out.with_file_name(format!("{stem}_coverage.png"));
+    if let Some(dir) = coverage.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let picture = calibration::coverage_picture(&cal.views, width, height)?;
     let path = coverage.to_str().context("coverage path is not UTF-8")?;
     anyhow::ensure!(opencv::imgcodecs::imwrite(path, &picture, &opencv::core::Vector::new())?, "writing {path}");
+    storage::save_camera(&out, &file)?;
     let i = &cal.intrinsics;
     let (sector, classic) = calibration::detector_counts(&cal.views);
     if json {

@@ -140,3 +140,44 @@ fn values_that_would_break_safety_later_are_refused_now() {
     let e = refused(|v| *at(v, &["gripper", "open_deg"]) = Value::Float(-178.0));
     assert_names(&e, "gripper.open_deg", "5 deg margin");
 }
+
+#[test]
+fn a_camera_resolution_of_zero_is_refused() {
+    let e = refused(|v| *at(v, &["camera", "width"]) = Value::Integer(0));
+    assert_names(&e, "camera.width", "not a camera resolution");
+}
+
+#[test]
+fn scenarios_are_checked_against_the_config() {
+    let c = Config::load(Path::new(SHIPPED)).unwrap();
+    let dir = std::env::temp_dir().join(format!("sorter-scenario-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let check = |text: &str| {
+        let p = dir.join("s.toml");
+        std::fs::write(&p, text).unwrap();
+        sorter::sim::scenario::Scenario::load(&p, &c)
+    };
+    let demo = sorter::sim::scenario::Scenario::load(
+        Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/demo.toml")),
+        &c,
+    );
+    assert!(demo.unwrap().objects.len() >= 8);
+    let e = check("[[objects]]\ncolor = \"purple\"\nboard_mm = [0.0, 0.0]\n").unwrap_err();
+    assert!(e.key == "objects[0].color" && e.reason.contains("not configured"), "{e}");
+    let e = check("[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\nspeed_mm_s = 30.0\n").unwrap_err();
+    assert!(e.key == "objects[0].speed_mm_s", "{e}");
+    let e = check(
+        "[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\npath_mm = [[5.0, 5.0], [50.0, 5.0]]\nspeed_mm_s = 30.0\n",
+    )
+    .unwrap_err();
+    assert!(e.key == "objects[0].path_mm", "{e}");
+    let e = check("[[objects]]\ncolor = \"red\"\nkind = \"duck\"\nboard_mm = [0.0, 0.0]\n").unwrap_err();
+    assert!(e.key == "objects[0].kind", "{e}");
+    let s = check("[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\npath_mm = [[0.0, 0.0], [30.0, 40.0]]\nspeed_mm_s = 10.0\nmove_after_s = 1.0\n").unwrap();
+    let o = &s.objects[0];
+    assert_eq!(o.board_position_at(0.5), Some([0.0, 0.0]));
+    let p = o.board_position_at(3.5).unwrap();
+    assert!((p[0] - 15.0).abs() < 1e-9 && (p[1] - 20.0).abs() < 1e-9, "{p:?}");
+    assert_eq!(o.board_position_at(100.0), Some([30.0, 40.0]));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -110,6 +110,9 @@ impl Scenario {
             if o.path_mm.first().is_some_and(|p| (p[0] - o.board_mm[0]).hypot(p[1] - o.board_mm[1]) > 1.0) {
                 return Err(err(format!("objects[{i}].path_mm"), "must start at the object's board_mm".into()));
             }
+            if o.path_mm.is_empty() && o.speed_mm_s > 0.0 {
+                return Err(err(format!("objects[{i}].speed_mm_s"), "a speed needs a path_mm to move along".into()));
+            }
             if !o.path_mm.is_empty() && o.speed_mm_s == 0.0 {
                 return Err(err(format!("objects[{i}].speed_mm_s"), "a path needs a speed above 0".into()));
             }

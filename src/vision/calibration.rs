@@ -253,7 +253,9 @@ pub fn calibrate(detection: Detection, pattern: &Pattern, model: Model) -> Resul
         sorted.sort_by(f64::total_cmp);
         let median = sorted[sorted.len() / 2];
         let limit = (OUTLIER_FACTOR * median).max(1.0);
-        if !dropped_outliers && errors.iter().any(|&e| e > limit) {
+        let outliers = errors.iter().filter(|&&e| e > limit).count();
+        // Dropping them is worth a recalibration only if enough views remain; otherwise keep the calibration.
+        if !dropped_outliers && outliers > 0 && views.len() - outliers >= MIN_VIEWS {
             dropped_outliers = true;
             let mut kept = Vec::new();
             for (v, e) in views.into_iter().zip(&errors) {

@@ -140,6 +140,8 @@ pub fn register(
             chosen = Some((reg, distance));
         }
     }
+    refusals.sort();
+    refusals.dedup();
     chosen
         .map(|(r, _)| r)
         .ok_or_else(|| InputError(format!("the board's pose puts the {}: refusing it", refusals.join(" or "))).into())

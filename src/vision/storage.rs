@@ -3,10 +3,11 @@
 
 use crate::projection::{Distortion, Intrinsics};
 use crate::InputError;
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{self, FileNodeTraitConst, FileStorage, FileStorageTrait, FileStorageTraitConst, Mat};
 use opencv::prelude::*;
+use std::io::Write;
 use std::path::Path;
 
 /// A camera calibration as stored in `camera.yml`.
@@ -39,23 +40,27 @@ fn mat_to_vec(m: &Mat) -> Result<Vec<f64>> {
     Ok(flat.data_typed::<f64>()?.to_vec())
 }
 
-/// Writes a FileStorage YAML at `path` atomically; `fill` writes the keys.
+/// Writes a FileStorage YAML at `path` atomically; `fill` writes the keys. OpenCV composes the document in memory
+/// (its own file writes ignore errors such as a full disk); it is then written beside `path`, synced, and renamed
+/// over it, so a crash or a full disk never leaves half a calibration.
 fn write_atomically(path: &Path, fill: impl FnOnce(&mut FileStorage) -> Result<()>) -> Result<()> {
+    let mode = core::FileStorage_Mode::WRITE as i32 | core::FileStorage_Mode::MEMORY as i32;
+    let mut fs = FileStorage::new_def(".yml", mode)?;
+    fill(&mut fs)?;
+    let text = fs.release_and_get_string()?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let name =
         path.file_name().and_then(|n| n.to_str()).with_context(|| format!("{}: no file name", path.display()))?;
-    // FileStorage picks the format from the extension: keep .yml at the end of the temporary name.
-    let tmp = dir.join(format!(".{}.{}.tmp.yml", name, std::process::id()));
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
     let result = (|| {
-        let mut fs =
-            FileStorage::new_def(tmp.to_str().context("path is not UTF-8")?, core::FileStorage_Mode::WRITE as i32)?;
-        if !fs.is_opened()? {
-            bail!("cannot write {}", tmp.display());
-        }
-        fill(&mut fs)?;
-        fs.release()?;
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(text.as_bytes())
+            .and_then(|()| f.sync_all())
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+        // The rename itself is durable once the folder is synced.
+        std::fs::File::open(dir).and_then(|d| d.sync_all()).with_context(|| format!("syncing {}", dir.display()))
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
