@@ -70,15 +70,17 @@ fn calibrate_and_compare(lens: Lens, model: Model) {
 
     // camera.yml round trip, and the coverage picture.
     let out = dir.join("out/camera.yml");
+    let mut per_view = cal.per_view.clone();
+    per_view[0].0 = "a photo with spaces.png".into();
     let file = CameraFile {
         intrinsics: cal.intrinsics,
         avg_reprojection_error: cal.rms_px,
-        per_view_errors: cal.per_view.clone(),
+        per_view_errors: per_view.clone(),
     };
     storage::save_camera(&out, &file).unwrap();
     let back = storage::load_camera(&out).unwrap();
     assert_eq!(back.intrinsics, cal.intrinsics);
-    assert_eq!(back.per_view_errors, cal.per_view);
+    assert_eq!(back.per_view_errors, per_view);
     assert!(std::fs::read_dir(dir.join("out")).unwrap().all(|e| !e
         .unwrap()
         .file_name()

@@ -105,8 +105,12 @@ pub fn save_camera(path: &Path, cam: &CameraFile) -> Result<()> {
         core::write_f64(fs, "avg_reprojection_error", cam.avg_reprojection_error)?;
         let errors: Vec<f64> = cam.per_view_errors.iter().map(|(_, e)| e).copied().collect();
         core::write_mat(fs, "per_view_errors", &Mat::from_slice(&errors)?.try_clone()?)?;
-        let names: Vec<&str> = cam.per_view_errors.iter().map(|(n, _)| n.as_str()).collect();
-        core::write_str(fs, "views", &names.join(" "))?;
+        // The photos' names as a sequence (names may contain spaces).
+        fs.start_write_struct_def("views", core::FileNode_SEQ)?;
+        for (name, _) in &cam.per_view_errors {
+            core::write_str(fs, "", name)?;
+        }
+        fs.end_write_struct()?;
         Ok(())
     })
 }
@@ -145,7 +149,7 @@ pub fn load_camera(path: &Path) -> Result<CameraFile> {
     let per_view = if errors.empty()? { Vec::new() } else { mat_to_vec(&errors.mat()?)? };
     let names_node = fs.get("views")?;
     let names: Vec<String> =
-        if names_node.empty()? { Vec::new() } else { names_node.to_string()?.split(' ').map(str::to_owned).collect() };
+        (0..names_node.size()? as i32).map(|i| names_node.at(i)?.to_string()).collect::<opencv::Result<_>>()?;
     Ok(CameraFile {
         intrinsics,
         avg_reprojection_error: required(&fs, path, "avg_reprojection_error")?.real()?,
