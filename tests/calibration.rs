@@ -64,9 +64,20 @@ fn calibrate_and_compare(lens: Lens, model: Model) {
     assert!((i.cx - cx).abs() < 1.5, "cx {} vs {cx}", i.cx);
     assert!((i.cy - cy).abs() < 1.5, "cy {} vs {cy}", i.cy);
     assert!(cal.rms_px < 0.3, "rms {}", cal.rms_px);
-    // The model itself: the true and calibrated cameras put the board's corners within a fraction of a pixel.
-    let truth_model = t["distortion_model"].as_str().unwrap();
-    assert_eq!(truth_model, if model == Model::Pinhole { "pinhole" } else { "fisheye" });
+    // The lens as a whole, distortion included: a ray through any pixel of the middle of the image (where the
+    // views put corners) lands within 1 px of it through the calibrated model (measured: 0.52 pinhole, 0.18 fisheye).
+    let truth_lens = photos::cell_camera(&config(), lens).intrinsics;
+    let mut worst = 0.0f64;
+    for v in (90..630).step_by(30) {
+        for u in (160..1120).step_by(30) {
+            let pixel = nalgebra::Point2::new(u as f64, v as f64);
+            let ray = truth_lens.unproject(pixel).unwrap();
+            let back = i.project(&Point3::from(ray.into_inner())).unwrap();
+            worst = worst.max((back - pixel).norm());
+        }
+    }
+    println!("{model:?}: worst reprojection of the true lens through the calibrated one {worst:.3} px");
+    assert!(worst < 1.0, "{worst} px");
 
     // camera.yml round trip, and the coverage picture.
     let out = dir.join("out/camera.yml");
