@@ -6,7 +6,7 @@ use serde_json::json;
 use sorter::arm::{self, Arm, ArmError, ArmSpec};
 use sorter::cell;
 use sorter::cell::plan::Planner;
-use sorter::cell::run::{Cell, Options as RunOptions, Outcome, RunReport, Status};
+use sorter::cell::run::{Cell, Options as RunOptions, Outcome, RunReport, RunStatus};
 use sorter::cell::{dry_run, perception};
 use sorter::config::{Config, ConfigError, DEFAULT_PATH};
 use sorter::dynamixel::{Client, ClientConfig};
@@ -612,9 +612,9 @@ fn run_hardware(
 fn print_run_summary(report: &RunReport) {
     let count = |o: Outcome| report.objects.iter().filter(|x| x.outcome == o).count();
     let status = match &report.status {
-        Status::Done => "done".to_string(),
-        Status::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
-        Status::Failed(e) => format!("stopped: {e}"),
+        RunStatus::Done => "done".to_string(),
+        RunStatus::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
+        RunStatus::Failed(e) => format!("stopped: {e}"),
     };
     println!(
         "{status}: {} sorted, {} skipped, {} missed, {} left on the board, in {:.1} s over {} photos ({:.1} per minute)",

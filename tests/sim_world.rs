@@ -8,7 +8,7 @@ use opencv::prelude::*;
 use sorter::arm::{open_port, Arm, ArmSpec, ArmState};
 use sorter::config::Config;
 use sorter::kinematics::Pose;
-use sorter::sim::cell::SimCell;
+use sorter::sim::live::SimCell;
 use sorter::sim::photos::{self, Lens};
 use sorter::sim::render::CellRenderer;
 use sorter::sim::scenario::{Kind, Scenario, ScenarioObject};

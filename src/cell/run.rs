@@ -102,7 +102,7 @@ pub struct PassRecord {
 /// How the run ended.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
-pub enum Status {
+pub enum RunStatus {
     /// The board showed nothing to pick for `cell.empty_photos` photos.
     Done,
     /// Ctrl-C: the arm holds where it was.
@@ -114,7 +114,7 @@ pub enum Status {
 /// The run report (design.md): passes, objects and their outcomes, timings.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RunReport {
-    pub status: Status,
+    pub status: RunStatus,
     pub passes: Vec<PassRecord>,
     pub objects: Vec<ObjectRecord>,
     pub elapsed_s: f64,
@@ -199,7 +199,7 @@ impl<T: Transport> Cell<'_, T> {
     pub fn run(&mut self, camera: &mut (dyn FrameSource + Send), options: &Options) -> (RunReport, Result<()>) {
         let start = Instant::now();
         let mut report = RunReport {
-            status: Status::Done,
+            status: RunStatus::Done,
             passes: Vec::new(),
             objects: Vec::new(),
             elapsed_s: 0.0,
@@ -225,11 +225,11 @@ impl<T: Transport> Cell<'_, T> {
             })
         });
         report.status = match &result {
-            Ok(()) => Status::Done,
+            Ok(()) => RunStatus::Done,
             Err(e) if e.chain().any(|c| matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Interrupted))) => {
-                Status::Interrupted
+                RunStatus::Interrupted
             }
-            Err(e) => Status::Failed(format!("{e:#}")),
+            Err(e) => RunStatus::Failed(format!("{e:#}")),
         };
         let last_pass = report.passes.len();
         for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::OnBoard && o.last_seen < last_pass) {

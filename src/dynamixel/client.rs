@@ -25,7 +25,7 @@ use std::io;
 use std::time::{Duration, Instant};
 
 use super::control_table::{HardwareErrors, Register, HARDWARE_ERROR_STATUS};
-use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, Status, BROADCAST_ID, MAX_ID};
+use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, StatusPacket, BROADCAST_ID, MAX_ID};
 use super::transport::Transport;
 
 /// Bytes of a status packet besides its data: header 4, ID, LEN 2, INST, ERR, CRC 2.
@@ -336,7 +336,7 @@ impl<T: Transport> Client<T> {
         &mut self,
         op: Op<'_>,
         expect: &Expect<'_>,
-        on_reply: &mut dyn FnMut(usize, &Status<'_>),
+        on_reply: &mut dyn FnMut(usize, &StatusPacket<'_>),
     ) -> Result<(), Error> {
         let result = self.exchange_once(op, expect, on_reply);
         self.dirty |= result.is_err();
@@ -348,7 +348,7 @@ impl<T: Transport> Client<T> {
         &mut self,
         op: Op<'_>,
         expect: &Expect<'_>,
-        on_reply: &mut dyn FnMut(usize, &Status<'_>),
+        on_reply: &mut dyn FnMut(usize, &StatusPacket<'_>),
     ) -> Result<(), Error> {
         let io_err = |source| Error::Io { context: op.to_string(), source };
         self.decoder.clear();
@@ -441,7 +441,7 @@ impl<T: Transport> Client<T> {
         op: Op<'_>,
         retries: u32,
         expect: &Expect<'_>,
-        on_reply: &mut dyn FnMut(usize, &Status<'_>),
+        on_reply: &mut dyn FnMut(usize, &StatusPacket<'_>),
     ) -> Result<(), Error> {
         let mut attempt = 0;
         loop {
@@ -739,7 +739,7 @@ impl<T: Transport> Client<T> {
     }
 }
 
-fn ping_info(s: &Status<'_>) -> PingInfo {
+fn ping_info(s: &StatusPacket<'_>) -> PingInfo {
     PingInfo {
         id: s.id,
         model: u16::from_le_bytes([s.params[0], s.params[1]]),

@@ -8,5 +8,5 @@ pub mod packet;
 pub mod transport;
 
 pub use client::{Client, ClientConfig, ClientStats, Error, PingInfo};
-pub use packet::{Decoder, ErrorByte, ErrorCode, FrameError, Packet, Status};
+pub use packet::{Decoder, ErrorByte, ErrorCode, FrameError, Packet, StatusPacket};
 pub use transport::Transport;

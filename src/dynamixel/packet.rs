@@ -353,9 +353,9 @@ pub struct Packet {
 
 impl Packet {
     /// This packet as a status reply, if it is one (instruction 0x55 with an error byte).
-    pub fn status(&self) -> Option<Status<'_>> {
+    pub fn status(&self) -> Option<StatusPacket<'_>> {
         match (self.instruction, self.params.split_first()) {
-            (0x55, Some((&error, params))) => Some(Status { id: self.id, error: ErrorByte(error), params }),
+            (0x55, Some((&error, params))) => Some(StatusPacket { id: self.id, error: ErrorByte(error), params }),
             _ => None,
         }
     }
@@ -363,7 +363,7 @@ impl Packet {
 
 /// A status reply borrowed from a [`Packet`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Status<'a> {
+pub struct StatusPacket<'a> {
     /// The replying device.
     pub id: u8,
     /// Its error byte.

@@ -3,7 +3,7 @@
 //! world), and a calibration it made itself by running calibration and registration on rendered photos. The
 //! simulator's truth (where every object ended up, the monitor's violations) is read only afterwards, for the report.
 
-use super::cell::{SimCell, Tracking};
+use super::live::{SimCell, Tracking};
 use super::photos::{self, Lens, PhotoRequest};
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};

@@ -1,7 +1,7 @@
 //! Hand-held-board photos for calibration: the board alone at any pose in front of a plain wall, and a generator of
 //! varied poses that keep the whole board in view.
 
-use super::cell::mean;
+use super::cell_view::mean;
 use super::raster::{par_rows, sample_rays, Image, Noise, SAMPLES};
 use super::scene::{Board, Light};
 use super::NOISE_SIGMA;

@@ -12,13 +12,13 @@
 //! shadows, the arm's solids) touch, and adds noise, on two threads.
 
 mod board_view;
-mod cell;
+mod cell_view;
 mod geometry;
 mod raster;
 mod scene;
 
 pub use board_view::{calibration_poses, BoardViewRenderer};
-pub use cell::{default_cell_camera, CellRenderer, CellScene, DEFAULT_CAMERA_EYE_BOARD_MM};
+pub use cell_view::{default_cell_camera, CellRenderer, CellScene, DEFAULT_CAMERA_EYE_BOARD_MM};
 pub use raster::Image;
 pub use scene::{ArmState, Bin, Board, Light, NamedColor, Object, Rgb, Shape};
 
