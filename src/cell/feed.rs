@@ -2,6 +2,7 @@
 //! takes the first one after the arm has parked, and watches the stream for objects that move.
 
 use super::track::Sighting;
+use super::tuning::HISTORY_S;
 use crate::camera::FrameSource;
 use crate::vision::detect::{Detector, Frame};
 use anyhow::Result;
@@ -34,9 +35,6 @@ pub struct Feed {
     /// Photos per second at most, as f64 bits (the loop raises it while following).
     fps_bits: AtomicU64,
 }
-
-/// How much of the past the feed remembers (s).
-const HISTORY_S: f64 = 2.0;
 
 impl Feed {
     /// A feed of at most `fps` photos per second; times of sightings count from `start`.

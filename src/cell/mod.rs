@@ -3,8 +3,11 @@
 
 pub mod dry_run;
 pub mod feed;
+mod follow;
 pub mod perception;
 pub mod plan;
+pub mod report;
 pub mod run;
 pub mod startup;
 pub mod track;
+pub mod tuning;

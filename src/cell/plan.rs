@@ -2,6 +2,7 @@
 //! and lift, the carry over the bin; every segment solved by IK and time-scaled to the motion limits, and every
 //! setpoint checked against the joint limits, the table and the speed limits. Pure: no I/O.
 
+use super::tuning::{FINGER_MM, FINGER_ROOM_MM, PITCH_STEP_DEG};
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::Config;
 use crate::kinematics::{Joints, Kinematics, Pose};
@@ -93,12 +94,6 @@ pub struct Planner {
     /// Each colour and its bin's drop point.
     drops: Vec<(String, Point3<f64>)>,
 }
-
-/// Finger thickness (mm) and the room to leave beside one.
-const FINGER_MM: f64 = 6.0;
-const FINGER_ROOM_MM: f64 = 2.0;
-/// Pitches tried, from straight down, this far apart (deg).
-const PITCH_STEP_DEG: f64 = 5.0;
 
 impl Planner {
     /// The planner of a config.

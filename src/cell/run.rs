@@ -1,12 +1,16 @@
 //! The sorting loop: park out of the camera's way, photograph, detect; then for one colour, pick and drop every ball
 //! of it that can be picked, and photograph again (so objects added meanwhile are found); until the board has shown
 //! nothing to pick for a few photos. Every pick is planned in full before the arm moves; a grasp is confirmed from
-//! the gripper's own position; Ctrl-C, a servo alert or a lost reply stop the arm where it is, and the report is
-//! kept either way.
+//! the gripper's own position and current; Ctrl-C, a servo alert or a lost reply stop the arm where it is, and the
+//! report is kept either way. Objects seen moving are followed and picked once still (see `follow`).
 
 use super::feed::Feed;
 use super::plan::{nearest, PickPlan, Planner, Skip};
-use super::track::{find_mover, Follower, Mover, Track};
+use super::report::{ObjectRecord, Outcome, PassRecord, PickTiming, RunReport, TimeBreakdown};
+use super::tuning::{
+    AT_GOAL_RAD, GRIPPER_POLL, GRIPPER_SETTLED_DEG, GRIPPER_SETTLED_READS, HOLDING_CURRENT, IDLE_FPS, MOVED_MM,
+    SAME_OBJECT_MM, STOP_POLL,
+};
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
 use crate::config::Config;
@@ -16,8 +20,7 @@ use crate::vision::annotate::annotate;
 use crate::vision::detect::{Detection, Detector, Kind};
 use crate::vision::storage::write_png;
 use anyhow::Result;
-use nalgebra::{Point3, Vector3};
-use serde::Serialize;
+use nalgebra::Point3;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -31,157 +34,12 @@ pub struct Options {
     pub annotate: Option<PathBuf>,
 }
 
-/// What became of an object.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Outcome {
-    /// Still on the board when the run ended (not yet tried, or too close to another last time).
-    OnBoard,
-    /// Held, carried and released over its bin.
-    Sorted,
-    /// Not picked, and why.
-    Skipped,
-    /// Every grasp closed on nothing.
-    Missed,
-    /// Not seen in the last photo (moved off the board, or taken away).
-    Gone,
+/// What the steps of one run share: the pick planner, the camera feed and when the run began.
+pub(super) struct Run<'f> {
+    pub planner: Planner,
+    pub feed: &'f Feed,
+    pub start: Instant,
 }
-
-/// Time spent on one attempt at an object (s; planning in ms).
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct PickTiming {
-    pub plan_ms: f64,
-    pub motion_s: f64,
-    pub gripper_s: f64,
-    pub total_s: f64,
-    pub pitch_deg: f64,
-    pub held: bool,
-    /// The gripper's current once closed (mA).
-    pub gripper_ma: f64,
-}
-
-/// One object as the controller saw it.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct ObjectRecord {
-    pub id: usize,
-    pub color: String,
-    pub kind: Kind,
-    pub bin: String,
-    /// Where it was last seen (robot frame, mm).
-    pub robot_mm: [f64; 3],
-    pub outcome: Outcome,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub reason: Option<String>,
-    pub attempts: Vec<PickTiming>,
-    /// The passes it was first and last seen in.
-    pub first_seen: usize,
-    pub last_seen: usize,
-    /// The neighbour (robot frame, mm) that was in the way of a finger, while skipped for it.
-    #[serde(skip)]
-    pub blocked_by: Option<[f64; 3]>,
-    /// For an object that is not a ball: its width across the gripper's closing direction where it was last seen.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub width_across_mm: Option<f64>,
-}
-
-/// One photograph and the colour picked after it.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct PassRecord {
-    pub pass: usize,
-    /// Since the start of the run.
-    pub t_s: f64,
-    pub photo_ms: f64,
-    pub detect_ms: f64,
-    pub detected: usize,
-    /// The colour picked in this pass (none if nothing could be).
-    pub color: Option<String>,
-    /// The objects tried in this pass (sorted, missed or skipped: see each object).
-    pub attempted: Vec<usize>,
-}
-
-/// How the run ended.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RunStatus {
-    /// The board showed nothing to pick for `cell.empty_photos` photos.
-    Done,
-    /// Ctrl-C: the arm holds where it was.
-    Interrupted,
-    /// A failure stopped it (the message).
-    Failed(String),
-}
-
-/// The run report (design.md): passes, objects and their outcomes, timings.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct RunReport {
-    pub status: RunStatus,
-    pub passes: Vec<PassRecord>,
-    pub objects: Vec<ObjectRecord>,
-    pub elapsed_s: f64,
-    /// When the last object was dropped in its bin (s from the start).
-    pub last_sorted_s: f64,
-    /// Objects sorted per minute, from the start to the last drop (the empty photos that end a run not counted).
-    pub sorted_per_min: f64,
-    /// Reads the bus had to ask again (lost or corrupted replies).
-    pub bus_retries: u64,
-    /// Where the time of the run went (s).
-    pub time_s: TimeBreakdown,
-    /// Every time the cell followed a moving object.
-    pub follows: Vec<FollowRecord>,
-}
-
-/// One stretch of following a moving object, as the controller saw it.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct FollowRecord {
-    /// The object followed.
-    pub object: usize,
-    pub color: String,
-    /// From the run's start: following began (the hand above the object) and ended (s).
-    pub started_s: f64,
-    pub ended_s: f64,
-    /// Why it ended: "still" (then picked), "lost", "timeout", or why a goal was refused.
-    pub ended: String,
-    /// Where the controller believed the object to be when following began (robot frame, mm).
-    pub start_mm: [f64; 3],
-    /// Control cycles, and the horizontal distance (mm) between the hand and where the controller believed the
-    /// object to be (the simulator's report has the true one).
-    pub cycles: usize,
-    pub mean_error_mm: f64,
-    pub max_error_mm: f64,
-    /// From a photo being taken to the first setpoint computed from it (ms).
-    pub latency_ms_mean: f64,
-    pub latency_ms_max: f64,
-    /// Photos used while following, per second.
-    pub photo_rate_hz: f64,
-}
-
-/// Where a run's time went (s).
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct TimeBreakdown {
-    pub motion: f64,
-    pub gripper: f64,
-    pub photos: f64,
-    pub planning: f64,
-    pub parking: f64,
-    pub waiting: f64,
-}
-
-/// A detection seen again within this distance (mm) of a known object of its colour is that object.
-const SAME_OBJECT_MM: f64 = 15.0;
-/// An object not where it was, and a new one of its colour within this distance (mm): it moved there.
-const MOVED_MM: f64 = 250.0;
-/// Photos per second while nothing is followed (enough to notice a mover; rendering and detection share the cores
-/// with the control loop).
-const IDLE_FPS: f64 = 6.0;
-/// While following: a sighting farther than this from where the object was expected is another object (mm); with
-/// no sighting for `LOST_S` the object is lost; within `STILL_MM` it counts as not moving.
-const MATCH_MM: f64 = 40.0;
-const LOST_S: f64 = 1.5;
-/// Closed on an object, the gripper pushes with at least this share of its current limit.
-const HOLDING_CURRENT: f64 = 0.3;
-/// Below this height (mm) the hand may hold or have just let go of an object.
-const HAND_LOW_MM: f64 = 120.0;
-const STILL_MM: f64 = 2.0;
 
 /// The sorting loop over an arm and a camera.
 pub struct Cell<'a, T: Transport> {
@@ -198,17 +56,7 @@ impl<T: Transport> Cell<'_, T> {
     /// way, and the failure if there was one.
     pub fn run(&mut self, camera: &mut (dyn FrameSource + Send), options: &Options) -> (RunReport, Result<()>) {
         let start = Instant::now();
-        let mut report = RunReport {
-            status: RunStatus::Done,
-            passes: Vec::new(),
-            objects: Vec::new(),
-            elapsed_s: 0.0,
-            last_sorted_s: 0.0,
-            sorted_per_min: 0.0,
-            bus_retries: 0,
-            time_s: TimeBreakdown::default(),
-            follows: Vec::new(),
-        };
+        let mut report = RunReport::default();
         let feed = Feed::new(IDLE_FPS.min(self.config.tracking.max_fps), start);
         let detector = self.detector;
         // The servos set up before the camera thread starts taking the cores' time.
@@ -219,355 +67,185 @@ impl<T: Transport> Cell<'_, T> {
                     .name("camera".into())
                     .spawn_scoped(s, || feed.run(camera, detector))
                     .map_err(anyhow::Error::from);
-                let result = camera_thread.and_then(|_| self.sort(options, start, &feed, &mut report));
+                let run = Run { planner: Planner::new(self.config), feed: &feed, start };
+                let result = camera_thread.and_then(|_| self.sort(&run, options, &mut report));
                 feed.finish();
                 result
             })
         });
-        report.status = match &result {
-            Ok(()) => RunStatus::Done,
-            Err(e) if e.chain().any(|c| matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Interrupted))) => {
-                RunStatus::Interrupted
-            }
-            Err(e) => RunStatus::Failed(format!("{e:#}")),
-        };
-        let last_pass = report.passes.len();
-        for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::OnBoard && o.last_seen < last_pass) {
-            (o.outcome, o.reason) = (Outcome::Gone, Some(format!("last seen in pass {}", o.last_seen)));
-        }
-        report.elapsed_s = start.elapsed().as_secs_f64();
-        report.bus_retries = self.arm.client_mut().stats().retries;
-        let sorted = report.objects.iter().filter(|o| o.outcome == Outcome::Sorted).count();
-        let t = report.last_sorted_s;
-        report.sorted_per_min = if t > 0.0 { sorted as f64 * 60.0 / t } else { 0.0 };
+        let bus_retries = self.arm.client_mut().stats().retries;
+        report.finish(&result, start, bus_retries);
         (report, result)
     }
 
-    fn sort(&mut self, options: &Options, start: Instant, feed: &Feed, report: &mut RunReport) -> Result<()> {
-        let planner = Planner::new(self.config);
+    /// The loop: a pass per photo, each picking one colour (the next in the config's order that has something to
+    /// pick), until enough photos in a row have had nothing to pick.
+    fn sort(&mut self, run: &Run, options: &Options, report: &mut RunReport) -> Result<()> {
+        // Photos in a row with nothing picked, and where the search for the next colour starts.
         let mut empty = 0;
         let mut turn = 0;
         loop {
-            if self.stop.load(Ordering::Relaxed) {
-                return Err(ArmError::Interrupted.into());
-            }
-            let t = Instant::now();
-            self.go(&planner, planner.park())?;
-            report.time_s.parking += t.elapsed().as_secs_f64();
-            let pass = report.passes.len() + 1;
-            let t = Instant::now();
-            let Some(shot) = feed.after(t, self.stop)? else { return Err(ArmError::Interrupted.into()) };
-            report.time_s.photos += t.elapsed().as_secs_f64();
-            let (photo_ms, detect_ms, frame) = (shot.capture_ms, shot.detect_ms, &shot.frame);
-            if let Some(dir) = &options.annotate {
-                write_png(
-                    &dir.join(format!("pass_{pass:03}.png")),
-                    &annotate(&shot.photo, frame, self.detector.colors())?,
-                )?;
-            }
-            let seen = self.update(report, &frame.detections, pass);
-            let mut record = PassRecord {
-                pass,
-                t_s: start.elapsed().as_secs_f64(),
-                photo_ms,
-                detect_ms,
-                detected: frame.detections.len(),
-                color: None,
-                attempted: Vec::new(),
-            };
-            // The next colour in the config's order that has something to pick.
-            let colors = &self.config.colors;
-            let pickable = |o: &ObjectRecord| o.outcome == Outcome::OnBoard && seen.contains(&o.id);
-            let chosen = (0..colors.len())
-                .map(|k| (turn + k) % colors.len())
-                .find(|&k| report.objects.iter().any(|o| pickable(o) && o.color == colors[k].name));
-            let Some(k) = chosen else {
+            self.check_stop()?;
+            self.park(&run.planner, &mut report.time_s)?;
+            let (mut record, seen) = self.photograph(run, options, report)?;
+            let pass = record.pass;
+            let Some(k) = self.next_color(report, &seen, turn) else {
                 report.passes.push(record);
-                if self.follow_movers(&planner, feed, start, report)? {
+                if self.follow_movers(run, report)? {
                     empty = 0;
                     continue;
                 }
                 empty += 1;
-                if empty >= self.config.cell.empty_photos && !options.watch {
+                if self.done_after(empty, options) {
                     (self.log)(&format!("pass {pass}: nothing to pick; done"));
                     return Ok(());
                 }
                 (self.log)(&format!("pass {pass}: nothing to pick; looking again"));
-                let t = Instant::now();
-                self.wait(Duration::from_secs_f64(self.config.cell.empty_wait_s))?;
-                report.time_s.waiting += t.elapsed().as_secs_f64();
+                self.wait_empty(&mut report.time_s)?;
                 continue;
             };
             turn = k + 1;
-            let color = colors[k].name.clone();
+            let config = self.config;
+            let color = &config.colors[k].name;
             record.color = Some(color.clone());
-            let mut todo: Vec<usize> =
-                report.objects.iter().filter(|o| pickable(o) && o.color == color).map(|o| o.id).collect();
-            (self.log)(&format!(
-                "pass {pass}: {} object(s) seen, picking {} {color}",
-                frame.detections.len(),
-                todo.len()
-            ));
-            let mut moved = false;
-            while !todo.is_empty() {
-                if self.follow_movers(&planner, feed, start, report)? {
-                    // Whatever else moved meanwhile is looked at again after the next photo.
-                    moved = true;
-                    break;
-                }
-                let here = planner.grasp_point(&self.arm.read_state()?.joints);
-                let places: Vec<(usize, Point3<f64>)> =
-                    todo.iter().map(|&id| (id, Point3::from(report.objects[id].robot_mm))).collect();
-                let Some(i) = nearest(&here, &places) else { break };
-                let id = todo.swap_remove(i);
-                // Everything else of this photo is on the board, but what was sorted since.
-                let others: Vec<(Point3<f64>, f64)> = seen
-                    .iter()
-                    .map(|&n| &report.objects[n])
-                    .filter(|o| o.id != id && o.outcome != Outcome::Sorted)
-                    .map(|o| (Point3::from(o.robot_mm), planner.half_width_mm(o.kind)))
-                    .collect();
-                let tries = report.objects[id].attempts.len();
-                self.pick(&planner, &mut report.objects[id], &others, &mut report.time_s)?;
-                moved |= report.objects[id].attempts.len() > tries;
-                if report.objects[id].outcome == Outcome::Sorted {
-                    report.last_sorted_s = start.elapsed().as_secs_f64();
-                }
-                record.attempted.push(id);
-            }
-            if moved {
+            if self.pick_color(run, report, &seen, color, &mut record)? {
                 empty = 0;
             } else {
                 // Everything there was skipped: as good as an empty board until something changes.
                 empty += 1;
-                if empty >= self.config.cell.empty_photos && !options.watch {
+                if self.done_after(empty, options) {
                     report.passes.push(record);
                     (self.log)(&format!("pass {pass}: nothing that can be picked; done"));
                     return Ok(());
                 }
-                let t = Instant::now();
-                self.wait(Duration::from_secs_f64(self.config.cell.empty_wait_s))?;
-                report.time_s.waiting += t.elapsed().as_secs_f64();
+                self.wait_empty(&mut report.time_s)?;
             }
             report.passes.push(record);
         }
     }
 
-    /// Follows, then picks, an object the feed has seen moving; whether there was one.
-    fn follow_movers(
-        &mut self,
-        planner: &Planner,
-        feed: &Feed,
-        start: Instant,
-        report: &mut RunReport,
-    ) -> Result<bool> {
-        let hand = planner.grasp_point(&self.arm.read_state()?.joints);
-        let tc = &self.config.tracking;
-        // A ball in (or just let go of by) a low hand moves with it; a parked hand holds nothing.
-        let exclude = if hand.z < HAND_LOW_MM { MATCH_MM } else { 0.0 };
-        let Some(mover) = find_mover(&feed.sightings(), tc.min_speed_mm_s, &hand, exclude) else { return Ok(false) };
-        let Some((_, seen)) = mover.track.latest() else { return Ok(false) };
-        // The object as known from the photos so far: the nearest of its colour still on the board, or a new one.
-        let known = report
-            .objects
-            .iter()
-            .filter(|o| o.color == mover.color && o.outcome != Outcome::Sorted)
-            .map(|o| (o.id, (Point3::from(o.robot_mm) - seen).xy().norm()))
-            .filter(|(_, d)| *d < 150.0)
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(id, _)| id);
-        let id = known.unwrap_or(report.objects.len());
-        if known.is_none() {
-            let record = self.new_object(id, &mover.color, mover.kind, seen, report.passes.len());
-            report.objects.push(record);
-        }
-        let v = mover.track.velocity().xy().norm();
-        (self.log)(&format!(
-            "  {} {} moving at {v:.0} mm/s at ({:.1}, {:.1}) mm: following it",
-            mover.color, mover.kind, seen.x, seen.y
-        ));
-        feed.set_fps(tc.max_fps);
-        let followed = self.follow(planner, feed, start, id, mover);
-        feed.set_fps(IDLE_FPS.min(tc.max_fps));
-        let (record, last) = followed?;
-        (self.log)(&format!(
-            "  followed for {:.1} s ({}): hand {:.1} mm (mean) from where the object was seen, photo to setpoint \
-             {:.0} ms, {:.1} photos/s",
-            record.ended_s - record.started_s,
-            record.ended,
-            record.mean_error_mm,
-            record.latency_ms_mean,
-            record.photo_rate_hz
-        ));
-        let still = record.ended == "still";
-        let unreachable = record.cycles == 0;
-        let reason = format!("followed, then {}", record.ended);
-        report.follows.push(record);
-        let object = &mut report.objects[id];
-        object.robot_mm = [last.x, last.y, last.z];
-        object.outcome = Outcome::OnBoard;
-        if unreachable {
-            // Nothing moved: the cell goes on as if it had not seen it move (and may try again later).
-            (object.outcome, object.reason) = (Outcome::Skipped, Some(reason));
-            return Ok(false);
-        }
-        if still {
-            let others: Vec<(Point3<f64>, f64)> = feed
-                .latest()?
-                .map(|shot| {
-                    shot.frame
-                        .detections
-                        .iter()
-                        .filter_map(|d| d.robot_mm.map(|p| (p, planner.half_width_mm(d.kind))))
-                        .filter(|(p, _)| (p - last).xy().norm() > SAME_OBJECT_MM)
-                        .collect()
-                })
-                .unwrap_or_default();
-            self.pick(planner, &mut report.objects[id], &others, &mut report.time_s)?;
-            if report.objects[id].outcome == Outcome::Sorted {
-                report.last_sorted_s = start.elapsed().as_secs_f64();
-            }
-        }
-        Ok(true)
+    /// Moves the arm to park, out of the camera's view (the time counted as parking).
+    fn park(&mut self, planner: &Planner, time: &mut TimeBreakdown) -> Result<()> {
+        let t = Instant::now();
+        self.go(planner, planner.park())?;
+        time.parking += t.elapsed().as_secs_f64();
+        Ok(())
     }
 
-    /// Moves the hand above a moving object and keeps it there, at the configured height, with velocity-level
-    /// control from each new photo, until the object has been still for `tracking.still_s` (or is lost, or the
-    /// time is up); then slows to rest. The record of it, and where the object was last seen.
-    fn follow(
-        &mut self,
-        planner: &Planner,
-        feed: &Feed,
-        start: Instant,
-        id: usize,
-        mover: Mover,
-    ) -> Result<(FollowRecord, Point3<f64>)> {
-        let tc = self.config.tracking.clone();
-        let kin = self.config.kinematics();
-        let mut track = mover.track;
-        let mut record = FollowRecord { object: id, color: mover.color.clone(), ..FollowRecord::default() };
-        let seen = |track: &Track| track.latest().map_or_else(Point3::origin, |(_, p)| p);
-        // Above where it will be once the hand gets there, with a planned, checked move: planned once for where it
-        // is now, then again for where it will be after that move's duration.
-        let here = self.arm.read_state()?.joints;
-        let plan_to = |lead_s: f64| -> Result<Vec<crate::trajectory::Setpoint>, String> {
-            let (t_seen, p) = track.latest().unwrap_or((0.0, Point3::origin()));
-            let ahead = p + track.velocity() * (feed.seconds(Instant::now()) + lead_s - t_seen);
-            let above = crate::kinematics::Pose::new(ahead.x, ahead.y, ahead.z + tc.height_mm, 90.0);
-            kin.ik(&above, &here).map_err(|e| e.to_string()).and_then(|q| planner.joint_move(here, q))
-        };
-        let approach = plan_to(0.0).and_then(|first| plan_to(first.last().map_or(0.0, |s| s.t_s)));
-        let approach = match approach {
-            Ok(setpoints) => setpoints,
-            Err(why) => {
-                record.ended = format!("unreachable: {why}");
-                return Ok((record, seen(&track)));
-            }
-        };
-        self.arm.stream(&approach, self.stop)?;
-        // What the photos taken meanwhile showed.
-        let (t_known, _) = track.latest().unwrap_or((0.0, Point3::origin()));
-        for sighting in feed.sightings().iter().filter(|s| s.t_s > t_known) {
-            let expected = track.predict(sighting.t_s).unwrap_or_else(Point3::origin);
-            let found = sighting
-                .objects
-                .iter()
-                .filter(|(c, _, _)| *c == mover.color)
-                .map(|(_, _, p)| (*p, (p - expected).xy().norm()))
-                .filter(|(_, d)| *d < MATCH_MM)
-                .min_by(|a, b| a.1.total_cmp(&b.1));
-            if let Some((p, _)) = found {
-                track.push(sighting.t_s, p);
-            }
+    /// Starts a pass: the first photo taken from now (the time counted as photos), kept with its detections drawn
+    /// if asked, its detections matched to the known objects. The pass's record (no colour yet) and the ids of the
+    /// objects the photo showed.
+    fn photograph(&mut self, run: &Run, options: &Options, report: &mut RunReport) -> Result<(PassRecord, Vec<usize>)> {
+        let pass = report.passes.len() + 1;
+        let t = Instant::now();
+        let Some(shot) = run.feed.after(t, self.stop)? else { return Err(ArmError::Interrupted.into()) };
+        report.time_s.photos += t.elapsed().as_secs_f64();
+        let frame = &shot.frame;
+        if let Some(dir) = &options.annotate {
+            write_png(
+                &dir.join(format!("pass_{pass:03}.png")),
+                &annotate(&shot.photo, frame, self.detector.colors())?,
+            )?;
         }
-        let follower = Follower {
-            kin,
-            guard: self.config.singularity_guard(),
-            limits: self.config.motion_limits(),
-            rate_hz: self.config.motion.control_rate_hz,
-            gain_per_s: tc.gain_per_s,
-            max_speed_mm_s: tc.max_speed_mm_s,
-            pitch_deg: 90.0,
+        let seen = self.update(report, &frame.detections, pass);
+        let record = PassRecord {
+            pass,
+            t_s: run.start.elapsed().as_secs_f64(),
+            photo_ms: shot.capture_ms,
+            detect_ms: shot.detect_ms,
+            detected: frame.detections.len(),
+            color: None,
+            attempted: Vec::new(),
         };
-        let began = Instant::now();
-        record.started_s = (began - start).as_secs_f64();
-        let believed = track.predict(feed.seconds(began)).unwrap_or_else(Point3::origin);
-        record.start_mm = [believed.x, believed.y, believed.z];
-        let mut dq = Joints::default();
-        let mut last_photo = feed.latest()?.map_or(0, |s| s.index);
-        let (mut errors, mut latencies, mut photos) = (Vec::new(), Vec::new(), 0usize);
-        let mut ended: Option<String> = None;
-        let mut ended_at: Option<Instant> = None;
-        let color = mover.color.clone();
-        let mut next = |_: usize, _: f64, last: &Joints| -> Option<Joints> {
-            let now = Instant::now();
-            let now_s = feed.seconds(now);
-            if let Ok(Some(shot)) = feed.latest() {
-                if shot.index != last_photo {
-                    last_photo = shot.index;
-                    photos += 1;
-                    let t_shot = feed.seconds(shot.taken);
-                    let expected = track.predict(t_shot).unwrap_or_else(Point3::origin);
-                    let found = shot
-                        .frame
-                        .detections
-                        .iter()
-                        .filter(|d| d.color == color)
-                        .filter_map(|d| d.robot_mm)
-                        .map(|p| (p, (p - expected).xy().norm()))
-                        .filter(|(_, d)| *d < MATCH_MM)
-                        .min_by(|a, b| a.1.total_cmp(&b.1));
-                    if let Some((p, _)) = found {
-                        track.push(t_shot, p);
-                        latencies.push((now - shot.taken).as_secs_f64() * 1e3);
-                    }
-                }
+        Ok((record, seen))
+    }
+
+    /// The next colour from `turn` on, in the config's order, that has something to pick among `seen` (its index).
+    fn next_color(&self, report: &RunReport, seen: &[usize], turn: usize) -> Option<usize> {
+        let colors = &self.config.colors;
+        (0..colors.len())
+            .map(|k| (turn + k) % colors.len())
+            .find(|&k| report.objects.iter().any(|o| pickable(o, seen) && o.color == colors[k].name))
+    }
+
+    /// Whether `empty` photos in a row with nothing picked end the run: `cell.empty_photos` of them, unless watching.
+    fn done_after(&self, empty: u32, options: &Options) -> bool {
+        empty >= self.config.cell.empty_photos && !options.watch
+    }
+
+    /// Waits `cell.empty_wait_s` before looking at a board with nothing to pick again (the time counted as waiting).
+    fn wait_empty(&self, time: &mut TimeBreakdown) -> Result<()> {
+        let t = Instant::now();
+        self.wait(Duration::from_secs_f64(self.config.cell.empty_wait_s))?;
+        time.waiting += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Picks the objects of the pass's colour that its photo showed, each time the one nearest the hand, until none
+    /// is left or something is seen moving (followed and picked first; the rest waits for the next photo). Whether
+    /// the arm went for anything.
+    fn pick_color(
+        &mut self,
+        run: &Run,
+        report: &mut RunReport,
+        seen: &[usize],
+        color: &str,
+        record: &mut PassRecord,
+    ) -> Result<bool> {
+        let mut todo: Vec<usize> =
+            report.objects.iter().filter(|o| pickable(o, seen) && o.color == color).map(|o| o.id).collect();
+        (self.log)(&format!(
+            "pass {}: {} object(s) seen, picking {} {color}",
+            record.pass,
+            record.detected,
+            todo.len()
+        ));
+        let mut moved = false;
+        while !todo.is_empty() {
+            if self.follow_movers(run, report)? {
+                // Whatever else moved meanwhile is looked at again after the next photo.
+                return Ok(true);
             }
-            if ended.is_none() {
-                ended_at = Some(now);
-                let (t_last, _) = track.latest()?;
-                if now_s - t_last > LOST_S {
-                    ended = Some("lost".into());
-                } else if track.still_for(STILL_MM) >= tc.still_s {
-                    ended = Some("still".into());
-                } else if began.elapsed().as_secs_f64() > tc.max_follow_s {
-                    ended = Some("timeout".into());
-                }
-            }
-            let hand = Point3::from(follower.kin.fk(last).position_mm);
-            let (q, next_dq) = if ended.is_some() {
-                // Slow to rest within the acceleration limits, then end.
-                if dq.0.iter().all(|v| v.abs() < 1e-3) {
-                    return None;
-                }
-                follower.step(last, &dq, &hand, &Vector3::zeros())
-            } else {
-                let object = track.predict(now_s)?;
-                errors.push((hand - object).xy().norm());
-                let v = track.velocity();
-                follower.step(last, &dq, &(object + Vector3::z() * tc.height_mm), &Vector3::new(v.x, v.y, 0.0))
-            };
-            dq = next_dq;
-            Some(q)
-        };
-        let result = self.arm.follow(&mut next, self.stop);
-        record.ended = match result {
-            Ok(_) => ended.unwrap_or_else(|| "lost".into()),
-            Err(ArmError::Refused { reason, .. }) => format!("stopped: a goal was refused: {reason}"),
-            Err(e) => return Err(e.into()),
-        };
-        record.ended_s = (ended_at.unwrap_or_else(Instant::now) - start).as_secs_f64();
-        record.cycles = errors.len();
-        record.mean_error_mm = errors.iter().sum::<f64>() / errors.len().max(1) as f64;
-        record.max_error_mm = errors.iter().copied().fold(0.0, f64::max);
-        record.latency_ms_mean = latencies.iter().sum::<f64>() / latencies.len().max(1) as f64;
-        record.latency_ms_max = latencies.iter().copied().fold(0.0, f64::max);
-        record.photo_rate_hz = photos as f64 / began.elapsed().as_secs_f64().max(1e-3);
-        Ok((record, seen(&track)))
+            let Some(id) = self.take_nearest(&run.planner, report, &mut todo)? else { break };
+            let others = neighbours(&run.planner, report, seen, id);
+            moved |= self.attempt(run, report, id, &others)?;
+            record.attempted.push(id);
+        }
+        Ok(moved)
+    }
+
+    /// The object of `todo` nearest the hand, taken off the list.
+    fn take_nearest(&mut self, planner: &Planner, report: &RunReport, todo: &mut Vec<usize>) -> Result<Option<usize>> {
+        let here = self.hand(planner)?;
+        let places: Vec<(usize, Point3<f64>)> =
+            todo.iter().map(|&id| (id, Point3::from(report.objects[id].robot_mm))).collect();
+        Ok(nearest(&here, &places).map(|i| todo.swap_remove(i)))
+    }
+
+    /// Tries to pick object `id` with `neighbours` (position and half width, mm) beside it, and notes when it was
+    /// sorted; whether the arm moved for it (it did not if the pick was skipped).
+    pub(super) fn attempt(
+        &mut self,
+        run: &Run,
+        report: &mut RunReport,
+        id: usize,
+        neighbours: &[(Point3<f64>, f64)],
+    ) -> Result<bool> {
+        let tries = report.objects[id].attempts.len();
+        self.pick(&run.planner, &mut report.objects[id], neighbours, &mut report.time_s)?;
+        if report.objects[id].outcome == Outcome::Sorted {
+            report.last_sorted_s = run.start.elapsed().as_secs_f64();
+        }
+        Ok(report.objects[id].attempts.len() > tries)
+    }
+
+    /// Where the gripper's grasp point is now (robot frame, mm).
+    pub(super) fn hand(&mut self, planner: &Planner) -> Result<Point3<f64>> {
+        Ok(planner.grasp_point(&self.arm.read_state()?.joints))
     }
 
     /// A newly seen object, on the board.
-    fn new_object(&self, id: usize, color: &str, kind: Kind, at: Point3<f64>, pass: usize) -> ObjectRecord {
+    pub(super) fn new_object(&self, id: usize, color: &str, kind: Kind, at: Point3<f64>, pass: usize) -> ObjectRecord {
         ObjectRecord {
             id,
             color: color.to_string(),
@@ -609,14 +287,12 @@ impl<T: Transport> Cell<'_, T> {
                 if matched[k].is_some() {
                     continue;
                 }
-                matched[k] = report
+                let candidates = report
                     .objects
                     .iter()
                     .filter(|o| o.color == d.color && on_board(o) && !matched.contains(&Some(o.id)))
-                    .map(|o| (o.id, (Point3::from(o.robot_mm) - p).xy().norm()))
-                    .filter(|(_, dist)| *dist < limit)
-                    .min_by(|a, b| a.1.total_cmp(&b.1))
-                    .map(|(id, _)| id);
+                    .map(|o| (o.id, (Point3::from(o.robot_mm) - p).xy().norm()));
+                matched[k] = nearest_within(candidates, limit);
             }
         }
         let mut seen = Vec::with_capacity(located.len());
@@ -735,31 +411,30 @@ impl<T: Transport> Cell<'_, T> {
         Ok(())
     }
 
-    /// Opens or closes the gripper and waits until it stops moving (or `cell.gripper_s` passes): where it is (deg),
-    /// and whether it had stopped.
+    /// Opens or closes the gripper and waits until it stops moving (`GRIPPER_SETTLED_READS` reads in a row within
+    /// `GRIPPER_SETTLED_DEG`, one every `GRIPPER_POLL`) or `cell.gripper_s` passes: where it is (deg), and whether it
+    /// had stopped.
     fn gripper(&mut self, open: bool) -> Result<(f64, bool)> {
         self.arm.gripper(open)?;
         let deadline = Instant::now() + Duration::from_secs_f64(self.config.cell.gripper_s);
         let mut last = f64::NAN;
         let mut still = 0;
         loop {
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(GRIPPER_POLL);
             let now = self.arm.read_state()?.gripper_rad.to_degrees();
-            still = if (now - last).abs() < 0.3 { still + 1 } else { 0 };
+            still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
             last = now;
-            if still >= 3 || Instant::now() >= deadline {
-                return Ok((now, still >= 3));
+            if still >= GRIPPER_SETTLED_READS || Instant::now() >= deadline {
+                return Ok((now, still >= GRIPPER_SETTLED_READS));
             }
-            if self.stop.load(Ordering::Relaxed) {
-                return Err(ArmError::Interrupted.into());
-            }
+            self.check_stop()?;
         }
     }
 
     /// A checked joint move from where the arm is to `to`.
     fn go(&mut self, planner: &Planner, to: Joints) -> Result<()> {
         let here = self.arm.read_state()?.joints;
-        if here.max_abs_diff(&to) < 1e-3 {
+        if here.max_abs_diff(&to) < AT_GOAL_RAD {
             return Ok(());
         }
         let setpoints = planner.joint_move(here, to).map_err(|e| anyhow::anyhow!("moving to park: {e}"))?;
@@ -771,11 +446,37 @@ impl<T: Transport> Cell<'_, T> {
     fn wait(&self, d: Duration) -> Result<()> {
         let end = Instant::now() + d;
         while Instant::now() < end {
-            if self.stop.load(Ordering::Relaxed) {
-                return Err(ArmError::Interrupted.into());
-            }
-            std::thread::sleep(Duration::from_millis(20));
+            self.check_stop()?;
+            std::thread::sleep(STOP_POLL);
         }
         Ok(())
     }
+
+    /// An error if Ctrl-C has been pressed.
+    fn check_stop(&self) -> Result<()> {
+        match self.stop.load(Ordering::Relaxed) {
+            true => Err(ArmError::Interrupted.into()),
+            false => Ok(()),
+        }
+    }
+}
+
+/// Whether an object can be picked in this pass: on the board and seen in its photo.
+fn pickable(o: &ObjectRecord, seen: &[usize]) -> bool {
+    o.outcome == Outcome::OnBoard && seen.contains(&o.id)
+}
+
+/// What is beside object `id` (position and half width, mm): everything else the pass's photo showed, but what has
+/// been sorted since.
+fn neighbours(planner: &Planner, report: &RunReport, seen: &[usize], id: usize) -> Vec<(Point3<f64>, f64)> {
+    seen.iter()
+        .map(|&n| &report.objects[n])
+        .filter(|o| o.id != id && o.outcome != Outcome::Sorted)
+        .map(|o| (Point3::from(o.robot_mm), planner.half_width_mm(o.kind)))
+        .collect()
+}
+
+/// The item of `candidates` (each with its distance) nearest, if closer than `limit`.
+pub(super) fn nearest_within<I>(candidates: impl Iterator<Item = (I, f64)>, limit: f64) -> Option<I> {
+    candidates.filter(|(_, d)| *d < limit).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(item, _)| item)
 }

@@ -1,6 +1,7 @@
 //! Start-up checks of a real cell before anything moves: the stored registration must agree with what the camera
 //! sees now (a bumped camera or board would send the arm to the wrong places), or be made again on request.
 
+use super::tuning::{AGREE_DEG, AGREE_MM};
 use crate::config::Config;
 use crate::vision::board::Pattern;
 use crate::vision::registration;
@@ -9,10 +10,6 @@ use crate::InputError;
 use anyhow::Result;
 use opencv::core::Mat;
 use opencv::imgproc;
-
-/// The stored registration may differ from a fresh one by this much and still be trusted (mm, degrees).
-const AGREE_MM: f64 = 3.0;
-const AGREE_DEG: f64 = 0.5;
 
 /// Registers the camera from `photo` and compares with `camera.extrinsics`; with `register`, saves the fresh one
 /// instead. A photo in which the board is hidden (by objects on it) cannot check anything: it is said so, and the

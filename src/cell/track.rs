@@ -3,6 +3,7 @@
 //! object's own plus a proportional correction, capped) turned into joint velocities by damped least squares near
 //! singularities, capped by the joint speed and acceleration limits. Pure: no I/O.
 
+use super::tuning::{CHAIN_RMS_MM, CHAIN_S, CHAIN_STEP_MM, KEEP_S, MAX_MISSES, VELOCITY_S};
 use crate::kinematics::{Joints, Kinematics, SingularityGuard};
 use crate::trajectory::MotionLimits;
 use crate::vision::detect::Kind;
@@ -15,10 +16,6 @@ pub struct Track {
     /// (time s, position mm), oldest first, at most `KEEP_S` old.
     sightings: VecDeque<(f64, Point3<f64>)>,
 }
-
-/// Sightings kept (s), and those the velocity is fitted over.
-const KEEP_S: f64 = 3.0;
-const VELOCITY_S: f64 = 0.6;
 
 impl Track {
     /// Adds a sighting at `t_s`.
@@ -139,14 +136,6 @@ pub struct Mover {
     pub kind: Kind,
     pub track: Track,
 }
-
-/// Sightings of one object in consecutive photos are at most this far apart (mm), and a mover's chain of them spans
-/// at least `CHAIN_S` and fits a straight line within `CHAIN_RMS_MM`.
-const CHAIN_STEP_MM: f64 = 30.0;
-const CHAIN_S: f64 = 0.3;
-const CHAIN_RMS_MM: f64 = 3.0;
-/// Photos in a row a chained object may be missing from.
-const MAX_MISSES: usize = 2;
 
 /// An object of the latest photo that has been moving at `min_speed_mm_s` or more: chained back through the
 /// earlier photos (nearest of its colour, a step at most `CHAIN_STEP_MM`, missing from at most `MAX_MISSES` photos

@@ -1,0 +1,113 @@
+//! The cell's tuning constants in one place: what each is, its unit, and why it has that value. What a user may want
+//! to change is a config key (`[cell]`, `[tracking]`, `[gripper]`); these follow from the hardware, from how precisely
+//! objects are located, or from the rest of the design. The figures they are set against: 20 mm balls, location
+//! within 1 mm in a photo, an XM430 encoder count of 0.088 deg, photos at 6 per second while sorting and up to
+//! `tracking.max_fps` (15) while following.
+
+use std::time::Duration;
+
+// Knowing objects again from photo to photo.
+
+/// A detection within this horizontal distance (mm) of a known object of its colour is that object. Far above
+/// the location error, so an object that has not moved is always found again, and below a ball's diameter (20 mm),
+/// so two touching balls are never taken for one.
+pub const SAME_OBJECT_MM: f64 = 15.0;
+
+/// A known object no longer where it was, and a new detection of its colour within this distance (mm): the object
+/// moved there (pushed by a finger, rolled) rather than a new one arriving. About the board's length (275 mm): a
+/// known object turning up elsewhere on the board is far more likely than a new one of its colour.
+pub const MOVED_MM: f64 = 250.0;
+
+/// An object seen moving is the known object of its colour (not yet sorted) nearest to it within this distance (mm),
+/// else a new one. Smaller than `MOVED_MM`: a mover is matched from where it is seen moving, which is near where the
+/// last pass's photo saw it (seconds earlier, at the tens of mm/s that are followed).
+pub const MOVER_KNOWN_MM: f64 = 150.0;
+
+// The camera feed and following moving objects.
+
+/// Photos per second while nothing is followed. Enough to notice a mover (a chain of 4 sightings over
+/// `CHAIN_S` takes well under a second), few enough that rendering and detection leave the cores to the control
+/// loop.
+pub const IDLE_FPS: f64 = 6.0;
+
+/// How much of the past the feed keeps (s): more than the oldest photo a mover's chain reaches back to
+/// (`2 * CHAIN_S + 0.3` s).
+pub const HISTORY_S: f64 = 2.0;
+
+/// While following: a sighting farther than this (mm, horizontal) from where the followed object was expected is
+/// another object. A ball at the hand's top speed (150 mm/s) moves 10 mm between photos at 15 per second: this
+/// leaves room for the prediction's error and the photo's latency. Also the radius around a low hand in which a
+/// moving object is the one it holds or has just let go of, and is not followed.
+pub const MATCH_MM: f64 = 40.0;
+
+/// Below this height (mm) the hand may hold, or have just let go of, an object: between a grasp's approach height
+/// (`cell.approach_mm`, 50, above a grasp point 10 mm up) and the park pose, where it holds nothing.
+pub const HAND_LOW_MM: f64 = 120.0;
+
+/// With no sighting for this long (s) the followed object is lost: over 20 photos at the following rate, far longer
+/// than the arm hides an object passing over it.
+pub const LOST_S: f64 = 1.5;
+
+/// Within this distance (mm, horizontal) of its last sighting an object counts as not moving (for
+/// `tracking.still_s`): twice the location error, so noise does not keep a still object "moving".
+pub const STILL_MM: f64 = 2.0;
+
+/// When the follow has ended, the arm slows until every joint moves slower than this (rad/s, 0.06 deg/s): at rest.
+pub const AT_REST_RAD_S: f64 = 1e-3;
+
+/// Sightings a track keeps (s): longer than `tracking.still_s` (1 s), which is measured over them. The latest
+/// stretch the velocity is fitted over (s): 4 to 10 photos (at 6 to 15 per second), enough to average the location
+/// noise, short enough to follow a change of speed.
+pub const KEEP_S: f64 = 3.0;
+pub const VELOCITY_S: f64 = 0.6;
+
+/// Sightings of one object in consecutive photos are at most this far apart (mm): an object at the hand's top
+/// speed (150 mm/s) moves 25 mm between photos at 6 per second.
+pub const CHAIN_STEP_MM: f64 = 30.0;
+/// A mover's chain of sightings spans at least this long (s), and fits a straight line within `CHAIN_RMS_MM`
+/// (mm): a ball set down or knocked for an instant, or seen lifted in the gripper, does not move steadily for 0.3 s.
+pub const CHAIN_S: f64 = 0.3;
+pub const CHAIN_RMS_MM: f64 = 3.0;
+/// Photos in a row a chained object may be missing from: the arm passing over it hides it for a photo or two.
+pub const MAX_MISSES: usize = 2;
+
+// Grasping.
+
+/// Finger thickness (mm), and the room (mm) to leave between a finger and a neighbour. The room is twice the
+/// location error.
+pub const FINGER_MM: f64 = 6.0;
+pub const FINGER_ROOM_MM: f64 = 2.0;
+
+/// Pitches tried for a grasp, from straight down (90 deg) to `cell.min_grasp_pitch_deg`, this far apart (deg): a
+/// handful of inverse kinematics solves per pick, and a pitch within 5 deg of the steepest one that reaches.
+pub const PITCH_STEP_DEG: f64 = 5.0;
+
+/// While the gripper moves, its position is read this often: 30 reads in `cell.gripper_s` (0.6 s), each a
+/// millisecond or two of a 1 Mbps bus.
+pub const GRIPPER_POLL: Duration = Duration::from_millis(20);
+/// Two reads of the gripper less than this apart (deg) are "still": over three encoder counts, so a count of
+/// noise is not motion, and far less than a closing gripper moves in `GRIPPER_POLL`.
+pub const GRIPPER_SETTLED_DEG: f64 = 0.3;
+/// The gripper has stopped (closed on an object or on itself, or open) after this many still reads in a row
+/// (60 ms), not when it merely slows at the end of its profile.
+pub const GRIPPER_SETTLED_READS: u32 = 3;
+
+/// Closed on an object, the gripper pushes with at least this share of `gripper.current_limit_ma` (current-based
+/// position mode squeezes with up to the limit); closing on nothing it needs much less once the fingers stop.
+pub const HOLDING_CURRENT: f64 = 0.3;
+
+// Moving and waiting.
+
+/// A joint within this (rad) of its goal is there, and no move is planned: under one encoder count (0.0015 rad).
+pub const AT_GOAL_RAD: f64 = 1e-3;
+
+/// While waiting, Ctrl-C is looked at this often: a stop is felt at once.
+pub const STOP_POLL: Duration = Duration::from_millis(20);
+
+// Start-up.
+
+/// The stored registration may differ from a fresh one by this much (mm, deg) and still be trusted. Registration
+/// repeats within 0.04 mm and 0.012 deg on a rendered scene (a real camera is noisier); 3 mm off still centres a
+/// 20 mm ball between fingers open 40 mm, and 0.5 deg moves a point 300 mm away by 2.6 mm, about as much.
+pub const AGREE_MM: f64 = 3.0;
+pub const AGREE_DEG: f64 = 0.5;
