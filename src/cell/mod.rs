@@ -1,5 +1,5 @@
 //! The sorting cell: planning picks, the sorting loop and its report, the camera feed beside the motion, following
-//! moving objects, and the per-frame perception and planning of `dry-run`.
+//! moving objects, the per-frame perception and planning of `dry-run`, and the cell's tuning constants.
 
 pub mod dry_run;
 pub mod feed;
