@@ -1,0 +1,431 @@
+//! The command line's grammar: every command, flag and positional, with the help `sorter <cmd> --help` prints, and
+//! the few flags whose text needs reading (a board pattern, a fault spec) turned into the library's values.
+
+use anyhow::Result;
+use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
+use sorter::config::{Config, DEFAULT_PATH};
+use sorter::kinematics::Joints;
+use sorter::sim::photos::Lens;
+use sorter::sim::servos::Faults;
+use sorter::vision::board::Pattern;
+use sorter::vision::calibration::Model;
+use sorter::InputError;
+use std::path::PathBuf;
+
+/// Vision-guided colour sorting on an OpenManipulator-X.
+#[derive(Parser)]
+#[command(name = "sorter", version, about)]
+pub struct Cli {
+    /// The cell's configuration file: arm, servos, camera, board, colours and bins.
+    #[arg(long, global = true, default_value = DEFAULT_PATH)]
+    pub config: PathBuf,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The commands, in the order `sorter --help` lists them.
+#[derive(Subcommand)]
+pub enum Command {
+    /// Kinematics by hand: forward, inverse, Jacobian.
+    #[command(subcommand)]
+    Kin(Kin),
+    /// The Dynamixel bus: find servos, serve a simulated arm, time the control cycle.
+    #[command(subcommand)]
+    Bus(Bus),
+    /// Camera intrinsics from photos of the checkerboard; writes calib/camera.yml and a coverage picture.
+    Calibrate(CalibrateArgs),
+    /// The camera's pose from one photo of the board on the table; writes calib/extrinsics.yml.
+    Register(RegisterArgs),
+    /// The sorting cell. Without --port, the simulated cell (servos on a pseudo-terminal, a rendered camera).
+    Run(RunArgs),
+    /// Coloured objects in one photo, with their robot-frame positions when the camera is calibrated and registered.
+    Detect(DetectArgs),
+    /// The perception pipeline on recorded frames: each frame's detections and robot-frame positions; moves nothing.
+    DryRun(DryRunArgs),
+    /// The simulated cell: rendered photos.
+    #[command(subcommand)]
+    Sim(Sim),
+    /// One smooth move: reads where the arm is, enables torque and streams a quintic to the target.
+    Move(MoveArgs),
+}
+
+/// `sorter kin ...`: the arm's geometry from the config, no hardware.
+#[derive(Subcommand)]
+pub enum Kin {
+    /// Forward kinematics: the grasp point and pitch for joint angles (degrees).
+    #[command(allow_negative_numbers = true)]
+    Fk(FkArgs),
+    /// Inverse kinematics: joint angles (degrees) for a grasp point (mm) and pitch (degrees, 90 = pointing down).
+    #[command(allow_negative_numbers = true)]
+    Ik(IkArgs),
+    /// The geometric Jacobian (6x4) and manipulability at joint angles (degrees).
+    #[command(allow_negative_numbers = true)]
+    Jacobian(JacobianArgs),
+}
+
+/// Four joint angles as positionals.
+#[derive(Args)]
+pub struct JointArgs {
+    /// Base (waist) angle in degrees; 0 faces the robot frame's +x, positive turns left.
+    pub q1: f64,
+    /// Shoulder angle in degrees; 0 is the init pose (upper arm up), positive tilts the arm down.
+    pub q2: f64,
+    /// Elbow angle in degrees; 0 is the init pose (forearm horizontal), positive tilts down.
+    pub q3: f64,
+    /// Wrist angle in degrees; 0 is the init pose (hand horizontal), positive tilts down.
+    pub q4: f64,
+}
+
+impl JointArgs {
+    /// The angles as joints (radians inside).
+    pub fn joints(&self) -> Joints {
+        Joints::from_deg([self.q1, self.q2, self.q3, self.q4])
+    }
+}
+
+/// `sorter kin fk`.
+#[derive(Args)]
+pub struct FkArgs {
+    #[command(flatten)]
+    pub joints: JointArgs,
+    /// Print one JSON document instead of text: position_mm, pitch_deg, transform (4x4), frames_mm, joints_deg,
+    /// refused (null, or why the arm cannot be there).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter kin ik`.
+#[derive(Args)]
+pub struct IkArgs {
+    /// Grasp point x in mm (robot frame: forward from the base axis).
+    pub x: f64,
+    /// Grasp point y in mm (robot frame: to the left).
+    pub y: f64,
+    /// Grasp point z in mm above the table.
+    pub z: f64,
+    /// Hand pitch in degrees below the horizontal (90 = pointing straight down, 0 = level).
+    pub pitch: f64,
+    /// Choose the valid solution nearest these joint angles (degrees); default the init pose (all zeros).
+    #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true)]
+    pub near: Option<Vec<f64>>,
+    /// Print one JSON document instead of text: joints_deg (the chosen solution) and solutions [{branch,
+    /// joints_deg, refused}].
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter kin jacobian`.
+#[derive(Args)]
+pub struct JacobianArgs {
+    #[command(flatten)]
+    pub joints: JointArgs,
+    /// Print one JSON document instead of text: jacobian (6x4), manipulability (mm^4), singularity_threshold,
+    /// near_singularity (null or the reason).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter bus ...`: the servos' serial bus, real or simulated.
+#[derive(Subcommand)]
+pub enum Bus {
+    /// Find servos: id, model and firmware of every servo that answers a broadcast ping.
+    Scan(ScanArgs),
+    /// Serve a simulated arm (the config's five XM430-W350s) on a pseudo-terminal until interrupted.
+    Sim(BusSimArgs),
+    /// Control-cycle timing: sync write of goals (the present positions: nothing moves) + sync read of positions.
+    Bench(BenchArgs),
+}
+
+/// `sorter bus scan`.
+#[derive(Args)]
+pub struct ScanArgs {
+    /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
+    #[arg(long)]
+    pub port: String,
+    /// Baud rate to ping at (default: the config's servos.baud; new servos ship at 57600).
+    #[arg(long)]
+    pub baud: Option<u32>,
+    /// Print one JSON document instead of text: port, baud, servos [{id, model, firmware}].
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter bus sim`.
+#[derive(Args)]
+pub struct BusSimArgs {
+    /// Also make a symlink at this path to the pseudo-terminal, for a stable name (replaced if it exists, removed
+    /// on exit).
+    #[arg(long)]
+    pub link: Option<PathBuf>,
+    /// Faults to inject, e.g. `drop=0.01,corrupt=0.01,delay=0.02:3ms,silent=13,seed=7` (default: none).
+    ///
+    /// A comma-separated list of KEY=VALUE: `drop=RATE` and `corrupt=RATE` drop or bit-flip bytes with that
+    /// probability (0 to 1, each byte, both directions); `delay=RATE:DURATION` holds a reply back by DURATION
+    /// (`3ms`, `500us`, `1s`) with probability RATE; `silent=ID` makes that servo never answer (it still acts on
+    /// instructions; repeatable); `seed=N` makes the faults repeat for a seed (default 0).
+    #[arg(long)]
+    pub faults: Option<String>,
+}
+
+/// `sorter bus bench`.
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
+    #[arg(long)]
+    pub port: String,
+    /// Control cycles to time (at least 1).
+    #[arg(long, default_value_t = 1000)]
+    pub cycles: usize,
+    /// Print one JSON document instead of text: cycles, hz, cycle_us {p50, p99, max}, wire_us, wire_limit_hz, baud.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter calibrate`.
+#[derive(Args)]
+pub struct CalibrateArgs {
+    /// Folder of photos of the board in varied poses (15 to 20 is plenty; at least 5 must show the board).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// Inner corners as OpenCV counts them, COLSxROWS (default: the config's board.inner_corners).
+    #[arg(long)]
+    pub pattern: Option<String>,
+    /// Square size in mm (default: the config's board.square_mm).
+    #[arg(long)]
+    pub square_mm: Option<f64>,
+    /// The lens model to fit: pinhole (k1 k2 p1 p2 k3) or fisheye (k1 k2 k3 k4).
+    #[arg(long, value_enum, default_value_t = ModelArg::Pinhole)]
+    pub model: ModelArg,
+    /// Where to write the calibration (default: the config's camera.calibration); the coverage picture goes next
+    /// to it as STEM_coverage.png.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print one JSON document instead of text: rms_px, images_used, images_rejected, per_view_errors,
+    /// camera_matrix, distortion, distortion_model, image_size, output, coverage.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter register`.
+#[derive(Args)]
+pub struct RegisterArgs {
+    /// Photo of the empty board lying in its place on the table, taken by the calibrated camera.
+    pub image: PathBuf,
+    /// The camera calibration (default: the config's camera.calibration).
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
+    /// Where to write the registration (default: the config's camera.extrinsics).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print one JSON document instead of text: camera_from_board (4x4, mm), reprojection_error_px,
+    /// camera_position_robot_mm, reordered, hint_distance_mm, output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter run`.
+#[derive(Args)]
+pub struct RunArgs {
+    /// Serial port of the arm's bus (e.g. /dev/ttyUSB0): run the real arm and camera. Without it the simulated
+    /// cell runs in this process.
+    #[arg(long)]
+    pub port: Option<String>,
+    /// With --port: a V4L2 camera index or path, or a folder of images (default: the config's camera.source).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// With --port: register the camera again from its first photo (of the empty board) and save it.
+    #[arg(long)]
+    pub register: bool,
+    /// Without --port: the simulated cell's objects (default: scenarios/demo.toml).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Without --port: faults injected on the simulated bus, e.g. `drop=0.01,corrupt=0.01,seed=3`; the syntax is
+    /// that of `sorter bus sim --faults` (default: none).
+    #[arg(long)]
+    pub faults: Option<String>,
+    /// Keep photographing an empty board instead of stopping (until Ctrl-C).
+    #[arg(long)]
+    pub watch: bool,
+    /// Keep every photo with its detections drawn in this folder (pass_001.png...).
+    #[arg(long, value_name = "DIR")]
+    pub annotate: Option<PathBuf>,
+    /// Print the run report as one JSON document instead of the text summary (the progress log stays on stderr).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The calibration files that turn pixels into robot-frame positions, for `detect` and `dry-run`.
+#[derive(Args)]
+pub struct LocalizerArgs {
+    /// The camera calibration (default: the config's camera.calibration, used when it and the registration both
+    /// exist; without them, positions are in pixels only).
+    #[arg(long)]
+    pub calib: Option<PathBuf>,
+    /// The registration (default: the config's camera.extrinsics, used when it and the calibration both exist).
+    #[arg(long)]
+    pub extrinsics: Option<PathBuf>,
+}
+
+/// `sorter detect`.
+#[derive(Args)]
+pub struct DetectArgs {
+    /// The photo to search (any format OpenCV reads).
+    pub image: PathBuf,
+    #[command(flatten)]
+    pub files: LocalizerArgs,
+    /// Search the whole photo, not only the board.
+    #[arg(long)]
+    pub no_board: bool,
+    /// Write the photo with the detections drawn on it.
+    #[arg(long, value_name = "OUT.png")]
+    pub annotate: Option<PathBuf>,
+    /// Write each colour's mask (mask_COLOUR.png) into this folder, to tune the HSV ranges.
+    #[arg(long, value_name = "DIR")]
+    pub masks: Option<PathBuf>,
+    /// Print the HSV spread of this region (pixels) and a range that covers it, to set a colour's range.
+    #[arg(long, num_args = 4, value_names = ["X", "Y", "W", "H"])]
+    pub hsv: Option<Vec<i32>>,
+    /// Print one JSON document instead of text: image, detections [{color, kind, pixel, radius_px, color_share,
+    /// robot_mm}], rejected [{pixel, reason}], and hsv with --hsv.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter dry-run`.
+#[derive(Args)]
+pub struct DryRunArgs {
+    /// Folder of frames (e.g. written by `sorter sim render`).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// Write each frame with its detections drawn into this folder (not the frames' own folder).
+    #[arg(long, value_name = "DIR")]
+    pub annotate: Option<PathBuf>,
+    #[command(flatten)]
+    pub files: LocalizerArgs,
+    /// Print one JSON document instead of text: frames [{file, detections, passes}], or {file, error} for a frame
+    /// that could not be used.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter move`.
+#[derive(Args)]
+#[command(group(ArgGroup::new("target").required(true).args(["joints", "pose"])))]
+pub struct MoveArgs {
+    /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
+    #[arg(long)]
+    pub port: String,
+    /// Target joint angles q1..q4 in degrees, within the config's joint limits.
+    #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true)]
+    pub joints: Option<Vec<f64>>,
+    /// Target grasp point (mm, robot frame) and pitch (degrees, 90 = pointing down); the IK solution nearest where
+    /// the arm is.
+    #[arg(long, num_args = 4, value_names = ["X", "Y", "Z", "PITCH"], allow_negative_numbers = true)]
+    pub pose: Option<Vec<f64>>,
+    /// Open or close the gripper after the move.
+    #[arg(long)]
+    pub gripper: Option<GripperArg>,
+    /// Take at least this long (seconds); by default as fast as the configured limits allow.
+    #[arg(long, default_value_t = 0.0)]
+    pub duration: f64,
+}
+
+/// `sorter sim ...`: the simulated cell's camera.
+#[derive(Subcommand)]
+pub enum Sim {
+    /// Write rendered frames of a scenario from the cell camera, with their ground truth (truth.json), and with
+    /// --calibration-views, photos of a hand-held board for `calibrate`.
+    Render(RenderArgs),
+}
+
+/// `sorter sim render`.
+#[derive(Args)]
+pub struct RenderArgs {
+    /// The objects (default: none, an empty board).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Folder to write the photos and truth.json into (made if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames of the scenario, 1/fps apart from t = 0.
+    #[arg(long, default_value_t = 1)]
+    pub frames: usize,
+    /// Frames per second of scenario time (above 0): moving and appearing objects are where they are at each
+    /// frame's time.
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// Also this many photos of a hand-held board in varied poses.
+    #[arg(long, default_value_t = 0)]
+    pub calibration_views: usize,
+    /// The simulated camera's lens.
+    #[arg(long, value_enum, default_value_t = ModelArg::Pinhole)]
+    pub lens: ModelArg,
+    /// Seed of the sensor noise, lighting variation and calibration poses: the same seed renders the same photos.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// A camera lens model, for `calibrate --model` and `sim render --lens`.
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ModelArg {
+    /// The pinhole model with radial and tangential distortion (k1 k2 p1 p2 k3).
+    Pinhole,
+    /// The fisheye model (k1 k2 k3 k4).
+    Fisheye,
+}
+
+impl From<ModelArg> for Model {
+    fn from(m: ModelArg) -> Model {
+        match m {
+            ModelArg::Pinhole => Model::Pinhole,
+            ModelArg::Fisheye => Model::Fisheye,
+        }
+    }
+}
+
+impl From<ModelArg> for Lens {
+    fn from(m: ModelArg) -> Lens {
+        match m {
+            ModelArg::Pinhole => Lens::Pinhole,
+            ModelArg::Fisheye => Lens::Fisheye,
+        }
+    }
+}
+
+/// The gripper's state after `move`.
+#[derive(Clone, Copy, ValueEnum)]
+pub enum GripperArg {
+    /// Open to the config's gripper.open_deg.
+    Open,
+    /// Close to the config's gripper.closed_deg (stopping on an object at the current limit).
+    Closed,
+}
+
+/// "10x4" as a pattern of the config's square size (or `square_mm`).
+pub fn pattern(config: &Config, text: Option<&str>, square_mm: Option<f64>) -> Result<Pattern> {
+    let [cols, rows] = match text {
+        None => config.board.inner_corners,
+        Some(t) => {
+            let bad = || InputError(format!("--pattern {t}: expected COLSxROWS inner corners, e.g. 10x4"));
+            let (c, r) = t.split_once(['x', 'X']).ok_or_else(bad)?;
+            let (c, r): (u32, u32) = (c.trim().parse().map_err(|_| bad())?, r.trim().parse().map_err(|_| bad())?);
+            if c < 2 || r < 2 {
+                return Err(bad().into());
+            }
+            [c, r]
+        }
+    };
+    let square_mm = square_mm.unwrap_or(config.board.square_mm);
+    if !(square_mm.is_finite() && square_mm > 0.0) {
+        return Err(InputError(format!("--square-mm {square_mm}: must be above 0")).into());
+    }
+    Ok(Pattern { cols, rows, square_mm })
+}
+
+/// A `--faults` spec (none: no faults).
+pub fn faults(spec: Option<&str>) -> Result<Faults> {
+    match spec {
+        Some(spec) => Ok(spec.parse().map_err(|e| InputError(format!("--faults: {e}")))?),
+        None => Ok(Faults::default()),
+    }
+}

@@ -1,0 +1,120 @@
+//! `sorter bus`: scan a bus for servos, serve a simulated arm on a pseudo-terminal, time the control cycle.
+
+use super::args::{self, BenchArgs, Bus, BusSimArgs, ScanArgs};
+use super::open::connect;
+use super::output::print_json;
+use super::STOP;
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use sorter::arm::{self, ArmError, ArmSpec};
+use sorter::config::Config;
+use sorter::dynamixel::{Client, ClientConfig};
+use sorter::InputError;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+/// Runs one `bus` subcommand.
+pub fn run(config: &Config, command: Bus) -> Result<()> {
+    match command {
+        Bus::Scan(a) => scan(config, a),
+        Bus::Sim(a) => serve(config, a),
+        Bus::Bench(a) => bench(config, a),
+    }
+}
+
+fn scan(config: &Config, ScanArgs { port, baud, json }: ScanArgs) -> Result<()> {
+    let baud = baud.unwrap_or(config.servos.baud);
+    if let Some(w) = arm::latency_warning(&port) {
+        eprintln!("{w}");
+    }
+    let link = arm::open_port(&port, baud)?;
+    let margin = Duration::from_secs_f64(config.servos.reply_margin_ms / 1e3);
+    let mut client = Client::new(link, ClientConfig { baud, margin, ..ClientConfig::default() });
+    let found = client.scan().with_context(|| format!("scanning {port}"))?;
+    if json {
+        print_json(json!({
+            "port": port,
+            "baud": baud,
+            "servos": found.iter().map(|s| json!({"id": s.id, "model": s.model, "firmware": s.firmware}))
+                .collect::<Vec<_>>(),
+        }))?;
+    } else {
+        for s in &found {
+            let alert = if s.alert { "  ALERT: hardware error" } else { "" };
+            println!("id {:3}  model {:5}  firmware {}{alert}", s.id, s.model, s.firmware);
+        }
+    }
+    if found.is_empty() {
+        bail!(
+            "no servo answered at {baud} baud on {port}: check power and cable, try the factory rate \
+             (--baud 57600) or the others (9600, 115200, 2000000...), and on a U2D2 the latency timer"
+        );
+    }
+    eprintln!("{} servo(s) at {baud} baud on {port}", found.len());
+    Ok(())
+}
+
+/// Serves the simulated arm until Ctrl-C, then says what its safety monitor saw.
+fn serve(config: &Config, BusSimArgs { link, faults }: BusSimArgs) -> Result<()> {
+    let faults = args::faults(faults.as_deref())?;
+    let handle = sorter::sim::arm_bus(config).with_faults(faults).spawn().context("starting the simulated bus")?;
+    let path = match &link {
+        Some(l) => {
+            if l.symlink_metadata().is_ok() {
+                std::fs::remove_file(l).with_context(|| format!("replacing {}", l.display()))?;
+            }
+            std::os::unix::fs::symlink(handle.path(), l)
+                .with_context(|| format!("linking {} to {}", l.display(), handle.path()))?;
+            l.display().to_string()
+        }
+        None => handle.path().to_owned(),
+    };
+    let ids = ArmSpec::from_config(config).ids();
+    println!("{path}");
+    eprintln!("simulated arm: XM430-W350 ids {ids:?} on {path}; Ctrl-C to stop");
+    while !STOP.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let violations = handle.lock().violations().to_vec();
+    handle.stop();
+    if let Some(l) = &link {
+        let _ = std::fs::remove_file(l);
+    }
+    eprintln!("stopped; the safety monitor saw {} violation(s)", violations.len());
+    for v in violations.iter().take(20) {
+        eprintln!("  {:.3} s: {}", v.time_s, v.text);
+    }
+    Ok(())
+}
+
+fn bench(config: &Config, BenchArgs { port, cycles, json }: BenchArgs) -> Result<()> {
+    if cycles == 0 {
+        return Err(InputError("--cycles must be at least 1".into()).into());
+    }
+    let mut arm = connect(config, &port)?;
+    match arm.configure() {
+        Ok(()) => {}
+        Err(e @ ArmError::TorqueOn { .. }) => eprintln!("warning: not configured, timing as is: {e}"),
+        Err(e) => return Err(e.into()),
+    }
+    let r = arm.bench(cycles)?;
+    if json {
+        return print_json(json!({
+            "cycles": r.cycles,
+            "hz": r.hz,
+            "cycle_us": {"p50": r.p50_us, "p99": r.p99_us, "max": r.max_us},
+            "wire_us": r.wire_us,
+            "wire_limit_hz": 1e6 / r.wire_us,
+            "baud": config.servos.baud,
+        }));
+    }
+    println!("{} cycles of sync write + sync read, 5 servos: {:.0} Hz", r.cycles, r.hz);
+    println!("cycle time: p50 {:.0} us, p99 {:.0} us, max {:.0} us", r.p50_us, r.p99_us, r.max_us);
+    println!(
+        "wire time at {} baud: {:.0} us per cycle, so at most {:.0} Hz on a real bus",
+        config.servos.baud,
+        r.wire_us,
+        1e6 / r.wire_us
+    );
+    Ok(())
+}

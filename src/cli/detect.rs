@@ -1,0 +1,72 @@
+//! `sorter detect`: the coloured objects in one photo, and the aids for tuning the colours' HSV ranges.
+
+use super::args::DetectArgs;
+use super::open;
+use super::output::{fmt3, print_json};
+use anyhow::{Context, Result};
+use serde_json::json;
+use sorter::config::Config;
+use sorter::vision::board;
+use sorter::vision::detect::{Detection, Detector};
+use sorter::vision::storage;
+use sorter::vision::{annotate, color};
+
+/// Detects the objects in `image` and prints them, with the drawings and HSV figures asked for.
+pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
+    let DetectArgs { image, files, no_board, annotate, masks, hsv, json } = a;
+    let localizer = open::localizer(config, files)?;
+    let bgr = board::load_color(&image)?;
+    let detector = Detector::new(config, localizer, !no_board);
+    let frame = detector.detect(&bgr).with_context(|| format!("detecting in {}", image.display()))?;
+    if let Some(out) = &annotate {
+        storage::write_png(out, &annotate::annotate(&bgr, &frame, detector.colors())?)?;
+    }
+    if let Some(dir) = &masks {
+        let (_, masks) = detector.masks(&bgr)?;
+        let size = opencv::prelude::MatTraitConst::size(&bgr)?;
+        for (k, c) in config.colors.iter().enumerate() {
+            let mask = color::full_mask(&masks, k, size.width, size.height)?;
+            storage::write_png(&dir.join(format!("mask_{}.png", c.name)), &mask)?;
+        }
+    }
+    let spread = match hsv.as_deref() {
+        Some(&[x, y, w, h]) => Some(color::hsv_spread(&bgr, opencv::core::Rect::new(x, y, w, h))?),
+        _ => None,
+    };
+    if json {
+        let mut doc = json!({
+            "image": image,
+            "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
+            "rejected": frame.rejected.iter().map(|r| json!({"pixel": [r.pixel.x, r.pixel.y], "reason": r.reason})).collect::<Vec<_>>(),
+        });
+        if let Some(s) = &spread {
+            doc["hsv"] = json!({"pixels": s.pixels, "h": s.h, "s": s.s, "v": s.v, "suggested": s.suggested_ranges()});
+        }
+        return print_json(doc);
+    }
+    for d in &frame.detections {
+        let at = d.robot_mm.map_or(String::new(), |p| format!(" at ({}) mm", fmt3(&[p.x, p.y, p.z])));
+        println!(
+            "{} {} at pixel ({:.1}, {:.1}), radius {:.1} px{at}",
+            d.color, d.kind, d.pixel.x, d.pixel.y, d.radius_px
+        );
+    }
+    for r in &frame.rejected {
+        eprintln!("  ignored at pixel ({:.0}, {:.0}): {}", r.pixel.x, r.pixel.y, r.reason);
+    }
+    println!("{} object(s) in {}", frame.detections.len(), image.display());
+    if let Some(s) = &spread {
+        println!(
+            "HSV over {} px: H {}..{} (median {}), S {}..{} ({}), V {}..{} ({}) [5th..95th percentile]",
+            s.pixels, s.h[0], s.h[2], s.h[1], s.s[0], s.s[2], s.s[1], s.v[0], s.v[2], s.v[1]
+        );
+        println!("suggested: hsv = {:?}", s.suggested_ranges());
+    }
+    if let Some(out) = annotate {
+        println!("wrote {}", out.display());
+    }
+    if let Some(dir) = &masks {
+        println!("wrote the masks into {}", dir.display());
+    }
+    Ok(())
+}

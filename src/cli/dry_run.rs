@@ -1,0 +1,83 @@
+//! `sorter dry-run`: the cell's perception and planning on recorded frames; moves nothing.
+
+use super::args::DryRunArgs;
+use super::open;
+use super::output::{fmt3, print_json, progress};
+use anyhow::Result;
+use serde_json::json;
+use sorter::cell::plan::Planner;
+use sorter::cell::{dry_run, perception};
+use sorter::config::Config;
+use sorter::vision::board;
+use sorter::vision::detect::{Detection, Detector, Frame};
+
+/// Perceives and plans every frame in `--images` and prints each frame's picks or why they would be skipped.
+pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRunArgs) -> Result<()> {
+    let localizer = open::localizer(config, files)?;
+    let files = board::image_files(&images)?;
+    let detector = Detector::new(config, localizer, true);
+    let planner = Planner::new(config);
+    let n = files.len();
+    let show = |k: usize| progress("perceiving and planning", k - 1, n, &images);
+    let plan = |frame: &Frame| dry_run::plan_passes(&planner, &detector, config, &frame.detections);
+    let frames = perception::perceive(&files, &detector, annotate.as_deref(), &show, &plan)?;
+    if json {
+        let doc: Vec<_> = frames
+            .iter()
+            .map(|f| match &f.result {
+                Ok((frame, passes)) => json!({
+                    "file": f.file,
+                    "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
+                    "passes": passes,
+                }),
+                Err(e) => json!({"file": f.file, "error": e}),
+            })
+            .collect();
+        return print_json(json!({ "frames": doc }));
+    }
+    for f in &frames {
+        let name = f.file.file_name().map_or_else(|| f.file.display().to_string(), |n| n.to_string_lossy().into());
+        let (frame, passes) = match &f.result {
+            Ok(found) => found,
+            Err(e) => {
+                println!("{name}: not used: {e}");
+                continue;
+            }
+        };
+        println!("{name}: {} object(s)", frame.detections.len());
+        let planned: std::collections::HashSet<usize> =
+            passes.iter().flat_map(|p| p.picks.iter().map(|k| k.detection)).collect();
+        for (_, d) in frame.detections.iter().enumerate().filter(|(i, _)| !planned.contains(i)) {
+            println!("  {} {} at pixel ({:.0}, {:.0}): no robot-frame position", d.color, d.kind, d.pixel.x, d.pixel.y);
+        }
+        for pass in passes {
+            for pick in &pass.picks {
+                let d = &frame.detections[pick.detection];
+                let p = d.robot_mm.map_or([f64::NAN; 3], |p| [p.x, p.y, p.z]);
+                match (&pick.plan, &pick.skipped) {
+                    (Some(s), _) => println!(
+                        "  {} {} at ({}) mm -> bin {}: pitch {:.0}, grasp joints ({}) deg, {:.2} s of motion",
+                        d.color,
+                        d.kind,
+                        fmt3(&p),
+                        pick.bin,
+                        s.pitch_deg,
+                        fmt3(&s.grasp_deg),
+                        s.durations_s.iter().sum::<f64>()
+                    ),
+                    (None, why) => println!(
+                        "  {} {} at ({}) mm: skipped, {}",
+                        d.color,
+                        d.kind,
+                        fmt3(&p),
+                        why.as_deref().unwrap_or("")
+                    ),
+                }
+            }
+        }
+    }
+    if let Some(dir) = annotate {
+        println!("wrote the annotated frames into {}", dir.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,35 @@
+//! What several commands open from their flags: the arm on a serial port, the camera's localizer from its files.
+
+use super::args::LocalizerArgs;
+use anyhow::{Context, Result};
+use sorter::arm::{self, Arm, ArmSpec};
+use sorter::config::Config;
+use sorter::vision::localize::Localizer;
+use sorter::vision::storage;
+
+/// Connects to the arm on `port`, warning about a slow FTDI latency timer.
+pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> {
+    let spec = ArmSpec::from_config(config);
+    if let Some(w) = arm::latency_warning(port) {
+        eprintln!("{w}");
+    }
+    let link = arm::open_port(port, spec.baud)?;
+    Arm::connect(link, spec).with_context(|| format!("connecting to the arm on {port}"))
+}
+
+/// The localizer from the given calibration files, or the config's if both exist; None (pixels only) otherwise.
+pub fn localizer(config: &Config, files: LocalizerArgs) -> Result<Option<Localizer>> {
+    let given = files.calib.is_some() || files.extrinsics.is_some();
+    let calib = files.calib.unwrap_or_else(|| config.camera.calibration.clone());
+    let extrinsics = files.extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
+    if !(given || calib.exists() && extrinsics.exists()) {
+        eprintln!(
+            "note: no calibration and registration ({} and {}), so no robot-frame positions; \
+             sizes from objects.min_radius_px..max_radius_px",
+            calib.display(),
+            extrinsics.display()
+        );
+        return Ok(None);
+    }
+    Ok(Some(storage::load_localizer(config, &calib, &extrinsics)?))
+}

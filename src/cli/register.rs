@@ -1,0 +1,49 @@
+//! `sorter register`: the camera's pose from one photo of the board on the table.
+
+use super::args::{self, RegisterArgs};
+use super::output::{fmt3, print_json};
+use anyhow::{Context, Result};
+use serde_json::json;
+use sorter::config::Config;
+use sorter::kinematics::rows;
+use sorter::vision::storage::{self, ExtrinsicsFile};
+use sorter::vision::{board, registration};
+
+/// Registers the camera from `image` and writes the registration.
+pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterArgs) -> Result<()> {
+    let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
+    let out = out.unwrap_or_else(|| config.camera.extrinsics.clone());
+    let camera = storage::load_camera(&calib)?;
+    let gray = board::load_gray(&image)?;
+    let pattern = args::pattern(config, None, None)?;
+    let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
+    let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
+        .with_context(|| format!("registering {}", image.display()))?;
+    storage::save_extrinsics(
+        &out,
+        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
+    )?;
+    let p = reg.camera_in_robot_mm;
+    if json {
+        return print_json(json!({
+            "camera_from_board": rows(&reg.camera_from_board.to_homogeneous()),
+            "reprojection_error_px": reg.rms_px,
+            "camera_position_robot_mm": [p.x, p.y, p.z],
+            "reordered": reg.reordered,
+            "hint_distance_mm": reg.hint_distance_mm,
+            "output": out,
+        }));
+    }
+    println!("camera at ({}) mm in the robot frame, reprojection error {:.3} px", fmt3(&[p.x, p.y, p.z]), reg.rms_px);
+    if reg.reordered {
+        println!("note: the detector listed the corners from the board's far end; reordered to match the config");
+    }
+    if reg.hint_distance_mm > 150.0 {
+        eprintln!(
+            "warning: that is {:.0} mm from camera.position_hint_mm; check the board's pose in the config",
+            reg.hint_distance_mm
+        );
+    }
+    println!("wrote {}", out.display());
+    Ok(())
+}
