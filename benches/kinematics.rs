@@ -1,4 +1,4 @@
-//! FK, IK, Jacobian and trajectory sampling speed (issue 2's targets: IK <= 1 us, FK <= 0.3 us).
+//! FK, IK, Jacobian and trajectory sampling speed (targets: IK <= 1 us, FK <= 0.3 us).
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use sorter::kinematics::{Joints, Kinematics, Pose};

@@ -2,7 +2,7 @@
 //! Jacobian, manipulability and a singularity guard.
 //!
 //! Pure math, no I/O. Lengths are millimetres and angles radians throughout this module; the CLI and the config
-//! convert degrees at the edge. Joint conventions follow `hardware.md`: q = 0 is the ROBOTIS init pose (upper arm
+//! convert degrees at the edge. Joint conventions follow `docs/hardware.md`: q = 0 is the ROBOTIS init pose (upper arm
 //! up, forearm and hand horizontal and forward), positive q2..q4 tilt the arm down, and the tool pitch (the hand's
 //! angle below the horizontal, 90 degrees = pointing straight down) is q2 + q3 + q4 with the base facing the target.
 
@@ -69,7 +69,7 @@ pub struct Geometry {
 }
 
 impl Geometry {
-    /// The OpenManipulator-X as published (hardware.md).
+    /// The OpenManipulator-X as published (docs/hardware.md).
     pub const OPEN_MANIPULATOR_X: Geometry = Geometry {
         base_mm: 36.076,
         shoulder_mm: 60.25,
@@ -99,7 +99,7 @@ impl Geometry {
         self.upper_arm_mm() + self.forearm_mm + self.hand_mm
     }
 
-    /// The DH rows (theta, d, a, alpha) for joints `q`, as in hardware.md.
+    /// The DH rows (theta, d, a, alpha) for joints `q`, as in docs/hardware.md.
     fn dh_rows(&self, q: &Joints) -> [[f64; 4]; 5] {
         let beta = self.beta_rad();
         [
@@ -120,7 +120,7 @@ pub struct JointLimits {
 }
 
 impl JointLimits {
-    /// ROBOTIS open_manipulator_libs limits (hardware.md).
+    /// ROBOTIS open_manipulator_libs limits (docs/hardware.md).
     pub const ROBOTIS: JointLimits =
         JointLimits { min: Joints([-PI, -2.05, -1.57, -1.8]), max: Joints([PI, 1.57, 1.53, 2.0]) };
 
@@ -321,9 +321,9 @@ impl Kinematics {
     }
 
     /// Forward kinematics: the grasp point and hand pitch, computed in the arm's vertical plane (fast path of
-    /// [`Kinematics::frames`], identical up to rounding). The pitch is design.md's: measured in the vertical plane
-    /// through the grasp point, 0 pointing away from the base, so with the grasp point behind the base (the base
-    /// turned around) it is 180 deg - (q2 + q3 + q4), wrapped to (-180, 180].
+    /// [`Kinematics::frames`], identical up to rounding). The pitch is docs/hardware.md's: measured in the vertical
+    /// plane through the grasp point, 0 pointing away from the base, so with the grasp point behind the base (the
+    /// base turned around) it is 180 deg - (q2 + q3 + q4), wrapped to (-180, 180].
     pub fn fk(&self, q: &Joints) -> Pose {
         let g = &self.geometry;
         let [q1, q2, q3, q4] = q.0;
@@ -471,7 +471,7 @@ impl Kinematics {
 
     /// The 4x4 task Jacobian for (x, y, z, pitch): the Jacobian's linear rows and the pitch rate, which is the
     /// angular velocity about the pitch axis (the axis of joints 2..4), i.e. the rate of q2 + q3 + q4. That is the
-    /// rate of design.md's pitch with the base facing the target; reaching over the back, design.md's pitch is
+    /// rate of [`Kinematics::fk`]'s pitch with the base facing the target; reaching over the back, that pitch is
     /// 180 deg - (q2 + q3 + q4) and its rate is the negative. The pitch row is scaled by the hand length so that
     /// every entry is in mm/rad and manipulability does not depend on the choice of angle unit.
     pub fn task_jacobian(&self, q: &Joints) -> Matrix4<f64> {

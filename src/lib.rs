@@ -1,7 +1,7 @@
 //! `sorter`: a vision-guided colour-sorting controller for the ROBOTIS OpenManipulator-X.
 //!
 //! The data flow is camera frame -> vision -> cell -> motion (kinematics + trajectory) -> arm -> dynamixel; see
-//! `design.md`. Pure math (kinematics, trajectories) has no I/O.
+//! `docs/architecture.md`. Pure math (kinematics, trajectories) has no I/O.
 
 pub mod arm;
 pub mod camera;

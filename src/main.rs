@@ -298,7 +298,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            // Input that cannot be used exits 2; failures while running exit 1 (design.md).
+            // Input that cannot be used exits 2; failures while running exit 1 (docs/architecture.md).
             let bad_input = e.chain().any(|c| {
                 c.is::<ConfigError>()
                     || c.is::<IkError>()

@@ -111,7 +111,7 @@ pub enum Status {
     Failed(String),
 }
 
-/// The run report (design.md): passes, objects and their outcomes, timings.
+/// The run report (docs/architecture.md): passes, objects and their outcomes, timings.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RunReport {
     pub status: Status,

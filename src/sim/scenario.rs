@@ -1,5 +1,5 @@
-//! Scenarios for the simulated cell (TOML, design.md): objects on the board with their colour, kind and board
-//! position, optionally appearing later or pushed along a path.
+//! Scenarios for the simulated cell (TOML, docs/architecture.md): objects on the board with their colour, kind and
+//! board position, optionally appearing later or pushed along a path.
 
 use crate::config::{Config, ConfigError};
 use serde::Deserialize;

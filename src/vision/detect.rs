@@ -51,7 +51,7 @@ pub struct Detection {
 }
 
 impl Detection {
-    /// As design.md's `detect` JSON: colour, kind, pixel, radius, and the robot-frame position when known.
+    /// The `detect` JSON (README): colour, kind, pixel, radius, and the robot-frame position when known.
     pub fn json(&self) -> serde_json::Value {
         let mut v = serde_json::json!({
             "color": self.color,

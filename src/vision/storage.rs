@@ -100,7 +100,7 @@ fn required(fs: &FileStorage, path: &Path, key: &str) -> Result<core::FileNode> 
     Ok(node)
 }
 
-/// Writes `camera.yml` (design.md's keys) atomically.
+/// Writes `camera.yml` (the keys of docs/architecture.md) atomically.
 pub fn save_camera(path: &Path, cam: &CameraFile) -> Result<()> {
     let i = &cam.intrinsics;
     write_atomically(path, |fs| {
