@@ -269,6 +269,35 @@ const STATE_ADDR: u16 = 126;
 const STATE_LEN: u16 = 10;
 
 /// The arm on a bus.
+///
+/// ```
+/// use sorter::arm::{self, Arm, ArmSpec};
+/// use sorter::config::Config;
+/// use sorter::dynamixel::control_table as ct;
+/// use sorter::kinematics::{Joints, Pose};
+/// use std::path::Path;
+/// use std::sync::atomic::AtomicBool;
+///
+/// let config = Config::load(Path::new("config/sorter.toml"))?;
+/// // The config's arm simulated on a pseudo-terminal: `sorter bus sim` serves the same.
+/// let sim = sorter::sim::arm_bus(&config).spawn()?;
+/// let spec = ArmSpec::from_config(&config);
+/// let mut arm = Arm::connect(arm::open_port(sim.path(), spec.baud)?, spec)?; // pings, checks model and firmware
+/// arm.configure()?; // return delay 0, modes, limits in the servos' own registers
+///
+/// let target = config.kinematics().ik(&Pose::new(250.0, 50.0, 150.0, 45.0), &Joints::default())?;
+/// let stop = AtomicBool::new(false); // `sorter move` sets it on Ctrl-C
+/// let report = arm.move_to(target, &config.motion_limits(), 0.0, &stop)?;
+/// assert!(report.setpoints > 10);
+///
+/// // The simulator saw the last goal at the target and no setpoint outside the limits.
+/// let bus = sim.lock();
+/// for (j, id) in config.servos.joint_ids.into_iter().enumerate() {
+///     assert_eq!(bus.servo(id).unwrap().goal(), ct::rad_to_counts(target.0[j]));
+/// }
+/// assert!(bus.violations().is_empty());
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub struct Arm<T: Transport> {
     client: Client<T>,
     spec: ArmSpec,

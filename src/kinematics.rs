@@ -10,7 +10,20 @@ use nalgebra::{Matrix4, Matrix4x1, Matrix6x4, SMatrix, Vector3, Vector4, Vector6
 use std::f64::consts::PI;
 use std::fmt;
 
-/// Joint angles q1..q4 in radians.
+/// Joint angles q1..q4 in radians (q = 0 is the ROBOTIS init pose; people and files use degrees).
+///
+/// ```
+/// use sorter::kinematics::Joints;
+/// use std::f64::consts::FRAC_PI_2;
+///
+/// let q = Joints::from_deg([0.0, 90.0, -45.0, 30.0]);
+/// assert!((q.0[1] - FRAC_PI_2).abs() < 1e-12);
+/// assert!((q.to_deg()[2] + 45.0).abs() < 1e-12);
+/// // Halfway from the init pose, joint by joint; the largest single-joint turn bounds the move.
+/// let half = Joints::default().lerp(&q, 0.5);
+/// assert!((half.to_deg()[1] - 45.0).abs() < 1e-12);
+/// assert!((Joints::default().max_abs_diff(&q) - FRAC_PI_2).abs() < 1e-12);
+/// ```
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Joints(pub [f64; 4]);
 
@@ -272,6 +285,30 @@ impl fmt::Display for IkError {
 impl std::error::Error for IkError {}
 
 /// The arm's kinematic model: geometry plus joint limits.
+///
+/// ```
+/// use nalgebra::Vector3;
+/// use sorter::kinematics::{Joints, Kinematics, Pose};
+///
+/// let kin = Kinematics::default();
+/// // The init pose: upper arm up, forearm and hand level, pointing along x.
+/// let home = kin.fk(&Joints::default());
+/// assert!((home.position_mm - Vector3::new(281.4, 0.0, 224.326)).norm() < 1e-9);
+/// assert_eq!(home.pitch_rad, 0.0);
+///
+/// // Above the board with the hand pointing down: IK, then FK lands on the same pose.
+/// let target = Pose::new(200.0, 50.0, 30.0, 90.0);
+/// let q = kin.ik(&target, &Joints::default())?;
+/// assert!(kin.refusal(&q).is_none());
+/// let reached = kin.fk(&q);
+/// assert!((reached.position_mm - target.position_mm).norm() < 1e-6);
+/// assert!((reached.pitch_rad - target.pitch_rad).abs() < 1e-9);
+///
+/// // Out of reach: the error says by how much.
+/// let far = kin.ik(&Pose::new(600.0, 0.0, 100.0, 90.0), &Joints::default()).unwrap_err();
+/// assert!(far.to_string().contains("600.0 mm from the shoulder > 387.6 mm"), "{far}");
+/// # Ok::<(), sorter::kinematics::IkError>(())
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Kinematics {
     pub geometry: Geometry,

@@ -269,6 +269,29 @@ struct Expect<'a> {
 }
 
 /// The Dynamixel bus master over a [`Transport`].
+///
+/// ```
+/// use sorter::dynamixel::{control_table as ct, Client, ClientConfig};
+/// use sorter::sim::servos::SimBus;
+/// use std::time::Duration;
+///
+/// // Five simulated XM430-W350s (ids 11..15) behind a pseudo-terminal, opened like any serial port.
+/// let sim = SimBus::default().spawn()?;
+/// // A wide reply margin: the simulator shares the machine with everything else running.
+/// let config = ClientConfig { margin: Duration::from_millis(50), ..ClientConfig::default() };
+/// let mut client = Client::new(sim.open(config.baud)?, config);
+///
+/// let servo = client.ping(11)?;
+/// assert_eq!((servo.id, servo.model), (11, 1020));
+/// assert_eq!(client.read_register(11, &ct::RETURN_DELAY_TIME)?, 250); // factory: 500 us
+/// // One sync read for all five: every servo rests at raw 2048 (0 rad).
+/// let positions = client.sync_read_i32(ct::PRESENT_POSITION.address, &[11, 12, 13, 14, 15])?;
+/// assert_eq!(positions, [2048; 5]);
+/// // A silent id is named in the error.
+/// let silent = client.ping(42).unwrap_err();
+/// assert!(silent.to_string().contains("no status from servo 42"), "{silent}");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub struct Client<T: Transport> {
     port: T,
     config: ClientConfig,
