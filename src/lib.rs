@@ -3,6 +3,10 @@
 //! The data flow is camera frame -> vision -> cell -> motion (kinematics + trajectory) -> arm -> dynamixel; see
 //! `docs/architecture.md`. Pure math (kinematics, trajectories) has no I/O.
 
+// The library does not panic on what it is given: failures are errors that name the thing and the reason. An
+// invariant that cannot fail is an `expect` saying why; tests may unwrap.
+#![cfg_attr(not(test), warn(clippy::unwrap_used, clippy::panic))]
+
 pub mod arm;
 pub mod camera;
 pub mod cell;

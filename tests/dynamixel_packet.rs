@@ -307,6 +307,6 @@ fn an_unstuffed_header_pattern_in_a_body_is_a_framing_error() {
     let mut d = Decoder::new();
     d.push(&raw);
     let items: Vec<_> = d.by_ref().collect();
-    assert!(matches!(items[0], Err(sorter::dynamixel::FrameError::Stuffing { id: 7 })), "{items:?}");
+    assert!(matches!(items[0], Err(FrameError::Stuffing { id: 7 })), "{items:?}");
     assert_eq!(items.last().unwrap().as_ref().unwrap().id, 9);
 }

@@ -434,7 +434,7 @@ impl Detector {
     }
 
     /// The colour most of a shape's pixels have, with its share; None if no pixel has a configured colour.
-    fn vote(&self, masks: &Masks, shape: Shape) -> Result<Option<(String, f64)>> {
+    fn vote(&self, masks: &Masks, shape: Shape<'_>) -> Result<Option<(String, f64)>> {
         let (w, h) = (masks.roi.width, masks.roi.height);
         let (rect, inside): (Rect, Mat) = match shape {
             Shape::Disc(c, r) => {
