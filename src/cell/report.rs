@@ -88,7 +88,7 @@ pub enum RunStatus {
     Failed(String),
 }
 
-/// The run report (`sorter run --json`, described in README): passes, objects and their outcomes, timings.
+/// The run report (`sorter run --json`; docs/architecture.md): passes, objects and their outcomes, timings.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct RunReport {
     pub status: RunStatus,
