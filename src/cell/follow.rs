@@ -18,7 +18,7 @@ use std::time::Instant;
 
 impl<T: Transport> Cell<'_, T> {
     /// Follows, then picks, an object the feed has seen moving; whether there was one.
-    pub(super) fn follow_movers(&mut self, run: &Run, report: &mut RunReport) -> Result<bool> {
+    pub(super) fn follow_movers(&mut self, run: &Run<'_>, report: &mut RunReport) -> Result<bool> {
         let Some(mover) = self.spot_mover(run)? else { return Ok(false) };
         let Some((_, seen)) = mover.track.latest() else { return Ok(false) };
         let id = self.object_of(report, &mover, seen);
@@ -44,7 +44,7 @@ impl<T: Transport> Cell<'_, T> {
 
     /// An object the feed has seen moving, but not one a low hand holds or has just let go of (it moves with the
     /// hand); a parked hand holds nothing.
-    fn spot_mover(&mut self, run: &Run) -> Result<Option<Mover>> {
+    fn spot_mover(&mut self, run: &Run<'_>) -> Result<Option<Mover>> {
         let hand = self.hand(&run.planner)?;
         let exclude = if hand.z < HAND_LOW_MM { MATCH_MM } else { 0.0 };
         Ok(find_mover(&run.feed.sightings(), self.config.tracking.min_speed_mm_s, &hand, exclude))
@@ -67,7 +67,7 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// Follows object `id` with the feed at its full rate (`tracking.max_fps`), logging the start and the end.
-    fn follow_at_full_rate(&mut self, run: &Run, id: usize, mover: Mover) -> Result<(FollowRecord, Point3<f64>)> {
+    fn follow_at_full_rate(&mut self, run: &Run<'_>, id: usize, mover: Mover) -> Result<(FollowRecord, Point3<f64>)> {
         let max_fps = self.config.tracking.max_fps;
         let (_, seen) = mover.track.latest().unwrap_or((0.0, Point3::origin()));
         let v = mover.track.velocity().xy().norm();
@@ -93,7 +93,7 @@ impl<T: Transport> Cell<'_, T> {
 
     /// What is beside a followed object that has come to rest at `at` in the latest photo (position and half width,
     /// mm): every other detection there.
-    fn neighbours_now(&self, run: &Run, at: &Point3<f64>) -> Result<Vec<(Point3<f64>, f64)>> {
+    fn neighbours_now(&self, run: &Run<'_>, at: &Point3<f64>) -> Result<Vec<(Point3<f64>, f64)>> {
         Ok(run
             .feed
             .latest()?
@@ -111,7 +111,7 @@ impl<T: Transport> Cell<'_, T> {
     /// Moves the hand above a moving object and keeps it there, at the configured height, with velocity-level
     /// control from each new photo, until the object has been still for `tracking.still_s` (or is lost, or the
     /// time is up); then slows to rest. The record of it, and where the object was last seen.
-    fn follow(&mut self, run: &Run, id: usize, mover: Mover) -> Result<(FollowRecord, Point3<f64>)> {
+    fn follow(&mut self, run: &Run<'_>, id: usize, mover: Mover) -> Result<(FollowRecord, Point3<f64>)> {
         let tc = self.config.tracking.clone();
         let kin = self.config.kinematics();
         let mut track = mover.track;
@@ -147,7 +147,7 @@ impl<T: Transport> Cell<'_, T> {
     /// it cannot be planned.
     fn plan_approach(
         &mut self,
-        run: &Run,
+        run: &Run<'_>,
         track: &Track,
         kin: &Kinematics,
         height_mm: f64,

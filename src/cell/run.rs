@@ -80,7 +80,7 @@ impl<T: Transport> Cell<'_, T> {
 
     /// The loop: a pass per photo, each picking one colour (the next in the config's order that has something to
     /// pick), until enough photos in a row have had nothing to pick.
-    fn sort(&mut self, run: &Run, options: &Options, report: &mut RunReport) -> Result<()> {
+    fn sort(&mut self, run: &Run<'_>, options: &Options, report: &mut RunReport) -> Result<()> {
         // Photos in a row with nothing picked, and where the search for the next colour starts.
         let mut empty = 0;
         let mut turn = 0;
@@ -135,7 +135,12 @@ impl<T: Transport> Cell<'_, T> {
     /// Starts a pass: the first photo taken from now (the time counted as photos), kept with its detections drawn
     /// if asked, its detections matched to the known objects. The pass's record (no colour yet) and the ids of the
     /// objects the photo showed.
-    fn photograph(&mut self, run: &Run, options: &Options, report: &mut RunReport) -> Result<(PassRecord, Vec<usize>)> {
+    fn photograph(
+        &mut self,
+        run: &Run<'_>,
+        options: &Options,
+        report: &mut RunReport,
+    ) -> Result<(PassRecord, Vec<usize>)> {
         let pass = report.passes.len() + 1;
         let t = Instant::now();
         let Some(shot) = run.feed.after(t, self.stop)? else { return Err(ArmError::Interrupted.into()) };
@@ -186,7 +191,7 @@ impl<T: Transport> Cell<'_, T> {
     /// the arm went for anything.
     fn pick_color(
         &mut self,
-        run: &Run,
+        run: &Run<'_>,
         report: &mut RunReport,
         seen: &[usize],
         color: &str,
@@ -226,7 +231,7 @@ impl<T: Transport> Cell<'_, T> {
     /// sorted; whether the arm moved for it (it did not if the pick was skipped).
     pub(super) fn attempt(
         &mut self,
-        run: &Run,
+        run: &Run<'_>,
         report: &mut RunReport,
         id: usize,
         neighbours: &[(Point3<f64>, f64)],
