@@ -597,14 +597,18 @@ impl<T: Transport> Arm<T> {
     }
 
     /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal
-    /// Position back to it so nothing changes (not even the grip of a closed gripper).
-    pub fn bench(&mut self, cycles: usize) -> Result<BenchReport, ArmError> {
+    /// Position back to it so nothing changes (not even the grip of a closed gripper). Setting `stop` (Ctrl-C) ends
+    /// it between cycles with [`ArmError::Interrupted`].
+    pub fn bench(&mut self, cycles: usize, stop: &AtomicBool) -> Result<BenchReport, ArmError> {
         let ids = self.spec.ids();
         let goal = self.client.sync_read_i32(ct::GOAL_POSITION.address, &ids)?;
         let goals: Vec<(u8, i32)> = ids.iter().copied().zip(goal).collect();
         let mut times = Vec::with_capacity(cycles);
         let t0 = Instant::now();
         for _ in 0..cycles {
+            if stop.load(Ordering::Relaxed) {
+                return Err(ArmError::Interrupted);
+            }
             let t = Instant::now();
             self.client.sync_write_i32(ct::GOAL_POSITION.address, &goals)?;
             self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
@@ -652,9 +656,22 @@ pub fn latency_warning(port: &str) -> Option<String> {
     })
 }
 
+/// A serial port that cannot be opened: its path and the reason.
+#[derive(Debug)]
+pub struct PortError {
+    pub path: String,
+    pub source: serialport::Error,
+}
+
+impl fmt::Display for PortError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "cannot open serial port {}: {}", self.path, self.source)
+    }
+}
+
+impl std::error::Error for PortError {}
+
 /// Opens the bus's serial port at `baud`; a port that cannot be opened is bad input, named with the reason.
-pub fn open_port(path: &str, baud: u32) -> Result<serialport::TTYPort, crate::InputError> {
-    serialport::new(path, baud)
-        .open_native()
-        .map_err(|e| crate::InputError(format!("cannot open serial port {path}: {e}")))
+pub fn open_port(path: &str, baud: u32) -> Result<serialport::TTYPort, PortError> {
+    serialport::new(path, baud).open_native().map_err(|source| PortError { path: path.to_string(), source })
 }

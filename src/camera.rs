@@ -1,13 +1,54 @@
 //! Frame sources: a V4L2 camera through OpenCV's videoio, a folder of recorded images, and (in `sim`) the simulated
 //! cell's camera. The cell asks a source for a photo and knows nothing else about it.
 
-use crate::vision::board::{image_files, load_color};
-use crate::InputError;
-use anyhow::{Context, Result};
+use crate::vision::photo::{image_files, load_color, PhotoError};
+use anyhow::Result;
 use opencv::core::Mat;
 use opencv::prelude::*;
 use opencv::videoio;
+use std::fmt;
 use std::path::{Path, PathBuf};
+
+/// A frame source that cannot be used, or stopped delivering.
+#[derive(Debug)]
+pub enum CameraError {
+    /// The camera cannot be opened.
+    CannotOpen { source: String, reason: String },
+    /// The camera cannot deliver the configured resolution.
+    WrongSize { source: String, got: (f64, f64), want: (u32, u32) },
+    /// The camera delivered no frame.
+    NoFrame { source: String },
+    /// A folder of recorded frames has none left.
+    NoMoreFrames { used: usize },
+    /// A recorded frame that cannot be read.
+    Photo(PhotoError),
+    /// OpenCV's capture failed.
+    OpenCv { source: String, error: opencv::Error },
+}
+
+impl fmt::Display for CameraError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            CameraError::CannotOpen { source, reason } => write!(f, "camera {source}: cannot open it ({reason})"),
+            CameraError::WrongSize { source, got: (w, h), want: (cw, ch) } => write!(
+                f,
+                "camera {source} delivers {w}x{h}, not the configured {cw}x{ch} (camera.width, camera.height)"
+            ),
+            CameraError::NoFrame { source } => write!(f, "camera {source}: no frame"),
+            CameraError::NoMoreFrames { used } => write!(f, "no more recorded frames ({used} used)"),
+            CameraError::Photo(e) => write!(f, "{e}"),
+            CameraError::OpenCv { source, error } => write!(f, "camera {source}: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for CameraError {}
+
+impl From<PhotoError> for CameraError {
+    fn from(e: PhotoError) -> Self {
+        CameraError::Photo(e)
+    }
+}
 
 /// Something that takes photos of the cell (8-bit BGR).
 pub trait FrameSource {
@@ -25,19 +66,16 @@ pub struct Folder {
 
 impl Folder {
     /// The images of a folder (an error if it has none).
-    pub fn open(dir: &Path) -> Result<Folder> {
+    pub fn open(dir: &Path) -> Result<Folder, CameraError> {
         Ok(Folder { files: image_files(dir)?, next: 0 })
     }
 }
 
 impl FrameSource for Folder {
     fn grab(&mut self) -> Result<Mat> {
-        let file = self
-            .files
-            .get(self.next)
-            .ok_or_else(|| InputError(format!("no more recorded frames ({} used)", self.files.len())))?;
+        let file = self.files.get(self.next).ok_or(CameraError::NoMoreFrames { used: self.files.len() })?;
         self.next += 1;
-        load_color(file)
+        Ok(load_color(file).map_err(CameraError::Photo)?)
     }
 
     fn describe(&self) -> String {
@@ -54,28 +92,27 @@ pub struct Device {
 
 impl Device {
     /// Opens `source` ("0", "/dev/video2") at `width` x `height`; a camera that cannot deliver that size is refused.
-    pub fn open(source: &str, width: u32, height: u32) -> Result<Device> {
+    pub fn open(source: &str, width: u32, height: u32) -> Result<Device, CameraError> {
+        let cv = |error| CameraError::OpenCv { source: source.to_string(), error };
         let mut capture = match source.parse::<i32>() {
             Ok(index) => videoio::VideoCapture::new(index, videoio::CAP_V4L2),
             Err(_) => videoio::VideoCapture::from_file(source, videoio::CAP_V4L2),
         }
-        .with_context(|| format!("opening camera {source}"))?;
-        if !capture.is_opened()? {
-            return Err(InputError(format!(
-                "camera {source}: cannot open it (is it plugged in? try `v4l2-ctl --list-devices`)"
-            ))
-            .into());
+        .map_err(|e| CameraError::CannotOpen { source: source.to_string(), reason: e.message })?;
+        if !capture.is_opened().map_err(cv)? {
+            return Err(CameraError::CannotOpen {
+                source: source.to_string(),
+                reason: "is it plugged in? try `v4l2-ctl --list-devices`".into(),
+            });
         }
-        capture.set(videoio::CAP_PROP_FRAME_WIDTH, f64::from(width))?;
-        capture.set(videoio::CAP_PROP_FRAME_HEIGHT, f64::from(height))?;
+        capture.set(videoio::CAP_PROP_FRAME_WIDTH, f64::from(width)).map_err(cv)?;
+        capture.set(videoio::CAP_PROP_FRAME_HEIGHT, f64::from(height)).map_err(cv)?;
         // Only the newest frame: a queued old one would show the board as it was before the last pick.
-        capture.set(videoio::CAP_PROP_BUFFERSIZE, 1.0)?;
-        let (w, h) = (capture.get(videoio::CAP_PROP_FRAME_WIDTH)?, capture.get(videoio::CAP_PROP_FRAME_HEIGHT)?);
+        capture.set(videoio::CAP_PROP_BUFFERSIZE, 1.0).map_err(cv)?;
+        let w = capture.get(videoio::CAP_PROP_FRAME_WIDTH).map_err(cv)?;
+        let h = capture.get(videoio::CAP_PROP_FRAME_HEIGHT).map_err(cv)?;
         if (w as u32, h as u32) != (width, height) {
-            return Err(InputError(format!(
-                "camera {source} delivers {w}x{h}, not the configured {width}x{height} (camera.width, camera.height)"
-            ))
-            .into());
+            return Err(CameraError::WrongSize { source: source.to_string(), got: (w, h), want: (width, height) });
         }
         Ok(Device { capture, name: source.to_string() })
     }
@@ -87,7 +124,7 @@ impl FrameSource for Device {
         self.capture.grab()?;
         let mut frame = Mat::default();
         if !self.capture.read(&mut frame)? || frame.empty() {
-            anyhow::bail!("camera {}: no frame", self.name);
+            return Err(CameraError::NoFrame { source: self.name.clone() }.into());
         }
         Ok(frame)
     }
@@ -98,7 +135,7 @@ impl FrameSource for Device {
 }
 
 /// The source a `--camera` argument names: a folder of images, or a camera.
-pub fn open(source: &str, width: u32, height: u32) -> Result<Box<dyn FrameSource + Send>> {
+pub fn open(source: &str, width: u32, height: u32) -> Result<Box<dyn FrameSource + Send>, CameraError> {
     let path = Path::new(source);
     if path.is_dir() {
         return Ok(Box::new(Folder::open(path)?));

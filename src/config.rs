@@ -49,13 +49,38 @@ pub struct TrackingConfig {
     pub max_follow_s: f64,
 }
 
-/// The first of `values` (config key, value) that is not a positive number, as (key, reason).
-fn all_positive(values: &[(&str, f64)]) -> Result<(), (String, String)> {
-    match values.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-        Some((key, v)) => Err((key.to_string(), format!("must be a positive number, got {v}"))),
+/// The first of `values` (config key, value, largest value, unit) that is not above 0 and at most its largest
+/// value, as (key, reason).
+fn positive_up_to(values: &[(&str, f64, f64, &str)]) -> Result<(), (String, String)> {
+    match values.iter().find(|(_, v, max, _)| !(v.is_finite() && *v > 0.0 && v <= max)) {
+        Some((key, v, max, unit)) => {
+            Err((key.to_string(), format!("must be above 0 and at most {max} {unit}, got {v}")))
+        }
         None => Ok(()),
     }
 }
+
+/// `value` of config key `key` within `lo..=hi` (in `unit`), or (key, reason).
+fn between(key: &str, value: f64, lo: f64, hi: f64, unit: &str) -> Result<(), (String, String)> {
+    match value.is_finite() && (lo..=hi).contains(&value) {
+        true => Ok(()),
+        false => Err((key.to_string(), format!("must be {lo}..={hi} {unit}, got {value}"))),
+    }
+}
+
+/// The farthest any configured position may be from the robot's base (mm): a cell on a table.
+pub const MAX_POSITION_MM: f64 = 5000.0;
+
+/// The fastest control rate (Hz): a cycle of sync write and sync read of five servos takes 1.3 ms on the wire at
+/// 1 Mbps, and the servos need time to answer.
+pub const MAX_CONTROL_RATE_HZ: f64 = 500.0;
+
+/// How far from the base's axis a bin's drop point must be (mm): the base and its first servo reach about 30 mm out,
+/// and a bin is wider than the gripper.
+pub const BIN_BASE_CLEARANCE_MM: f64 = 60.0;
+
+/// The XM430's baud rates (bit/s), the Baud Rate register's values 0..7.
+pub const BAUD_RATES: [u32; 8] = [9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000];
 
 /// How the sorting loop picks and drops.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -238,6 +263,16 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+impl ConfigError {
+    /// A file that cannot be read at all (missing, too large, not text).
+    pub fn of_file(path: &Path, e: &crate::files::FileError) -> ConfigError {
+        ConfigError { file: path.to_owned(), key: String::new(), reason: e.reason() }
+    }
+}
+
+/// The widest and tallest camera photo (px).
+pub const MAX_CAMERA_SIDE_PX: u32 = 8192;
+
 /// The highest angle a servo position can encode (4095 counts).
 const SERVO_MAX_DEG: f64 = 4095.0 * 360.0 / 4096.0 - 180.0;
 
@@ -246,12 +281,9 @@ pub const DEFAULT_PATH: &str = "config/sorter.toml";
 
 impl Config {
     /// Read and validate a config file.
+    /// A file larger than [`crate::files::MAX_TEXT_BYTES`] is refused before it is read.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
-            file: path.to_owned(),
-            key: String::new(),
-            reason: format!("cannot read: {e}"),
-        })?;
+        let text = crate::files::read_text(path).map_err(|e| ConfigError::of_file(path, &e))?;
         Config::parse(&text, path)
     }
 
@@ -278,23 +310,21 @@ impl Config {
         let a = &self.arm;
         let g = &a.links;
         let lengths = [
-            ("arm.links.base_mm", g.base_mm),
-            ("arm.links.shoulder_mm", g.shoulder_mm),
-            ("arm.links.upper_arm_up_mm", g.upper_arm_up_mm),
-            ("arm.links.upper_arm_forward_mm", g.upper_arm_forward_mm),
-            ("arm.links.forearm_mm", g.forearm_mm),
-            ("arm.links.hand_mm", g.hand_mm),
-            ("board.square_mm", self.board.square_mm),
-            ("objects.ball_radius_mm", self.objects.ball_radius_mm),
-            ("objects.object_height_mm", self.objects.object_height_mm),
-            ("motion.control_rate_hz", self.motion.control_rate_hz),
-            ("motion.singularity_threshold", self.motion.singularity_threshold),
-            ("motion.max_following_error_deg", self.motion.max_following_error_deg),
+            ("arm.links.base_mm", g.base_mm, 1000.0, "mm"),
+            ("arm.links.shoulder_mm", g.shoulder_mm, 1000.0, "mm"),
+            ("arm.links.upper_arm_up_mm", g.upper_arm_up_mm, 1000.0, "mm"),
+            ("arm.links.upper_arm_forward_mm", g.upper_arm_forward_mm, 1000.0, "mm"),
+            ("arm.links.forearm_mm", g.forearm_mm, 1000.0, "mm"),
+            ("arm.links.hand_mm", g.hand_mm, 1000.0, "mm"),
+            ("board.square_mm", self.board.square_mm, 200.0, "mm"),
+            ("objects.ball_radius_mm", self.objects.ball_radius_mm, 100.0, "mm"),
+            ("objects.object_height_mm", self.objects.object_height_mm, 200.0, "mm"),
+            ("motion.control_rate_hz", self.motion.control_rate_hz, MAX_CONTROL_RATE_HZ, "Hz"),
+            ("motion.singularity_threshold", self.motion.singularity_threshold, 1e9, "mm^4"),
+            ("motion.max_following_error_deg", self.motion.max_following_error_deg, 90.0, "deg"),
         ];
-        all_positive(&lengths)?;
-        if !a.min_height_mm.is_finite() {
-            return Err(("arm.min_height_mm".into(), format!("must be a finite number, got {}", a.min_height_mm)));
-        }
+        positive_up_to(&lengths)?;
+        between("arm.min_height_mm", a.min_height_mm, -100.0, 200.0, "mm")?;
         for i in 0..4 {
             let (lo, hi) = (a.joint_min_deg[i], a.joint_max_deg[i]);
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
@@ -314,15 +344,16 @@ impl Config {
                 ));
             }
         }
+        // The XM430-W350's Velocity Limit register tops out at 1023 x 0.229 rpm = 1406 deg/s.
         let per_joint = [
-            ("arm.max_speed_deg_s", a.max_speed_deg_s),
-            ("arm.max_accel_deg_s2", a.max_accel_deg_s2),
-            ("motion.speed_deg_s", self.motion.speed_deg_s),
-            ("motion.accel_deg_s2", self.motion.accel_deg_s2),
+            ("arm.max_speed_deg_s", a.max_speed_deg_s, 1400.0, "deg/s"),
+            ("arm.max_accel_deg_s2", a.max_accel_deg_s2, 100_000.0, "deg/s^2"),
+            ("motion.speed_deg_s", self.motion.speed_deg_s, 1400.0, "deg/s"),
+            ("motion.accel_deg_s2", self.motion.accel_deg_s2, 100_000.0, "deg/s^2"),
         ];
-        for (key, values) in per_joint {
-            if let Some(i) = values.iter().position(|v| !(v.is_finite() && *v > 0.0)) {
-                return Err((format!("{key}[{i}]"), format!("must be a positive number, got {}", values[i])));
+        for (key, values, max, unit) in per_joint {
+            for (i, v) in values.iter().enumerate() {
+                positive_up_to(&[(&format!("{key}[{i}]"), *v, max, unit)])?;
             }
         }
         let within = [
@@ -347,8 +378,14 @@ impl Config {
             None => {}
         }
         let (w, h) = (self.camera.width, self.camera.height);
-        if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
-            return Err(("camera.width".into(), format!("{w}x{h} px is not a camera resolution (16..8192 each way)")));
+        if !(16..=MAX_CAMERA_SIDE_PX).contains(&w) || !(16..=MAX_CAMERA_SIDE_PX).contains(&h) {
+            return Err((
+                "camera.width".into(),
+                format!("{w}x{h} px is not a camera resolution (16..={MAX_CAMERA_SIDE_PX} each way)"),
+            ));
+        }
+        for (i, v) in self.camera.position_hint_mm.iter().enumerate() {
+            between(&format!("camera.position_hint_mm[{i}]"), *v, -MAX_POSITION_MM, MAX_POSITION_MM, "mm")?;
         }
         self.validate_bus()?;
         self.validate_board()?;
@@ -359,13 +396,13 @@ impl Config {
     fn validate_cell(&self) -> Result<(), (String, String)> {
         let c = &self.cell;
         let positive = [
-            ("cell.approach_mm", c.approach_mm),
-            ("cell.open_width_mm", c.open_width_mm),
-            ("cell.holding_margin_deg", c.holding_margin_deg),
-            ("cell.gripper_s", c.gripper_s),
-            ("cell.empty_wait_s", c.empty_wait_s),
+            ("cell.approach_mm", c.approach_mm, 200.0, "mm"),
+            ("cell.open_width_mm", c.open_width_mm, 100.0, "mm"),
+            ("cell.holding_margin_deg", c.holding_margin_deg, 180.0, "deg"),
+            ("cell.gripper_s", c.gripper_s, 10.0, "s"),
+            ("cell.empty_wait_s", c.empty_wait_s, 60.0, "s"),
         ];
-        all_positive(&positive)?;
+        positive_up_to(&positive)?;
         if !(c.min_grasp_pitch_deg.is_finite() && (0.0..=90.0).contains(&c.min_grasp_pitch_deg)) {
             return Err((
                 "cell.min_grasp_pitch_deg".into(),
@@ -374,17 +411,20 @@ impl Config {
         }
         let t = &self.tracking;
         let tracking = [
-            ("tracking.min_speed_mm_s", t.min_speed_mm_s),
-            ("tracking.height_mm", t.height_mm),
-            ("tracking.still_s", t.still_s),
-            ("tracking.gain_per_s", t.gain_per_s),
-            ("tracking.max_speed_mm_s", t.max_speed_mm_s),
-            ("tracking.max_fps", t.max_fps),
-            ("tracking.max_follow_s", t.max_follow_s),
+            ("tracking.min_speed_mm_s", t.min_speed_mm_s, 500.0, "mm/s"),
+            ("tracking.height_mm", t.height_mm, 200.0, "mm"),
+            ("tracking.still_s", t.still_s, 60.0, "s"),
+            ("tracking.gain_per_s", t.gain_per_s, 100.0, "1/s"),
+            ("tracking.max_speed_mm_s", t.max_speed_mm_s, 1000.0, "mm/s"),
+            ("tracking.max_fps", t.max_fps, 60.0, "photos/s"),
+            ("tracking.max_follow_s", t.max_follow_s, 600.0, "s"),
         ];
-        all_positive(&tracking)?;
-        if c.grasp_attempts == 0 || c.empty_photos == 0 {
-            return Err(("cell.grasp_attempts".into(), "grasp_attempts and empty_photos must be at least 1".into()));
+        positive_up_to(&tracking)?;
+        if !(1..=10).contains(&c.grasp_attempts) {
+            return Err(("cell.grasp_attempts".into(), format!("must be 1..=10, got {}", c.grasp_attempts)));
+        }
+        if !(1..=100).contains(&c.empty_photos) {
+            return Err(("cell.empty_photos".into(), format!("must be 1..=100, got {}", c.empty_photos)));
         }
         let span = self.gripper.closed_deg - self.gripper.open_deg;
         if c.holding_margin_deg >= span {
@@ -397,12 +437,14 @@ impl Config {
     }
 
     fn validate_bus(&self) -> Result<(), (String, String)> {
-        const BAUDS: [u32; 8] = [9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000];
-        if !BAUDS.contains(&self.servos.baud) {
+        if !BAUD_RATES.contains(&self.servos.baud) {
             return Err((
                 "servos.baud".into(),
-                format!("{} is not an XM430 baud rate (one of {BAUDS:?})", self.servos.baud),
+                format!("{} is not an XM430 baud rate (one of {BAUD_RATES:?})", self.servos.baud),
             ));
+        }
+        if self.servos.read_retries > 20 {
+            return Err(("servos.read_retries".into(), format!("must be 0..=20, got {}", self.servos.read_retries)));
         }
         let mut ids: Vec<u8> = self.servos.joint_ids.to_vec();
         ids.push(self.servos.gripper_id);
@@ -451,7 +493,7 @@ impl Config {
                 ),
             ));
         }
-        if !(g.current_limit_ma > 0.0 && g.current_limit_ma <= 3200.0) {
+        if !(g.current_limit_ma.is_finite() && g.current_limit_ma > 0.0 && g.current_limit_ma <= 3200.0) {
             return Err((
                 "gripper.current_limit_ma".into(),
                 format!("{} mA is outside (0, 3200] (XM430 Current Limit 1193 x 2.69 mA)", g.current_limit_ma),
@@ -462,8 +504,11 @@ impl Config {
 
     fn validate_board(&self) -> Result<(), (String, String)> {
         let [c, r] = self.board.inner_corners;
-        if c < 2 || r < 2 {
-            return Err(("board.inner_corners".into(), format!("{c}x{r}: need at least 2 inner corners each way")));
+        if !(2..=100).contains(&c) || !(2..=100).contains(&r) {
+            return Err(("board.inner_corners".into(), format!("{c}x{r}: need 2..=100 inner corners each way")));
+        }
+        if self.board.robot_from_board.rotation.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(("board.robot_from_board.rotation".into(), "has a number that is not finite".into()));
         }
         let m = Matrix3::from_fn(|i, j| self.board.robot_from_board.rotation[i][j]);
         let det = m.determinant();
@@ -481,10 +526,21 @@ impl Config {
                 format!("is not orthonormal: R^T R differs from I by {off:.2e}"),
             ));
         }
-        if let Some(i) = self.board.robot_from_board.translation_mm.iter().position(|v| !v.is_finite()) {
-            return Err((format!("board.robot_from_board.translation_mm[{i}]"), "must be a finite number".into()));
+        for (i, v) in self.board.robot_from_board.translation_mm.iter().enumerate() {
+            let key = format!("board.robot_from_board.translation_mm[{i}]");
+            between(&key, *v, -MAX_POSITION_MM, MAX_POSITION_MM, "mm")?;
         }
         let o = &self.objects;
+        if o.max_radius_px > MAX_CAMERA_SIDE_PX / 2 {
+            return Err((
+                "objects.max_radius_px".into(),
+                format!(
+                    "must be at most {} px (half the widest photo), got {}",
+                    MAX_CAMERA_SIDE_PX / 2,
+                    o.max_radius_px
+                ),
+            ));
+        }
         if o.min_radius_px == 0 || o.min_radius_px >= o.max_radius_px {
             return Err((
                 "objects.min_radius_px".into(),
@@ -506,7 +562,7 @@ impl Config {
                 return Err((format!("colors[{ci}].hsv"), format!("colour `{}` has no HSV range", c.name)));
             }
             if let Some(h) = c.object_height_mm {
-                all_positive(&[(&format!("colors[{ci}].object_height_mm"), h)])?;
+                positive_up_to(&[(&format!("colors[{ci}].object_height_mm"), h, 200.0, "mm")])?;
             }
             for (ri, range) in c.hsv.iter().enumerate() {
                 for (k, &v) in range.iter().enumerate() {
@@ -538,6 +594,20 @@ impl Config {
         }
         for (name, bin) in &self.bins {
             let [x, y, z] = bin.position_mm;
+            let key = format!("bins.{name}.position_mm");
+            if bin.position_mm.iter().any(|v| !v.is_finite()) {
+                return Err((key, "has a number that is not finite".into()));
+            }
+            if x.hypot(y) < BIN_BASE_CLEARANCE_MM {
+                return Err((
+                    key,
+                    format!(
+                        "({x}, {y}, {z}) mm is {:.0} mm from the base's axis, inside the base or against it (a bin must \
+                         be at least {BIN_BASE_CLEARANCE_MM} mm out)",
+                        x.hypot(y)
+                    ),
+                ));
+            }
             if let Err(e) = kin.ik(&Pose::new(x, y, z, 90.0), &Joints::default()) {
                 return Err((
                     format!("bins.{name}.position_mm"),

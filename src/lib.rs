@@ -12,21 +12,21 @@ pub mod camera;
 pub mod cell;
 pub mod config;
 pub mod dynamixel;
+pub mod files;
 pub mod kinematics;
 pub mod projection;
 pub mod sim;
 pub mod trajectory;
 pub mod vision;
 
-/// Input that cannot be used: a bad argument, file, port or target (exit status 2), as opposed to a failure while
-/// running (exit status 1). The message names the thing and the reason.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct InputError(pub String);
+/// Stopped on request (Ctrl-C) before the work was done; nothing half-done was kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Interrupted;
 
-impl std::fmt::Display for InputError {
+impl std::fmt::Display for Interrupted {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
+        f.write_str("interrupted (Ctrl-C): stopped before it was done, nothing half-done kept")
     }
 }
 
-impl std::error::Error for InputError {}
+impl std::error::Error for Interrupted {}

@@ -1,39 +1,62 @@
 //! The `sorter` binary: parses the command line, hands each command to its module in [`cli`], and maps errors to
-//! the exit status (0 success, 2 input that cannot be used, 1 a failure while running).
+//! the exit status (0 success, 2 input that cannot be used, 1 a failure while running or Ctrl-C).
 
 mod cli;
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use cli::args::{Cli, Command};
-use sorter::arm::ArmError;
+use cli::BadArgument;
+use sorter::arm::{ArmError, PortError};
+use sorter::camera::CameraError;
+use sorter::cell::startup::RegistrationMoved;
 use sorter::config::{Config, ConfigError};
+use sorter::files::FileError;
 use sorter::kinematics::IkError;
-use sorter::InputError;
+use sorter::sim::servos::FaultSpecError;
+use sorter::sim::SimError;
+use sorter::vision::photo::PhotoError;
+use sorter::vision::storage::StorageError;
+use sorter::vision::VisionError;
 use std::process::ExitCode;
 use std::sync::atomic::Ordering;
 
 fn main() -> ExitCode {
+    // First, so that Ctrl-C at any moment from here on is seen by the command (which stops cleanly), never the
+    // default that kills the process halfway through writing a file.
+    let handler = ctrlc::set_handler(|| cli::STOP.store(true, Ordering::Relaxed));
     let args = Cli::parse();
-    match run(args) {
+    match handler.context("installing the Ctrl-C handler").and_then(|()| run(args)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            // Input that cannot be used exits 2; failures while running exit 1 (docs/architecture.md).
-            let bad_input = e.chain().any(|c| {
-                c.is::<ConfigError>()
-                    || c.is::<IkError>()
-                    || c.is::<InputError>()
-                    || matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Refused { .. }))
-            });
-            ExitCode::from(if bad_input { 2 } else { 1 })
+            ExitCode::from(if bad_input(&e) { 2 } else { 1 })
         }
     }
 }
 
+/// Whether an error is about input that cannot be used (exit status 2), rather than a failure while running or
+/// Ctrl-C (exit status 1): any error of an input kind in its chain decides (docs/architecture.md).
+fn bad_input(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.is::<ConfigError>()
+            || c.is::<IkError>()
+            || c.is::<BadArgument>()
+            || c.is::<FileError>()
+            || c.is::<PhotoError>()
+            || c.is::<StorageError>()
+            || c.is::<PortError>()
+            || c.is::<FaultSpecError>()
+            || c.is::<SimError>()
+            || c.is::<RegistrationMoved>()
+            || matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Refused { .. }))
+            || matches!(c.downcast_ref::<VisionError>(), Some(v) if !matches!(v, VisionError::OpenCv(_) | VisionError::Interrupted))
+            || matches!(c.downcast_ref::<CameraError>(), Some(v) if !matches!(v, CameraError::NoFrame { .. } | CameraError::OpenCv { .. }))
+    })
+}
+
 fn run(args: Cli) -> Result<()> {
     let config = Config::load(&args.config)?;
-    ctrlc::set_handler(|| cli::STOP.store(true, Ordering::Relaxed)).context("installing the Ctrl-C handler")?;
     match args.command {
         Command::Kin(c) => cli::kin::run(&config, c),
         Command::Bus(c) => cli::bus::run(&config, c),

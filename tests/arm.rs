@@ -235,7 +235,7 @@ fn the_bench_changes_no_goal_not_even_a_closed_grip() {
     arm.gripper(false).unwrap();
     let goals = |sim: &SimHandle| (11..=15).map(|id| sim.lock().servo(id).unwrap().goal()).collect::<Vec<_>>();
     let before = goals(&sim);
-    let r = arm.bench(200).unwrap();
+    let r = arm.bench(200, &AtomicBool::new(false)).unwrap();
     assert_eq!(r.cycles, 200);
     assert_eq!(goals(&sim), before);
 }

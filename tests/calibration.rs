@@ -8,10 +8,11 @@ use sorter::sim::photos::{self, Lens, PhotoRequest};
 use sorter::sim::scenario::Scenario;
 use sorter::vision::board::{self, Pattern};
 use sorter::vision::calibration::{self, Model};
-use sorter::vision::registration;
 use sorter::vision::storage::{self, CameraFile};
+use sorter::vision::{photo, registration};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::AtomicBool;
 
 fn config() -> Config {
     Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
@@ -32,7 +33,7 @@ fn temp_dir(name: &str) -> PathBuf {
 fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (PathBuf, Value) {
     let dir = temp_dir(name);
     let req = PhotoRequest { frames, fps: 10.0, calibration_views: views, lens, seed: 7 };
-    let truth = photos::render_photos(&config(), &Scenario::default(), &dir, &req).unwrap();
+    let truth = photos::render_photos(&config(), &Scenario::default(), &dir, &req, &AtomicBool::new(false)).unwrap();
     (dir, truth)
 }
 
@@ -47,10 +48,10 @@ fn sorter(args: &[&str]) -> std::process::Output {
 fn calibrate_and_compare(lens: Lens, model: Model) {
     let (dir, truth) = render(&format!("{model:?}"), lens, 0, 18);
     let c = config();
-    let files = board::image_files(&dir).unwrap();
-    let detection = calibration::detect(&files, &pattern(&c), |_, _| {}).unwrap();
+    let files = photo::image_files(&dir).unwrap();
+    let detection = calibration::detect(&files, &pattern(&c), |_, _| {}, &AtomicBool::new(false)).unwrap();
     assert_eq!(detection.views.len(), 18, "{:?}", detection.rejected);
-    let cal = calibration::calibrate(detection, &pattern(&c), model).unwrap();
+    let cal = calibration::calibrate(detection, &pattern(&c), model, &AtomicBool::new(false)).unwrap();
     let t = &truth["camera"]["intrinsics"];
     let (fx, fy, cx, cy) =
         (t["fx"].as_f64().unwrap(), t["fy"].as_f64().unwrap(), t["cx"].as_f64().unwrap(), t["cy"].as_f64().unwrap());
@@ -123,7 +124,7 @@ fn registration_recovers_the_camera_pose_and_resolves_the_symmetric_board_from_t
     let c = config();
     let (dir, truth) = render("register", Lens::Pinhole, 1, 0);
     let intrinsics = photos::cell_camera(&c, Lens::Pinhole).intrinsics;
-    let gray = board::load_gray(&dir.join("frame_000.png")).unwrap();
+    let gray = photo::load_gray(&dir.join("frame_000.png")).unwrap();
     let true_pose = {
         let m = matrix(&truth["camera"]["camera_from_board"]);
         let r = Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
@@ -256,7 +257,7 @@ fn both_corner_detectors_find_the_rendered_corners_within_a_fraction_of_a_pixel(
         photos.push((v["file"].as_str().unwrap().to_string(), matrix(&v["camera_from_board"])));
     }
     for (file, pose) in photos {
-        let gray = board::load_gray(&dir.join(&file)).unwrap();
+        let gray = photo::load_gray(&dir.join(&file)).unwrap();
         let expected: Vec<nalgebra::Point2<f64>> = p
             .object_points()
             .iter()

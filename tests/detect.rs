@@ -290,7 +290,7 @@ bin = "yellow"
     let path = dir.join("sorter.toml");
     std::fs::write(&path, tuned).unwrap();
     let c = Config::load(&path).unwrap();
-    let image = sorter::vision::board::load_color(photo).unwrap();
+    let image = sorter::vision::photo::load_color(photo).unwrap();
     let frame = Detector::new(&c, None, false).detect(&image).unwrap();
     // Centres read off the photo by eye (px); the brown sweets are no configured colour.
     let truth = [
@@ -405,7 +405,7 @@ fn the_commands_detect_and_dry_run_agree_with_the_truth() {
         // Through the calibration and registration the commands made, not the renderer's camera.
         assert!(err < 1.0, "{w}: nearest is {err} mm off");
     }
-    assert!(sorter::vision::board::load_color(&dir.join("annotated.png")).is_ok());
+    assert!(sorter::vision::photo::load_color(&dir.join("annotated.png")).is_ok());
     let (frames_dir, drawn) = (d("frames"), d("drawn"));
     let mut args = vec!["dry-run", "--images", &frames_dir, "--json", "--annotate", &drawn];
     args.extend(calib);
@@ -447,7 +447,7 @@ fn png_decoding_matches_opencv() {
     let data = Path::new("/usr/share/doc/opencv-doc/examples/data");
     for name in ["smarties.png", "detect_blob.png", "chicky_512.png", "ml.png"] {
         let path = data.join(name);
-        let ours = sorter::vision::board::load_color(&path).unwrap();
+        let ours = sorter::vision::photo::load_color(&path).unwrap();
         let theirs = opencv::imgcodecs::imread(path.to_str().unwrap(), opencv::imgcodecs::IMREAD_COLOR).unwrap();
         assert_eq!(ours.data_bytes().unwrap(), theirs.data_bytes().unwrap(), "{name}");
     }

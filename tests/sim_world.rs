@@ -14,6 +14,7 @@ use sorter::sim::render::CellRenderer;
 use sorter::sim::scenario::{Kind, Scenario, ScenarioObject};
 use sorter::sim::servos::Faults;
 use sorter::sim::world::{gripper_angle_rad, gripper_opening_mm, width_across_mm, World};
+use sorter::sim::SimError;
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
@@ -275,10 +276,10 @@ fn a_photograph_shows_the_ball_in_its_colour() {
 fn unknown_colours_are_refused() {
     let c = config();
     let err = World::new(&c, &Scenario { objects: vec![ball("purple", [0.0, 0.0])] }).unwrap_err();
-    assert!(err.0.contains("`purple`"), "{err}");
+    assert!(matches!(&err, SimError::CannotDraw { color, .. } if color == "purple"), "{err}");
     // Blue can be drawn but has no bin in the default config.
     let err = World::new(&c, &Scenario { objects: vec![ball("blue", [0.0, 0.0])] }).unwrap_err();
-    assert!(err.0.contains("`blue`") && err.0.contains("bin"), "{err}");
+    assert_eq!(err, SimError::NoBin { object: 0, color: "blue".into() }, "{err}");
 }
 
 #[test]

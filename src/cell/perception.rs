@@ -1,11 +1,12 @@
 //! Perception over a folder of recorded frames: each frame decoded, searched and (optionally) drawn, on every core.
 
+use crate::files;
 use crate::vision::annotate::annotate;
-use crate::vision::board::load_color;
 use crate::vision::detect::{Detector, Frame};
+use crate::vision::photo::load_color;
 use anyhow::{Context, Result};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// What one recorded frame showed and what `then` made of it, or why it could not be used.
@@ -17,24 +18,20 @@ pub struct FrameResult<T> {
 
 /// Detects the objects of every frame in `files`, in order, with one worker per core, and runs `then` on each
 /// frame's findings in the same worker; with `annotate`, writes each frame with its detections drawn into that folder
-/// under the frame's own name. `progress` is called once per frame as it finishes (in any order).
+/// under the frame's own name (a folder that holds frames is refused). `progress` is called once per frame as it
+/// finishes (in any order); setting `stop` ends it between frames, with [`crate::Interrupted`].
 pub fn perceive<T: Send + Clone>(
     files: &[PathBuf],
     detector: &Detector,
     annotate_dir: Option<&Path>,
     progress: &(dyn Fn(usize) + Sync),
     then: &(dyn Fn(&Frame) -> T + Sync),
+    stop: &AtomicBool,
 ) -> Result<Vec<FrameResult<T>>> {
     if let Some(dir) = annotate_dir {
+        let inputs: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+        files::refuse_folder_of_inputs(dir, &inputs)?;
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let out = dir.canonicalize()?;
-        if files.iter().any(|f| f.parent().and_then(|p| p.canonicalize().ok()).as_deref() == Some(&out)) {
-            return Err(crate::InputError(format!(
-                "--annotate {}: that is where the frames are; drawing there would overwrite them",
-                dir.display()
-            ))
-            .into());
-        }
     }
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
@@ -45,6 +42,9 @@ pub fn perceive<T: Send + Clone>(
             .map(|_| {
                 s.spawn(|| -> Result<()> {
                     loop {
+                        if stop.load(Ordering::Relaxed) {
+                            return Err(crate::Interrupted.into());
+                        }
                         let k = next.fetch_add(1, Ordering::Relaxed);
                         let Some(file) = files.get(k) else { return Ok(()) };
                         let result = one(file, detector, annotate_dir, then)?;
@@ -69,7 +69,8 @@ fn one<T>(
     annotate_dir: Option<&Path>,
     then: &(dyn Fn(&Frame) -> T + Sync),
 ) -> Result<FrameResult<T>> {
-    let (bgr, frame) = match load_color(file).and_then(|bgr| detector.detect(&bgr).map(|f| (bgr, f))) {
+    let found = load_color(file).map_err(anyhow::Error::from).and_then(|bgr| Ok((detector.detect(&bgr)?, bgr)));
+    let (frame, bgr) = match found {
         Ok(found) => found,
         Err(e) => return Ok(FrameResult { file: file.to_path_buf(), result: Err(format!("{e:#}")) }),
     };

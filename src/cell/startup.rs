@@ -6,10 +6,33 @@ use crate::config::Config;
 use crate::vision::board::Pattern;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
-use crate::InputError;
 use anyhow::Result;
 use opencv::core::Mat;
 use opencv::imgproc;
+use std::path::PathBuf;
+
+/// The stored registration disagrees with what the camera sees now: the camera or the board has moved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RegistrationMoved {
+    pub path: PathBuf,
+    pub mm: f64,
+    pub deg: f64,
+}
+
+impl std::fmt::Display for RegistrationMoved {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}: the camera or the board has moved since it was registered ({:.1} mm, {:.2} deg from what the camera \
+             sees now); run with --register on an empty board",
+            self.path.display(),
+            self.mm,
+            self.deg
+        )
+    }
+}
+
+impl std::error::Error for RegistrationMoved {}
 
 /// Registers the camera from `photo` and compares with `camera.extrinsics`; with `register`, saves the fresh one
 /// instead. A photo in which the board is hidden (by objects on it) cannot check anything: it is said so, and the
@@ -35,18 +58,15 @@ pub fn check_registration(
             log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
             Ok(())
         }
-        (Err(e), true) => Err(e.context("--register: the first photo must show the whole, empty board")),
+        (Err(e), true) => {
+            Err(anyhow::Error::from(e).context("--register: the first photo must show the whole, empty board"))
+        }
         (Ok(reg), false) => {
             let stored = storage::load_extrinsics(path)?;
             let delta = stored.camera_from_board.inverse() * reg.camera_from_board;
             let (mm, deg) = (delta.translation.vector.norm(), delta.rotation.angle().to_degrees());
             if mm > AGREE_MM || deg > AGREE_DEG {
-                return Err(InputError(format!(
-                    "{}: the camera or the board has moved since it was registered ({mm:.1} mm, {deg:.2} deg from \
-                     what the camera sees now); run with --register on an empty board",
-                    path.display()
-                ))
-                .into());
+                return Err(RegistrationMoved { path: path.clone(), mm, deg }.into());
             }
             log(&format!("registration checked: within {mm:.1} mm and {deg:.2} deg of {}", path.display()));
             Ok(())

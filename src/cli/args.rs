@@ -1,16 +1,103 @@
-//! The command line's grammar: every command, flag and positional, with the help `sorter <cmd> --help` prints, and
-//! the few flags whose text needs reading (a board pattern, a fault spec) turned into the library's values.
+//! The command line's grammar: every command, flag and positional, with the help `sorter <cmd> --help` prints and
+//! the range each number must be in (checked as it is parsed, before anything is opened, allocated or moved: clap
+//! refuses a number out of range with exit status 2, naming the flag), and the few flags whose text needs reading
+//! (a board pattern, a fault spec) turned into the library's values.
 
+use super::BadArgument;
 use anyhow::Result;
 use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
-use sorter::config::{Config, DEFAULT_PATH};
+use sorter::arm::ArmSpec;
+use sorter::config::{Config, BAUD_RATES, DEFAULT_PATH, MAX_POSITION_MM};
 use sorter::kinematics::Joints;
 use sorter::sim::photos::Lens;
 use sorter::sim::servos::Faults;
 use sorter::vision::board::Pattern;
 use sorter::vision::calibration::Model;
-use sorter::InputError;
 use std::path::PathBuf;
+
+/// The longest `move --duration` (s).
+pub const MAX_MOVE_S: f64 = 60.0;
+
+/// A finite number `lo..=hi` (in `unit`), for a value parser; `open_lo` excludes `lo` itself.
+fn number_in(text: &str, lo: f64, hi: f64, open_lo: bool, unit: &str) -> Result<f64, String> {
+    let v: f64 = text.trim().parse().map_err(|_| format!("`{text}` is not a number"))?;
+    let above = if open_lo { v > lo } else { v >= lo };
+    match v.is_finite() && above && v <= hi {
+        true => Ok(v),
+        false if open_lo => Err(format!("must be above {lo} and at most {hi} {unit}")),
+        false => Err(format!("must be {lo}..={hi} {unit}")),
+    }
+}
+
+/// A joint angle: -180..=180 deg (one turn of a servo).
+fn joint_deg(text: &str) -> Result<f64, String> {
+    number_in(text, -180.0, 180.0, false, "deg")
+}
+
+/// A coordinate in the robot frame: within 5 m of the base.
+fn position_mm(text: &str) -> Result<f64, String> {
+    number_in(text, -MAX_POSITION_MM, MAX_POSITION_MM, false, "mm")
+}
+
+/// A hand pitch: -180..=180 deg.
+fn pitch_deg(text: &str) -> Result<f64, String> {
+    number_in(text, -180.0, 180.0, false, "deg")
+}
+
+/// A `--pose` value: coordinates (mm) then the pitch (deg), each -5000..=5000 here (the pitch is checked after).
+fn pose_value(text: &str) -> Result<f64, String> {
+    number_in(text, -MAX_POSITION_MM, MAX_POSITION_MM, false, "(mm, or deg for the pitch)")
+}
+
+/// A move's least duration: 0..=60 s.
+fn duration_s(text: &str) -> Result<f64, String> {
+    number_in(text, 0.0, MAX_MOVE_S, false, "s")
+}
+
+/// Frames per second of scenario time: above 0, at most 1000.
+fn fps(text: &str) -> Result<f64, String> {
+    number_in(text, 0.0, 1000.0, true, "frames/s")
+}
+
+/// A checkerboard square: above 0, at most 200 mm.
+fn square_mm(text: &str) -> Result<f64, String> {
+    number_in(text, 0.0, 200.0, true, "mm")
+}
+
+/// A whole number `lo..=hi`, for a value parser: any other text, however many digits, gets the same message.
+fn count_in(text: &str, lo: u32, hi: u32) -> Result<u32, String> {
+    match text.trim().parse::<u32>() {
+        Ok(v) if (lo..=hi).contains(&v) => Ok(v),
+        _ if !text.trim().is_empty() && text.trim().bytes().all(|b| b.is_ascii_digit()) => {
+            Err(format!("must be {lo}..={hi}"))
+        }
+        _ => Err(format!("`{text}` is not a whole number {lo}..={hi}")),
+    }
+}
+
+/// `bus bench --cycles`: 1..=1000000.
+fn cycles(text: &str) -> Result<u32, String> {
+    count_in(text, 1, 1_000_000)
+}
+
+/// `sim render --frames`: 0..=10000.
+fn frames(text: &str) -> Result<u32, String> {
+    count_in(text, 0, 10_000)
+}
+
+/// `sim render --calibration-views`: 0..=500.
+fn calibration_views(text: &str) -> Result<u32, String> {
+    count_in(text, 0, 500)
+}
+
+/// One of the XM430's baud rates.
+fn baud(text: &str) -> Result<u32, String> {
+    let v: u32 = text.trim().parse().map_err(|_| format!("`{text}` is not a baud rate"))?;
+    match BAUD_RATES.contains(&v) {
+        true => Ok(v),
+        false => Err(format!("{v} is not an XM430 baud rate (one of {BAUD_RATES:?})")),
+    }
+}
 
 /// Vision-guided colour sorting on an OpenManipulator-X.
 #[derive(Parser)]
@@ -66,13 +153,17 @@ pub enum Kin {
 /// Four joint angles as positionals.
 #[derive(Args)]
 pub struct JointArgs {
-    /// Base (waist) angle in degrees; 0 faces the robot frame's +x, positive turns left.
+    /// Base (waist) angle in degrees (-180..=180); 0 faces the robot frame's +x, positive turns left.
+    #[arg(value_parser = joint_deg)]
     pub q1: f64,
-    /// Shoulder angle in degrees; 0 is the init pose (upper arm up), positive tilts the arm down.
+    /// Shoulder angle in degrees (-180..=180); 0 is the init pose (upper arm up), positive tilts the arm down.
+    #[arg(value_parser = joint_deg)]
     pub q2: f64,
-    /// Elbow angle in degrees; 0 is the init pose (forearm horizontal), positive tilts down.
+    /// Elbow angle in degrees (-180..=180); 0 is the init pose (forearm horizontal), positive tilts down.
+    #[arg(value_parser = joint_deg)]
     pub q3: f64,
-    /// Wrist angle in degrees; 0 is the init pose (hand horizontal), positive tilts down.
+    /// Wrist angle in degrees (-180..=180); 0 is the init pose (hand horizontal), positive tilts down.
+    #[arg(value_parser = joint_deg)]
     pub q4: f64,
 }
 
@@ -97,16 +188,22 @@ pub struct FkArgs {
 /// `sorter kin ik`.
 #[derive(Args)]
 pub struct IkArgs {
-    /// Grasp point x in mm (robot frame: forward from the base axis).
+    /// Grasp point x in mm (robot frame: forward from the base axis; -5000..=5000).
+    #[arg(value_parser = position_mm)]
     pub x: f64,
-    /// Grasp point y in mm (robot frame: to the left).
+    /// Grasp point y in mm (robot frame: to the left; -5000..=5000).
+    #[arg(value_parser = position_mm)]
     pub y: f64,
-    /// Grasp point z in mm above the table.
+    /// Grasp point z in mm above the table (-5000..=5000).
+    #[arg(value_parser = position_mm)]
     pub z: f64,
-    /// Hand pitch in degrees below the horizontal (90 = pointing straight down, 0 = level).
+    /// Hand pitch in degrees below the horizontal (90 = pointing straight down, 0 = level; -180..=180).
+    #[arg(value_parser = pitch_deg)]
     pub pitch: f64,
-    /// Choose the valid solution nearest these joint angles (degrees); default the init pose (all zeros).
-    #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true)]
+    /// Choose the valid solution nearest these joint angles (degrees, each -180..=180); default the init pose (all
+    /// zeros).
+    #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true,
+          value_parser = joint_deg)]
     pub near: Option<Vec<f64>>,
     /// Print one JSON document instead of text: joints_deg (the chosen solution) and solutions [{branch,
     /// joints_deg, refused}].
@@ -142,8 +239,9 @@ pub struct ScanArgs {
     /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
     #[arg(long)]
     pub port: String,
-    /// Baud rate to ping at (default: the config's servos.baud; new servos ship at 57600).
-    #[arg(long)]
+    /// Baud rate to ping at: one of the XM430's 9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000
+    /// (default: the config's servos.baud; new servos ship at 57600).
+    #[arg(long, value_parser = baud)]
     pub baud: Option<u32>,
     /// Print one JSON document instead of text: port, baud, servos [{id, model, firmware}].
     #[arg(long)]
@@ -153,16 +251,18 @@ pub struct ScanArgs {
 /// `sorter bus sim`.
 #[derive(Args)]
 pub struct BusSimArgs {
-    /// Also make a symlink at this path to the pseudo-terminal, for a stable name (replaced if it exists, removed
-    /// on exit).
+    /// Also make a symlink at this path to the pseudo-terminal, for a stable name, removed on exit. Only a stale
+    /// link (to a terminal that no longer exists) is replaced: a file, or a link another running simulator serves,
+    /// is refused.
     #[arg(long)]
     pub link: Option<PathBuf>,
     /// Faults to inject, e.g. `drop=0.01,corrupt=0.01,delay=0.02:3ms,silent=13,seed=7` (default: none).
     ///
     /// A comma-separated list of KEY=VALUE: `drop=RATE` and `corrupt=RATE` drop or bit-flip bytes with that
     /// probability (0 to 1, each byte, both directions); `delay=RATE:DURATION` holds a reply back by DURATION
-    /// (`3ms`, `500us`, `1s`) with probability RATE; `silent=ID` makes that servo never answer (it still acts on
-    /// instructions; repeatable); `seed=N` makes the faults repeat for a seed (default 0).
+    /// (`3ms`, `500us`, `1s`; at most 1 s) with probability RATE; `silent=ID` makes that servo (one of the config's
+    /// ids) never answer (it still acts on instructions; repeatable); `seed=N` makes the faults repeat for a seed
+    /// (default 0).
     #[arg(long)]
     pub faults: Option<String>,
 }
@@ -173,9 +273,9 @@ pub struct BenchArgs {
     /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
     #[arg(long)]
     pub port: String,
-    /// Control cycles to time (at least 1).
-    #[arg(long, default_value_t = 1000)]
-    pub cycles: usize,
+    /// Control cycles to time (1..=1000000).
+    #[arg(long, default_value_t = 1000, value_parser = cycles)]
+    pub cycles: u32,
     /// Print one JSON document instead of text: cycles, hz, cycle_us {p50, p99, max}, wire_us, wire_limit_hz, baud.
     #[arg(long)]
     pub json: bool,
@@ -187,11 +287,11 @@ pub struct CalibrateArgs {
     /// Folder of photos of the board in varied poses (15 to 20 is plenty; at least 5 must show the board).
     #[arg(long)]
     pub images: PathBuf,
-    /// Inner corners as OpenCV counts them, COLSxROWS (default: the config's board.inner_corners).
+    /// Inner corners as OpenCV counts them, COLSxROWS, each 2..=100 (default: the config's board.inner_corners).
     #[arg(long)]
     pub pattern: Option<String>,
-    /// Square size in mm (default: the config's board.square_mm).
-    #[arg(long)]
+    /// Square size in mm, above 0 and at most 200 (default: the config's board.square_mm).
+    #[arg(long, value_parser = square_mm)]
     pub square_mm: Option<f64>,
     /// The lens model to fit: pinhole (k1 k2 p1 p2 k3) or fisheye (k1 k2 k3 k4).
     #[arg(long, value_enum, default_value_t = ModelArg::Pinhole)]
@@ -282,7 +382,8 @@ pub struct DetectArgs {
     /// Write each colour's mask (mask_COLOUR.png) into this folder, to tune the HSV ranges.
     #[arg(long, value_name = "DIR")]
     pub masks: Option<PathBuf>,
-    /// Print the HSV spread of this region (pixels) and a range that covers it, to set a colour's range.
+    /// Print the HSV spread of this region (pixels, inside the photo) and a range that covers it, to set a colour's
+    /// range.
     #[arg(long, num_args = 4, value_names = ["X", "Y", "W", "H"])]
     pub hsv: Option<Vec<i32>>,
     /// Print one JSON document instead of text: image, detections [{color, kind, pixel, radius_px, color_share,
@@ -316,17 +417,19 @@ pub struct MoveArgs {
     #[arg(long)]
     pub port: String,
     /// Target joint angles q1..q4 in degrees, within the config's joint limits.
-    #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true)]
+    #[arg(long, num_args = 4, value_names = ["Q1", "Q2", "Q3", "Q4"], allow_negative_numbers = true,
+          value_parser = joint_deg)]
     pub joints: Option<Vec<f64>>,
-    /// Target grasp point (mm, robot frame) and pitch (degrees, 90 = pointing down); the IK solution nearest where
-    /// the arm is.
-    #[arg(long, num_args = 4, value_names = ["X", "Y", "Z", "PITCH"], allow_negative_numbers = true)]
+    /// Target grasp point (mm, robot frame, each -5000..=5000) and pitch (degrees, 90 = pointing down;
+    /// -180..=180); the IK solution nearest where the arm is.
+    #[arg(long, num_args = 4, value_names = ["X", "Y", "Z", "PITCH"], allow_negative_numbers = true,
+          value_parser = pose_value)]
     pub pose: Option<Vec<f64>>,
     /// Open or close the gripper after the move.
     #[arg(long)]
     pub gripper: Option<GripperArg>,
-    /// Take at least this long (seconds); by default as fast as the configured limits allow.
-    #[arg(long, default_value_t = 0.0)]
+    /// Take at least this long (seconds, 0..=60); by default as fast as the configured limits allow.
+    #[arg(long, default_value_t = 0.0, value_parser = duration_s)]
     pub duration: f64,
 }
 
@@ -347,16 +450,16 @@ pub struct RenderArgs {
     /// Folder to write the photos and truth.json into (made if missing).
     #[arg(long)]
     pub out: PathBuf,
-    /// Frames of the scenario, 1/fps apart from t = 0.
-    #[arg(long, default_value_t = 1)]
-    pub frames: usize,
-    /// Frames per second of scenario time (above 0): moving and appearing objects are where they are at each
-    /// frame's time.
-    #[arg(long, default_value_t = 10.0)]
+    /// Frames of the scenario, 1/fps apart from t = 0 (0..=10000).
+    #[arg(long, default_value_t = 1, value_parser = frames)]
+    pub frames: u32,
+    /// Frames per second of scenario time (above 0, at most 1000): moving and appearing objects are where they are
+    /// at each frame's time.
+    #[arg(long, default_value_t = 10.0, value_parser = fps)]
     pub fps: f64,
-    /// Also this many photos of a hand-held board in varied poses.
-    #[arg(long, default_value_t = 0)]
-    pub calibration_views: usize,
+    /// Also this many photos of a hand-held board in varied poses (0..=500).
+    #[arg(long, default_value_t = 0, value_parser = calibration_views)]
+    pub calibration_views: u32,
     /// The simulated camera's lens.
     #[arg(long, value_enum, default_value_t = ModelArg::Pinhole)]
     pub lens: ModelArg,
@@ -401,31 +504,36 @@ pub enum GripperArg {
     Closed,
 }
 
-/// "10x4" as a pattern of the config's square size (or `square_mm`).
-pub fn pattern(config: &Config, text: Option<&str>, square_mm: Option<f64>) -> Result<Pattern> {
+/// "10x4" as a pattern of the config's square size (or `square_mm`, already checked as it was parsed).
+pub fn pattern(config: &Config, text: Option<&str>, square_mm: Option<f64>) -> Result<Pattern, BadArgument> {
     let [cols, rows] = match text {
         None => config.board.inner_corners,
         Some(t) => {
-            let bad = || InputError(format!("--pattern {t}: expected COLSxROWS inner corners, e.g. 10x4"));
+            let bad = || {
+                BadArgument::new("--pattern", format!("{t}: expected COLSxROWS inner corners, each 2..=100, e.g. 10x4"))
+            };
             let (c, r) = t.split_once(['x', 'X']).ok_or_else(bad)?;
             let (c, r): (u32, u32) = (c.trim().parse().map_err(|_| bad())?, r.trim().parse().map_err(|_| bad())?);
-            if c < 2 || r < 2 {
-                return Err(bad().into());
+            if !(2..=100).contains(&c) || !(2..=100).contains(&r) {
+                return Err(bad());
             }
             [c, r]
         }
     };
-    let square_mm = square_mm.unwrap_or(config.board.square_mm);
-    if !(square_mm.is_finite() && square_mm > 0.0) {
-        return Err(InputError(format!("--square-mm {square_mm}: must be above 0")).into());
-    }
-    Ok(Pattern { cols, rows, square_mm })
+    Ok(Pattern { cols, rows, square_mm: square_mm.unwrap_or(config.board.square_mm) })
 }
 
-/// A `--faults` spec (none: no faults).
-pub fn faults(spec: Option<&str>) -> Result<Faults> {
-    match spec {
-        Some(spec) => Ok(spec.parse().map_err(|e| InputError(format!("--faults: {e}")))?),
-        None => Ok(Faults::default()),
+/// A `--faults` spec (none: no faults); a silent servo must be one of the config's arm.
+pub fn faults(config: &Config, spec: Option<&str>) -> Result<Faults> {
+    let Some(spec) = spec else { return Ok(Faults::default()) };
+    let faults: Faults = spec.parse().map_err(|e| anyhow::Error::from(e).context("--faults"))?;
+    let ids = ArmSpec::from_config(config).ids();
+    if let Some(id) = faults.silent.iter().find(|id| !ids.contains(id)) {
+        return Err(BadArgument::new(
+            "--faults",
+            format!("silent={id}: the arm has no servo {id} (its ids are {ids:?}, from the config)"),
+        )
+        .into());
     }
+    Ok(faults)
 }

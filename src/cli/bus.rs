@@ -3,13 +3,13 @@
 use super::args::{self, BenchArgs, Bus, BusSimArgs, ScanArgs};
 use super::open::connect;
 use super::output::print_json;
-use super::STOP;
+use super::{BadArgument, STOP};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use sorter::arm::{self, ArmError, ArmSpec};
 use sorter::config::Config;
 use sorter::dynamixel::{Client, ClientConfig};
-use sorter::InputError;
+use std::path::Path;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
@@ -56,12 +56,16 @@ fn scan(config: &Config, ScanArgs { port, baud, json }: ScanArgs) -> Result<()> 
 
 /// Serves the simulated arm until Ctrl-C, then says what its safety monitor saw.
 fn serve(config: &Config, BusSimArgs { link, faults }: BusSimArgs) -> Result<()> {
-    let faults = args::faults(faults.as_deref())?;
+    let faults = args::faults(config, faults.as_deref())?;
+    if let Some(l) = &link {
+        refuse_link_in_use(l)?;
+    }
     let handle = sorter::sim::arm_bus(config).with_faults(faults).spawn().context("starting the simulated bus")?;
     let path = match &link {
         Some(l) => {
+            // Only a stale link is left there now (checked above); symlink() itself refuses anything made since.
             if l.symlink_metadata().is_ok() {
-                std::fs::remove_file(l).with_context(|| format!("replacing {}", l.display()))?;
+                std::fs::remove_file(l).with_context(|| format!("replacing the stale link {}", l.display()))?;
             }
             std::os::unix::fs::symlink(handle.path(), l)
                 .with_context(|| format!("linking {} to {}", l.display(), handle.path()))?;
@@ -76,10 +80,12 @@ fn serve(config: &Config, BusSimArgs { link, faults }: BusSimArgs) -> Result<()>
         std::thread::sleep(Duration::from_millis(50));
     }
     let violations = handle.lock().violations().to_vec();
-    handle.stop();
-    if let Some(l) = &link {
+    // The link goes only if it is still ours (someone may have put something else there meanwhile).
+    let ours = link.as_deref().filter(|l| std::fs::read_link(l).is_ok_and(|t| t == Path::new(handle.path())));
+    if let Some(l) = ours {
         let _ = std::fs::remove_file(l);
     }
+    handle.stop();
     eprintln!("stopped; the safety monitor saw {} violation(s)", violations.len());
     for v in violations.iter().take(20) {
         eprintln!("  {:.3} s: {}", v.time_s, v.text);
@@ -87,17 +93,33 @@ fn serve(config: &Config, BusSimArgs { link, faults }: BusSimArgs) -> Result<()>
     Ok(())
 }
 
-fn bench(config: &Config, BenchArgs { port, cycles, json }: BenchArgs) -> Result<()> {
-    if cycles == 0 {
-        return Err(InputError("--cycles must be at least 1".into()).into());
+/// Refuses a `--link` path that holds something to keep: a file or folder, or a link to a terminal that exists (another
+/// running `sorter bus sim` serves it, or a terminal that took its number). Nothing there, or a link to a terminal
+/// that is gone (a simulator that died), can be used.
+fn refuse_link_in_use(link: &Path) -> Result<(), BadArgument> {
+    let Ok(meta) = link.symlink_metadata() else { return Ok(()) };
+    let bad = |reason: String| BadArgument::new("--link", format!("{}: {reason}", link.display()));
+    if !meta.file_type().is_symlink() {
+        return Err(bad("exists and is not a link: refusing to replace it".into()));
     }
+    match (std::fs::read_link(link), link.exists()) {
+        (Ok(target), true) => Err(bad(format!(
+            "links to {}, which is in use (another `sorter bus sim` serves it?): stop that one or choose another path",
+            target.display()
+        ))),
+        _ => Ok(()),
+    }
+}
+
+fn bench(config: &Config, BenchArgs { port, cycles, json }: BenchArgs) -> Result<()> {
+    let cycles = cycles as usize;
     let mut arm = connect(config, &port)?;
     match arm.configure() {
         Ok(()) => {}
         Err(e @ ArmError::TorqueOn { .. }) => eprintln!("warning: not configured, timing as is: {e}"),
         Err(e) => return Err(e.into()),
     }
-    let r = arm.bench(cycles)?;
+    let r = arm.bench(cycles, &STOP)?;
     if json {
         return print_json(json!({
             "cycles": r.cycles,

@@ -2,31 +2,37 @@
 
 use super::args::{self, CalibrateArgs};
 use super::output::{fmt3, print_json, progress};
+use super::{check_stop, STOP};
 use anyhow::Result;
 use serde_json::json;
 use sorter::config::Config;
-use sorter::vision::board;
+use sorter::files;
 use sorter::vision::calibration::{self, Model};
+use sorter::vision::photo;
 use sorter::vision::storage::{self, CameraFile};
+use std::path::{Path, PathBuf};
 
 /// Calibrates from the photos in `--images` and writes the calibration and its coverage picture.
 pub fn run(config: &Config, a: CalibrateArgs) -> Result<()> {
     let pattern = args::pattern(config, a.pattern.as_deref(), a.square_mm)?;
     let model = Model::from(a.model);
     let out = a.out.unwrap_or_else(|| config.camera.calibration.clone());
-    let files = board::image_files(&a.images)?;
-    let n = files.len();
-    let detection = calibration::detect(&files, &pattern, |i, f| progress("finding corners", i, n, f))?;
+    let photos = photo::image_files(&a.images)?;
+    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "camera".into());
+    let coverage = out.with_file_name(format!("{stem}_coverage.png"));
+    let inputs: Vec<&Path> = photos.iter().map(PathBuf::as_path).collect();
+    files::refuse_overwrite(&[&out, &coverage], &inputs)?;
+    let n = photos.len();
+    let detection = calibration::detect(&photos, &pattern, |i, f| progress("finding corners", i, n, f), &STOP)?;
     let (width, height) = (detection.width, detection.height);
-    let cal = calibration::calibrate(detection, &pattern, model)?;
+    let cal = calibration::calibrate(detection, &pattern, model, &STOP)?;
     let file = CameraFile {
         intrinsics: cal.intrinsics,
         avg_reprojection_error: cal.rms_px,
         per_view_errors: cal.per_view.clone(),
     };
     // The picture first: if it cannot be written, the old calibration stays as it was.
-    let stem = out.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "camera".into());
-    let coverage = out.with_file_name(format!("{stem}_coverage.png"));
+    check_stop()?;
     storage::write_png(&coverage, &calibration::coverage_picture(&cal.views, width, height)?)?;
     storage::save_camera(&out, &file)?;
     let i = &cal.intrinsics;

@@ -1,32 +1,41 @@
 //! `sorter detect`: the coloured objects in one photo, and the aids for tuning the colours' HSV ranges.
 
 use super::args::DetectArgs;
+use super::check_stop;
 use super::open;
 use super::output::{fmt3, print_json};
 use anyhow::{Context, Result};
 use serde_json::json;
 use sorter::config::Config;
-use sorter::vision::board;
+use sorter::files;
 use sorter::vision::detect::{Detection, Detector};
-use sorter::vision::storage;
-use sorter::vision::{annotate, color};
+use sorter::vision::{annotate, color, photo, storage};
+use std::path::{Path, PathBuf};
 
 /// Detects the objects in `image` and prints them, with the drawings and HSV figures asked for.
 pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
-    let DetectArgs { image, files, no_board, annotate, masks, hsv, json } = a;
-    let localizer = open::localizer(config, files)?;
-    let bgr = board::load_color(&image)?;
+    let DetectArgs { image, files: calibration, no_board, annotate, masks, hsv, json } = a;
+    // Nothing written may overwrite the photo (the same check as dry-run's for its frames).
+    let mask_files: Vec<PathBuf> = match &masks {
+        Some(dir) => config.colors.iter().map(|c| dir.join(format!("mask_{}.png", c.name))).collect(),
+        None => Vec::new(),
+    };
+    let outputs: Vec<&Path> =
+        annotate.iter().map(PathBuf::as_path).chain(mask_files.iter().map(PathBuf::as_path)).collect();
+    files::refuse_overwrite(&outputs, &[&image])?;
+    let localizer = open::localizer(config, calibration)?;
+    let bgr = photo::load_color(&image)?;
     let detector = Detector::new(config, localizer, !no_board);
     let frame = detector.detect(&bgr).with_context(|| format!("detecting in {}", image.display()))?;
+    check_stop()?;
     if let Some(out) = &annotate {
         storage::write_png(out, &annotate::annotate(&bgr, &frame, detector.colors())?)?;
     }
-    if let Some(dir) = &masks {
+    if !mask_files.is_empty() {
         let (_, masks) = detector.masks(&bgr)?;
         let size = opencv::prelude::MatTraitConst::size(&bgr)?;
-        for (k, c) in config.colors.iter().enumerate() {
-            let mask = color::full_mask(&masks, k, size.width, size.height)?;
-            storage::write_png(&dir.join(format!("mask_{}.png", c.name)), &mask)?;
+        for (k, file) in mask_files.iter().enumerate() {
+            storage::write_png(file, &color::full_mask(&masks, k, size.width, size.height)?)?;
         }
     }
     let spread = match hsv.as_deref() {

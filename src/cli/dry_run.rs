@@ -1,26 +1,33 @@
 //! `sorter dry-run`: the cell's perception and planning on recorded frames; moves nothing.
 
 use super::args::DryRunArgs;
-use super::open;
 use super::output::{fmt3, print_json, progress};
+use super::{open, BadArgument, STOP};
 use anyhow::Result;
 use serde_json::json;
 use sorter::cell::plan::Planner;
 use sorter::cell::{dry_run, perception};
 use sorter::config::Config;
-use sorter::vision::board;
 use sorter::vision::detect::{Detection, Detector, Frame};
+use sorter::vision::photo;
 
-/// Perceives and plans every frame in `--images` and prints each frame's picks or why they would be skipped.
+/// Perceives and plans every frame in `--images` and prints each frame's picks or why they would be skipped; a
+/// folder none of whose frames could be used is bad input.
 pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRunArgs) -> Result<()> {
     let localizer = open::localizer(config, files)?;
-    let files = board::image_files(&images)?;
+    let files = photo::image_files(&images)?;
     let detector = Detector::new(config, localizer, true);
     let planner = Planner::new(config);
     let n = files.len();
     let show = |k: usize| progress("perceiving and planning", k - 1, n, &images);
     let plan = |frame: &Frame| dry_run::plan_passes(&planner, &detector, config, &frame.detections);
-    let frames = perception::perceive(&files, &detector, annotate.as_deref(), &show, &plan)?;
+    let frames = perception::perceive(&files, &detector, annotate.as_deref(), &show, &plan, &STOP)?;
+    let unusable = || {
+        let used = frames.iter().any(|f| f.result.is_ok());
+        (!used).then(|| {
+            BadArgument::new("--images", format!("{}: none of its {n} frame(s) could be used", images.display()))
+        })
+    };
     if json {
         let doc: Vec<_> = frames
             .iter()
@@ -33,7 +40,8 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
                 Err(e) => json!({"file": f.file, "error": e}),
             })
             .collect();
-        return print_json(json!({ "frames": doc }));
+        print_json(json!({ "frames": doc }))?;
+        return unusable().map_or(Ok(()), |e| Err(e.into()));
     }
     for f in &frames {
         let name = f.file.file_name().map_or_else(|| f.file.display().to_string(), |n| n.to_string_lossy().into());
@@ -75,6 +83,9 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
                 }
             }
         }
+    }
+    if let Some(e) = unusable() {
+        return Err(e.into());
     }
     if let Some(dir) = annotate {
         println!("wrote the annotated frames into {}", dir.display());

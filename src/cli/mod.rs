@@ -14,7 +14,37 @@ pub mod register;
 pub mod run;
 pub mod sim;
 
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 
-/// Set by Ctrl-C: long-running commands stop cleanly (a move holds position).
+/// Set by Ctrl-C: long-running commands stop cleanly (a move holds position, nothing half-written is kept).
 pub static STOP: AtomicBool = AtomicBool::new(false);
+
+/// Ctrl-C's error if it was pressed: checked before a command writes what it made.
+pub fn check_stop() -> Result<(), sorter::Interrupted> {
+    match STOP.load(Ordering::Relaxed) {
+        true => Err(sorter::Interrupted),
+        false => Ok(()),
+    }
+}
+
+/// An argument that cannot be used (exit status 2): the flag and the reason.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BadArgument {
+    pub flag: String,
+    pub reason: String,
+}
+
+impl BadArgument {
+    /// `flag`'s value cannot be used, because `reason`.
+    pub fn new(flag: &str, reason: impl Into<String>) -> BadArgument {
+        BadArgument { flag: flag.to_string(), reason: reason.into() }
+    }
+}
+
+impl std::fmt::Display for BadArgument {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.flag, self.reason)
+    }
+}
+
+impl std::error::Error for BadArgument {}

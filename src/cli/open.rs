@@ -18,10 +18,11 @@ pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> 
 }
 
 /// The localizer from the given calibration files, or the config's if both exist; None (pixels only) otherwise.
-pub fn localizer(config: &Config, files: LocalizerArgs) -> Result<Option<Localizer>> {
-    let given = files.calib.is_some() || files.extrinsics.is_some();
-    let calib = files.calib.unwrap_or_else(|| config.camera.calibration.clone());
-    let extrinsics = files.extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
+pub fn localizer(config: &Config, given: LocalizerArgs) -> Result<Option<Localizer>> {
+    let LocalizerArgs { calib, extrinsics } = given;
+    let given = calib.is_some() || extrinsics.is_some();
+    let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
+    let extrinsics = extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
     if !(given || calib.exists() && extrinsics.exists()) {
         eprintln!(
             "note: no calibration and registration ({} and {}), so no robot-frame positions; \

@@ -1,24 +1,28 @@
 //! `sorter register`: the camera's pose from one photo of the board on the table.
 
 use super::args::{self, RegisterArgs};
+use super::check_stop;
 use super::output::{fmt3, print_json};
 use anyhow::{Context, Result};
 use serde_json::json;
 use sorter::config::Config;
+use sorter::files;
 use sorter::kinematics::rows;
 use sorter::vision::storage::{self, ExtrinsicsFile};
-use sorter::vision::{board, registration};
+use sorter::vision::{photo, registration};
 
 /// Registers the camera from `image` and writes the registration.
 pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterArgs) -> Result<()> {
     let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
     let out = out.unwrap_or_else(|| config.camera.extrinsics.clone());
+    files::refuse_overwrite(&[&out], &[&image, &calib])?;
     let camera = storage::load_camera(&calib)?;
-    let gray = board::load_gray(&image)?;
+    let gray = photo::load_gray(&image)?;
     let pattern = args::pattern(config, None, None)?;
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
     let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .with_context(|| format!("registering {}", image.display()))?;
+    check_stop()?;
     storage::save_extrinsics(
         &out,
         &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },

@@ -3,18 +3,19 @@
 use super::args::{self, RunArgs};
 use super::open::connect;
 use super::output::{fmt3, print_json};
-use super::STOP;
+use super::{BadArgument, STOP};
 use anyhow::{Context, Result};
 use sorter::cell;
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::config::Config;
+use sorter::files;
 use sorter::sim::scenario::Scenario;
 use sorter::sim::session;
 use sorter::vision::detect::Detector;
-use sorter::vision::storage;
-use sorter::InputError;
-use std::path::PathBuf;
+use sorter::vision::photo;
+use sorter::vision::storage::{self, StorageError};
+use std::path::{Path, PathBuf};
 
 /// The simulated cell's objects when no --scenario is given.
 const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
@@ -26,13 +27,13 @@ pub fn run(config: &Config, a: RunArgs) -> Result<()> {
     match port {
         None => {
             if camera.is_some() || register {
-                return Err(InputError("--camera and --register need --port (a real arm)".into()).into());
+                return Err(BadArgument::new("--camera, --register", "need --port (a real arm)").into());
             }
             simulated(config, scenario, faults.as_deref(), &options, json)
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
-                return Err(InputError("--scenario and --faults are for the simulated cell (no --port)".into()).into());
+                return Err(BadArgument::new("--scenario, --faults", "are for the simulated cell (no --port)").into());
             }
             hardware(config, &port, camera, register, &options, json)
         }
@@ -49,7 +50,7 @@ fn simulated(
 ) -> Result<()> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
     let scenario = Scenario::load(&path, config)?;
-    let faults = args::faults(faults)?;
+    let faults = args::faults(config, faults)?;
     eprintln!(
         "sorter: running the simulated cell ({} objects from {}): simulated servos on a pseudo-terminal, rendered camera",
         scenario.objects.len(),
@@ -84,20 +85,25 @@ fn hardware(
     options: &RunOptions,
     json: bool,
 ) -> Result<()> {
-    let mut arm = connect(config, port)?;
     let source = camera.unwrap_or_else(|| config.camera.source.clone());
+    // A folder of recorded frames is an input: the annotated photos go elsewhere.
+    if let (Some(dir), true) = (&options.annotate, Path::new(&source).is_dir()) {
+        let frames = photo::image_files(Path::new(&source))?;
+        files::refuse_folder_of_inputs(dir, &frames.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
+    }
+    let mut arm = connect(config, port)?;
     let mut camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
     let calib = storage::load_camera(&config.camera.calibration)?;
     let i = &calib.intrinsics;
     if (i.width, i.height) != (config.camera.width, config.camera.height) {
-        return Err(InputError(format!(
-            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
-            config.camera.calibration.display(),
-            i.width,
-            i.height,
-            config.camera.width,
-            config.camera.height
-        ))
+        return Err(StorageError::BadValue {
+            path: config.camera.calibration.clone(),
+            key: "image_width",
+            reason: format!(
+                "is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
+                i.width, i.height, config.camera.width, config.camera.height
+            ),
+        }
         .into());
     }
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;

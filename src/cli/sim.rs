@@ -1,11 +1,11 @@
 //! `sorter sim`: the simulated cell's camera, as photos on disk with their ground truth.
 
 use super::args::{RenderArgs, Sim};
+use super::STOP;
 use anyhow::Result;
 use sorter::config::Config;
 use sorter::sim::photos::{self, PhotoRequest};
 use sorter::sim::scenario::Scenario;
-use sorter::InputError;
 
 /// Runs one `sim` subcommand.
 pub fn run(config: &Config, command: Sim) -> Result<()> {
@@ -19,15 +19,18 @@ fn render(
     config: &Config,
     RenderArgs { scenario, out, frames, fps, calibration_views, lens, seed }: RenderArgs,
 ) -> Result<()> {
-    if !(fps.is_finite() && fps > 0.0) {
-        return Err(InputError(format!("--fps {fps}: must be above 0")).into());
-    }
     let scenario = match scenario {
         Some(path) => Scenario::load(&path, config)?,
         None => Scenario::default(),
     };
-    let req = PhotoRequest { frames, fps, calibration_views, lens: lens.into(), seed };
-    let truth = photos::render_photos(config, &scenario, &out, &req)?;
+    let req = PhotoRequest {
+        frames: frames as usize,
+        fps,
+        calibration_views: calibration_views as usize,
+        lens: lens.into(),
+        seed,
+    };
+    let truth = photos::render_photos(config, &scenario, &out, &req, &STOP)?;
     let n = |k: &str| truth[k].as_array().map_or(0, Vec::len);
     println!(
         "wrote {} frame(s) and {} calibration photo(s) with truth.json to {}",

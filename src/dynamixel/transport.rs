@@ -27,10 +27,14 @@ macro_rules! serial_transport {
                 self.write_all(bytes)
             }
             fn receive(&mut self, buf: &mut [u8], deadline: Instant) -> io::Result<usize> {
-                self.set_timeout(deadline.saturating_duration_since(Instant::now()))?;
-                match self.read(buf) {
-                    Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock) => Ok(0),
-                    other => other,
+                loop {
+                    self.set_timeout(deadline.saturating_duration_since(Instant::now()))?;
+                    match self.read(buf) {
+                        Err(e) if matches!(e.kind(), io::ErrorKind::TimedOut | io::ErrorKind::WouldBlock) => return Ok(0),
+                        // A signal (Ctrl-C) woke the wait: the reply may still come, so wait on to the deadline.
+                        Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                        other => return other,
+                    }
                 }
             }
             fn discard_input(&mut self) -> io::Result<()> {

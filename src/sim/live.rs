@@ -76,7 +76,7 @@ pub struct SimCell {
 impl SimCell {
     /// Starts the simulated bus of `config` ([`super::arm_bus`] with `faults`) on a pseudo-terminal, the world of
     /// `scenario`, and a thread that steps the world against the bus every 2 ms until stopped. A scenario colour the
-    /// simulator cannot use is an [`crate::InputError`].
+    /// simulator cannot use is a [`super::SimError`].
     pub fn start(config: &Config, scenario: &Scenario, faults: Faults) -> anyhow::Result<SimCell> {
         let world = World::new(config, scenario)?;
         // The renderer first (it takes both cores for a moment), before the servos' clock and thread start.

@@ -14,6 +14,31 @@ use crate::config::Config;
 use crate::dynamixel::control_table as ct;
 use crate::kinematics::Joints;
 use servos::{JointLimit, MonitorConfig, SimBus, Xm430};
+use std::fmt;
+
+/// What the simulator cannot simulate: a colour it cannot draw, an object whose colour has no bin.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SimError {
+    /// The renderer has no such colour.
+    CannotDraw { color: String, known: Vec<String> },
+    /// A scenario object whose colour the config gives no bin.
+    NoBin { object: usize, color: String },
+}
+
+impl fmt::Display for SimError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SimError::CannotDraw { color, known } => {
+                write!(f, "the simulator cannot draw colour `{color}` (it draws {})", known.join(", "))
+            }
+            SimError::NoBin { object, color } => {
+                write!(f, "object {object}: colour `{color}` has no bin in the config's [[colors]]")
+            }
+        }
+    }
+}
+
+impl std::error::Error for SimError {}
 
 /// The simulated OpenManipulator-X bus a config describes: its five servos, joints at the init pose (q = 0) and
 /// the gripper open, watched by a monitor that knows the config's joint limits and hard speed limit, and checks

@@ -6,14 +6,15 @@ use super::render::{
     NamedColor, Object, Shape,
 };
 use super::scenario::{Kind, Scenario, ScenarioObject, CUBE_MM};
+use super::SimError;
 use crate::config::Config;
 use crate::kinematics::Joints;
 use crate::projection::{Camera, Distortion, Intrinsics};
-use crate::InputError;
 use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Point3};
 use serde_json::{json, Value};
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The simulated camera's lens.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -59,10 +60,10 @@ pub fn cell_scene(config: &Config) -> CellScene {
 }
 
 /// The rendering colour of a configured colour name.
-pub fn render_color(name: &str) -> Result<NamedColor, InputError> {
-    NamedColor::from_name(name).ok_or_else(|| {
-        let known: Vec<&str> = NamedColor::ALL.iter().map(|c| c.name()).collect();
-        InputError(format!("the simulator cannot draw colour `{name}` (it draws {})", known.join(", ")))
+pub fn render_color(name: &str) -> Result<NamedColor, SimError> {
+    NamedColor::from_name(name).ok_or_else(|| SimError::CannotDraw {
+        color: name.to_string(),
+        known: NamedColor::ALL.iter().map(|c| c.name().to_string()).collect(),
     })
 }
 
@@ -105,8 +106,43 @@ pub struct PhotoRequest {
 }
 
 /// Renders the request into `out` (frame_NNN.png, calib_NNN.png, truth.json) and returns the truth document.
-pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &PhotoRequest) -> Result<Value> {
+/// Setting `stop` (Ctrl-C) ends it between photos with [`crate::Interrupted`], removing the photos it wrote (and
+/// `out`, if it made it), so no folder is left without its truth.
+pub fn render_photos(
+    config: &Config,
+    scenario: &Scenario,
+    out: &Path,
+    req: &PhotoRequest,
+    stop: &AtomicBool,
+) -> Result<Value> {
+    let made = !out.exists();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut written = Vec::new();
+    let result = render_into(config, scenario, out, req, stop, &mut written);
+    if result.is_err() {
+        for f in &written {
+            let _ = std::fs::remove_file(f);
+        }
+        if made {
+            let _ = std::fs::remove_dir(out);
+        }
+    }
+    result
+}
+
+/// [`render_photos`]' work; every file written is added to `written`.
+fn render_into(
+    config: &Config,
+    scenario: &Scenario,
+    out: &Path,
+    req: &PhotoRequest,
+    stop: &AtomicBool,
+    written: &mut Vec<PathBuf>,
+) -> Result<Value> {
+    let check = || match stop.load(Ordering::Relaxed) {
+        true => Err(crate::Interrupted),
+        false => Ok(()),
+    };
     let camera = cell_camera(config, req.lens);
     let robot_from_board = config.robot_from_board();
     let colors: Vec<NamedColor> = scenario.objects.iter().map(|o| render_color(&o.color)).collect::<Result<_, _>>()?;
@@ -115,6 +151,7 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
     if req.frames > 0 {
         let renderer = CellRenderer::new(camera, cell_scene(config));
         for k in 0..req.frames {
+            check()?;
             let t = k as f64 / req.fps;
             let mut objects = Vec::new();
             let mut truth = Vec::new();
@@ -131,6 +168,7 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
                 objects.push(object);
             }
             let file = format!("frame_{k:03}.png");
+            written.push(out.join(&file));
             renderer.render(&objects, Some(&park), req.seed.wrapping_add(k as u64)).write_png(&out.join(&file))?;
             frames.push(json!({"file": file, "t_s": t, "objects": truth}));
         }
@@ -141,7 +179,9 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
         let poses = calibration_poses(&camera.intrinsics, &b, req.calibration_views, req.seed)?;
         let renderer = BoardViewRenderer::new(camera.intrinsics, b);
         for (k, pose) in poses.iter().enumerate() {
+            check()?;
             let file = format!("calib_{k:03}.png");
+            written.push(out.join(&file));
             renderer.render(pose, req.seed.wrapping_add(1000 + k as u64)).write_png(&out.join(&file))?;
             views.push(json!({"file": file, "camera_from_board": matrix_rows(pose)}));
         }
@@ -162,7 +202,9 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
         "frames": frames,
         "calibration_views": views,
     });
+    check()?;
     let path = out.join("truth.json");
+    written.push(path.clone());
     std::fs::write(&path, serde_json::to_string_pretty(&truth)?)
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(truth)

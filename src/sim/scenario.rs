@@ -62,6 +62,12 @@ pub struct ScenarioObject {
     pub size_mm: Option<f64>,
 }
 
+/// The latest a scenario's object may appear or start moving (s): an hour.
+pub const MAX_TIME_S: f64 = 3600.0;
+
+/// The fastest a scenario's object may be pushed (mm/s): faster than any hand can follow.
+pub const MAX_SPEED_MM_S: f64 = 500.0;
+
 /// The scenarios' cube: 20 mm.
 pub const CUBE_MM: f64 = 20.0;
 
@@ -90,10 +96,11 @@ impl ScenarioObject {
 
 impl Scenario {
     /// Reads and checks a scenario against the config: every colour must be configured, numbers finite, times
-    /// and speeds not negative. Errors name the file, the key and the reason.
+    /// 0..=[`MAX_TIME_S`] and speeds 0..=[`MAX_SPEED_MM_S`]. Errors name the file, the key and the reason; a file
+    /// larger than [`crate::files::MAX_TEXT_BYTES`] is refused before it is read.
     pub fn load(path: &Path, config: &Config) -> Result<Scenario, ConfigError> {
         let err = |key: String, reason: String| ConfigError { file: path.to_owned(), key, reason };
-        let text = std::fs::read_to_string(path).map_err(|e| err(String::new(), format!("cannot read: {e}")))?;
+        let text = crate::files::read_text(path).map_err(|e| ConfigError::of_file(path, &e))?;
         let scenario: Scenario = serde_path_to_error::deserialize(toml::Deserializer::new(&text)).map_err(|e| {
             let key = e.path().to_string();
             err(if key == "." { String::new() } else { key }, e.into_inner().message().to_owned())
@@ -112,6 +119,18 @@ impl Scenario {
             }
             if o.appear_after_s < 0.0 || o.speed_mm_s < 0.0 || o.move_after_s < 0.0 {
                 return Err(err(format!("objects[{i}]"), "times and speeds must not be negative".into()));
+            }
+            for (key, t) in [("appear_after_s", o.appear_after_s), ("move_after_s", o.move_after_s)] {
+                if t > MAX_TIME_S {
+                    return Err(err(format!("objects[{i}].{key}"), format!("{t} s is more than {MAX_TIME_S} s")));
+                }
+            }
+            if o.speed_mm_s > MAX_SPEED_MM_S {
+                let v = o.speed_mm_s;
+                return Err(err(
+                    format!("objects[{i}].speed_mm_s"),
+                    format!("{v} mm/s is more than {MAX_SPEED_MM_S} mm/s"),
+                ));
             }
             if o.path_mm.first().is_some_and(|p| (p[0] - o.board_mm[0]).hypot(p[1] - o.board_mm[1]) > 1.0) {
                 return Err(err(format!("objects[{i}].path_mm"), "must start at the object's board_mm".into()));

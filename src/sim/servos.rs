@@ -478,7 +478,7 @@ fn parse_rate(key: &str, v: &str) -> Result<f64, FaultSpecError> {
 }
 
 fn parse_duration(key: &str, v: &str) -> Result<Duration, FaultSpecError> {
-    let bad = || FaultSpecError(format!("`{key}` needs a duration like 3ms, 500us or 1s, got `{v}`"));
+    let bad = || FaultSpecError(format!("`{key}` needs a duration up to 1s like 3ms, 500us or 1s, got `{v}`"));
     let split = v.find(|c: char| !(c.is_ascii_digit() || c == '.')).ok_or_else(bad)?;
     let n: f64 = v[..split].parse().map_err(|_| bad())?;
     let scale = match &v[split..] {
@@ -487,6 +487,10 @@ fn parse_duration(key: &str, v: &str) -> Result<Duration, FaultSpecError> {
         "us" => 1e-6,
         _ => return Err(bad()),
     };
+    // At most a second: a reply held longer is a lost one (and a huge number would overflow a Duration).
+    if n * scale > 1.0 {
+        return Err(bad());
+    }
     Ok(Duration::from_secs_f64(n * scale))
 }
 

@@ -13,10 +13,10 @@ use crate::camera::FrameSource;
 use crate::cell::report::RunReport;
 use crate::cell::run::{Cell, Options};
 use crate::config::Config;
-use crate::vision::board::{image_files, load_gray};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
 use crate::vision::localize::Localizer;
+use crate::vision::photo::{image_files, load_gray};
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
 use anyhow::{Context, Result};
@@ -84,28 +84,35 @@ fn cache_dir(config: &Config) -> PathBuf {
 }
 
 /// The controller's calibration of the simulated camera, as a user would make it: 18 rendered photos of a hand-held
-/// board through `calibrate`, and one of the empty cell through `register`. Cached per config (it takes seconds).
-pub fn calibration(config: &Config, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, Localizer)> {
+/// board through `calibrate`, and one of the empty cell through `register`. Cached per config (it takes seconds);
+/// setting `stop` (Ctrl-C) ends it between photos, caching nothing.
+pub fn calibration(config: &Config, log: &mut dyn FnMut(&str), stop: &AtomicBool) -> Result<(PathBuf, Localizer)> {
     let dir = cache_dir(config);
     let (camera_path, extrinsics_path) = (dir.join("camera.yml"), dir.join("extrinsics.yml"));
     if !(camera_path.exists() && extrinsics_path.exists()) {
         log(&format!("calibrating the simulated camera (once; cached in {})", dir.display()));
-        make_calibration(config, &dir.join("photos"), &camera_path, &extrinsics_path)?;
+        make_calibration(config, &dir.join("photos"), &camera_path, &extrinsics_path, stop)?;
     }
     let localizer = storage::load_localizer(config, &camera_path, &extrinsics_path)?;
     Ok((camera_path, localizer))
 }
 
-fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extrinsics_path: &Path) -> Result<()> {
+fn make_calibration(
+    config: &Config,
+    photos_dir: &Path,
+    camera_path: &Path,
+    extrinsics_path: &Path,
+    stop: &AtomicBool,
+) -> Result<()> {
     let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
-    photos::render_photos(config, &Scenario::default(), photos_dir, &req)?;
+    photos::render_photos(config, &Scenario::default(), photos_dir, &req, stop)?;
     let pattern = photos::board(config).pattern();
     let views: Vec<PathBuf> = image_files(photos_dir)?
         .into_iter()
         .filter(|f| f.file_name().is_some_and(|n| n.to_string_lossy().starts_with("calib_")))
         .collect();
-    let detection = calibration::detect(&views, &pattern, |_, _| {})?;
-    let cal = calibration::calibrate(detection, &pattern, Model::Pinhole)?;
+    let detection = calibration::detect(&views, &pattern, |_, _| {}, stop)?;
+    let cal = calibration::calibrate(detection, &pattern, Model::Pinhole, stop)?;
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
     let empty = load_gray(&photos_dir.join("frame_000.png"))?;
     let reg = registration::register(&empty, &cal.intrinsics, &pattern, &config.robot_from_board(), &hint)
@@ -130,7 +137,7 @@ pub fn run(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
-    let (calibration, localizer) = calibration(config, log)?;
+    let (calibration, localizer) = calibration(config, log, stop)?;
     let detector = Detector::new(config, Some(localizer), true);
     let sim = SimCell::start(config, scenario, faults)?;
     let spec = ArmSpec::from_config(config);

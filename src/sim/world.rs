@@ -10,10 +10,10 @@ use super::photos::{board, render_color, shape};
 use super::render::{ArmState, Bin, Board, Object, Rgb, Shape};
 use super::scenario::{Scenario, ScenarioObject};
 use super::servos::{GripperState, SimBus};
+use super::SimError;
 use crate::config::Config;
 use crate::dynamixel::control_table as ct;
 use crate::kinematics::{Joints, Kinematics};
-use crate::InputError;
 use nalgebra::{Isometry3, Point2, Point3};
 use serde::Serialize;
 use std::f64::consts::FRAC_PI_2;
@@ -152,7 +152,7 @@ impl World {
     /// The world at the start of `scenario` in the cell of `config`: objects in the robot frame, the arm at the
     /// init pose with the gripper open (as [`super::arm_bus`] starts). A colour the renderer cannot draw, or that
     /// has no configured bin, is an input error.
-    pub fn new(config: &Config, scenario: &Scenario) -> Result<World, InputError> {
+    pub fn new(config: &Config, scenario: &Scenario) -> Result<World, SimError> {
         let things = scenario
             .objects
             .iter()
@@ -160,9 +160,8 @@ impl World {
             .map(|(id, o)| {
                 let color = render_color(&o.color)?.rgb();
                 let expected_bin = config.colors.iter().find(|c| c.name == o.color).map(|c| c.bin.clone());
-                let expected_bin = expected_bin.ok_or_else(|| {
-                    InputError(format!("object {id}: colour `{}` has no bin in the config's [[colors]]", o.color))
-                })?;
+                let expected_bin =
+                    expected_bin.ok_or_else(|| SimError::NoBin { object: id, color: o.color.clone() })?;
                 Ok(Thing {
                     source: o.clone(),
                     color,
@@ -173,7 +172,7 @@ impl World {
                     binned_at_s: None,
                 })
             })
-            .collect::<Result<_, InputError>>()?;
+            .collect::<Result<_, SimError>>()?;
         let bins = config
             .bins
             .iter()

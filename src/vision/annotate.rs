@@ -2,8 +2,8 @@
 //! its colour with its label and robot-frame position beside it, and rejected regions marked.
 
 use super::detect::Frame;
+use super::Result;
 use crate::config::ColorConfig;
-use anyhow::Result;
 use nalgebra::Point2;
 use opencv::core::{self, Mat, Point, Scalar, Vector};
 use opencv::imgproc;

@@ -1,13 +1,11 @@
-//! The checkerboard in photos: its object points, finding its inner corners (OpenCV's sector-based detector, the
-//! classic one with sub-pixel refinement as fallback), and reading photos.
+//! The checkerboard in photos: its object points and finding its inner corners (OpenCV's sector-based detector, the
+//! classic one with sub-pixel refinement as fallback).
 
-use crate::InputError;
-use anyhow::{Context, Result};
+use super::Result;
 use nalgebra::{Point2, Point3};
 use opencv::core::{Mat, Point2f, Size, TermCriteria, TermCriteria_Type, Vector};
 use opencv::prelude::*;
-use opencv::{calib3d, imgcodecs, imgproc};
-use std::path::{Path, PathBuf};
+use opencv::{calib3d, imgproc};
 
 /// The white border of the printed board, in squares.
 pub const PRINTED_BORDER_SQUARES: f64 = 1.0;
@@ -173,65 +171,4 @@ fn to_points(v: &Vector<Point2f>) -> Vec<Point2<f64>> {
 /// Points as OpenCV wants them.
 pub fn to_cv_points(points: &[Point2<f64>]) -> Vector<Point2f> {
     points.iter().map(|p| Point2f::new(p.x as f32, p.y as f32)).collect()
-}
-
-/// Reads a photo as 8-bit grayscale; a file that cannot be read or decoded is named.
-pub fn load_gray(path: &Path) -> Result<Mat> {
-    load(path, imgcodecs::IMREAD_GRAYSCALE)
-}
-
-/// Reads a photo as 8-bit BGR; an unreadable file is an input error naming it. PNG files (what `sim render` and
-/// recorded runs write) are decoded by the `png` crate, which is much faster than OpenCV's decoder here.
-pub fn load_color(path: &Path) -> Result<Mat> {
-    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("png")) {
-        return decode_png(path)
-            .map_err(|e| InputError(format!("{}: cannot read it as a PNG: {e}", path.display())).into());
-    }
-    load(path, imgcodecs::IMREAD_COLOR)
-}
-
-/// A PNG file as an 8-bit BGR Mat (palette, grey, alpha and 16-bit images converted).
-fn decode_png(path: &Path) -> Result<Mat, Box<dyn std::error::Error>> {
-    let mut decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path)?));
-    decoder.set_transformations(png::Transformations::normalize_to_color8());
-    let mut reader = decoder.read_info()?;
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf)?;
-    let channels = info.color_type.samples();
-    let (w, h) = (info.width as i32, info.height as i32);
-    let mut mat = Mat::new_rows_cols_with_default(h, w, opencv::core::CV_8UC3, opencv::core::Scalar::all(0.0))?;
-    let out = mat.data_bytes_mut()?;
-    for (dst, src) in out.chunks_exact_mut(3).zip(buf[..info.buffer_size()].chunks_exact(channels)) {
-        let [r, g, b] = if channels >= 3 { [src[0], src[1], src[2]] } else { [src[0]; 3] };
-        dst.copy_from_slice(&[b, g, r]);
-    }
-    Ok(mat)
-}
-
-fn load(path: &Path, flags: i32) -> Result<Mat> {
-    let name = path.to_str().with_context(|| format!("{}: path is not UTF-8", path.display()))?;
-    let img = imgcodecs::imread(name, flags)?;
-    if img.empty() {
-        return Err(InputError(format!("{}: cannot read it as an image", path.display())).into());
-    }
-    Ok(img)
-}
-
-/// The image files in a folder (by extension), sorted by name; a folder without any is an error.
-pub fn image_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let entries =
-        std::fs::read_dir(dir).map_err(|e| InputError(format!("{}: cannot list the folder: {e}", dir.display())))?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
-                ["png", "jpg", "jpeg", "bmp", "tif", "tiff"].contains(&e.to_ascii_lowercase().as_str())
-            })
-        })
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        return Err(InputError(format!("{}: no images (.png, .jpg, .bmp, .tif) in the folder", dir.display())).into());
-    }
-    Ok(files)
 }

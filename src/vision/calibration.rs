@@ -3,14 +3,14 @@
 //! again, and report what a person needs to judge the result.
 
 use super::board::{self, Corners, Detector, Pattern};
+use super::{photo, Result, VisionError};
 use crate::projection::{Distortion, Intrinsics};
-use crate::InputError;
-use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, Point3f, Scalar, Size, TermCriteria, TermCriteria_Type, Vector, CV_8UC3};
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The lens model to fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -68,11 +68,26 @@ fn file_name(p: &Path) -> String {
     p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
 }
 
+/// The error when `stop` is set (by Ctrl-C): the work so far is dropped.
+fn check(stop: &AtomicBool) -> Result<()> {
+    match stop.load(Ordering::Relaxed) {
+        true => Err(VisionError::Interrupted),
+        false => Ok(()),
+    }
+}
+
 /// Finds the board in every photo. `progress(i, file)` is called before each. The photos must share one size: the
 /// most common one wins, and a photo of another size is rejected, as is one without the board, with the reason. If
-/// the board is found in none, the error says which common pattern size was found instead, if any.
-pub fn detect(files: &[PathBuf], pattern: &Pattern, mut progress: impl FnMut(usize, &Path)) -> Result<Detection> {
-    let grays: Vec<Mat> = files.iter().map(|f| board::load_gray(f)).collect::<Result<_>>()?;
+/// the board is found in none, the error says which common pattern size was found instead, if any. Setting `stop`
+/// ends it between photos with [`VisionError::Interrupted`].
+pub fn detect(
+    files: &[PathBuf],
+    pattern: &Pattern,
+    mut progress: impl FnMut(usize, &Path),
+    stop: &AtomicBool,
+) -> Result<Detection> {
+    let grays: Vec<Mat> =
+        files.iter().map(|f| check(stop).and_then(|()| Ok(photo::load_gray(f)?))).collect::<Result<_>>()?;
     let size_of = |g: &Mat| (g.cols() as u32, g.rows() as u32);
     let mut sizes: Vec<((u32, u32), usize)> = Vec::new();
     for g in &grays {
@@ -85,6 +100,7 @@ pub fn detect(files: &[PathBuf], pattern: &Pattern, mut progress: impl FnMut(usi
     let mut views = Vec::new();
     let mut rejected = Vec::new();
     for (i, (file, gray)) in files.iter().zip(&grays).enumerate() {
+        check(stop)?;
         progress(i, file);
         let name = file_name(file);
         let (w, h) = size_of(gray);
@@ -100,14 +116,13 @@ pub fn detect(files: &[PathBuf], pattern: &Pattern, mut progress: impl FnMut(usi
     }
     if views.is_empty() {
         let same_size: Vec<&Mat> = grays.iter().filter(|g| size_of(g) == (width, height)).collect();
-        return Err(InputError(no_board_message(&same_size, pattern)?).into());
+        return Err(no_board(&same_size, pattern, stop)?);
     }
     Ok(Detection { views, rejected, width, height })
 }
 
 /// "no 9x6 board found in any of the 14 photos; 10x4 found in 12 of 14 photos".
-fn no_board_message(grays: &[&Mat], pattern: &Pattern) -> Result<String> {
-    let mut msg = format!("no {pattern} board found in any of the {} photos", grays.len());
+fn no_board(grays: &[&Mat], pattern: &Pattern, stop: &AtomicBool) -> Result<VisionError> {
     let mut best: Option<(Pattern, usize)> = None;
     for (cols, rows) in board::COMMON_PATTERNS {
         let other = Pattern { cols, rows, ..*pattern };
@@ -116,16 +131,18 @@ fn no_board_message(grays: &[&Mat], pattern: &Pattern) -> Result<String> {
         }
         let mut n = 0;
         for g in grays {
+            check(stop)?;
             n += usize::from(board::has_pattern(g, &other)?);
         }
         if n > 0 && best.is_none_or(|(_, m)| n > m) {
             best = Some((other, n));
         }
     }
-    if let Some((other, n)) = best {
-        msg += &format!("; {other} found in {n} of {} photos (--pattern {other})", grays.len());
-    }
-    Ok(msg)
+    Ok(VisionError::NoBoardInAny {
+        pattern: pattern.to_string(),
+        photos: grays.len(),
+        other: best.map(|(other, n)| (other.to_string(), n)),
+    })
 }
 
 /// Pose of the board in one view, from OpenCV's rvec/tvec.
@@ -189,7 +206,7 @@ fn solve(views: &[View], pattern: &Pattern, model: Model, size: (u32, u32)) -> R
             ) {
                 return match ill_conditioned_view(&e.message) {
                     Some(i) if i < views.len() => Ok(Solved::IllConditioned(i)),
-                    _ => Err(e).context("fisheye calibration"),
+                    _ => Err(e.into()),
                 };
             }
             let c = mat_f64(&d)?;
@@ -219,22 +236,19 @@ fn mat_f64(m: &Mat) -> Result<Vec<f64>> {
 
 /// Calibrates from the detected views: ill-conditioned views (fisheye) are dropped and it retries; then views
 /// whose error is far above the median are dropped and it calibrates again. Too few views left is an error that
-/// lists why photos were rejected.
-pub fn calibrate(detection: Detection, pattern: &Pattern, model: Model) -> Result<Calibration> {
+/// lists why photos were rejected. Setting `stop` ends it between solves with [`VisionError::Interrupted`].
+pub fn calibrate(detection: Detection, pattern: &Pattern, model: Model, stop: &AtomicBool) -> Result<Calibration> {
     let Detection { mut views, mut rejected, width, height } = detection;
     let object = pattern.object_points();
-    let too_few = |views: &[View], rejected: &[Rejected]| {
-        let why: Vec<String> = rejected.iter().map(|r| format!("{}: {}", r.file, r.reason)).collect();
-        InputError(format!(
-            "only {} usable view(s) (need at least {MIN_VIEWS}); rejected: {}",
-            views.len(),
-            if why.is_empty() { "none".into() } else { why.join("; ") }
-        ))
-    };
     let mut dropped_outliers = false;
     loop {
+        check(stop)?;
         if views.len() < MIN_VIEWS {
-            return Err(too_few(&views, &rejected).into());
+            return Err(VisionError::TooFewViews {
+                used: views.len(),
+                needed: MIN_VIEWS,
+                rejected: rejected.iter().map(|r| format!("{}: {}", r.file, r.reason)).collect(),
+            });
         }
         let (intrinsics, poses) = match solve(&views, pattern, model, (width, height))? {
             Solved::Solution(intrinsics, poses) => (intrinsics, poses),

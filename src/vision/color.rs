@@ -1,7 +1,7 @@
 //! Colour masks from the config's HSV ranges, and the HSV spread of a region to help set those ranges.
 
+use super::{Result, VisionError};
 use crate::config::ColorConfig;
-use anyhow::Result;
 use opencv::core::{self, Mat, Rect, Scalar};
 use opencv::imgproc;
 use opencv::prelude::*;
@@ -186,11 +186,10 @@ pub fn hsv_spread(bgr: &Mat, rect: Rect) -> Result<HsvSpread> {
     let inside = rect.x >= 0 && rect.y >= 0 && rect.width > 0 && rect.height > 0;
     let (right, bottom) = (i64::from(rect.x) + i64::from(rect.width), i64::from(rect.y) + i64::from(rect.height));
     if !inside || right > i64::from(size.width) || bottom > i64::from(size.height) {
-        return Err(crate::InputError(format!(
-            "region {}x{} at ({}, {}) is not inside the {}x{} photo",
-            rect.width, rect.height, rect.x, rect.y, size.width, size.height
-        ))
-        .into());
+        return Err(VisionError::Region {
+            rect: (rect.x, rect.y, rect.width, rect.height),
+            photo: (size.width, size.height),
+        });
     }
     let table = HsvTable::default();
     let (mut hs, mut ss, mut vs) = (Vec::new(), Vec::new(), Vec::new());

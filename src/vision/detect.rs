@@ -5,8 +5,8 @@
 use super::board::{Pattern, PRINTED_BORDER_SQUARES};
 use super::color::{self, Classifier, Masks};
 use super::localize::Localizer;
+use super::{Result, VisionError};
 use crate::config::{ColorConfig, Config};
-use anyhow::Result;
 use nalgebra::{Point2, Point3, Vector2};
 use opencv::core::{self, Mat, Point, Rect, Scalar, Vector};
 use opencv::imgproc;
@@ -164,17 +164,16 @@ impl Detector {
     pub fn masks(&self, bgr: &Mat) -> Result<(Vec<Point2<f64>>, Masks)> {
         let size = bgr.size()?;
         if bgr.typ() != core::CV_8UC3 {
-            return Err(crate::InputError("the photo is not an 8-bit colour image".into()).into());
+            return Err(VisionError::NotColour);
         }
         let full = Rect::new(0, 0, size.width, size.height);
         if let Some(loc) = self.localizer {
             let i = &loc.camera.intrinsics;
             if (i.width, i.height) != (size.width as u32, size.height as u32) {
-                return Err(crate::InputError(format!(
-                    "the photo is {}x{} but the calibration is for {}x{}",
-                    size.width, size.height, i.width, i.height
-                ))
-                .into());
+                return Err(VisionError::SizeMismatch {
+                    photo: (size.width as u32, size.height as u32),
+                    calibration: (i.width, i.height),
+                });
             }
         }
         let (Some(loc), Some((lo, hi))) = (self.localizer, self.board_mm) else {
@@ -189,7 +188,7 @@ impl Detector {
         let x1 = (xs.fold(f64::NEG_INFINITY, f64::max).ceil() as i32).min(size.width);
         let y1 = (ys.fold(f64::NEG_INFINITY, f64::max).ceil() as i32).min(size.height);
         if region.len() < 3 || x1 - x0 < 2 || y1 - y0 < 2 {
-            return Err(crate::InputError("the board is not in the photo (check the registration)".into()).into());
+            return Err(VisionError::BoardOutOfView);
         }
         let roi = Rect::new(x0, y0, x1 - x0, y1 - y0);
         let mut mask = Mat::zeros(roi.height, roi.width, core::CV_8U)?.to_mat()?;

@@ -1,12 +1,12 @@
 //! The camera's pose from one photo of the board lying on the table: planar PnP (IPPE), refined by
 //! Levenberg-Marquardt, with the 180-degree ambiguity of a symmetric board resolved from where the config says
-//! the camera roughly is, never by a silent flip.
+//! the camera roughly is, never by a silent flip. A pose far from there is refused: the calibration, the board's
+//! pose in the config or the hint is wrong, and registering anyway would send the arm to wrong places.
 
 use super::board::{self, Pattern};
 use super::calibration::view_error;
+use super::{Result, VisionError};
 use crate::projection::Intrinsics;
-use crate::InputError;
-use anyhow::Result;
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, TermCriteria, TermCriteria_Type, Vector};
@@ -40,7 +40,7 @@ fn candidates(
             intrinsics
                 .undistort(intrinsics.normalized_of_pixel(*c))
                 .map(|n| Point2f::new(n.x as f32, n.y as f32))
-                .map_err(|e| InputError(format!("corner at ({:.1}, {:.1}) px: {e}", c.x, c.y)).into())
+                .map_err(|e| VisionError::Lens { pixel: (c.x, c.y), reason: e.to_string() })
         })
         .collect::<Result<_>>()?;
     let obj: Vector<Point3f> = object.iter().map(|p| Point3f::new(p.x as f32, p.y as f32, 0.0)).collect();
@@ -88,14 +88,10 @@ pub fn register(
 ) -> Result<Registration> {
     let (w, h) = (gray.cols() as u32, gray.rows() as u32);
     if (w, h) != (intrinsics.width, intrinsics.height) {
-        return Err(InputError(format!(
-            "the photo is {w}x{h} px but the calibration is for {}x{} px: calibrate this camera at this resolution",
-            intrinsics.width, intrinsics.height
-        ))
-        .into());
+        return Err(VisionError::SizeMismatch { photo: (w, h), calibration: (intrinsics.width, intrinsics.height) });
     }
     let Some(found) = board::find_corners(gray, pattern)? else {
-        return Err(InputError(format!("no {pattern} board found in the photo")).into());
+        return Err(VisionError::NoBoard { pattern: pattern.to_string() });
     };
     let object = pattern.object_points();
     let mut options = vec![(false, found.points.clone())];
@@ -142,7 +138,18 @@ pub fn register(
     }
     refusals.sort();
     refusals.dedup();
-    chosen
-        .map(|(r, _)| r)
-        .ok_or_else(|| InputError(format!("the board's pose puts the {}: refusing it", refusals.join(" or "))).into())
+    let reg = chosen.map(|(r, _)| r).ok_or(VisionError::PoseRefused { reasons: refusals })?;
+    if reg.hint_distance_mm > MAX_HINT_DISTANCE_MM {
+        let p = reg.camera_in_robot_mm;
+        return Err(VisionError::FarFromHint {
+            distance_mm: reg.hint_distance_mm,
+            camera_mm: [p.x, p.y, p.z],
+            limit_mm: MAX_HINT_DISTANCE_MM,
+        });
+    }
+    Ok(reg)
 }
+
+/// The farthest a registered camera may be from `camera.position_hint_mm` (mm): a hint is rough, but not by more
+/// than the arm's whole reach.
+pub const MAX_HINT_DISTANCE_MM: f64 = 500.0;

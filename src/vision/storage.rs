@@ -1,15 +1,18 @@
 //! Calibration files in OpenCV FileStorage YAML (readable by OpenCV and the usual tools), written atomically: the
-//! file is written beside its destination and renamed over it, so a crash never leaves half a calibration.
+//! file is written beside its destination and renamed over it, so a crash never leaves half a calibration. Reading
+//! refuses a file that is too large, malformed, or says what no camera can be, naming the key and the reason.
 
 use super::localize::Localizer;
+use super::photo;
+use crate::files::{self, FileError};
 use crate::projection::{Distortion, Intrinsics};
-use crate::InputError;
 use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{self, FileNodeTraitConst, FileStorage, FileStorageTrait, FileStorageTraitConst, Mat};
 use opencv::prelude::*;
+use std::fmt;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// A camera calibration as stored in `camera.yml`.
 #[derive(Clone, Debug, PartialEq)]
@@ -31,7 +34,7 @@ fn mat_from_rows<const R: usize, const C: usize>(rows: [[f64; C]; R]) -> Result<
     Ok(Mat::from_slice_2d(&rows)?)
 }
 
-fn mat_to_vec(m: &Mat) -> Result<Vec<f64>> {
+fn mat_to_vec(m: &Mat) -> opencv::Result<Vec<f64>> {
     if m.empty() {
         return Ok(Vec::new());
     }
@@ -80,24 +83,106 @@ pub fn write_png(path: &Path, image: &Mat) -> Result<()> {
     write_file_atomically(path, buf.as_slice())
 }
 
-fn open_read(path: &Path) -> Result<FileStorage> {
-    if !path.exists() {
-        return Err(InputError(format!("{}: no such file", path.display())).into());
-    }
-    let fs = FileStorage::new_def(path.to_str().context("path is not UTF-8")?, core::FileStorage_Mode::READ as i32)
-        .map_err(|e| InputError(format!("{}: not an OpenCV FileStorage file: {e}", path.display())))?;
-    if !fs.is_opened()? {
-        return Err(InputError(format!("{}: cannot open it", path.display())).into());
-    }
-    Ok(fs)
+/// A calibration file that cannot be used: the file, the key and the reason.
+#[derive(Debug)]
+pub enum StorageError {
+    /// Missing, not a file, too large for a calibration, or unreadable.
+    File(FileError),
+    /// Not a FileStorage document OpenCV can parse.
+    NotFileStorage { path: PathBuf, reason: String },
+    /// A key the file must have.
+    MissingKey { path: PathBuf, key: &'static str },
+    /// A key whose value cannot be used.
+    BadValue { path: PathBuf, key: &'static str, reason: String },
 }
 
-fn required(fs: &FileStorage, path: &Path, key: &str) -> Result<core::FileNode> {
-    let node = fs.get(key)?;
-    if node.empty()? || node.is_none()? {
-        return Err(InputError(format!("{}: missing key `{key}`", path.display())).into());
+impl fmt::Display for StorageError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StorageError::File(e) => write!(f, "{e}"),
+            StorageError::NotFileStorage { path, reason } => {
+                write!(f, "{}: not an OpenCV FileStorage file: {reason}", path.display())
+            }
+            StorageError::MissingKey { path, key } => write!(f, "{}: missing key `{key}`", path.display()),
+            StorageError::BadValue { path, key, reason } => write!(f, "{}: `{key}` {reason}", path.display()),
+        }
     }
-    Ok(node)
+}
+
+impl std::error::Error for StorageError {}
+
+impl StorageError {
+    /// Whether the file is simply not there (as opposed to there and unusable).
+    pub fn is_missing(&self) -> bool {
+        matches!(self, StorageError::File(FileError::Missing { .. }))
+    }
+}
+
+/// A calibration file opened for reading: checked for size before OpenCV parses it.
+struct Reader<'a> {
+    fs: FileStorage,
+    path: &'a Path,
+}
+
+impl<'a> Reader<'a> {
+    fn open(path: &'a Path) -> Result<Self, StorageError> {
+        files::check_size(path, files::MAX_TEXT_BYTES).map_err(StorageError::File)?;
+        let not_fs = |reason: String| StorageError::NotFileStorage { path: path.to_owned(), reason };
+        let name = path.to_str().ok_or_else(|| not_fs("its path is not UTF-8".into()))?;
+        let fs = FileStorage::new_def(name, core::FileStorage_Mode::READ as i32).map_err(|e| not_fs(e.message))?;
+        if !fs.is_opened().unwrap_or(false) {
+            return Err(not_fs("OpenCV cannot open it".into()));
+        }
+        Ok(Reader { fs, path })
+    }
+
+    fn bad(&self, key: &'static str, reason: impl Into<String>) -> StorageError {
+        StorageError::BadValue { path: self.path.to_owned(), key, reason: reason.into() }
+    }
+
+    /// OpenCV's failure reading `key`, in words.
+    fn cv(&self, key: &'static str) -> impl Fn(opencv::Error) -> StorageError + '_ {
+        move |e| self.bad(key, format!("cannot be read: {}", e.message))
+    }
+
+    /// The node of a key, if the file has it.
+    fn node(&self, key: &'static str) -> Result<Option<core::FileNode>, StorageError> {
+        let node = self.fs.get(key).map_err(self.cv(key))?;
+        let absent = node.empty().map_err(self.cv(key))? || node.is_none().map_err(self.cv(key))?;
+        Ok((!absent).then_some(node))
+    }
+
+    fn required(&self, key: &'static str) -> Result<core::FileNode, StorageError> {
+        self.node(key)?.ok_or(StorageError::MissingKey { path: self.path.to_owned(), key })
+    }
+
+    /// A matrix's numbers, row by row, with its rows and columns; its declared size must match its data (OpenCV
+    /// would assert).
+    fn matrix(&self, key: &'static str) -> Result<(usize, usize, Vec<f64>), StorageError> {
+        let node = self.required(key)?;
+        let cv = self.cv(key);
+        let int = |k: &str| -> Result<Option<i32>, StorageError> {
+            let n = node.get(k).map_err(&cv)?;
+            Ok(if n.empty().map_err(&cv)? || n.is_none().map_err(&cv)? { None } else { Some(n.to_i32().map_err(&cv)?) })
+        };
+        let (Some(rows), Some(cols)) = (int("rows")?, int("cols")?) else {
+            return Err(self.bad(key, "is not a matrix (an !!opencv-matrix with rows, cols, dt and data)"));
+        };
+        let data = node.get("data").map_err(&cv)?.size().map_err(&cv)?;
+        if rows < 0 || cols < 0 || (rows as usize) * (cols as usize) != data {
+            return Err(self.bad(key, format!("says {rows} x {cols} but holds {data} numbers")));
+        }
+        let m = node.mat().map_err(&cv)?;
+        Ok((rows as usize, cols as usize, mat_to_vec(&m).map_err(cv)?))
+    }
+
+    fn real(&self, key: &'static str) -> Result<f64, StorageError> {
+        let v = self.required(key)?.real().map_err(self.cv(key))?;
+        if !v.is_finite() {
+            return Err(self.bad(key, format!("must be a finite number, got {v}")));
+        }
+        Ok(v)
+    }
 }
 
 /// Writes `camera.yml` (the keys of docs/architecture.md) atomically.
@@ -127,38 +212,45 @@ pub fn save_camera(path: &Path, cam: &CameraFile) -> Result<()> {
     })
 }
 
-/// Reads `camera.yml`.
-pub fn load_camera(path: &Path) -> Result<CameraFile> {
-    let fs = open_read(path)?;
-    let k = mat_to_vec(&required(&fs, path, "camera_matrix")?.mat()?)?;
-    let d = mat_to_vec(&required(&fs, path, "distortion_coefficients")?.mat()?)?;
-    let model = required(&fs, path, "distortion_model")?.to_string()?;
+/// Reads `camera.yml`: a camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with the principal point in the
+/// image, and a lens model that sees the image's corners about where the camera matrix says (a real lens bends
+/// them by tens of percent, not by a factor of two).
+pub fn load_camera(path: &Path) -> Result<CameraFile, StorageError> {
+    let r = Reader::open(path)?;
+    let (rows, cols, k) = r.matrix("camera_matrix")?;
+    if (rows, cols) != (3, 3) {
+        return Err(r.bad("camera_matrix", format!("is {rows}x{cols}, not 3x3")));
+    }
+    let (_, _, d) = r.matrix("distortion_coefficients")?;
+    let model = r.required("distortion_model")?.to_string().map_err(r.cv("distortion_model"))?;
     let distortion = match (model.as_str(), d.len()) {
         ("pinhole", 5) => Distortion::Pinhole { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] },
         ("fisheye", 4) => Distortion::Fisheye { k1: d[0], k2: d[1], k3: d[2], k4: d[3] },
         _ => {
-            return Err(InputError(format!(
-                "{}: distortion_model `{model}` with {} coefficients (need pinhole with 5 or fisheye with 4)",
-                path.display(),
-                d.len()
+            return Err(r.bad(
+                "distortion_model",
+                format!("`{model}` with {} coefficients (need pinhole with 5 or fisheye with 4)", d.len()),
             ))
-            .into())
         }
     };
-    if k.len() != 9 {
-        return Err(InputError(format!("{}: camera_matrix is not 3x3", path.display())).into());
+    if !(k.iter().all(|x| x.is_finite()) && k[0] > 0.0 && k[4] > 0.0) {
+        return Err(r.bad("camera_matrix", format!("needs positive focal lengths and finite numbers, got {k:?}")));
     }
-    let bad =
-        |key: &str, why: String| -> anyhow::Error { InputError(format!("{}: `{key}` {why}", path.display())).into() };
-    if !(k[0].is_finite() && k[4].is_finite() && k[0] > 0.0 && k[4] > 0.0 && k[2].is_finite() && k[5].is_finite()) {
-        return Err(bad("camera_matrix", format!("needs positive focal lengths and a finite centre, got {k:?}")));
+    if k[1].abs() > 1e-9 * k[0] || k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || k[8] != 1.0 {
+        return Err(r.bad("camera_matrix", format!("is not of the form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: {k:?}")));
+    }
+    if !(0.5..=2.0).contains(&(k[0] / k[4])) {
+        return Err(r.bad("camera_matrix", format!("fx {} and fy {} differ by more than a factor 2", k[0], k[4])));
     }
     if !d.iter().all(|x| x.is_finite()) {
-        return Err(bad("distortion_coefficients", format!("are not all finite: {d:?}")));
+        return Err(r.bad("distortion_coefficients", format!("are not all finite: {d:?}")));
     }
-    let size = |key: &str| -> Result<u32> {
-        let v = required(&fs, path, key)?.to_i32()?;
-        u32::try_from(v).ok().filter(|&v| v > 0).ok_or_else(|| bad(key, format!("must be a positive size, got {v}")))
+    let size = |key: &'static str| -> Result<u32, StorageError> {
+        let v = r.required(key)?.to_i32().map_err(r.cv(key))?;
+        u32::try_from(v)
+            .ok()
+            .filter(|v| (1..=photo::MAX_SIDE_PX).contains(v))
+            .ok_or_else(|| r.bad(key, format!("must be a size of 1..={} px, got {v}", photo::MAX_SIDE_PX)))
     };
     let intrinsics = Intrinsics {
         fx: k[0],
@@ -169,16 +261,50 @@ pub fn load_camera(path: &Path) -> Result<CameraFile> {
         height: size("image_height")?,
         distortion,
     };
-    let errors = fs.get("per_view_errors")?;
-    let per_view = if errors.empty()? { Vec::new() } else { mat_to_vec(&errors.mat()?)? };
-    let names_node = fs.get("views")?;
-    let names: Vec<String> =
-        (0..names_node.size()? as i32).map(|i| names_node.at(i)?.to_string()).collect::<opencv::Result<_>>()?;
+    let (w, h) = (f64::from(intrinsics.width), f64::from(intrinsics.height));
+    if !((0.0..=w).contains(&intrinsics.cx) && (0.0..=h).contains(&intrinsics.cy)) {
+        return Err(r.bad(
+            "camera_matrix",
+            format!("puts the principal point ({}, {}) outside the {w}x{h} image", intrinsics.cx, intrinsics.cy),
+        ));
+    }
+    check_lens(&intrinsics).map_err(|reason| r.bad("distortion_coefficients", reason))?;
+    let per_view = match r.node("per_view_errors")? {
+        Some(n) => mat_to_vec(&n.mat().map_err(r.cv("per_view_errors"))?).map_err(r.cv("per_view_errors"))?,
+        None => Vec::new(),
+    };
+    let names: Vec<String> = match r.node("views")? {
+        Some(n) => (0..n.size().map_err(r.cv("views"))? as i32)
+            .map(|i| n.at(i)?.to_string())
+            .collect::<opencv::Result<_>>()
+            .map_err(r.cv("views"))?,
+        None => Vec::new(),
+    };
     Ok(CameraFile {
         intrinsics,
-        avg_reprojection_error: required(&fs, path, "avg_reprojection_error")?.real()?,
+        avg_reprojection_error: r.real("avg_reprojection_error")?,
         per_view_errors: names.into_iter().zip(per_view).collect(),
     })
+}
+
+/// The lens seen at the image's corners: each must turn into a ray, at an angle from the axis within a factor two
+/// of what the camera matrix alone gives (`k1 = 1e6` would squeeze a webcam's 39 degrees into half a degree).
+fn check_lens(i: &Intrinsics) -> Result<(), String> {
+    let (w, h) = (f64::from(i.width), f64::from(i.height));
+    for (x, y) in [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)] {
+        let d = i.normalized_of_pixel(nalgebra::Point2::new(x, y));
+        let ray = i
+            .undistort_ray(d)
+            .map_err(|e| format!("cannot be the lens's: at the image's corner ({x}, {y}) px, {e}"))?;
+        let (lens, matrix) = (ray.z.clamp(-1.0, 1.0).acos().to_degrees(), d.norm().atan().to_degrees());
+        if !(0.5 * matrix..=3.0 * matrix).contains(&lens) {
+            return Err(format!(
+                "cannot be a lens's: they see the image's corner ({x}, {y}) px {lens:.1} deg from the axis where \
+                 the camera matrix alone says {matrix:.1} deg; calibrate again"
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Writes `extrinsics.yml` atomically.
@@ -192,31 +318,50 @@ pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
     })
 }
 
-/// Reads `extrinsics.yml`; the rotation must be proper.
-pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile> {
-    let fs = open_read(path)?;
-    let v = mat_to_vec(&required(&fs, path, "camera_from_board")?.mat()?)?;
-    if v.len() != 16 {
-        return Err(InputError(format!("{}: camera_from_board is not 4x4", path.display())).into());
+/// Reads `extrinsics.yml`: a rigid 4x4 (a proper rotation, a bottom row of 0 0 0 1) with the camera within
+/// [`MAX_CAMERA_DISTANCE_MM`] of the board.
+pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile, StorageError> {
+    let r = Reader::open(path)?;
+    let key = "camera_from_board";
+    let (rows, cols, v) = r.matrix(key)?;
+    if (rows, cols) != (4, 4) {
+        return Err(r.bad(key, format!("is {rows}x{cols}, not 4x4")));
     }
     if !v.iter().all(|x| x.is_finite()) {
-        return Err(InputError(format!("{}: camera_from_board has numbers that are not finite", path.display())).into());
+        return Err(r.bad(key, "has numbers that are not finite"));
     }
     let m = Matrix4::from_row_slice(&v);
-    let r = Matrix3::from_fn(|i, j| m[(i, j)]);
-    if (r.determinant() - 1.0).abs() > 1e-6 || (r.transpose() * r - Matrix3::identity()).amax() > 1e-6 {
-        return Err(InputError(format!("{}: camera_from_board's rotation is not proper", path.display())).into());
+    if (m.row(3) - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0)).amax() > 1e-9 {
+        let b = m.row(3);
+        return Err(r.bad(key, format!("has bottom row {} {} {} {}, not 0 0 0 1", b[0], b[1], b[2], b[3])));
     }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let t = Translation3::from(Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]));
+    let rot = Matrix3::from_fn(|i, j| m[(i, j)]);
+    if (rot.determinant() - 1.0).abs() > 1e-6 || (rot.transpose() * rot - Matrix3::identity()).amax() > 1e-6 {
+        return Err(r.bad(key, "has a rotation that is not proper (orthonormal, determinant +1)"));
+    }
+    let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+    if t.norm() > MAX_CAMERA_DISTANCE_MM {
+        return Err(r.bad(
+            key,
+            format!("puts the board {:.0} mm from the camera (at most {MAX_CAMERA_DISTANCE_MM} mm)", t.norm()),
+        ));
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot));
     Ok(ExtrinsicsFile {
-        camera_from_board: Isometry3::from_parts(t, rotation),
-        reprojection_error: required(&fs, path, "reprojection_error")?.real()?,
+        camera_from_board: Isometry3::from_parts(Translation3::from(t), rotation),
+        reprojection_error: r.real("reprojection_error")?,
     })
 }
 
+/// The farthest a registered board may be from the camera (mm).
+pub const MAX_CAMERA_DISTANCE_MM: f64 = 5000.0;
+
 /// The localizer of a cell from its calibration and registration files.
-pub fn load_localizer(config: &crate::config::Config, calib: &Path, extrinsics: &Path) -> Result<Localizer> {
+pub fn load_localizer(
+    config: &crate::config::Config,
+    calib: &Path,
+    extrinsics: &Path,
+) -> Result<Localizer, StorageError> {
     let camera = load_camera(calib)?;
     let e = load_extrinsics(extrinsics)?;
     Ok(Localizer::new(
