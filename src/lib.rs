@@ -8,6 +8,7 @@ pub mod camera;
 pub mod cell;
 pub mod config;
 pub mod dynamixel;
+pub mod handeye;
 pub mod kinematics;
 pub mod projection;
 pub mod sim;
