@@ -64,12 +64,24 @@ impl ArmSpec {
         }
     }
 
+    /// Whether a closed gripper holds something: it stopped (`settled`) at `closed_deg`, at least `margin_deg` short
+    /// of fully closed, and pushes with at least `HOLDING_CURRENT` of its current limit (current-based position mode
+    /// squeezes with up to the limit; closed on nothing it ends near closed and pushes on nothing).
+    pub fn holds(&self, closed_deg: f64, settled: bool, current_ma: f64, margin_deg: f64) -> bool {
+        settled
+            && closed_deg < self.gripper_closed_rad.to_degrees() - margin_deg
+            && current_ma.abs() >= HOLDING_CURRENT * self.gripper_current_limit_ma
+    }
+
     /// All five ids, joints then gripper.
     pub fn ids(&self) -> [u8; 5] {
         let j = self.joint_ids;
         [j[0], j[1], j[2], j[3], self.gripper_id]
     }
 }
+
+/// Closed on an object, the gripper pushes with at least this share of its current limit.
+pub const HOLDING_CURRENT: f64 = 0.3;
 
 /// Why a setpoint was refused before it reached the wire.
 #[derive(Clone, Debug, PartialEq)]
@@ -565,6 +577,40 @@ impl<T: Transport> Arm<T> {
         let id = self.spec.gripper_id;
         self.client.write_register(id, &ct::GOAL_POSITION, i64::from(ct::rad_to_counts(rad)))?;
         Ok(())
+    }
+
+    /// Opens or closes the gripper and waits until it stops moving (or `within` passes): where it is (deg), and
+    /// whether it had stopped.
+    pub fn grip(&mut self, open: bool, within: Duration, stop: &AtomicBool) -> Result<(f64, bool), ArmError> {
+        self.gripper(open)?;
+        let deadline = Instant::now() + within;
+        let mut last = f64::NAN;
+        let mut still = 0;
+        loop {
+            std::thread::sleep(Duration::from_millis(20));
+            let now = self.read_state()?.gripper_rad.to_degrees();
+            still = if (now - last).abs() < 0.3 { still + 1 } else { 0 };
+            last = now;
+            if still >= 3 || Instant::now() >= deadline {
+                return Ok((now, still >= 3));
+            }
+            if stop.load(Ordering::Relaxed) {
+                return Err(ArmError::Interrupted);
+            }
+        }
+    }
+
+    /// Waits until every joint is within `tolerance_rad` of `target` and still (or `within` passes); the joints then.
+    pub fn settle(&mut self, target: &Joints, tolerance_rad: f64, within: Duration) -> Result<Joints, ArmError> {
+        let deadline = Instant::now() + within;
+        loop {
+            let state = self.read_state()?;
+            let still = state.velocity.0.iter().all(|v| v.abs() < 1e-3);
+            if (still && state.joints.max_abs_diff(target) <= tolerance_rad) || Instant::now() >= deadline {
+                return Ok(state.joints);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
     /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal

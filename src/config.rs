@@ -27,7 +27,45 @@ pub struct Config {
     pub bins: BTreeMap<String, BinConfig>,
     pub cell: CellConfig,
     pub tracking: TrackingConfig,
+    /// Measuring the board's pose with the arm (`sorter handeye`); optional.
+    #[serde(default)]
+    pub handeye: HandEyeConfig,
 }
+
+/// Hand-eye calibration and touch-off.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandEyeConfig {
+    /// The marker held in the gripper: a ball of this configured colour (default: the first of `[[colors]]`).
+    pub marker_color: Option<String>,
+    /// Marker poses photographed (at least 12).
+    pub poses: usize,
+    /// A result is refused if a pose's reprojection residual is above this, or their mean above half of it (px).
+    pub max_residual_px: f64,
+    /// ...or a marker's distance from its sighting's ray above this, or their mean above half of it (mm).
+    pub max_residual_mm: f64,
+    /// Touch-off: how far the point that touches (the closed fingertips) lies past the grasp point along the hand
+    /// (mm).
+    pub touch_tip_mm: f64,
+    /// Touch-off: a corner touched farther than this from the fitted board is refused (mm).
+    pub touch_max_residual_mm: f64,
+}
+
+impl Default for HandEyeConfig {
+    fn default() -> Self {
+        HandEyeConfig {
+            marker_color: None,
+            poses: 16,
+            max_residual_px: 1.5,
+            max_residual_mm: 1.0,
+            touch_tip_mm: 0.0,
+            touch_max_residual_mm: 3.0,
+        }
+    }
+}
+
+/// The fewest marker poses hand-eye calibration takes.
+pub const MIN_HANDEYE_POSES: usize = 12;
 
 /// Following an object that moves.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -353,7 +391,38 @@ impl Config {
         self.validate_bus()?;
         self.validate_board()?;
         self.validate_cell()?;
+        self.validate_handeye()?;
         self.validate_colors(&kin)
+    }
+
+    fn validate_handeye(&self) -> Result<(), (String, String)> {
+        let h = &self.handeye;
+        if let Some(name) = &h.marker_color {
+            if !self.colors.iter().any(|c| &c.name == name) {
+                let known: Vec<&str> = self.colors.iter().map(|c| c.name.as_str()).collect();
+                return Err((
+                    "handeye.marker_color".into(),
+                    format!("colour `{name}` is not configured (the config has {})", known.join(", ")),
+                ));
+            }
+        }
+        if !(MIN_HANDEYE_POSES..=60).contains(&h.poses) {
+            return Err(("handeye.poses".into(), format!("{} poses: must be {MIN_HANDEYE_POSES}..=60", h.poses)));
+        }
+        all_positive(&[
+            ("handeye.max_residual_px", h.max_residual_px),
+            ("handeye.max_residual_mm", h.max_residual_mm),
+            ("handeye.touch_max_residual_mm", h.touch_max_residual_mm),
+        ])?;
+        if !(h.touch_tip_mm.is_finite() && (0.0..=60.0).contains(&h.touch_tip_mm)) {
+            return Err(("handeye.touch_tip_mm".into(), format!("{} mm: must be 0..60", h.touch_tip_mm)));
+        }
+        Ok(())
+    }
+
+    /// The hand-eye marker's colour: `handeye.marker_color`, or the first configured colour.
+    pub fn marker_color(&self) -> &str {
+        self.handeye.marker_color.as_deref().unwrap_or(&self.colors[0].name)
     }
 
     fn validate_cell(&self) -> Result<(), (String, String)> {

@@ -497,7 +497,11 @@ fn register(config: &Config, image: &Path, calib: Option<PathBuf>, out: Option<P
         .with_context(|| format!("registering {}", image.display()))?;
     storage::save_extrinsics(
         &out,
-        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
+        &ExtrinsicsFile {
+            camera_from_board: reg.camera_from_board,
+            reprojection_error: reg.rms_px,
+            robot_from_camera: None,
+        },
     )?;
     let p = reg.camera_in_robot_mm;
     if json {

@@ -33,7 +33,11 @@ pub fn check_registration(
     let path = &config.camera.extrinsics;
     match (fresh, register) {
         (Ok(reg), true) => {
-            let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px };
+            let file = ExtrinsicsFile {
+                camera_from_board: reg.camera_from_board,
+                reprojection_error: reg.rms_px,
+                robot_from_camera: None,
+            };
             storage::save_extrinsics(path, &file)?;
             log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
             Ok(())

@@ -7,12 +7,14 @@
 //! it every cycle).
 
 use super::photos::{cell_camera, cell_scene, Lens};
-use super::render::CellRenderer;
+use super::render::{CellRenderer, CellScene, Rgb};
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults, SimHandle};
 use super::world::{World, WorldObject};
 use crate::config::Config;
-use nalgebra::Point3;
+use crate::dynamixel::control_table as ct;
+use crate::kinematics::Joints;
+use nalgebra::{Point3, Vector3};
 use serde::Serialize;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -81,7 +83,8 @@ impl SimCell {
         let world = World::new(config, scenario)?;
         // The renderer first (it takes both cores for a moment), before the servos' clock and thread start.
         let camera = cell_camera(config, Lens::Pinhole);
-        let renderer = CellRenderer::new(camera, cell_scene(config)).with_threads(1);
+        let scene = CellScene { robot_from_board: scenario.robot_from_board(config), ..cell_scene(config) };
+        let renderer = CellRenderer::new(camera, scene).with_threads(1);
         let bus = super::arm_bus(config).with_faults(faults).spawn()?;
         let shared = Arc::new(Shared {
             world: Mutex::new(world),
@@ -147,6 +150,40 @@ impl SimCell {
     /// The truth about every object now.
     pub fn objects(&self) -> Vec<WorldObject> {
         self.shared.world_now().objects()
+    }
+
+    /// A person puts the hand-eye marker (a ball of `color`, `radius_mm`) between the open fingers, its centre at
+    /// `offset_mm` in the tool frame.
+    pub fn offer_marker(&self, color: Rgb, radius_mm: f64, offset_mm: Vector3<f64>) {
+        self.shared.world_now().offer_marker(color, radius_mm, offset_mm);
+    }
+
+    /// The person takes the marker back.
+    pub fn take_marker(&self) {
+        let mut world = self.shared.world.lock().unwrap_or_else(|p| p.into_inner());
+        world.take_marker(&mut self.shared.bus.lock());
+    }
+
+    /// Whether the gripper holds the marker now.
+    pub fn holds_marker(&self) -> bool {
+        self.shared.world_now().holds_marker()
+    }
+
+    /// A person moves the limp arm: each joint servo (torque off) is put at `q`. A servo with torque on cannot be
+    /// moved by hand: that is an error naming it.
+    pub fn move_by_hand(&self, q: &Joints, joint_ids: [u8; 4]) -> anyhow::Result<()> {
+        let mut bus = self.shared.bus.lock();
+        for (j, id) in joint_ids.iter().enumerate() {
+            let servo = bus.servo_mut(*id).ok_or_else(|| anyhow::anyhow!("no servo {id} on the simulated bus"))?;
+            anyhow::ensure!(!servo.torque(), "servo {id} holds torque: the simulated person cannot move it by hand");
+            *servo = servo.clone().with_position(ct::rad_to_counts(q.0[j]));
+        }
+        Ok(())
+    }
+
+    /// The joints as the servos are now (the simulator's view).
+    pub fn joints(&self) -> Joints {
+        self.shared.world_now().arm().joints
     }
 
     /// The robot-frame centre (mm) of object `id` now, while it is on the board or held.

@@ -3,6 +3,7 @@
 //! them together, `sorter run`'s simulated session, scenarios, and rendered photos with their ground truth.
 
 pub mod cell;
+pub mod operator;
 pub mod photos;
 pub mod render;
 pub mod scenario;

@@ -47,7 +47,8 @@ pub fn board(config: &Config) -> Board {
     }
 }
 
-/// The static cell of a config: its board, its bins, its arm.
+/// The static cell of a config: its board, its bins, its arm (a scenario may put the board elsewhere: see
+/// [`Scenario::robot_from_board`]).
 pub fn cell_scene(config: &Config) -> CellScene {
     let bins = config.bins.values().map(|b| Bin::under_drop_point(&Point3::from(b.position_mm))).collect();
     CellScene {
@@ -108,12 +109,12 @@ pub struct PhotoRequest {
 pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &PhotoRequest) -> Result<Value> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let camera = cell_camera(config, req.lens);
-    let robot_from_board = config.robot_from_board();
+    let robot_from_board = scenario.robot_from_board(config);
     let colors: Vec<NamedColor> = scenario.objects.iter().map(|o| render_color(&o.color)).collect::<Result<_, _>>()?;
     let park = ArmState { joints: Joints::from_deg(config.motion.park_deg), gripper_opening_mm: 30.0 };
     let mut frames = Vec::new();
     if req.frames > 0 {
-        let renderer = CellRenderer::new(camera, cell_scene(config));
+        let renderer = CellRenderer::new(camera, CellScene { robot_from_board, ..cell_scene(config) });
         for k in 0..req.frames {
             let t = k as f64 / req.fps;
             let mut objects = Vec::new();
@@ -121,8 +122,9 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
             for (id, (o, color)) in scenario.objects.iter().zip(&colors).enumerate() {
                 let Some(b) = o.board_position_at(t) else { continue };
                 let s = shape(o, config.objects.ball_radius_mm, id);
-                let on_table = robot_from_board * Point3::new(b[0], b[1], 0.0);
-                let object = Object::on_table(s, color.rgb(), on_table.x, on_table.y);
+                let on_board = robot_from_board * Point3::new(b[0], b[1], 0.0);
+                let mut object = Object::on_table(s, color.rgb(), on_board.x, on_board.y);
+                object.center_mm.z += on_board.z;
                 let pixel = renderer.pixel_of(&object.center_mm).ok().map(|p| [p.x, p.y]);
                 truth.push(json!({
                     "id": id, "color": o.color, "kind": o.kind.name(), "board_mm": b,

@@ -1,7 +1,9 @@
 //! Scenarios for the simulated cell (TOML, design.md): objects on the board with their colour, kind and board
-//! position, optionally appearing later or pushed along a path.
+//! position, optionally appearing later or pushed along a path; and optionally the board lying elsewhere than the
+//! config says.
 
 use crate::config::{Config, ConfigError};
+use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::Deserialize;
 use std::path::Path;
 
@@ -11,6 +13,65 @@ use std::path::Path;
 pub struct Scenario {
     #[serde(default)]
     pub objects: Vec<ScenarioObject>,
+    /// Where the board truly is, against the config's `[board.robot_from_board]`.
+    #[serde(default)]
+    pub board_error: Option<BoardError>,
+}
+
+/// How far the real board is from where the config puts it: a point of the configured board at robot position p
+/// truly is at o + t + Rz Ry Rx (p - o), o being the configured board origin (rotations about the robot frame's
+/// axes through o, x first). The objects, given in board coordinates, lie on the true board; the camera stays
+/// where the config's board puts it.
+#[derive(Clone, Copy, Debug, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BoardError {
+    /// t (mm, robot frame).
+    #[serde(default)]
+    pub translation_mm: [f64; 3],
+    /// Rotations about the robot's x, y and z axes through the board origin (deg), applied in that order.
+    #[serde(default)]
+    pub rotation_deg: [f64; 3],
+}
+
+/// The largest board error the simulator takes, per axis: a board misplaced on the table by centimetres and a few
+/// degrees about the vertical, raised by its thickness or tilted by a warped table, not one somewhere else.
+const MAX_SHIFT_MM: [f64; 3] = [50.0, 50.0, 10.0];
+const MAX_TURN_DEG: [f64; 3] = [5.0, 5.0, 20.0];
+
+impl BoardError {
+    /// The true board pose for a configured one.
+    pub fn apply(&self, configured: &Isometry3<f64>) -> Isometry3<f64> {
+        let [rx, ry, rz] = self.rotation_deg.map(f64::to_radians);
+        let turn = UnitQuaternion::from_rotation_matrix(&Rotation3::from_euler_angles(rx, ry, rz));
+        let o = configured.translation.vector;
+        let moved = Translation3::from(o + Vector3::from(self.translation_mm)) * turn * Translation3::from(-o);
+        moved * configured
+    }
+
+    /// The first value that is not finite or beyond the simulator's range, as (key, reason).
+    fn check(&self) -> Result<(), (String, String)> {
+        let rows = [
+            ("translation_mm", "mm", self.translation_mm, MAX_SHIFT_MM),
+            ("rotation_deg", "deg", self.rotation_deg, MAX_TURN_DEG),
+        ];
+        for (key, unit, values, max) in rows {
+            for (i, (v, m)) in values.iter().zip(max).enumerate() {
+                if !v.is_finite() {
+                    return Err((format!("board_error.{key}[{i}]"), format!("{v} is not a finite number")));
+                }
+                if v.abs() > m {
+                    return Err((
+                        format!("board_error.{key}[{i}]"),
+                        format!(
+                            "{v} {unit} is beyond +-{m} {unit} (the simulator models a board misplaced on its table, \
+                             not one somewhere else)"
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What an object is.
@@ -89,6 +150,12 @@ impl ScenarioObject {
 }
 
 impl Scenario {
+    /// Where the board truly is in the simulated cell: the config's pose, moved by `board_error` if any.
+    pub fn robot_from_board(&self, config: &Config) -> Isometry3<f64> {
+        let configured = config.robot_from_board();
+        self.board_error.map_or(configured, |e| e.apply(&configured))
+    }
+
     /// Reads and checks a scenario against the config: every colour must be configured, numbers finite, times
     /// and speeds not negative. Errors name the file, the key and the reason.
     pub fn load(path: &Path, config: &Config) -> Result<Scenario, ConfigError> {
@@ -98,6 +165,9 @@ impl Scenario {
             let key = e.path().to_string();
             err(if key == "." { String::new() } else { key }, e.into_inner().message().to_owned())
         })?;
+        if let Some(e) = &scenario.board_error {
+            e.check().map_err(|(key, reason)| err(key, reason))?;
+        }
         for (i, o) in scenario.objects.iter().enumerate() {
             if !config.colors.iter().any(|c| c.name == o.color) {
                 let known: Vec<&str> = config.colors.iter().map(|c| c.name.as_str()).collect();

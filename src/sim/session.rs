@@ -15,7 +15,6 @@ use crate::config::Config;
 use crate::vision::board::{image_files, load_gray};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
-use crate::vision::localize::Localizer;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
 use anyhow::{Context, Result};
@@ -83,20 +82,27 @@ fn cache_dir(config: &Config) -> PathBuf {
 }
 
 /// The controller's calibration of the simulated camera, as a user would make it: 18 rendered photos of a hand-held
-/// board through `calibrate`, and one of the empty cell through `register`. Cached per config (it takes seconds).
-pub fn calibration(config: &Config, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, Localizer)> {
+/// board through `calibrate` (cached per config: it takes seconds), and one photo of the empty cell, its board where
+/// the scenario truly puts it, through `register` (cached per board pose). The camera file and the registration.
+pub fn calibration(config: &Config, scenario: &Scenario, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, PathBuf)> {
     let dir = cache_dir(config);
-    let (camera_path, extrinsics_path) = (dir.join("camera.yml"), dir.join("extrinsics.yml"));
-    if !(camera_path.exists() && extrinsics_path.exists()) {
+    let camera_path = dir.join("camera.yml");
+    if !camera_path.exists() {
         log(&format!("calibrating the simulated camera (once; cached in {})", dir.display()));
-        make_calibration(config, &dir.join("photos"), &camera_path, &extrinsics_path)?;
+        make_calibration(config, &dir.join("photos"), &camera_path)?;
     }
-    let localizer = storage::load_localizer(config, &camera_path, &extrinsics_path)?;
-    Ok((camera_path, localizer))
+    let board = scenario.robot_from_board(config);
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    format!("{:?}", board.to_homogeneous()).hash(&mut h);
+    let extrinsics_path = dir.join(format!("extrinsics-{:016x}.yml", h.finish()));
+    if !extrinsics_path.exists() {
+        register_empty_cell(config, scenario, &dir.join("photos"), &camera_path, &extrinsics_path)?;
+    }
+    Ok((camera_path, extrinsics_path))
 }
 
-fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extrinsics_path: &Path) -> Result<()> {
-    let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
+fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path) -> Result<()> {
+    let req = PhotoRequest { frames: 0, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
     photos::render_photos(config, &Scenario::default(), photos_dir, &req)?;
     let pattern = photos::board(config).pattern();
     let views: Vec<PathBuf> = image_files(photos_dir)?
@@ -105,18 +111,38 @@ fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extr
         .collect();
     let detection = calibration::detect(&views, &pattern, |_, _| {})?;
     let cal = calibration::calibrate(detection, &pattern, Model::Pinhole)?;
-    let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
-    let empty = load_gray(&photos_dir.join("frame_000.png"))?;
-    let reg = registration::register(&empty, &cal.intrinsics, &pattern, &config.robot_from_board(), &hint)
-        .context("registering the simulated camera")?;
-    storage::save_extrinsics(
-        extrinsics_path,
-        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
-    )?;
-    // camera.yml last: its presence says the cache is complete.
     storage::save_camera(
         camera_path,
         &CameraFile { intrinsics: cal.intrinsics, avg_reprojection_error: cal.rms_px, per_view_errors: cal.per_view },
+    )
+}
+
+/// Registers the simulated camera from a rendered photo of the empty cell, the board where `scenario` puts it.
+fn register_empty_cell(
+    config: &Config,
+    scenario: &Scenario,
+    photos_dir: &Path,
+    camera_path: &Path,
+    extrinsics_path: &Path,
+) -> Result<()> {
+    let empty = Scenario { objects: Vec::new(), ..scenario.clone() };
+    let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 0, lens: Lens::Pinhole, seed: 1 };
+    let dir = photos_dir.join(format!("empty-{}", std::process::id()));
+    photos::render_photos(config, &empty, &dir, &req)?;
+    let photo = load_gray(&dir.join("frame_000.png"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let camera = storage::load_camera(camera_path)?;
+    let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
+    let pattern = photos::board(config).pattern();
+    let reg = registration::register(&photo?, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
+        .context("registering the simulated camera")?;
+    storage::save_extrinsics(
+        extrinsics_path,
+        &ExtrinsicsFile {
+            camera_from_board: reg.camera_from_board,
+            reprojection_error: reg.rms_px,
+            robot_from_camera: None,
+        },
     )
 }
 
@@ -129,7 +155,8 @@ pub fn run(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
-    let (calibration, localizer) = calibration(config, log)?;
+    let (calibration, extrinsics) = calibration(config, scenario, log)?;
+    let localizer = storage::load_localizer(config, &calibration, &extrinsics)?;
     let detector = Detector::new(config, Some(localizer), true);
     let sim = SimCell::start(config, scenario, faults)?;
     let spec = ArmSpec::from_config(config);

@@ -14,7 +14,7 @@ use crate::config::Config;
 use crate::dynamixel::control_table as ct;
 use crate::kinematics::{Joints, Kinematics};
 use crate::InputError;
-use nalgebra::{Isometry3, Point2, Point3};
+use nalgebra::{Isometry3, Point2, Point3, Vector3};
 use serde::Serialize;
 use std::f64::consts::FRAC_PI_2;
 
@@ -79,8 +79,12 @@ fn horizontal_radius_mm(shape: &Shape) -> f64 {
 enum Place {
     /// Not yet appeared.
     Pending,
-    /// Resting on the board (robot frame x, y; its centre is at its half height).
+    /// Resting on the board or the table (robot frame x, y; its centre is at its half height above the surface).
     Board(Point2<f64>),
+    /// Held by a person between the open fingers, for them to close on (the hand-eye marker).
+    Offered,
+    /// Taken back by the person.
+    Taken,
     /// Between the fingers, its centre at the grasp point; a cube keeps its yaw against the closing direction.
     Gripper { yaw_vs_closing_rad: f64 },
     /// In the bin of that name.
@@ -102,6 +106,8 @@ struct Thing {
     was_held: bool,
     /// Bus time it fell into a bin.
     binned_at_s: Option<f64>,
+    /// The hand-eye marker, not one of the scenario's objects: where its centre sits in the tool frame when held.
+    marker: Option<Vector3<f64>>,
 }
 
 /// The truth about one object, for the run report.
@@ -171,6 +177,7 @@ impl World {
                     place: Place::Pending,
                     was_held: false,
                     binned_at_s: None,
+                    marker: None,
                 })
             })
             .collect::<Result<_, InputError>>()?;
@@ -188,7 +195,7 @@ impl World {
             things,
             kinematics,
             joint_ids: config.servos.joint_ids,
-            robot_from_board: config.robot_from_board(),
+            robot_from_board: scenario.robot_from_board(config),
             board: board(config),
             bins,
             closing_on: None,
@@ -200,7 +207,7 @@ impl World {
     /// Advances the world to bus time `t_s` (the scenario's clock): appearances and pushes, then the gripper against
     /// the present joint and gripper positions on `bus` (whose gripper servo gets or loses an obstacle).
     pub fn step(&mut self, t_s: f64, bus: &mut SimBus) {
-        for thing in &mut self.things {
+        for thing in self.things.iter_mut().filter(|t| t.marker.is_none()) {
             let pushed = match thing.place {
                 Place::Pending => true,
                 Place::Board(_) => !thing.was_held,
@@ -281,12 +288,12 @@ impl World {
         let at = self.grasp_mm.xy();
         let reach_mm = horizontal_radius_mm(&thing.shape);
         let bin = self.bins.iter().find(|(_, b)| (at - b.center_mm).norm() <= b.radius_mm - reach_mm);
-        let on_board = self.robot_from_board.inverse_transform_point(&Point3::new(at.x, at.y, 0.0));
-        let (lo, hi) = self.board.outline();
+        let on_board = self.board_height_mm(at).is_some();
+        let thing = &mut self.things[id];
         thing.place = if let Some((name, _)) = bin {
             thing.binned_at_s = Some(t_s);
             Place::Bin(name.clone())
-        } else if (lo.x..=hi.x).contains(&on_board.x) && (lo.y..=hi.y).contains(&on_board.y) {
+        } else if on_board {
             Place::Board(at)
         } else {
             Place::Floor
@@ -308,10 +315,65 @@ impl World {
         })
     }
 
-    /// Whether object `id` is on the board between the fingers.
+    /// Whether object `id` is on the board (or offered by hand) between the fingers.
     fn between_fingers(&self, id: usize) -> bool {
         let (xy, z) = self.grasp_offset_mm(id);
-        matches!(self.things[id].place, Place::Board(_)) && xy <= GRASP_REACH_XY_MM && z <= GRASP_REACH_Z_MM
+        matches!(self.things[id].place, Place::Board(_) | Place::Offered)
+            && xy <= GRASP_REACH_XY_MM
+            && z <= GRASP_REACH_Z_MM
+    }
+
+    /// The height (mm) of the true board's surface under robot-frame (x, y), or None off the board.
+    fn board_height_mm(&self, at: Point2<f64>) -> Option<f64> {
+        // Where the vertical through (x, y) meets the board's plane, in board coordinates.
+        let down = self.robot_from_board.inverse_transform_vector(&-Vector3::z());
+        let top = self.robot_from_board.inverse_transform_point(&Point3::new(at.x, at.y, 0.0));
+        let hit = top - down * (top.z / down.z);
+        let (lo, hi) = self.board.outline();
+        ((lo.x..=hi.x).contains(&hit.x) && (lo.y..=hi.y).contains(&hit.y)).then(|| (self.robot_from_board * hit).z)
+    }
+
+    /// A person puts a ball of `color` and `radius_mm` between the open fingers, its centre at `offset_mm` in the
+    /// tool frame (x along the hand): the hand-eye marker. The fingers then close on it as on any object.
+    pub fn offer_marker(&mut self, color: Rgb, radius_mm: f64, offset_mm: Vector3<f64>) {
+        self.things.retain(|t| t.marker.is_none());
+        let source = ScenarioObject {
+            color: "marker".into(),
+            kind: super::scenario::Kind::Ball,
+            board_mm: [0.0, 0.0],
+            appear_after_s: 0.0,
+            path_mm: Vec::new(),
+            speed_mm_s: 0.0,
+            move_after_s: 0.0,
+            size_mm: None,
+        };
+        self.things.push(Thing {
+            source,
+            color,
+            shape: Shape::Ball { radius_mm },
+            expected_bin: String::new(),
+            place: Place::Offered,
+            was_held: false,
+            binned_at_s: None,
+            marker: Some(offset_mm),
+        });
+    }
+
+    /// The person takes the marker back (out of the fingers, wherever it is); the gripper closes on nothing then.
+    pub fn take_marker(&mut self, bus: &mut SimBus) {
+        let Some(id) = self.things.iter().position(|t| t.marker.is_some()) else { return };
+        if self.closing_on == Some(id) || matches!(self.things[id].place, Place::Gripper { .. }) {
+            if let Some(gripper) = bus.gripper() {
+                set_gripper_obstacle(bus, &gripper, None);
+            }
+            self.closing_on = None;
+        }
+        self.things[id].place = Place::Taken;
+    }
+
+    /// Whether the gripper holds the marker.
+    pub fn holds_marker(&self) -> bool {
+        self.things.iter().any(|t| t.marker.is_some() && matches!(t.place, Place::Gripper { .. }))
     }
 
     /// The objects on the board or held, as the renderer draws them.
@@ -329,18 +391,19 @@ impl World {
         self.arm
     }
 
-    /// The truth about every object, in scenario order.
+    /// The truth about every object, in scenario order (the hand-eye marker is none of them).
     pub fn objects(&self) -> Vec<WorldObject> {
         self.things
             .iter()
             .enumerate()
+            .filter(|(_, t)| t.marker.is_none())
             .map(|(id, t)| WorldObject {
                 id,
                 color: t.source.color.clone(),
                 kind: t.source.kind.name(),
                 expected_bin: t.expected_bin.clone(),
                 final_place: match &t.place {
-                    Place::Pending => "pending".into(),
+                    Place::Pending | Place::Offered | Place::Taken => "pending".into(),
                     Place::Board(_) => "board".into(),
                     Place::Gripper { .. } => "gripper".into(),
                     Place::Bin(name) => format!("bin:{name}"),
@@ -356,9 +419,17 @@ impl World {
     /// The robot-frame centre (mm) of object `id` while it is on the board or held.
     pub fn position_mm(&self, id: usize) -> Option<Point3<f64>> {
         let t = self.things.get(id)?;
+        let held = |offset: &Vector3<f64>| {
+            let tool = self.kinematics.tool_transform(&self.arm.joints);
+            Point3::from(tool.fixed_view::<3, 3>(0, 0) * offset) + self.grasp_mm.coords
+        };
         match t.place {
-            Place::Board(p) => Some(Object::on_table(t.shape, t.color, p.x, p.y).center_mm),
-            Place::Gripper { .. } => Some(self.grasp_mm),
+            Place::Board(p) => {
+                let mut center = Object::on_table(t.shape, t.color, p.x, p.y).center_mm;
+                center.z += self.board_height_mm(p).unwrap_or(0.0);
+                Some(center)
+            }
+            Place::Gripper { .. } | Place::Offered => Some(t.marker.as_ref().map_or(self.grasp_mm, held)),
             _ => None,
         }
     }

@@ -83,6 +83,19 @@ pub struct Frame {
     pub region_px: Vec<Point2<f64>>,
 }
 
+/// A ball found without assuming it rests on the table (one held in the air): its circle and the points of its
+/// silhouette's edge, from which [`super::localize::sphere_sight`] gives the ray to its centre.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sphere {
+    /// The fitted circle (px).
+    pub circle_px: Point2<f64>,
+    pub radius_px: f64,
+    /// Edge points on the circle (px), on the boundary between the ball's pixels and the rest.
+    pub edge_px: Vec<Point2<f64>>,
+    /// The share of the disc's pixels of the ball's colour.
+    pub color_share: f64,
+}
+
 /// The detector of a cell: its colours, its ball size, and the camera if calibrated and registered.
 #[derive(Clone, Debug)]
 pub struct Detector {
@@ -217,6 +230,71 @@ impl Detector {
         }
         frame.detections = merge_duplicates(std::mem::take(&mut frame.detections));
         Ok(frame)
+    }
+
+    /// The balls of `color` whose circles have radii within `radius_px`, in the part of the photo within `window`
+    /// (centre and radius, px; the whole photo if None), nearest the window's centre first. Nothing is assumed about
+    /// where they are in space: for a ball held in the air, partly hidden by the fingers.
+    pub fn spheres(
+        &self,
+        bgr: &Mat,
+        color: &str,
+        window: Option<(Point2<f64>, f64)>,
+        radius_px: (f64, f64),
+    ) -> Result<Vec<Sphere>> {
+        let size = bgr.size()?;
+        if bgr.typ() != core::CV_8UC3 {
+            return Err(crate::InputError("the photo is not an 8-bit colour image".into()).into());
+        }
+        let roi = match window {
+            None => Rect::new(0, 0, size.width, size.height),
+            Some((c, r)) => {
+                let x0 = ((c.x - r).floor() as i32).clamp(0, size.width);
+                let y0 = ((c.y - r).floor() as i32).clamp(0, size.height);
+                let x1 = ((c.x + r).ceil() as i32).clamp(x0, size.width);
+                let y1 = ((c.y + r).ceil() as i32).clamp(y0, size.height);
+                Rect::new(x0, y0, x1 - x0, y1 - y0)
+            }
+        };
+        if roi.width < 8 || roi.height < 8 {
+            return Ok(Vec::new());
+        }
+        let masks = color::masks(bgr, &self.classifier, roi, None)?;
+        let mut contours = Vector::<Vector<Point>>::new();
+        imgproc::find_contours(
+            &masks.any,
+            &mut contours,
+            imgproc::RETR_EXTERNAL,
+            imgproc::CHAIN_APPROX_NONE,
+            Point::new(0, 0),
+        )?;
+        let offset = Vector2::new(f64::from(roi.x), f64::from(roi.y));
+        let mut found = Vec::new();
+        for contour in &contours {
+            if contour.len() < 8 {
+                continue;
+            }
+            let points: Vec<Point2<f64>> =
+                contour.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
+            for c in fit_circles(&points, radius_px) {
+                let edge = edge_of(&points, &c);
+                let radius = c.radius + 0.5;
+                if let Some((name, share)) = self.vote(&masks, Shape::Disc(c.center - offset, radius))? {
+                    if name == color {
+                        found.push(Sphere {
+                            circle_px: c.center,
+                            radius_px: radius,
+                            edge_px: edge,
+                            color_share: share,
+                        });
+                    }
+                }
+            }
+        }
+        if let Some((c, _)) = window {
+            found.sort_by(|a, b| (a.circle_px - c).norm().total_cmp(&(b.circle_px - c).norm()));
+        }
+        Ok(found)
     }
 
     /// The radius range (px) of a ball near `pixel`.
@@ -381,16 +459,7 @@ impl Detector {
     /// A fitted circle as a ball: its colour, its size check and its centre in the robot frame; or why it is none.
     fn ball(&self, masks: &Masks, points: &[Point2<f64>], c: FittedCircle) -> Result<Result<Detection, Rejected>> {
         let offset = Vector2::new(f64::from(masks.roi.x), f64::from(masks.roi.y));
-        // The edge lies between pixels: half a pixel out from the boundary pixels' centres.
-        let edge: Vec<Point2<f64>> = c
-            .inliers
-            .iter()
-            .map(|&i| {
-                let p = points[i];
-                let out = (p - c.center).try_normalize(1e-9).unwrap_or_default();
-                p + out * 0.5
-            })
-            .collect();
+        let edge = edge_of(points, &c);
         let radius = c.radius + 0.5;
         let Some((color, share)) = self.vote(masks, Shape::Disc(c.center - offset, radius))? else {
             return Ok(Err(Rejected { pixel: c.center, reason: "no configured colour".into() }));
@@ -506,6 +575,18 @@ fn remainder(
     let mut rest = Vector::<Vector<Point>>::new();
     imgproc::find_contours(&m, &mut rest, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_NONE, rect.tl())?;
     Ok(rest)
+}
+
+/// The edge of a fitted circle's inliers: half a pixel out from the boundary pixels' centres, where it lies.
+fn edge_of(points: &[Point2<f64>], c: &FittedCircle) -> Vec<Point2<f64>> {
+    c.inliers
+        .iter()
+        .map(|&i| {
+            let p = points[i];
+            let out = (p - c.center).try_normalize(1e-9).unwrap_or_default();
+            p + out * 0.5
+        })
+        .collect()
 }
 
 /// Two detections closer than half a radius are one.

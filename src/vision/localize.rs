@@ -1,8 +1,8 @@
 //! From pixels to the robot frame: a ball's centre from its silhouette, a point on a plane of the table, how big a
 //! ball looks at a place, and the board's region in the image. Pure geometry on a calibrated, registered camera.
 
-use crate::projection::{Camera, Plane, ProjectionError};
-use nalgebra::{Isometry3, Matrix3, Point2, Point3, Vector3};
+use crate::projection::{Camera, Intrinsics, Plane, ProjectionError};
+use nalgebra::{Isometry3, Matrix3, Point2, Point3, Unit, Vector3};
 
 /// A calibrated camera registered to the robot frame, and the size of the balls it looks for.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -55,18 +55,7 @@ impl Localizer {
     /// centre, each at the same angle a to it: for the cone's unit axis d, u . d = cos a for every edge ray u.
     /// Solving u . w = 1 by least squares gives w = d / cos a; the centre lies on d, where it meets z = r.
     pub fn ball_center(&self, edge_px: &[Point2<f64>]) -> Result<BallFix, ProjectionError> {
-        let rays: Vec<Vector3<f64>> = edge_px
-            .iter()
-            .map(|&p| self.camera.intrinsics.unproject(p).map(|u| u.into_inner()))
-            .collect::<Result<_, _>>()?;
-        let (mut a, mut b) = (Matrix3::zeros(), Vector3::zeros());
-        for u in &rays {
-            a += u * u.transpose();
-            b += u;
-        }
-        let w = a.try_inverse().map(|inv| inv * b).filter(|w| w.norm() > 1.0).ok_or(ProjectionError::MissesPlane)?;
-        let axis_cam = w.normalize();
-        let sin_a = (1.0 - 1.0 / w.norm_squared()).max(0.0).sqrt();
+        let (axis_cam, sin_a) = sphere_sight(&self.camera.intrinsics, edge_px)?;
         let axis = self.camera.camera_from_world.inverse_transform_vector(&axis_cam);
         let origin = self.camera.center();
         let t = (self.ball_radius_mm - origin.z) / axis.z;
@@ -113,6 +102,24 @@ impl Localizer {
         }
         convex_hull(points)
     }
+}
+
+/// The ray (camera frame) to a sphere's centre from points on its silhouette's edge (px), and the sine of the
+/// sphere's angular radius (its radius over its distance): the edge rays u form a cone around the axis d, u . d =
+/// cos a for all of them, so the least-squares w of u . w = 1 is d / cos a. Needs only the intrinsics: it places a
+/// ball wherever it is, in the air as on the table.
+pub fn sphere_sight(
+    intrinsics: &Intrinsics,
+    edge_px: &[Point2<f64>],
+) -> Result<(Unit<Vector3<f64>>, f64), ProjectionError> {
+    let (mut a, mut b) = (Matrix3::zeros(), Vector3::zeros());
+    for &p in edge_px {
+        let u = intrinsics.unproject(p)?.into_inner();
+        a += u * u.transpose();
+        b += u;
+    }
+    let w = a.try_inverse().map(|inv| inv * b).filter(|w| w.norm() > 1.0).ok_or(ProjectionError::MissesPlane)?;
+    Ok((Unit::new_normalize(w), (1.0 - 1.0 / w.norm_squared()).max(0.0).sqrt()))
 }
 
 /// The convex hull of points, counter-clockwise in image coordinates (Andrew's monotone chain).

@@ -25,6 +25,34 @@ pub struct CameraFile {
 pub struct ExtrinsicsFile {
     pub camera_from_board: Isometry3<f64>,
     pub reprojection_error: f64,
+    /// The camera's pose in the robot frame as hand-eye calibration measured it (`robot_from_camera`, optional; a
+    /// new registration drops it, since the camera may have moved).
+    pub robot_from_camera: Option<Isometry3<f64>>,
+}
+
+/// A 4x4 rigid transform as rows, for FileStorage.
+fn rows4(m: &Isometry3<f64>) -> [[f64; 4]; 4] {
+    let h = m.to_homogeneous();
+    std::array::from_fn(|r| std::array::from_fn(|c| h[(r, c)]))
+}
+
+/// A 4x4 matrix read from `key`: finite, rigid, with a proper rotation.
+fn read_rigid(fs: &FileStorage, path: &Path, key: &str) -> Result<Isometry3<f64>> {
+    let v = mat_to_vec(&required(fs, path, key)?.mat()?)?;
+    if v.len() != 16 {
+        return Err(InputError(format!("{}: {key} is not 4x4", path.display())).into());
+    }
+    if !v.iter().all(|x| x.is_finite()) {
+        return Err(InputError(format!("{}: {key} has numbers that are not finite", path.display())).into());
+    }
+    let m = Matrix4::from_row_slice(&v);
+    let r = Matrix3::from_fn(|i, j| m[(i, j)]);
+    if (r.determinant() - 1.0).abs() > 1e-6 || (r.transpose() * r - Matrix3::identity()).amax() > 1e-6 {
+        return Err(InputError(format!("{}: {key}'s rotation is not proper", path.display())).into());
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let t = Translation3::from(Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]));
+    Ok(Isometry3::from_parts(t, rotation))
 }
 
 fn mat_from_rows<const R: usize, const C: usize>(rows: [[f64; C]; R]) -> Result<Mat> {
@@ -183,35 +211,27 @@ pub fn load_camera(path: &Path) -> Result<CameraFile> {
 
 /// Writes `extrinsics.yml` atomically.
 pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
-    let m = e.camera_from_board.to_homogeneous();
-    let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
     write_atomically(path, |fs| {
-        core::write_mat(fs, "camera_from_board", &mat_from_rows(rows)?)?;
+        core::write_mat(fs, "camera_from_board", &mat_from_rows(rows4(&e.camera_from_board))?)?;
         core::write_f64(fs, "reprojection_error", e.reprojection_error)?;
+        if let Some(m) = &e.robot_from_camera {
+            core::write_mat(fs, "robot_from_camera", &mat_from_rows(rows4(m))?)?;
+        }
         Ok(())
     })
 }
 
-/// Reads `extrinsics.yml`; the rotation must be proper.
+/// Reads `extrinsics.yml`; the rotations must be proper.
 pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile> {
     let fs = open_read(path)?;
-    let v = mat_to_vec(&required(&fs, path, "camera_from_board")?.mat()?)?;
-    if v.len() != 16 {
-        return Err(InputError(format!("{}: camera_from_board is not 4x4", path.display())).into());
-    }
-    if !v.iter().all(|x| x.is_finite()) {
-        return Err(InputError(format!("{}: camera_from_board has numbers that are not finite", path.display())).into());
-    }
-    let m = Matrix4::from_row_slice(&v);
-    let r = Matrix3::from_fn(|i, j| m[(i, j)]);
-    if (r.determinant() - 1.0).abs() > 1e-6 || (r.transpose() * r - Matrix3::identity()).amax() > 1e-6 {
-        return Err(InputError(format!("{}: camera_from_board's rotation is not proper", path.display())).into());
-    }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let t = Translation3::from(Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]));
+    let camera_from_board = read_rigid(&fs, path, "camera_from_board")?;
+    let present = fs.get("robot_from_camera")?;
+    let robot_from_camera =
+        if present.empty()? || present.is_none()? { None } else { Some(read_rigid(&fs, path, "robot_from_camera")?) };
     Ok(ExtrinsicsFile {
-        camera_from_board: Isometry3::from_parts(t, rotation),
+        camera_from_board,
         reprojection_error: required(&fs, path, "reprojection_error")?.real()?,
+        robot_from_camera,
     })
 }
 

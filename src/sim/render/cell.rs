@@ -249,15 +249,35 @@ impl CellRenderer {
         if table_t.is_infinite() {
             return (f32::INFINITY, SKY);
         }
+        // The board lies on the table, or (misplaced) a little above it: its face is seen where the ray meets its
+        // plane inside its outline, unless the table is nearer.
+        if let Some((t, albedo)) = self.board_hit(o, d).filter(|(t, _)| *t <= table_t + 1e-6) {
+            let p = o + d * t;
+            let up = self.scene.robot_from_board.rotation * -Vector3::z();
+            return (t as f32, self.light.shade(albedo, &up, illumination(p.x, p.y)));
+        }
         let p = o + d * table_t;
         let in_bin = self.scene.bins.iter().any(|b| (p.xy() - b.center_mm).norm() < b.radius_mm);
-        let on_board = self.scene.robot_from_board.inverse_transform_point(&p);
-        let albedo = if in_bin {
-            BIN_ALBEDO.map(|c| c * BIN_FLOOR_SHADE)
-        } else {
-            self.scene.board.albedo(on_board.x, on_board.y).unwrap_or_else(|| table_albedo(p.x, p.y))
-        };
+        let albedo = if in_bin { BIN_ALBEDO.map(|c| c * BIN_FLOOR_SHADE) } else { table_albedo(p.x, p.y) };
         (table_t as f32, self.light.shade(albedo, &Vector3::z(), illumination(p.x, p.y)))
+    }
+
+    /// Where a ray from `o` meets the board's face (distance and albedo), if it does.
+    fn board_hit(&self, o: &Point3<f64>, d: &Vector3<f64>) -> Option<(f64, [f32; 3])> {
+        let board_from_robot = self.scene.robot_from_board.inverse();
+        let (ob, db) = (board_from_robot * o, board_from_robot * d);
+        let t = -ob.z / db.z;
+        if !(t.is_finite() && t > 0.0) {
+            return None;
+        }
+        let p = ob + db * t;
+        self.scene.board.albedo(p.x, p.y).map(|albedo| (t, albedo))
+    }
+
+    /// Whether a static point is on the table or the board's face (where contact shadows fall), not a bin's wall.
+    fn on_floor(&self, p: &Point3<f64>) -> bool {
+        let on_board = self.scene.robot_from_board.inverse_transform_point(p);
+        p.z.abs() <= 0.05 || (on_board.z.abs() <= 0.05 && self.scene.board.albedo(on_board.x, on_board.y).is_some())
     }
 
     /// A pixel some moving solid may cover: each subsample takes the nearest solid in front of the static scene,
@@ -283,7 +303,7 @@ impl CellRenderer {
                 return self.light.shade(prim.albedo, &hit.normal, illumination(p.x, p.y));
             }
             let p = self.origin + d * static_t;
-            if !static_t.is_finite() || p.z.abs() > 0.05 {
+            if !static_t.is_finite() || !self.on_floor(&p) {
                 return bg;
             }
             let light = *shadow.get_or_insert_with(|| prims.iter().map(|prim| prim.shadow(&p)).product::<f64>() as f32);
