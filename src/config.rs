@@ -199,12 +199,22 @@ pub struct BoardConfig {
     pub robot_from_board: RigidConfig,
 }
 
-/// A rigid transform as written in the config.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+/// A rigid transform as written in the config (and in JSON reports).
+#[derive(Clone, Debug, Deserialize, PartialEq, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RigidConfig {
     pub rotation: [[f64; 3]; 3],
     pub translation_mm: [f64; 3],
+}
+
+impl From<&Isometry3<f64>> for RigidConfig {
+    fn from(m: &Isometry3<f64>) -> Self {
+        let r = m.rotation.to_rotation_matrix();
+        RigidConfig {
+            rotation: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
+            translation_mm: m.translation.vector.into(),
+        }
+    }
 }
 
 /// Object sizes.
@@ -646,6 +656,37 @@ impl Config {
     /// The singularity guard; DLS damping at the singularity is one hand length.
     pub fn singularity_guard(&self) -> SingularityGuard {
         SingularityGuard { threshold: self.motion.singularity_threshold, max_damping_mm: self.arm.links.hand_mm }
+    }
+
+    /// Config text `text` (of `file`) with `[board.robot_from_board]` set to `pose`, every comment and all the layout
+    /// kept; the result is checked as a config.
+    pub fn with_board_pose(text: &str, file: &Path, pose: &Isometry3<f64>) -> Result<String, ConfigError> {
+        let err = |reason: String| ConfigError { file: file.to_owned(), key: "board.robot_from_board".into(), reason };
+        let mut doc: toml_edit::DocumentMut = text.parse().map_err(|e| err(format!("cannot parse: {e}")))?;
+        let rigid = RigidConfig::from(pose);
+        let round = |v: f64, places: i32| {
+            let k = 10f64.powi(places);
+            // No negative zeros in the file.
+            (v * k).round() / k + 0.0
+        };
+        let rows: toml_edit::Array =
+            rigid.rotation.iter().map(|row| row.iter().map(|&v| round(v, 9)).collect::<toml_edit::Array>()).collect();
+        let translation: toml_edit::Array = rigid.translation_mm.iter().map(|&v| round(v, 4)).collect();
+        let table = doc
+            .get_mut("board")
+            .and_then(|b| b.get_mut("robot_from_board"))
+            .and_then(|t| t.as_table_like_mut())
+            .ok_or_else(|| err("no [board.robot_from_board] table to update".into()))?;
+        for (key, array) in [("rotation", rows), ("translation_mm", translation)] {
+            let mut value = toml_edit::Value::Array(array);
+            if let Some(old) = table.get(key).and_then(|i| i.as_value()) {
+                *value.decor_mut() = old.decor().clone();
+            }
+            table.insert(key, toml_edit::Item::Value(value));
+        }
+        let out = doc.to_string();
+        Config::parse(&out, file)?;
+        Ok(out)
     }
 
     /// The board's pose in the robot frame (validated proper on load).

@@ -8,13 +8,13 @@ use sorter::cell;
 use sorter::cell::plan::Planner;
 use sorter::cell::run::{Cell, Options as RunOptions, Outcome, RunReport, Status};
 use sorter::cell::{dry_run, perception};
-use sorter::config::{Config, ConfigError, DEFAULT_PATH};
+use sorter::config::{Config, ConfigError, DEFAULT_PATH, MIN_HANDEYE_POSES};
 use sorter::dynamixel::{Client, ClientConfig};
 use sorter::kinematics::{rows, IkError, Joints, Pose};
 use sorter::sim::photos::{self, Lens, PhotoRequest};
 use sorter::sim::scenario::Scenario;
 use sorter::sim::servos::Faults;
-use sorter::sim::session;
+use sorter::sim::session::{self, Measure};
 use sorter::vision::board::{self, Pattern};
 use sorter::vision::calibration::{self, Model};
 use sorter::vision::detect::{Detection, Detector, Frame};
@@ -104,9 +104,37 @@ enum Command {
         /// Keep photographing an empty board instead of stopping.
         #[arg(long)]
         watch: bool,
+        /// Measure the board's pose first by hand-eye calibration (the arm shows the marker to the camera), and sort
+        /// with it.
+        #[arg(long)]
+        handeye: bool,
         /// Keep every photo with its detections drawn in this folder.
         #[arg(long, value_name = "DIR")]
         annotate: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The board's pose measured with the arm: hand-eye calibration (the arm shows a marker ball to the camera) or,
+    /// with --touch, touch-off (the fingertips guided to the board's corners). Without --port, the simulated cell.
+    Handeye {
+        /// Serial port of the arm's bus (e.g. /dev/ttyUSB0); without it the simulated cell runs.
+        #[arg(long)]
+        port: Option<String>,
+        /// With --port: a V4L2 camera index or path, or a folder of images (default: the config's camera.source).
+        #[arg(long)]
+        camera: Option<String>,
+        /// The simulated cell's objects and board error (default: scenarios/demo.toml).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Marker poses to photograph (default: the config's handeye.poses; at least 12).
+        #[arg(long)]
+        poses: Option<usize>,
+        /// Touch-off instead: torque off, the fingertips guided by hand to the board's corners.
+        #[arg(long)]
+        touch: bool,
+        /// Store the board's pose in the config (comments kept) and the camera's in camera.extrinsics.
+        #[arg(long)]
+        write: bool,
         #[arg(long)]
         json: bool,
     },
@@ -323,14 +351,15 @@ fn run(cli: Cli) -> Result<()> {
             calibrate(&config, &images, pattern.as_deref(), square_mm, model, out, json)
         }
         Command::Register { image, calib, out, json } => register(&config, &image, calib, out, json),
-        Command::Run { port, camera, register, scenario, faults, watch, annotate, json } => {
+        Command::Run { port, camera, register, scenario, faults, watch, handeye, annotate, json } => {
             let options = RunOptions { watch, annotate };
+            let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
             match port {
                 None => {
                     if camera.is_some() || register {
                         return Err(InputError("--camera and --register need --port (a real arm)".into()).into());
                     }
-                    run_simulated(&config, scenario, faults.as_deref(), &options, json)
+                    run_simulated(&config, scenario, faults.as_deref(), &options, measure, json)
                 }
                 Some(port) => {
                     if scenario.is_some() || faults.is_some() {
@@ -339,9 +368,33 @@ fn run(cli: Cli) -> Result<()> {
                         )
                         .into());
                     }
-                    run_hardware(&config, &port, camera, register, &options, json)
+                    run_hardware(&config, &port, camera, register, &options, measure, json)
                 }
             }
+        }
+        Command::Handeye { port, camera, scenario, poses, touch, write, json } => {
+            let measure = match (touch, poses) {
+                (true, Some(_)) => return Err(InputError("--poses is for marker poses, not --touch".into()).into()),
+                (true, None) => Measure::Touch,
+                (false, poses) => {
+                    let poses = poses.unwrap_or(config.handeye.poses);
+                    if poses < MIN_HANDEYE_POSES {
+                        return Err(InputError(format!("--poses {poses}: at least {MIN_HANDEYE_POSES}")).into());
+                    }
+                    Measure::Marker { poses }
+                }
+            };
+            let target = match port {
+                None if camera.is_some() => {
+                    return Err(InputError("--camera needs --port (a real arm)".into()).into());
+                }
+                None => HandeyeCell::Simulated(scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO))),
+                Some(_) if scenario.is_some() => {
+                    return Err(InputError("--scenario is for the simulated cell (no --port)".into()).into());
+                }
+                Some(port) => HandeyeCell::Hardware { port, camera },
+            };
+            handeye(&config, &cli.config, target, measure, write, json)
         }
         Command::Detect { image, calib, extrinsics, no_board, annotate, masks, hsv, json } => {
             let localizer = localizer(&config, calib, extrinsics)?;
@@ -528,12 +581,142 @@ fn register(config: &Config, image: &Path, calib: Option<PathBuf>, out: Option<P
     Ok(())
 }
 
+/// Where `sorter handeye` measures.
+enum HandeyeCell {
+    /// The simulated cell of this scenario.
+    Simulated(PathBuf),
+    /// The real arm on `port`, with `camera` (or the config's camera.source).
+    Hardware { port: String, camera: Option<String> },
+}
+
+/// `sorter handeye`: measure the board's pose, print it (with the simulator's truth on the simulated cell), and
+/// with `write` store it.
+fn handeye(
+    config: &Config,
+    config_path: &Path,
+    target: HandeyeCell,
+    measure: Measure,
+    write: bool,
+    json: bool,
+) -> Result<()> {
+    let mut log = |line: &str| eprintln!("{line}");
+    let (measured, truth) = match target {
+        HandeyeCell::Simulated(path) => {
+            let scenario = Scenario::load(&path, config)?;
+            eprintln!(
+                "sorter: measuring the board on the simulated cell ({}): simulated servos on a pseudo-terminal, \
+                 rendered camera",
+                path.display()
+            );
+            let m = session::handeye(config, &scenario, measure, &STOP, &mut log)?;
+            (m.handeye, Some(m.simulator))
+        }
+        HandeyeCell::Hardware { port, camera } => {
+            let mut arm = connect(config, &port)?;
+            let stored = config
+                .camera
+                .extrinsics
+                .exists()
+                .then(|| storage::load_extrinsics(&config.camera.extrinsics))
+                .transpose()?;
+            let mut operator = sorter::handeye::Terminal;
+            let measured = match measure {
+                Measure::Touch => sorter::handeye::touch_off(&mut arm, config, stored.as_ref(), &mut operator, &STOP)?,
+                Measure::Marker { poses } => {
+                    let (mut camera, calib) = open_camera(config, camera)?;
+                    let setup =
+                        sorter::handeye::Setup { config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
+                    sorter::handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut operator)?
+                }
+            };
+            (measured, None)
+        }
+    };
+    let written = if write { sorter::handeye::write(config_path, config, &measured)? } else { Vec::new() };
+    if json {
+        let mut v = serde_json::to_value(&measured)?;
+        if let Some(t) = &truth {
+            v["simulator"] = serde_json::to_value(t)?;
+        }
+        v["written"] = json!(written);
+        return print_json(v);
+    }
+    let b = &measured.robot_from_board;
+    println!("board pose (robot frame): translation ({}) mm", fmt3(&b.translation_mm));
+    for row in &b.rotation {
+        println!("  rotation row [{}]", fmt3(row));
+    }
+    if let Some(c) = measured.camera_in_robot_mm {
+        println!("camera at ({}) mm in the robot frame", fmt3(&c));
+    }
+    let r = &measured.residuals_mm;
+    let used = measured.poses.iter().filter(|p| p.residual_mm.is_some() && p.note.is_none()).count();
+    match &measured.residuals_px {
+        Some(px) => println!(
+            "residuals over {used} of {} poses: mean {:.3} px / {:.3} mm, largest {:.3} px / {:.3} mm",
+            measured.poses.len(),
+            px.mean,
+            r.mean,
+            px.max,
+            r.max
+        ),
+        None => println!("residuals over {used} corners: mean {:.2} mm, largest {:.2} mm", r.mean, r.max),
+    }
+    if let (Some(o), Some(mm), Some(deg)) =
+        (measured.marker_offset_mm, measured.board_sigma_mm, measured.board_sigma_deg)
+    {
+        println!(
+            "marker at ({}) mm in the hand; the board's pose is uncertain by {mm:.3} mm, {deg:.3} deg (one sigma)",
+            fmt3(&o)
+        );
+    }
+    println!("arm time {:.1} s (of {:.1} s)", measured.arm_time_s, measured.elapsed_s);
+    if let Some(t) = &truth {
+        println!(
+            "simulator: the board is within {:.2} mm and {:.3} deg of its true pose (corners within {:.2} mm){}; {} monitor violation(s)",
+            t.board_error_mm,
+            t.board_error_deg,
+            t.corner_error_mm,
+            t.camera_error_mm.map_or(String::new(), |c| format!(", the camera within {c:.2} mm")),
+            t.violations
+        );
+    }
+    for p in written {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// The camera of a real cell and its calibration, which must be for the camera's resolution.
+fn open_camera(
+    config: &Config,
+    source: Option<String>,
+) -> Result<(Box<dyn sorter::camera::FrameSource + Send>, CameraFile)> {
+    let source = source.unwrap_or_else(|| config.camera.source.clone());
+    let camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
+    let calib = storage::load_camera(&config.camera.calibration)?;
+    let i = &calib.intrinsics;
+    if (i.width, i.height) != (config.camera.width, config.camera.height) {
+        return Err(InputError(format!(
+            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
+            config.camera.calibration.display(),
+            i.width,
+            i.height,
+            config.camera.width,
+            config.camera.height
+        ))
+        .into());
+    }
+    Ok((camera, calib))
+}
+
 /// The simulated cell, end to end: its report, and the simulator's truth.
 fn run_simulated(
     config: &Config,
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
+    measure: Option<Measure>,
     json: bool,
 ) -> Result<()> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
@@ -545,7 +728,7 @@ fn run_simulated(
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    let (report, result) = session::run(config, &scenario, faults, options, &STOP, &mut log)?;
+    let (report, result) = session::run(config, &scenario, faults, options, measure, &STOP, &mut log)?;
     if json {
         print_json(serde_json::to_value(&report)?)?;
     } else {
@@ -572,41 +755,45 @@ fn fault_arg(spec: Option<&str>) -> Result<Faults> {
     }
 }
 
-/// The cell on a real arm and camera, after the start-up checks.
+/// The cell on a real arm and camera, after the start-up checks; with `measure`, the board's pose measured first.
 fn run_hardware(
     config: &Config,
     port: &str,
     camera: Option<String>,
     register: bool,
     options: &RunOptions,
+    measure: Option<Measure>,
     json: bool,
 ) -> Result<()> {
     let mut arm = connect(config, port)?;
-    let source = camera.unwrap_or_else(|| config.camera.source.clone());
-    let mut camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
-    let calib = storage::load_camera(&config.camera.calibration)?;
-    let i = &calib.intrinsics;
-    if (i.width, i.height) != (config.camera.width, config.camera.height) {
-        return Err(InputError(format!(
-            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
-            config.camera.calibration.display(),
-            i.width,
-            i.height,
-            config.camera.width,
-            config.camera.height
-        ))
-        .into());
-    }
+    let (mut camera, calib) = open_camera(config, camera)?;
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
     cell::startup::check_registration(config, &calib, &first, register, &mut |l| eprintln!("{l}"))?;
-    let localizer = storage::load_localizer(config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut config = config.clone();
+    let mut localizer = storage::load_localizer(&config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut measured = None;
+    if let Some(Measure::Marker { poses }) = measure {
+        let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
+        let setup =
+            sorter::handeye::Setup { config: &config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
+        let m = sorter::handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut sorter::handeye::Terminal)?;
+        let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
+        localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
+        config.board.robot_from_board = (&m.board).into();
+        measured = Some(m);
+    }
+    let config = &config;
     let detector = Detector::new(config, Some(localizer), true);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
     let (report, result) = cell.run(camera.as_mut(), options);
     if json {
-        print_json(serde_json::to_value(&report)?)?;
+        let mut v = serde_json::to_value(&report)?;
+        if let Some(m) = &measured {
+            v["handeye"] = serde_json::to_value(m)?;
+        }
+        print_json(v)?;
     } else {
         print_run_summary(&report);
     }

@@ -151,6 +151,11 @@ impl Planner {
         self.pick(from, &target)
     }
 
+    /// The arm's kinematic model the planner checks with.
+    pub fn kinematics(&self) -> &Kinematics {
+        &self.kin
+    }
+
     /// The park configuration (out of the camera's way).
     pub fn park(&self) -> Joints {
         self.park

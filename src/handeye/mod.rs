@@ -18,15 +18,16 @@ pub mod solve;
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
 use crate::cell::plan::Planner;
-use crate::config::Config;
+use crate::config::{Config, RigidConfig};
 use crate::dynamixel::Transport;
-use crate::kinematics::Joints;
+use crate::kinematics::{Joints, Pose};
 use crate::projection::{Camera, Intrinsics};
+use crate::trajectory::Setpoint;
 use crate::vision::board::Pattern;
 use crate::vision::detect::Detector;
 use crate::vision::localize::sphere_sight;
 use crate::vision::registration;
-use crate::vision::storage::ExtrinsicsFile;
+use crate::vision::storage::{self, ExtrinsicsFile};
 use crate::InputError;
 use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Matrix4, Point2, Point3, Vector3};
@@ -34,6 +35,7 @@ use opencv::imgproc;
 use serde::Serialize;
 use solve::{Limits, Sighting};
 use std::io::BufRead;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -96,23 +98,6 @@ impl Operator for Terminal {
     }
 }
 
-/// A pose as rows, for JSON: `rotation` (3x3) and `translation_mm`.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct RigidJson {
-    pub rotation: [[f64; 3]; 3],
-    pub translation_mm: [f64; 3],
-}
-
-impl From<&Isometry3<f64>> for RigidJson {
-    fn from(m: &Isometry3<f64>) -> Self {
-        let r = m.rotation.to_rotation_matrix();
-        RigidJson {
-            rotation: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
-            translation_mm: m.translation.vector.into(),
-        }
-    }
-}
-
 /// Mean and largest of a residual.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct Stats {
@@ -158,7 +143,7 @@ pub struct PoseRecord {
 pub struct HandEye {
     /// "marker" (hand-eye calibration) or "touch" (touch-off).
     pub method: &'static str,
-    pub robot_from_board: RigidJson,
+    pub robot_from_board: RigidConfig,
     /// The camera's centre in the robot frame (mm); touch-off knows it only through a registration.
     pub camera_in_robot_mm: Option<[f64; 3]>,
     pub residuals_mm: Stats,
@@ -186,6 +171,23 @@ pub struct HandEye {
     pub extrinsics: Option<ExtrinsicsFile>,
 }
 
+/// Stores a measurement: the board's pose into the config file `config_path` (its comments and layout kept) and,
+/// if the camera's pose is known, the registration with `robot_from_camera` into `camera.extrinsics`; each file
+/// written atomically, and nothing written unless both are ready. The files written.
+pub fn write(config_path: &Path, config: &Config, measured: &HandEye) -> Result<Vec<PathBuf>> {
+    let text = std::fs::read_to_string(config_path)
+        .map_err(|e| InputError(format!("{}: cannot read: {e}", config_path.display())))?;
+    let updated = Config::with_board_pose(&text, config_path, &measured.board)?;
+    let mut written = Vec::new();
+    if let Some(e) = &measured.extrinsics {
+        storage::save_extrinsics(&config.camera.extrinsics, e)?;
+        written.push(config.camera.extrinsics.clone());
+    }
+    storage::write_file_atomically(config_path, updated.as_bytes())?;
+    written.push(config_path.to_path_buf());
+    Ok(written)
+}
+
 /// The gripper may take this long to close on the marker or open (s).
 const GRIP_S: f64 = 1.0;
 /// The arm counts as at rest within this of its goal (rad: two encoder counts), waiting at most `SETTLE_S`.
@@ -197,15 +199,17 @@ const WINDOW_RADII: f64 = 3.0;
 const WINDOW_MARGIN_PX: f64 = 90.0;
 /// A ball whose size puts it farther or nearer than this ratio of the expected distance is another ball.
 const DISTANCE_RATIO: (f64, f64) = (0.75, 1.33);
-/// Every setpoint of a move with the marker keeps the grasp point this high above the table (mm).
+/// Every setpoint of a move with the marker keeps the grasp point this high above the table (mm); a move that would
+/// not goes by way of a point this much higher than where it starts.
 const MARKER_CLEARANCE_MM: f64 = 40.0;
+const VIA_RISE_MM: f64 = 80.0;
 /// The solver's limits besides the config's residuals: sightings needed, outliers, the marker's offset, and how
 /// uncertain the board may be left (one sigma, at a detection noise of at least `NOISE_PX`).
 const MIN_SIGHTINGS: usize = 10;
 const MAX_OFFSET_MM: f64 = 12.0;
 const NOISE_PX: f64 = 0.25;
-const BOARD_SIGMA_MM: f64 = 0.25;
-const BOARD_SIGMA_DEG: f64 = 0.05;
+const BOARD_SIGMA_MM: f64 = 0.4;
+const BOARD_SIGMA_DEG: f64 = 0.06;
 const OFFSET_SIGMA_MM: f64 = 0.5;
 
 /// What hand-eye calibration starts from.
@@ -226,25 +230,60 @@ fn prepare<T: Transport>(arm: &mut Arm<T>) -> Result<(), ArmError> {
     arm.torque(true)
 }
 
-/// A checked joint move to `to` (nothing is sent if any setpoint breaks a limit, or with the marker held, goes
-/// lower than `MARKER_CLEARANCE_MM`); the time it took (s).
+/// A checked joint move to `to` (nothing is sent if any setpoint breaks a limit); with the marker held, one that
+/// keeps it at least `MARKER_CLEARANCE_MM` above the table, by way of a point above where it starts, or the park
+/// pose, if the direct move would dip lower. The time it took (s).
 fn go<T: Transport>(arm: &mut Arm<T>, planner: &Planner, to: Joints, holding: bool, stop: &AtomicBool) -> Result<f64> {
     let here = arm.read_state()?.joints;
     if here.max_abs_diff(&to) < 1e-4 {
         return Ok(0.0);
     }
-    let setpoints = planner.joint_move(here, to).map_err(|e| InputError(format!("a planned move is refused: {e}")))?;
-    if holding {
-        if let Some(low) = setpoints.iter().map(|s| planner.grasp_point(&s.joints).z).reduce(f64::min) {
-            if low < MARKER_CLEARANCE_MM {
-                return Err(InputError(format!(
-                    "a planned move would bring the marker {low:.0} mm above the table (at least {MARKER_CLEARANCE_MM} mm)"
-                ))
-                .into());
-            }
-        }
+    let legs = if holding {
+        clear_path(planner, here, to)?
+    } else {
+        vec![planner.joint_move(here, to).map_err(|e| InputError(format!("a planned move is refused: {e}")))?]
+    };
+    let mut t = 0.0;
+    for leg in legs {
+        t += arm.stream(&leg, stop)?.duration_s;
     }
-    Ok(arm.stream(&setpoints, stop)?.duration_s)
+    Ok(t)
+}
+
+/// The lowest the grasp point goes along setpoints (mm).
+fn lowest_mm(planner: &Planner, setpoints: &[Setpoint]) -> f64 {
+    setpoints.iter().map(|s| planner.grasp_point(&s.joints).z).fold(f64::INFINITY, f64::min)
+}
+
+/// Checked moves from `from` to `to` that keep the marker `MARKER_CLEARANCE_MM` above the table: direct, or by way
+/// of points `VIA_RISE_MM` above where it ends or starts, or of the park pose.
+fn clear_path(planner: &Planner, from: Joints, to: Joints) -> Result<Vec<Vec<Setpoint>>> {
+    let kin = planner.kinematics();
+    let above = |q: Joints| {
+        let p = kin.fk(&q);
+        kin.ik(&Pose { position_mm: p.position_mm + Vector3::z() * VIA_RISE_MM, ..p }, &q).ok()
+    };
+    let (over_from, over_to) = (above(from), above(to));
+    let routes: [Vec<Option<Joints>>; 4] =
+        [vec![], vec![over_to], vec![over_from, over_to], vec![Some(planner.park()), over_to]];
+    let mut lowest = f64::NAN;
+    for route in routes {
+        let Some(vias) = route.into_iter().collect::<Option<Vec<Joints>>>() else { continue };
+        let stops: Vec<Joints> = std::iter::once(from).chain(vias).chain(std::iter::once(to)).collect();
+        let Ok(legs) = stops.windows(2).map(|w| planner.joint_move(w[0], w[1])).collect::<Result<Vec<_>, _>>() else {
+            continue;
+        };
+        let low = legs.iter().map(|l| lowest_mm(planner, l)).fold(f64::INFINITY, f64::min);
+        if low >= MARKER_CLEARANCE_MM {
+            return Ok(legs);
+        }
+        lowest = lowest.max(low);
+    }
+    Err(InputError(format!(
+        "no checked move to the next pose keeps the marker {MARKER_CLEARANCE_MM} mm above the table (the best dips to \
+         {lowest:.0} mm)"
+    ))
+    .into())
 }
 
 /// The board's rectangle (border included) in the robot frame, by the config's pose: min and max corners.

@@ -39,12 +39,14 @@ pub struct Scene {
 /// The line of sight may be at most this far from the arm's vertical plane (deg): farther, a finger hides the ball.
 pub const MAX_SIGHT_TO_PLANE_DEG: f64 = 28.0;
 /// Marker heights above the table (mm).
-const HEIGHTS_MM: [f64; 5] = [50.0, 80.0, 110.0, 140.0, 170.0];
+const HEIGHTS_MM: [f64; 5] = [60.0, 90.0, 120.0, 150.0, 180.0];
 /// Hand pitches (deg below the horizontal).
 const PITCHES_DEG: [f64; 4] = [0.0, 30.0, 60.0, 90.0];
 /// Grid step over the board and beyond its edges (mm).
 const GRID_MM: f64 = 20.0;
-const BEYOND_BOARD_MM: f64 = 60.0;
+const BEYOND_BOARD_MM: f64 = 40.0;
+/// Nearer the base axis than this (mm) the base angle is ill-defined and the arm folds on itself.
+const MIN_RADIUS_MM: f64 = 90.0;
 /// The ball stays this many of its radii, plus a margin for a poor first guess (px), inside the image.
 const EDGE_RADII: f64 = 3.0;
 const GUESS_MARGIN_PX: f64 = 40.0;
@@ -66,9 +68,18 @@ pub fn candidates(scene: &Scene, start: &Joints) -> Vec<MarkerPose> {
     let mut out = Vec::new();
     for x in steps(lo.x, hi.x) {
         for y in steps(lo.y, hi.y) {
+            if x.hypot(y) < MIN_RADIUS_MM {
+                continue;
+            }
             for &z in &HEIGHTS_MM {
                 for &pitch_deg in &PITCHES_DEG {
                     let Ok(joints) = scene.kinematics.ik(&Pose::new(x, y, z, pitch_deg), start) else { continue };
+                    // The base facing the marker: reaching over the back would swing the hand round through the
+                    // cell between poses.
+                    let turn = (joints.0[0] - y.atan2(x) + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU);
+                    if (turn - std::f64::consts::PI).abs() > std::f64::consts::FRAC_PI_2 {
+                        continue;
+                    }
                     if let Some(pose) = visible(scene, joints, Point3::new(x, y, z), pitch_deg) {
                         out.push(pose);
                     }
@@ -129,7 +140,7 @@ fn segment_distance(a: &Point3<f64>, b: &Point3<f64>, c: &Point3<f64>, d: &Point
 }
 
 /// `n` of `candidates` spread as far apart as they go (over the image, the height and the hand's pitch), in an order
-/// that keeps the arm's moves short from `start`.
+/// that keeps the arm's moves short and the hand turning only upwards from `start`.
 pub fn spread(candidates: &[MarkerPose], n: usize, start: &Joints) -> Vec<MarkerPose> {
     if candidates.is_empty() {
         return Vec::new();
@@ -159,17 +170,21 @@ pub fn spread(candidates: &[MarkerPose], n: usize, start: &Joints) -> Vec<Marker
             nearest[k] = nearest[k].min((f - features[next]).norm());
         }
     }
-    // Nearest neighbour in joint space from the start.
+    // By pitch, steepest first, so that the hand only ever turns up between poses (turning down while moving can
+    // swing the marker into the table); within a pitch, nearest neighbour in joint space from the start.
+    chosen.sort_by(|&a, &b| candidates[b].pitch_deg.total_cmp(&candidates[a].pitch_deg));
     let mut order = Vec::with_capacity(chosen.len());
     let mut here = *start;
-    while !chosen.is_empty() {
+    while let Some(&first) = chosen.first() {
+        let pitch = candidates[first].pitch_deg;
         let k = (0..chosen.len())
+            .filter(|&k| candidates[chosen[k]].pitch_deg == pitch)
             .min_by(|&a, &b| {
                 let (qa, qb) = (candidates[chosen[a]].joints, candidates[chosen[b]].joints);
                 qa.max_abs_diff(&here).total_cmp(&qb.max_abs_diff(&here))
             })
-            .expect("not empty");
-        let pose = candidates[chosen.swap_remove(k)];
+            .expect("the first is of its own pitch");
+        let pose = candidates[chosen.remove(k)];
         here = pose.joints;
         order.push(pose);
     }

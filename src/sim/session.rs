@@ -4,6 +4,7 @@
 //! simulator's truth (where every object ended up, the monitor's violations) is read only afterwards, for the report.
 
 use super::cell::{SimCell, Tracking};
+use super::operator::{SimOperator, MARKER_OFFSET_MM};
 use super::photos::{self, Lens, PhotoRequest};
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};
@@ -12,12 +13,16 @@ use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::run::{Cell, Options, RunReport};
 use crate::config::Config;
+use crate::config::RigidConfig;
+use crate::handeye::{self, HandEye, Setup};
 use crate::vision::board::{image_files, load_gray};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
+use crate::vision::localize::Localizer;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
 use anyhow::{Context, Result};
+use nalgebra::Point3;
 use opencv::core::Mat;
 use serde::Serialize;
 use std::hash::{Hash, Hasher};
@@ -39,6 +44,46 @@ pub struct SimReport {
     pub tracking: Option<Tracking>,
     /// The calibration the controller used, made from rendered photos.
     pub calibration: PathBuf,
+    /// With `--handeye`: the board's pose as measured first, against the simulator's truth.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub handeye: Option<Measured>,
+}
+
+/// How the board's pose is measured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Measure {
+    /// Hand-eye calibration with the held marker in this many poses.
+    Marker { poses: usize },
+    /// Touch-off: the fingertips guided to the board's corners.
+    Touch,
+}
+
+/// A measurement of the simulated cell and the simulator's truth to judge it by.
+#[derive(Clone, Debug, Serialize)]
+pub struct Measured {
+    #[serde(flatten)]
+    pub handeye: HandEye,
+    pub simulator: Truth,
+}
+
+/// The simulator's truth about what hand-eye calibration or touch-off measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct Truth {
+    /// Where the board truly is.
+    pub robot_from_board: RigidConfig,
+    /// The measured board pose against the true one: the translation (mm) and the angle (deg) between them.
+    pub board_error_mm: f64,
+    pub board_error_deg: f64,
+    /// The largest distance between a corner of the measured board and the same corner of the true one (mm).
+    pub corner_error_mm: f64,
+    /// Where the camera truly is, and how far the measured camera is from it (mm).
+    pub camera_in_robot_mm: [f64; 3],
+    pub camera_error_mm: Option<f64>,
+    /// Where the simulated person put the marker in the tool frame (mm).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub marker_offset_mm: Option<[f64; 3]>,
+    /// Setpoints the monitor saw outside joint, speed or table limits during the measurement.
+    pub violations: usize,
 }
 
 /// The simulator's truth at the end of the run.
@@ -146,22 +191,101 @@ fn register_empty_cell(
     )
 }
 
-/// Runs the simulated cell on `scenario` to the end (or Ctrl-C); the report, and the failure if there was one.
+/// Measures the board's pose on the running simulated cell with the simulator as the person at the cell, and
+/// judges it by the simulator's truth.
+#[allow(clippy::too_many_arguments)]
+fn measure_on<T: crate::dynamixel::Transport>(
+    sim: &SimCell,
+    arm: &mut Arm<T>,
+    config: &Config,
+    scenario: &Scenario,
+    measure: Measure,
+    (camera_path, extrinsics_path): (&Path, &Path),
+    stop: &AtomicBool,
+    log: &mut dyn FnMut(&str),
+) -> Result<Measured> {
+    let intrinsics = storage::load_camera(camera_path)?.intrinsics;
+    let stored = storage::load_extrinsics(extrinsics_path)?;
+    let truth = scenario.robot_from_board(config);
+    let mut operator = SimOperator { cell: sim, config, robot_from_board: truth, log };
+    let measured = match measure {
+        Measure::Marker { poses } => {
+            let setup = Setup { config, intrinsics, stored: Some(stored), poses, stop };
+            handeye::calibrate(arm, &mut Photos(sim), &setup, &mut operator)?
+        }
+        Measure::Touch => handeye::touch_off(arm, config, Some(&stored), &mut operator, stop)?,
+    };
+    let d = truth.inverse() * measured.board;
+    let pattern = photos::board(config).pattern();
+    let corner_error_mm =
+        handeye::corners(&pattern).iter().map(|(_, c)| (measured.board * c - truth * c).norm()).fold(0.0, f64::max);
+    let camera = photos::cell_camera(config, Lens::Pinhole).center();
+    let simulator = Truth {
+        robot_from_board: (&truth).into(),
+        board_error_mm: d.translation.vector.norm(),
+        board_error_deg: d.rotation.angle().to_degrees(),
+        corner_error_mm,
+        camera_in_robot_mm: camera.coords.into(),
+        camera_error_mm: measured.camera_in_robot_mm.map(|c| (Point3::from(c) - camera).norm()),
+        marker_offset_mm: (measure != Measure::Touch).then(|| MARKER_OFFSET_MM.into()),
+        violations: sim.violations().len(),
+    };
+    Ok(Measured { handeye: measured, simulator })
+}
+
+/// The simulated cell of `scenario` started, and the controller's arm connected to it.
+fn start(config: &Config, scenario: &Scenario, faults: Faults) -> Result<(SimCell, Arm<serialport::TTYPort>)> {
+    let sim = SimCell::start(config, scenario, faults)?;
+    let spec = ArmSpec::from_config(config);
+    let port = arm::open_port(sim.path(), spec.baud)?;
+    let arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
+    Ok((sim, arm))
+}
+
+/// `sorter handeye` without hardware: the board's pose measured on the simulated cell of `scenario`, judged by the
+/// simulator's truth.
+pub fn handeye(
+    config: &Config,
+    scenario: &Scenario,
+    measure: Measure,
+    stop: &AtomicBool,
+    log: &mut dyn FnMut(&str),
+) -> Result<Measured> {
+    let (camera, extrinsics) = calibration(config, scenario, log)?;
+    let (sim, mut arm) = start(config, scenario, Faults::default())?;
+    measure_on(&sim, &mut arm, config, scenario, measure, (&camera, &extrinsics), stop, log)
+}
+
+/// Runs the simulated cell on `scenario` to the end (or Ctrl-C); with `handeye`, measures the board's pose first and
+/// sorts with it. The report, and the failure if there was one.
 pub fn run(
     config: &Config,
     scenario: &Scenario,
     faults: Faults,
     options: &Options,
+    handeye: Option<Measure>,
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
     let (calibration, extrinsics) = calibration(config, scenario, log)?;
-    let localizer = storage::load_localizer(config, &calibration, &extrinsics)?;
+    let (sim, mut arm) = start(config, scenario, faults)?;
+    let measured = match handeye {
+        Some(m) => Some(measure_on(&sim, &mut arm, config, scenario, m, (&calibration, &extrinsics), stop, log)?),
+        None => None,
+    };
+    // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
+    let mut config = config.clone();
+    let localizer = match &measured {
+        Some(m) => {
+            config.board.robot_from_board = (&m.handeye.board).into();
+            let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
+            let intrinsics = storage::load_camera(&calibration)?.intrinsics;
+            Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm)
+        }
+        None => storage::load_localizer(&config, &calibration, &extrinsics)?,
+    };
+    let config = &config;
     let detector = Detector::new(config, Some(localizer), true);
-    let sim = SimCell::start(config, scenario, faults)?;
-    let spec = ArmSpec::from_config(config);
-    let port = arm::open_port(sim.path(), spec.baud)?;
-    let mut arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
     let mut camera = Photos(&sim);
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop, log };
     // The run's clock starts now; the report's times are from here.
@@ -179,6 +303,7 @@ pub fn run(
         faults: sim.fault_stats().into(),
         tracking,
         calibration,
+        handeye: measured,
     };
     Ok((report, result))
 }
