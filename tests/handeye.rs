@@ -162,7 +162,15 @@ fn write_stores_the_pose_and_keeps_the_comments() {
     let dir = temp_dir("write");
     let path = config_in(&dir, |t| t);
     let before = std::fs::read_to_string(&path).unwrap();
-    let (report, _) = json(&["--config", path.to_str().unwrap(), "handeye", "--touch", "--write", "--scenario", "scenarios/board-error.toml"]);
+    let (report, _) = json(&[
+        "--config",
+        path.to_str().unwrap(),
+        "handeye",
+        "--touch",
+        "--write",
+        "--scenario",
+        "scenarios/board-error.toml",
+    ]);
     let after = std::fs::read_to_string(&path).unwrap();
     let comments = |t: &str| t.lines().filter(|l| l.contains('#')).map(str::to_owned).collect::<Vec<_>>();
     assert_eq!(comments(&before), comments(&after), "every comment kept");
