@@ -679,10 +679,18 @@ impl Config {
             .ok_or_else(|| err("no [board.robot_from_board] table to update".into()))?;
         for (key, array) in [("rotation", rows), ("translation_mm", translation)] {
             let mut value = toml_edit::Value::Array(array);
-            if let Some(old) = table.get(key).and_then(|i| i.as_value()) {
-                *value.decor_mut() = old.decor().clone();
+            // In place, so that the key keeps the comments above it and the value the one after it.
+            match table.get_mut(key) {
+                Some(item) => {
+                    if let Some(old) = item.as_value() {
+                        *value.decor_mut() = old.decor().clone();
+                    }
+                    *item = toml_edit::Item::Value(value);
+                }
+                None => {
+                    table.insert(key, toml_edit::Item::Value(value));
+                }
             }
-            table.insert(key, toml_edit::Item::Value(value));
         }
         let out = doc.to_string();
         Config::parse(&out, file)?;

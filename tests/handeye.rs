@@ -204,13 +204,13 @@ fn bad_input_is_refused_and_nothing_is_written() {
     assert!(refused(&["handeye", "--scenario", wild.to_str().unwrap()]).contains("not a finite number"));
     std::fs::write(&wild, "[board_error]\nshift_mm = [1.0, 0.0, 0.0]\n").unwrap();
     assert!(refused(&["handeye", "--scenario", wild.to_str().unwrap()]).contains("shift_mm"));
-    let unknown = config_in(&dir, |t| format!("{t}\n[handeye]\nmarker_color = \"purple\"\n"));
+    let unknown = config_in(&dir, |t| t.replace("marker_color = \"red\"", "marker_color = \"purple\""));
     let e = refused(&["--config", unknown.to_str().unwrap(), "handeye"]);
     assert!(e.contains("handeye.marker_color") && e.contains("purple"), "{e}");
     // A marker the camera never sees (its colour's range admits no pixel): refused, and --write writes nothing.
     let blind = config_in(&dir, |t| {
-        let t = t.replace("hsv = [[21, 100, 70, 35, 255, 255]]", "hsv = [[100, 254, 254, 100, 255, 255]]");
-        format!("{t}\n[handeye]\nmarker_color = \"yellow\"\n")
+        t.replace("hsv = [[21, 100, 70, 35, 255, 255]]", "hsv = [[100, 254, 254, 100, 255, 255]]")
+            .replace("marker_color = \"red\"", "marker_color = \"yellow\"")
     });
     let before = std::fs::read_to_string(&blind).unwrap();
     let e = refused(&["--config", blind.to_str().unwrap(), "handeye", "--write", "--scenario", "scenarios/three.toml"]);

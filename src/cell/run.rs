@@ -177,8 +177,6 @@ const IDLE_FPS: f64 = 6.0;
 /// no sighting for `LOST_S` the object is lost; within `STILL_MM` it counts as not moving.
 const MATCH_MM: f64 = 40.0;
 const LOST_S: f64 = 1.5;
-/// Closed on an object, the gripper pushes with at least this share of its current limit.
-const HOLDING_CURRENT: f64 = 0.3;
 /// Below this height (mm) the hand may hold or have just let go of an object.
 const HAND_LOW_MM: f64 = 120.0;
 const STILL_MM: f64 = 2.0;
@@ -715,12 +713,8 @@ impl<T: Transport> Cell<'_, T> {
         let (closed_at, settled) = self.gripper(false)?;
         timing.gripper_s += t.elapsed().as_secs_f64();
         timing.gripper_ma = self.arm.read_state()?.gripper_current_ma;
-        let g = &self.config.gripper;
-        // Held: stopped short of closed, pushing (current-based position mode squeezes with up to the current
-        // limit). Still closing when the time was up is not confirmed.
-        timing.held = settled
-            && closed_at < g.closed_deg - self.config.cell.holding_margin_deg
-            && timing.gripper_ma.abs() >= HOLDING_CURRENT * g.current_limit_ma;
+        // Held: stopped short of closed, pushing. Still closing when the time was up is not confirmed.
+        timing.held = self.arm.spec().holds(closed_at, settled, timing.gripper_ma, self.config.cell.holding_margin_deg);
         timing.motion_s += self.arm.stream(&plan.lift, self.stop)?.duration_s;
         if !timing.held {
             let t = Instant::now();
@@ -738,22 +732,7 @@ impl<T: Transport> Cell<'_, T> {
     /// Opens or closes the gripper and waits until it stops moving (or `cell.gripper_s` passes): where it is (deg),
     /// and whether it had stopped.
     fn gripper(&mut self, open: bool) -> Result<(f64, bool)> {
-        self.arm.gripper(open)?;
-        let deadline = Instant::now() + Duration::from_secs_f64(self.config.cell.gripper_s);
-        let mut last = f64::NAN;
-        let mut still = 0;
-        loop {
-            std::thread::sleep(Duration::from_millis(20));
-            let now = self.arm.read_state()?.gripper_rad.to_degrees();
-            still = if (now - last).abs() < 0.3 { still + 1 } else { 0 };
-            last = now;
-            if still >= 3 || Instant::now() >= deadline {
-                return Ok((now, still >= 3));
-            }
-            if self.stop.load(Ordering::Relaxed) {
-                return Err(ArmError::Interrupted.into());
-            }
-        }
+        Ok(self.arm.grip(open, Duration::from_secs_f64(self.config.cell.gripper_s), self.stop)?)
     }
 
     /// A checked joint move from where the arm is to `to`.

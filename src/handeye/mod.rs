@@ -387,6 +387,7 @@ pub fn calibrate<T: Transport>(
     let (closed_at, settled) = arm.grip(false, Duration::from_secs_f64(GRIP_S), setup.stop)?;
     let current = arm.read_state()?.gripper_current_ma;
     if !arm.spec().holds(closed_at, settled, current, config.cell.holding_margin_deg) {
+        operator.take_marker()?;
         arm.grip(true, Duration::from_secs_f64(GRIP_S), setup.stop)?;
         return Err(InputError(format!(
             "the gripper closed on nothing (at {closed_at:.1} deg, {current:.0} mA): put the {color} ball between the \
