@@ -11,8 +11,8 @@ use opencv::core::Mat;
 use opencv::imgproc;
 
 /// The stored registration may differ from a fresh one by this much and still be trusted (mm, degrees).
-const AGREE_MM: f64 = 3.0;
-const AGREE_DEG: f64 = 0.5;
+pub const AGREE_MM: f64 = 3.0;
+pub const AGREE_DEG: f64 = 0.5;
 
 /// Registers the camera from `photo` and compares with `camera.extrinsics`; with `register`, saves the fresh one
 /// instead. A photo in which the board is hidden (by objects on it) cannot check anything: it is said so, and the

@@ -18,6 +18,7 @@ pub mod solve;
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
 use crate::cell::plan::Planner;
+use crate::cell::startup::{AGREE_DEG, AGREE_MM};
 use crate::config::{Config, RigidConfig};
 use crate::dynamixel::Transport;
 use crate::kinematics::{Joints, Pose};
@@ -307,8 +308,10 @@ fn pattern(config: &Config) -> Pattern {
     Pattern { cols, rows, square_mm: config.board.square_mm }
 }
 
-/// The camera's registration to the board: from a photo now (the arm parked, the board in full view), else the
-/// stored one; its source and error.
+/// The camera's registration to the board: the stored one if the photo now (the arm parked) agrees with it within
+/// the start-up check's tolerances (it was made on the empty board; objects on the board now hide and shade some of
+/// its corners), else the one from the photo (the camera or the board has moved), else, if the board is not in full
+/// view, the stored one. Its source.
 fn registration(
     setup: &Setup,
     photo: &opencv::core::Mat,
@@ -318,26 +321,39 @@ fn registration(
     let mut gray = opencv::core::Mat::default();
     imgproc::cvt_color(photo, &mut gray, imgproc::COLOR_BGR2GRAY, 0)?;
     let hint = Point3::from(config.camera.position_hint_mm);
-    match registration::register(&gray, &setup.intrinsics, &pattern(config), &config.robot_from_board(), &hint) {
-        Ok(reg) => Ok((
-            ExtrinsicsFile {
+    let fresh = registration::register(&gray, &setup.intrinsics, &pattern(config), &config.robot_from_board(), &hint);
+    let stored = setup.stored.as_ref().map(|e| ExtrinsicsFile { robot_from_camera: None, ..e.clone() });
+    match (fresh, stored) {
+        (Ok(reg), stored) => {
+            let now = ExtrinsicsFile {
                 camera_from_board: reg.camera_from_board,
                 reprojection_error: reg.rms_px,
                 robot_from_camera: None,
-            },
-            "photo",
-        )),
-        Err(e) => match &setup.stored {
-            Some(stored) => {
-                log.say(&format!("note: the board is not fully in view ({e:#}): using the stored registration"));
-                Ok((ExtrinsicsFile { robot_from_camera: None, ..stored.clone() }, "file"))
+            };
+            if let Some(stored) = stored {
+                let d = stored.camera_from_board.inverse() * now.camera_from_board;
+                let (mm, deg) = (d.translation.vector.norm(), d.rotation.angle().to_degrees());
+                if mm <= AGREE_MM && deg <= AGREE_DEG {
+                    log.say(&format!(
+                        "the stored registration agrees with the photo ({mm:.1} mm, {deg:.2} deg): using it"
+                    ));
+                    return Ok((stored, "file"));
+                }
+                log.say(&format!(
+                    "the photo differs from the stored registration by {mm:.1} mm and {deg:.2} deg: using the photo's"
+                ));
             }
-            None => Err(InputError(format!(
-                "the board is not visible to register the camera ({e:#}), and there is no stored registration ({})",
-                config.camera.extrinsics.display()
-            ))
-            .into()),
-        },
+            Ok((now, "photo"))
+        }
+        (Err(e), Some(stored)) => {
+            log.say(&format!("note: the board is not fully in view ({e:#}): using the stored registration"));
+            Ok((stored, "file"))
+        }
+        (Err(e), None) => Err(InputError(format!(
+            "the board is not visible to register the camera ({e:#}), and there is no stored registration ({})",
+            config.camera.extrinsics.display()
+        ))
+        .into()),
     }
 }
 

@@ -204,7 +204,8 @@ pub fn solve(
         ("largest", max(|r| r.mm), limits.max_mm, "mm"),
     ];
     for (what, value, limit, unit) in checks {
-        if !(value <= limit) {
+        // A NaN is over every limit.
+        if value.is_nan() || value > limit {
             return Err(Refusal::Residuals { what, value, limit, unit });
         }
     }
@@ -237,7 +238,7 @@ pub fn solve(
         ),
     ];
     for (what, value, limit, unit, advice) in spread {
-        if !(value <= limit) {
+        if value.is_nan() || value > limit {
             return Err(Refusal::Spread { what, value, limit, unit, advice });
         }
     }
@@ -448,7 +449,7 @@ fn uncertainty(
     let scaled = DMatrix::from_fn(PARAMS, PARAMS, |r, c| jtj[(r, c)] / (scale[r] * scale[c]));
     let svd = scaled.clone().svd(false, false);
     let (hi, lo) = (svd.singular_values.max(), svd.singular_values.min());
-    if !(lo > 1e-10 * hi) {
+    if lo.is_nan() || lo <= 1e-10 * hi {
         return Err(Refusal::Degenerate);
     }
     let inverse = scaled.try_inverse().ok_or(Refusal::Degenerate)?;
