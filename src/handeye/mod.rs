@@ -25,7 +25,7 @@ use crate::kinematics::{Joints, Pose};
 use crate::projection::{Camera, Intrinsics};
 use crate::trajectory::Setpoint;
 use crate::vision::board::Pattern;
-use crate::vision::detect::Detector;
+use crate::vision::detect::{board_rectangle_mm, Detector};
 use crate::vision::localize::sphere_sight;
 use crate::vision::registration;
 use crate::vision::storage::{self, ExtrinsicsFile};
@@ -287,22 +287,6 @@ fn clear_path(planner: &Planner, from: Joints, to: Joints) -> Result<Vec<Vec<Set
     .into())
 }
 
-/// The board's rectangle (border included) in the robot frame, by the config's pose: min and max corners.
-fn board_rectangle(config: &Config, pattern: &Pattern) -> (Point2<f64>, Point2<f64>) {
-    let (lo, hi) = pattern.outline_mm(crate::vision::board::PRINTED_BORDER_SQUARES);
-    let rb = config.robot_from_board();
-    let corners = [(lo.x, lo.y), (hi.x, lo.y), (hi.x, hi.y), (lo.x, hi.y)].map(|(x, y)| rb * Point3::new(x, y, 0.0));
-    let min = Point2::new(
-        corners.iter().map(|p| p.x).fold(f64::INFINITY, f64::min),
-        corners.iter().map(|p| p.y).fold(f64::INFINITY, f64::min),
-    );
-    let max = Point2::new(
-        corners.iter().map(|p| p.x).fold(f64::NEG_INFINITY, f64::max),
-        corners.iter().map(|p| p.y).fold(f64::NEG_INFINITY, f64::max),
-    );
-    (min, max)
-}
-
 fn pattern(config: &Config) -> Pattern {
     let [cols, rows] = config.board.inner_corners;
     Pattern { cols, rows, square_mm: config.board.square_mm }
@@ -381,11 +365,12 @@ pub fn calibrate<T: Transport>(
         intrinsics: setup.intrinsics,
         camera_from_world: registered.camera_from_board * config.robot_from_board().inverse(),
     };
+    let (board_min_mm, board_max_mm) = board_rectangle_mm(config, 0.0);
     let scene = poses::Scene {
         kinematics: config.kinematics(),
         camera: guess,
-        board_min_mm: board_rectangle(config, &pattern(config)).0,
-        board_max_mm: board_rectangle(config, &pattern(config)).1,
+        board_min_mm,
+        board_max_mm,
         marker_radius_mm: config.objects.ball_radius_mm,
     };
     let park = planner.park();

@@ -83,6 +83,22 @@ pub struct Frame {
     pub region_px: Vec<Point2<f64>>,
 }
 
+/// The board's rectangle in the robot frame by the config's pose (its printed border included, and `margin_mm`
+/// beyond it): the min and max corners in x and y.
+pub fn board_rectangle_mm(config: &Config, margin_mm: f64) -> (Point2<f64>, Point2<f64>) {
+    let [cols, rows] = config.board.inner_corners;
+    let pattern = Pattern { cols, rows, square_mm: config.board.square_mm };
+    let (lo, hi) = pattern.outline_mm(PRINTED_BORDER_SQUARES);
+    let m = margin_mm;
+    let rb = config.robot_from_board();
+    let corners = [(lo.x - m, lo.y - m), (hi.x + m, lo.y - m), (hi.x + m, hi.y + m), (lo.x - m, hi.y + m)]
+        .map(|(x, y)| rb * Point3::new(x, y, 0.0));
+    let (xs, ys) = (corners.map(|p| p.x), corners.map(|p| p.y));
+    let min = |v: [f64; 4]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = |v: [f64; 4]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (Point2::new(min(xs), min(ys)), Point2::new(max(xs), max(ys)))
+}
+
 /// A ball found without assuming it rests on the table (one held in the air): its circle and the points of its
 /// silhouette's edge, from which [`super::localize::sphere_sight`] gives the ray to its centre.
 #[derive(Clone, Debug, PartialEq)]
@@ -131,19 +147,7 @@ impl Detector {
     /// A detector for a config; `localizer` gives robot-frame positions and expected sizes; `board` limits the search
     /// to the board (only possible with a localizer).
     pub fn new(config: &Config, localizer: Option<Localizer>, board: bool) -> Detector {
-        let board_mm = (board && localizer.is_some()).then(|| {
-            let [cols, rows] = config.board.inner_corners;
-            let pattern = Pattern { cols, rows, square_mm: config.board.square_mm };
-            let (lo, hi) = pattern.outline_mm(PRINTED_BORDER_SQUARES);
-            let m = BOARD_MARGIN_MM;
-            let rb = config.robot_from_board();
-            let corners = [(lo.x - m, lo.y - m), (hi.x + m, lo.y - m), (hi.x + m, hi.y + m), (lo.x - m, hi.y + m)]
-                .map(|(x, y)| rb * Point3::new(x, y, 0.0));
-            let (xs, ys) = (corners.map(|p| p.x), corners.map(|p| p.y));
-            let min = |v: [f64; 4]| v.iter().copied().fold(f64::INFINITY, f64::min);
-            let max = |v: [f64; 4]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            (Point2::new(min(xs), min(ys)), Point2::new(max(xs), max(ys)))
-        });
+        let board_mm = (board && localizer.is_some()).then(|| board_rectangle_mm(config, BOARD_MARGIN_MM));
         Detector {
             colors: config.colors.clone(),
             classifier: Classifier::new(&config.colors),
