@@ -64,12 +64,35 @@ impl ArmSpec {
         }
     }
 
+    /// Whether a closed gripper holds something: it stopped (`settled`) at `closed_deg`, at least `margin_deg` short
+    /// of fully closed, and pushes with at least `HOLDING_CURRENT` of its current limit (current-based position mode
+    /// squeezes with up to the limit; closed on nothing it ends near closed and pushes on nothing).
+    pub fn holds(&self, closed_deg: f64, settled: bool, current_ma: f64, margin_deg: f64) -> bool {
+        settled
+            && closed_deg < self.gripper_closed_rad.to_degrees() - margin_deg
+            && current_ma.abs() >= HOLDING_CURRENT * self.gripper_current_limit_ma
+    }
+
     /// All five ids, joints then gripper.
     pub fn ids(&self) -> [u8; 5] {
         let j = self.joint_ids;
         [j[0], j[1], j[2], j[3], self.gripper_id]
     }
 }
+
+/// While the gripper moves, its position is read this often: 30 reads in the cell's `cell.gripper_s` (0.6 s), each a
+/// millisecond or two of a 1 Mbps bus.
+pub const GRIPPER_POLL: Duration = Duration::from_millis(20);
+/// Two reads of the gripper less than this apart (deg) are "still": over three encoder counts, so a count of
+/// noise is not motion, and far less than a closing gripper moves in `GRIPPER_POLL`.
+pub const GRIPPER_SETTLED_DEG: f64 = 0.3;
+/// The gripper has stopped (closed on an object or on itself, or open) after this many still reads in a row
+/// (60 ms), not when it merely slows at the end of its profile.
+pub const GRIPPER_SETTLED_READS: u32 = 3;
+
+/// Closed on an object, the gripper pushes with at least this share of `gripper.current_limit_ma` (current-based
+/// position mode squeezes with up to the limit); closing on nothing it needs much less once the fingers stop.
+pub const HOLDING_CURRENT: f64 = 0.3;
 
 /// Why a setpoint was refused before it reached the wire.
 #[derive(Clone, Debug, PartialEq)]
@@ -594,6 +617,40 @@ impl<T: Transport> Arm<T> {
         let id = self.spec.gripper_id;
         self.client.write_register(id, &ct::GOAL_POSITION, i64::from(ct::rad_to_counts(rad)))?;
         Ok(())
+    }
+
+    /// Opens or closes the gripper and waits until it stops moving (or `within` passes): where it is (deg), and
+    /// whether it had stopped.
+    pub fn grip(&mut self, open: bool, within: Duration, stop: &AtomicBool) -> Result<(f64, bool), ArmError> {
+        self.gripper(open)?;
+        let deadline = Instant::now() + within;
+        let mut last = f64::NAN;
+        let mut still = 0;
+        loop {
+            std::thread::sleep(GRIPPER_POLL);
+            let now = self.read_state()?.gripper_rad.to_degrees();
+            still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
+            last = now;
+            if still >= GRIPPER_SETTLED_READS || Instant::now() >= deadline {
+                return Ok((now, still >= GRIPPER_SETTLED_READS));
+            }
+            if stop.load(Ordering::Relaxed) {
+                return Err(ArmError::Interrupted);
+            }
+        }
+    }
+
+    /// Waits until every joint is within `tolerance_rad` of `target` and still (or `within` passes); the joints then.
+    pub fn settle(&mut self, target: &Joints, tolerance_rad: f64, within: Duration) -> Result<Joints, ArmError> {
+        let deadline = Instant::now() + within;
+        loop {
+            let state = self.read_state()?;
+            let still = state.velocity.0.iter().all(|v| v.abs() < 1e-3);
+            if (still && state.joints.max_abs_diff(target) <= tolerance_rad) || Instant::now() >= deadline {
+                return Ok(state.joints);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
     /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal

@@ -44,5 +44,6 @@ fn run(args: Cli) -> Result<()> {
         Command::DryRun(a) => cli::dry_run::run(&config, a),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
+        Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),
     }
 }

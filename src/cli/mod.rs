@@ -6,6 +6,7 @@ pub mod bus;
 pub mod calibrate;
 pub mod detect;
 pub mod dry_run;
+pub mod handeye;
 pub mod kin;
 pub mod move_arm;
 mod open;
