@@ -13,6 +13,7 @@ pub mod cell;
 pub mod config;
 pub mod dynamixel;
 pub mod files;
+pub mod handeye;
 pub mod kinematics;
 pub mod projection;
 pub mod sim;

@@ -12,6 +12,7 @@ use sorter::camera::CameraError;
 use sorter::cell::startup::RegistrationMoved;
 use sorter::config::{Config, ConfigError};
 use sorter::files::FileError;
+use sorter::handeye;
 use sorter::kinematics::IkError;
 use sorter::sim::servos::FaultSpecError;
 use sorter::sim::SimError;
@@ -49,6 +50,7 @@ fn bad_input(e: &anyhow::Error) -> bool {
             || c.is::<FaultSpecError>()
             || c.is::<SimError>()
             || c.is::<RegistrationMoved>()
+            || c.is::<handeye::Refused>()
             || matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Refused { .. }))
             || matches!(c.downcast_ref::<VisionError>(), Some(v) if !matches!(v, VisionError::OpenCv(_) | VisionError::Interrupted))
             || matches!(c.downcast_ref::<CameraError>(), Some(v) if !matches!(v, CameraError::NoFrame { .. } | CameraError::OpenCv { .. }))
@@ -67,5 +69,6 @@ fn run(args: Cli) -> Result<()> {
         Command::DryRun(a) => cli::dry_run::run(&config, a),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
+        Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),
     }
 }

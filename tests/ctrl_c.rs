@@ -80,7 +80,8 @@ fn interrupt(child: Child, after: Duration) -> String {
 }
 
 fn listing(dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir).map_or_else(|_| Vec::new(), |d| d.map(|e| e.unwrap().path()).collect());
+    let mut v: Vec<PathBuf> =
+        std::fs::read_dir(dir).map_or_else(|_| Vec::new(), |d| d.map(|e| e.unwrap().path()).collect());
     v.sort();
     v
 }
@@ -109,7 +110,16 @@ fn calibrate_stops_and_writes_no_calibration() {
 fn sim_render_stops_and_leaves_no_half_folder() {
     let dir = temp_dir("render");
     let out = dir.join("frames");
-    let child = start(&["sim", "render", "--scenario", "scenarios/demo.toml", "--frames", "10000", "--out", out.to_str().unwrap()]);
+    let child = start(&[
+        "sim",
+        "render",
+        "--scenario",
+        "scenarios/demo.toml",
+        "--frames",
+        "10000",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     interrupt(child, Duration::from_millis(1500));
     assert!(!out.exists(), "{:?}", listing(&out));
     let _ = std::fs::remove_dir_all(&dir);
@@ -186,7 +196,9 @@ fn run_stops_while_calibrating_its_simulated_camera_and_caches_nothing() {
     let log: Vec<String> = lines.map(Result::unwrap).collect();
     assert_eq!(out.status.code(), Some(1), "{log:?}");
     assert!(log.iter().any(|l| l.contains("interrupted")), "{log:?}");
-    assert!(!cache.join("camera.yml").exists() && !cache.join("extrinsics.yml").exists());
+    let cached: Vec<PathBuf> =
+        listing(&cache).into_iter().filter(|p| p.extension().is_some_and(|e| e == "yml")).collect();
+    assert!(cached.is_empty(), "half a calibration cached: {cached:?}");
     let _ = std::fs::remove_dir_all(&cache);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,10 +7,7 @@
 use super::feed::Feed;
 use super::plan::{nearest, PickPlan, Planner, Skip};
 use super::report::{ObjectRecord, Outcome, PassRecord, PickTiming, RunReport, TimeBreakdown};
-use super::tuning::{
-    AT_GOAL_RAD, GRIPPER_POLL, GRIPPER_SETTLED_DEG, GRIPPER_SETTLED_READS, HOLDING_CURRENT, IDLE_FPS, MOVED_MM,
-    SAME_OBJECT_MM, STOP_POLL,
-};
+use super::tuning::{AT_GOAL_RAD, IDLE_FPS, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
 use crate::config::Config;
@@ -396,12 +393,8 @@ impl<T: Transport> Cell<'_, T> {
         let (closed_at, settled) = self.gripper(false)?;
         timing.gripper_s += t.elapsed().as_secs_f64();
         timing.gripper_ma = self.arm.read_state()?.gripper_current_ma;
-        let g = &self.config.gripper;
-        // Held: stopped short of closed, pushing (current-based position mode squeezes with up to the current
-        // limit). Still closing when the time was up is not confirmed.
-        timing.held = settled
-            && closed_at < g.closed_deg - self.config.cell.holding_margin_deg
-            && timing.gripper_ma.abs() >= HOLDING_CURRENT * g.current_limit_ma;
+        // Held: stopped short of closed, pushing. Still closing when the time was up is not confirmed.
+        timing.held = self.arm.spec().holds(closed_at, settled, timing.gripper_ma, self.config.cell.holding_margin_deg);
         timing.motion_s += self.arm.stream(&plan.lift, self.stop)?.duration_s;
         if !timing.held {
             let t = Instant::now();
@@ -416,24 +409,10 @@ impl<T: Transport> Cell<'_, T> {
         Ok(())
     }
 
-    /// Opens or closes the gripper and waits until it stops moving (`GRIPPER_SETTLED_READS` reads in a row within
-    /// `GRIPPER_SETTLED_DEG`, one every `GRIPPER_POLL`) or `cell.gripper_s` passes: where it is (deg), and whether it
-    /// had stopped.
+    /// Opens or closes the gripper and waits until it stops moving ([`Arm::grip`]) or `cell.gripper_s` passes: where
+    /// it is (deg), and whether it had stopped.
     fn gripper(&mut self, open: bool) -> Result<(f64, bool)> {
-        self.arm.gripper(open)?;
-        let deadline = Instant::now() + Duration::from_secs_f64(self.config.cell.gripper_s);
-        let mut last = f64::NAN;
-        let mut still = 0;
-        loop {
-            std::thread::sleep(GRIPPER_POLL);
-            let now = self.arm.read_state()?.gripper_rad.to_degrees();
-            still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
-            last = now;
-            if still >= GRIPPER_SETTLED_READS || Instant::now() >= deadline {
-                return Ok((now, still >= GRIPPER_SETTLED_READS));
-            }
-            self.check_stop()?;
-        }
+        Ok(self.arm.grip(open, Duration::from_secs_f64(self.config.cell.gripper_s), self.stop)?)
     }
 
     /// A checked joint move from where the arm is to `to`.

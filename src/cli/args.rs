@@ -7,7 +7,7 @@ use super::BadArgument;
 use anyhow::Result;
 use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
 use sorter::arm::ArmSpec;
-use sorter::config::{Config, BAUD_RATES, DEFAULT_PATH, MAX_POSITION_MM};
+use sorter::config::{Config, BAUD_RATES, DEFAULT_PATH, MAX_HANDEYE_POSES, MAX_POSITION_MM, MIN_HANDEYE_POSES};
 use sorter::kinematics::Joints;
 use sorter::sim::photos::Lens;
 use sorter::sim::servos::Faults;
@@ -90,6 +90,11 @@ fn calibration_views(text: &str) -> Result<u32, String> {
     count_in(text, 0, 500)
 }
 
+/// `handeye --poses`: 12..=60, as the config's `handeye.poses`.
+fn poses(text: &str) -> Result<usize, String> {
+    count_in(text, MIN_HANDEYE_POSES as u32, MAX_HANDEYE_POSES as u32).map(|v| v as usize)
+}
+
 /// One of the XM430's baud rates.
 fn baud(text: &str) -> Result<u32, String> {
     let v: u32 = text.trim().parse().map_err(|_| format!("`{text}` is not a baud rate"))?;
@@ -134,6 +139,36 @@ pub enum Command {
     Sim(Sim),
     /// One smooth move: reads where the arm is, enables torque and streams a quintic to the target.
     Move(MoveArgs),
+    /// The board's pose measured with the arm: hand-eye calibration (the arm shows a marker ball to the camera) or,
+    /// with --touch, touch-off (the fingertips guided to the board's corners). Without --port, the simulated cell.
+    Handeye(HandeyeArgs),
+}
+
+/// `sorter handeye`.
+#[derive(Args)]
+pub struct HandeyeArgs {
+    /// Serial port of the arm's bus (e.g. /dev/ttyUSB0): measure the real cell. Without it the simulated cell runs
+    /// in this process.
+    #[arg(long)]
+    pub port: Option<String>,
+    /// With --port: a V4L2 camera index or path, or a folder of images (default: the config's camera.source).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Without --port: the simulated cell's objects and board error (default: scenarios/demo.toml).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Marker poses to photograph (12..=60; default: the config's handeye.poses).
+    #[arg(long, value_parser = poses)]
+    pub poses: Option<usize>,
+    /// Touch-off instead: torque off, the fingertips guided by hand to the board's corners (three at least).
+    #[arg(long)]
+    pub touch: bool,
+    /// Store the board's pose in the config file (every comment kept) and the camera's in camera.extrinsics.
+    #[arg(long)]
+    pub write: bool,
+    /// Print the measurement as one JSON document instead of the text summary (the progress log stays on stderr).
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `sorter kin ...`: the arm's geometry from the config, no hardware.
@@ -346,6 +381,10 @@ pub struct RunArgs {
     /// Keep photographing an empty board instead of stopping (until Ctrl-C).
     #[arg(long)]
     pub watch: bool,
+    /// Measure the board's pose first by hand-eye calibration (the arm shows the marker ball to the camera), and
+    /// sort with the measured pose (nothing is written).
+    #[arg(long)]
+    pub handeye: bool,
     /// Keep every photo with its detections drawn in this folder (pass_001.png...).
     #[arg(long, value_name = "DIR")]
     pub annotate: Option<PathBuf>,

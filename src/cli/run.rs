@@ -1,7 +1,7 @@
 //! `sorter run`: the sorting cell, simulated in this process (no `--port`) or on the real arm and camera.
 
 use super::args::{self, RunArgs};
-use super::open::connect;
+use super::open::{connect, open_camera};
 use super::output::{fmt3, print_json};
 use super::{BadArgument, STOP};
 use anyhow::{Context, Result};
@@ -10,11 +10,13 @@ use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::config::Config;
 use sorter::files;
+use sorter::handeye;
 use sorter::sim::scenario::Scenario;
-use sorter::sim::session;
+use sorter::sim::session::{self, Measure};
 use sorter::vision::detect::Detector;
+use sorter::vision::localize::Localizer;
 use sorter::vision::photo;
-use sorter::vision::storage::{self, StorageError};
+use sorter::vision::storage;
 use std::path::{Path, PathBuf};
 
 /// The simulated cell's objects when no --scenario is given.
@@ -22,20 +24,21 @@ const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags.
 pub fn run(config: &Config, a: RunArgs) -> Result<()> {
-    let RunArgs { port, camera, register, scenario, faults, watch, annotate, json } = a;
+    let RunArgs { port, camera, register, scenario, faults, watch, handeye, annotate, json } = a;
     let options = RunOptions { watch, annotate };
+    let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
     match port {
         None => {
             if camera.is_some() || register {
                 return Err(BadArgument::new("--camera, --register", "need --port (a real arm)").into());
             }
-            simulated(config, scenario, faults.as_deref(), &options, json)
+            simulated(config, scenario, faults.as_deref(), &options, measure, json)
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
                 return Err(BadArgument::new("--scenario, --faults", "are for the simulated cell (no --port)").into());
             }
-            hardware(config, &port, camera, register, &options, json)
+            hardware(config, &port, camera, register, &options, measure, json)
         }
     }
 }
@@ -46,6 +49,7 @@ fn simulated(
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
+    measure: Option<Measure>,
     json: bool,
 ) -> Result<()> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
@@ -57,7 +61,7 @@ fn simulated(
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    let (report, result) = session::run(config, &scenario, faults, options, &STOP, &mut log)?;
+    let (report, result) = session::run(config, &scenario, faults, options, measure, &STOP, &mut log)?;
     if json {
         print_json(serde_json::to_value(&report)?)?;
     } else {
@@ -76,46 +80,50 @@ fn simulated(
     result
 }
 
-/// The cell on a real arm and camera, after the start-up checks.
+/// The cell on a real arm and camera, after the start-up checks; with `measure`, the board's pose measured first.
 fn hardware(
     config: &Config,
     port: &str,
     camera: Option<String>,
     register: bool,
     options: &RunOptions,
+    measure: Option<Measure>,
     json: bool,
 ) -> Result<()> {
-    let source = camera.unwrap_or_else(|| config.camera.source.clone());
     // A folder of recorded frames is an input: the annotated photos go elsewhere.
-    if let (Some(dir), true) = (&options.annotate, Path::new(&source).is_dir()) {
-        let frames = photo::image_files(Path::new(&source))?;
+    let source = Path::new(camera.as_deref().unwrap_or(&config.camera.source));
+    if let (Some(dir), true) = (&options.annotate, source.is_dir()) {
+        let frames = photo::image_files(source)?;
         files::refuse_folder_of_inputs(dir, &frames.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
     }
     let mut arm = connect(config, port)?;
-    let mut camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
-    let calib = storage::load_camera(&config.camera.calibration)?;
-    let i = &calib.intrinsics;
-    if (i.width, i.height) != (config.camera.width, config.camera.height) {
-        return Err(StorageError::BadValue {
-            path: config.camera.calibration.clone(),
-            key: "image_width",
-            reason: format!(
-                "is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
-                i.width, i.height, config.camera.width, config.camera.height
-            ),
-        }
-        .into());
-    }
+    let (mut camera, calib) = open_camera(config, camera)?;
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
     cell::startup::check_registration(config, &calib, &first, register, &mut |l| eprintln!("{l}"))?;
-    let localizer = storage::load_localizer(config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut config = config.clone();
+    let mut localizer = storage::load_localizer(&config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut measured = None;
+    if let Some(Measure::Marker { poses }) = measure {
+        let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
+        let setup = handeye::Setup { config: &config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
+        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal)?;
+        let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
+        localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
+        config.board.robot_from_board = (&m.board).into();
+        measured = Some(m);
+    }
+    let config = &config;
     let detector = Detector::new(config, Some(localizer), true);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
     let (report, result) = cell.run(camera.as_mut(), options);
     if json {
-        print_json(serde_json::to_value(&report)?)?;
+        let mut v = serde_json::to_value(&report)?;
+        if let Some(m) = &measured {
+            v["handeye"] = serde_json::to_value(m)?;
+        }
+        print_json(v)?;
     } else {
         print_summary(&report);
     }

@@ -28,6 +28,15 @@ pub struct CameraFile {
 pub struct ExtrinsicsFile {
     pub camera_from_board: Isometry3<f64>,
     pub reprojection_error: f64,
+    /// The camera's pose in the robot frame as hand-eye calibration measured it (`robot_from_camera`, optional; a
+    /// new registration drops it, since the camera may have moved).
+    pub robot_from_camera: Option<Isometry3<f64>>,
+}
+
+/// A 4x4 rigid transform as rows, for FileStorage.
+fn rows4(m: &Isometry3<f64>) -> [[f64; 4]; 4] {
+    let h = m.to_homogeneous();
+    std::array::from_fn(|r| std::array::from_fn(|c| h[(r, c)]))
 }
 
 fn mat_from_rows<const R: usize, const C: usize>(rows: [[f64; C]; R]) -> Result<Mat> {
@@ -183,6 +192,36 @@ impl<'a> Reader<'a> {
         }
         Ok(v)
     }
+
+    /// A rigid 4x4 transform (mm): finite, a proper rotation, a bottom row of 0 0 0 1, a translation within
+    /// [`MAX_CAMERA_DISTANCE_MM`].
+    fn rigid(&self, key: &'static str) -> Result<Isometry3<f64>, StorageError> {
+        let (rows, cols, v) = self.matrix(key)?;
+        if (rows, cols) != (4, 4) {
+            return Err(self.bad(key, format!("is {rows}x{cols}, not 4x4")));
+        }
+        if !v.iter().all(|x| x.is_finite()) {
+            return Err(self.bad(key, "has numbers that are not finite"));
+        }
+        let m = Matrix4::from_row_slice(&v);
+        if (m.row(3) - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0)).amax() > 1e-9 {
+            let b = m.row(3);
+            return Err(self.bad(key, format!("has bottom row {} {} {} {}, not 0 0 0 1", b[0], b[1], b[2], b[3])));
+        }
+        let rot = Matrix3::from_fn(|i, j| m[(i, j)]);
+        if (rot.determinant() - 1.0).abs() > 1e-6 || (rot.transpose() * rot - Matrix3::identity()).amax() > 1e-6 {
+            return Err(self.bad(key, "has a rotation that is not proper (orthonormal, determinant +1)"));
+        }
+        let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+        if t.norm() > MAX_CAMERA_DISTANCE_MM {
+            return Err(self.bad(
+                key,
+                format!("puts its two frames {:.0} mm apart (at most {MAX_CAMERA_DISTANCE_MM} mm)", t.norm()),
+            ));
+        }
+        let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot));
+        Ok(Isometry3::from_parts(Translation3::from(t), rotation))
+    }
 }
 
 /// Writes `camera.yml` (the keys of docs/architecture.md) atomically.
@@ -309,48 +348,26 @@ fn check_lens(i: &Intrinsics) -> Result<(), String> {
 
 /// Writes `extrinsics.yml` atomically.
 pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
-    let m = e.camera_from_board.to_homogeneous();
-    let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
     write_atomically(path, |fs| {
-        core::write_mat(fs, "camera_from_board", &mat_from_rows(rows)?)?;
+        core::write_mat(fs, "camera_from_board", &mat_from_rows(rows4(&e.camera_from_board))?)?;
         core::write_f64(fs, "reprojection_error", e.reprojection_error)?;
+        if let Some(m) = &e.robot_from_camera {
+            core::write_mat(fs, "robot_from_camera", &mat_from_rows(rows4(m))?)?;
+        }
         Ok(())
     })
 }
 
-/// Reads `extrinsics.yml`: a rigid 4x4 (a proper rotation, a bottom row of 0 0 0 1) with the camera within
-/// [`MAX_CAMERA_DISTANCE_MM`] of the board.
+/// Reads `extrinsics.yml`: `camera_from_board` and, if present, `robot_from_camera`, each a rigid 4x4 (a proper
+/// rotation, a bottom row of 0 0 0 1), its frames within [`MAX_CAMERA_DISTANCE_MM`] of each other.
 pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile, StorageError> {
     let r = Reader::open(path)?;
-    let key = "camera_from_board";
-    let (rows, cols, v) = r.matrix(key)?;
-    if (rows, cols) != (4, 4) {
-        return Err(r.bad(key, format!("is {rows}x{cols}, not 4x4")));
-    }
-    if !v.iter().all(|x| x.is_finite()) {
-        return Err(r.bad(key, "has numbers that are not finite"));
-    }
-    let m = Matrix4::from_row_slice(&v);
-    if (m.row(3) - nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0)).amax() > 1e-9 {
-        let b = m.row(3);
-        return Err(r.bad(key, format!("has bottom row {} {} {} {}, not 0 0 0 1", b[0], b[1], b[2], b[3])));
-    }
-    let rot = Matrix3::from_fn(|i, j| m[(i, j)]);
-    if (rot.determinant() - 1.0).abs() > 1e-6 || (rot.transpose() * rot - Matrix3::identity()).amax() > 1e-6 {
-        return Err(r.bad(key, "has a rotation that is not proper (orthonormal, determinant +1)"));
-    }
-    let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
-    if t.norm() > MAX_CAMERA_DISTANCE_MM {
-        return Err(r.bad(
-            key,
-            format!("puts the board {:.0} mm from the camera (at most {MAX_CAMERA_DISTANCE_MM} mm)", t.norm()),
-        ));
-    }
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot));
-    Ok(ExtrinsicsFile {
-        camera_from_board: Isometry3::from_parts(Translation3::from(t), rotation),
-        reprojection_error: r.real("reprojection_error")?,
-    })
+    let camera_from_board = r.rigid("camera_from_board")?;
+    let robot_from_camera = match r.node("robot_from_camera")? {
+        Some(_) => Some(r.rigid("robot_from_camera")?),
+        None => None,
+    };
+    Ok(ExtrinsicsFile { camera_from_board, reprojection_error: r.real("reprojection_error")?, robot_from_camera })
 }
 
 /// The farthest a registered board may be from the camera (mm).
