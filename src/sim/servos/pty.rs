@@ -1,0 +1,130 @@
+//! The pseudo-terminal server: a simulated bus served from a background thread on the device side of a
+//! pseudo-terminal, which the controller opens like any serial port.
+
+use std::io::{self, Read, Write};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serialport::{SerialPort, TTYPort};
+
+use super::bus::SimBus;
+use crate::dynamixel::packet::{self, Packet};
+
+impl SimBus {
+    /// Serves this bus on a new pseudo-terminal from a background thread.
+    pub fn spawn(self) -> io::Result<SimHandle> {
+        let (master, slave) = TTYPort::pair().map_err(io::Error::from)?;
+        let path = slave.name().ok_or_else(|| io::Error::other("pseudo-terminal has no name"))?;
+        let bus = Arc::new(Mutex::new(self));
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = {
+            let (bus, stop) = (Arc::clone(&bus), Arc::clone(&stop));
+            std::thread::Builder::new().name("sim-servos".into()).spawn(move || serve(master, &bus, &stop))?
+        };
+        Ok(SimHandle { bus, stop, thread: Some(thread), path, _slave: slave })
+    }
+}
+
+fn lock(bus: &Mutex<SimBus>) -> MutexGuard<'_, SimBus> {
+    bus.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// The server loop: bytes in from the master side, replies out, until `stop`.
+fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
+    let mut decoder = packet::Decoder::new();
+    let mut buf = [0u8; 1024];
+    let mut inbound = Vec::with_capacity(1024);
+    // A short poll keeps the watchdog and the clock moving when the line is idle.
+    let _ = master.set_timeout(Duration::from_millis(2));
+    while !stop.load(Ordering::Relaxed) {
+        let n = match master.read(&mut buf) {
+            Ok(n) => n,
+            Err(e) if e.kind() == io::ErrorKind::TimedOut => 0,
+            Err(_) => {
+                std::thread::sleep(Duration::from_millis(1));
+                0
+            }
+        };
+        if n == 0 && decoder.pending() > 0 {
+            // A servo drops a partial packet when the line goes quiet (e.g. a corrupted LEN
+            // promised more bytes than were sent).
+            decoder.clear();
+        }
+        inbound.clear();
+        inbound.extend_from_slice(&buf[..n]);
+        let mut sim = lock(bus);
+        sim.advance();
+        sim.mangle(&mut inbound);
+        decoder.push(&inbound);
+        // Bad frames are ignored, as a servo ignores an instruction with a bad CRC.
+        let packets: Vec<Packet> = decoder.by_ref().filter_map(Result::ok).collect();
+        drop(sim);
+        // Replies due at once go out in one write, as they would follow each other on a real bus.
+        let mut outbound = Vec::new();
+        for p in packets {
+            let replies = lock(bus).handle_packet(&p);
+            for mut r in replies {
+                if !r.delay.is_zero() {
+                    if master.write_all(&outbound).is_err() {
+                        break;
+                    }
+                    outbound.clear();
+                    std::thread::sleep(r.delay);
+                }
+                lock(bus).mangle(&mut r.bytes);
+                outbound.extend_from_slice(&r.bytes);
+            }
+        }
+        // A failed write means the controller closed its end; the next read notices.
+        let _ = master.write_all(&outbound);
+    }
+}
+
+/// A running simulated bus: the device path to open, state access, and shutdown (also on drop).
+pub struct SimHandle {
+    bus: Arc<Mutex<SimBus>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+    path: String,
+    /// Held open so the master side never sees a hang-up before the controller opens the path.
+    _slave: TTYPort,
+}
+
+impl SimHandle {
+    /// The device path the controller opens (e.g. `/dev/pts/3`).
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// Opens the controller's end at `baud` (a pseudo-terminal ignores it).
+    pub fn open(&self, baud: u32) -> serialport::Result<TTYPort> {
+        serialport::new(&self.path, baud).open_native()
+    }
+
+    /// The bus, run up to now, locked for inspection or changes.
+    pub fn lock(&self) -> MutexGuard<'_, SimBus> {
+        let mut bus = lock(&self.bus);
+        bus.advance();
+        bus
+    }
+
+    /// Stops the server thread and waits for it.
+    pub fn stop(mut self) {
+        self.shutdown();
+    }
+
+    fn shutdown(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for SimHandle {
+    fn drop(&mut self) {
+        self.shutdown();
+    }
+}
