@@ -4,12 +4,16 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use super::faults::{FaultStats, Faults, Rng};
+use super::faults::{FaultStats, Faults, Injector};
 use super::monitor::{GoalCheck, GoalSample, Monitor, MonitorConfig, Violation};
 use super::xm430::Xm430;
 use crate::dynamixel::control_table::{self as ct, Register};
 use crate::dynamixel::device::{self, Request};
-use crate::dynamixel::packet::{self, ErrorCode, Packet, BROADCAST_ID};
+use crate::dynamixel::packet::{self, Decoder, ErrorCode, Packet, BROADCAST_ID};
+
+/// A servo drops the bytes of an unfinished packet once the line has been quiet this long (e.g. a corrupted LEN
+/// promised more bytes than were sent).
+pub const LINE_QUIET: Duration = Duration::from_millis(2);
 
 /// How many goals per servo the log keeps.
 pub const GOAL_LOG_CAPACITY: usize = 20_000;
@@ -54,9 +58,7 @@ pub struct SimBus {
     monitor: Monitor,
     goal_log: Vec<(u8, VecDeque<GoalSample>)>,
     gripper: Option<u8>,
-    faults: Faults,
-    rng: Rng,
-    fault_stats: FaultStats,
+    faults: Injector,
 }
 
 impl Default for SimBus {
@@ -75,9 +77,7 @@ impl SimBus {
             monitor: Monitor::new(monitor),
             goal_log: Vec::new(),
             gripper: None,
-            faults: Faults::default(),
-            rng: Rng(0),
-            fault_stats: FaultStats::default(),
+            faults: Injector::default(),
         }
     }
 
@@ -95,18 +95,17 @@ impl SimBus {
 
     /// Replaces the faults (the generator restarts from their seed).
     pub fn set_faults(&mut self, faults: Faults) {
-        self.rng = Rng(faults.seed);
-        self.faults = faults;
+        self.faults.set(faults);
     }
 
     /// The faults injected.
     pub fn faults_mut(&mut self) -> &mut Faults {
-        &mut self.faults
+        &mut self.faults.faults
     }
 
     /// Counts of faults injected so far.
     pub fn fault_stats(&self) -> FaultStats {
-        self.fault_stats
+        self.faults.stats
     }
 
     /// Switches to a manual clock at 0 s, moved only by [`step_clock`](Self::step_clock).
@@ -119,6 +118,14 @@ impl SimBus {
     pub fn step_clock(&mut self, dt: Duration) {
         if let Clock::Manual(t) = &mut self.clock {
             *t += dt.as_secs_f64();
+        }
+        self.advance();
+    }
+
+    /// Moves a manual clock forward to `t_s` (never back) and runs the servos to it (no-op on a real clock).
+    pub fn step_clock_to(&mut self, t_s: f64) {
+        if let Clock::Manual(t) = &mut self.clock {
+            *t = t.max(t_s);
         }
         self.advance();
     }
@@ -190,6 +197,21 @@ impl SimBus {
             log.pop_front();
         }
         log.push_back(GoalSample { time_s, goal });
+    }
+
+    /// Bytes from the controller as the servos hear them: mangled per the faults, framed by `decoder` (which keeps
+    /// an unfinished packet for the next bytes; a bad frame is ignored, as a servo ignores an instruction with a bad
+    /// CRC), and acted on. The statuses to send back, in bus order, already mangled.
+    pub fn receive(&mut self, decoder: &mut Decoder, bytes: &mut Vec<u8>) -> Vec<Reply> {
+        self.advance();
+        self.faults.mangle(bytes);
+        decoder.push(bytes);
+        let packets: Vec<Packet> = decoder.by_ref().filter_map(Result::ok).collect();
+        let mut replies: Vec<Reply> = packets.iter().flat_map(|p| self.handle_packet(p)).collect();
+        for reply in &mut replies {
+            self.faults.mangle(&mut reply.bytes);
+        }
+        replies
     }
 
     /// Acts on one instruction packet; the statuses to send back, in bus order.
@@ -285,34 +307,14 @@ impl SimBus {
         if (broadcast && !is_read) || servo.get(&ct::STATUS_RETURN_LEVEL) < level {
             return None;
         }
-        if self.faults.silent.contains(&servo.id()) {
-            self.fault_stats.silenced += 1;
+        if self.faults.silences(servo.id()) {
             return None;
         }
-        let mut delay = servo.return_delay();
-        if self.rng.chance(self.faults.delay_rate) {
-            self.fault_stats.delayed += 1;
-            delay += self.faults.delay;
-        }
-        Some(delay)
+        Some(servo.return_delay() + self.faults.extra_delay())
     }
 
-    /// Drops and corrupts bytes in place per the fault spec (used on both directions).
+    /// Drops and corrupts bytes in place per the fault spec (as on both directions of the line).
     pub fn mangle(&mut self, bytes: &mut Vec<u8>) {
-        if self.faults.drop == 0.0 && self.faults.corrupt == 0.0 {
-            return;
-        }
-        let (rng, faults, stats) = (&mut self.rng, &self.faults, &mut self.fault_stats);
-        bytes.retain_mut(|b| {
-            if rng.chance(faults.drop) {
-                stats.dropped += 1;
-                return false;
-            }
-            if rng.chance(faults.corrupt) {
-                stats.corrupted += 1;
-                *b ^= 1 << (rng.next_u64() % 8);
-            }
-            true
-        });
+        self.faults.mangle(bytes);
     }
 }

@@ -95,11 +95,11 @@ impl FromStr for Faults {
 }
 
 /// A small deterministic generator (SplitMix64) so fault runs repeat for a seed.
-#[derive(Debug, Clone)]
-pub(super) struct Rng(pub(super) u64);
+#[derive(Debug, Clone, Default)]
+struct Rng(u64);
 
 impl Rng {
-    pub(super) fn next_u64(&mut self) -> u64 {
+    fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
@@ -107,7 +107,7 @@ impl Rng {
         z ^ (z >> 31)
     }
 
-    pub(super) fn chance(&mut self, p: f64) -> bool {
+    fn chance(&mut self, p: f64) -> bool {
         p > 0.0 && (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64 <= p
     }
 }
@@ -123,4 +123,56 @@ pub struct FaultStats {
     pub delayed: u64,
     /// Replies suppressed because the servo is silent.
     pub silenced: u64,
+}
+
+/// Faults being injected: the spec, the generator seeded from it, and the counts so far.
+#[derive(Debug, Clone, Default)]
+pub(super) struct Injector {
+    pub(super) faults: Faults,
+    rng: Rng,
+    pub(super) stats: FaultStats,
+}
+
+impl Injector {
+    /// Injects `faults` from now on, the generator restarted from their seed; the counts go on.
+    pub(super) fn set(&mut self, faults: Faults) {
+        self.rng = Rng(faults.seed);
+        self.faults = faults;
+    }
+
+    /// Drops and corrupts bytes in place (used on both directions).
+    pub(super) fn mangle(&mut self, bytes: &mut Vec<u8>) {
+        if self.faults.drop == 0.0 && self.faults.corrupt == 0.0 {
+            return;
+        }
+        let (rng, faults, stats) = (&mut self.rng, &self.faults, &mut self.stats);
+        bytes.retain_mut(|b| {
+            if rng.chance(faults.drop) {
+                stats.dropped += 1;
+                return false;
+            }
+            if rng.chance(faults.corrupt) {
+                stats.corrupted += 1;
+                *b ^= 1 << (rng.next_u64() % 8);
+            }
+            true
+        });
+    }
+
+    /// Whether servo `id` keeps its reply to itself.
+    pub(super) fn silences(&mut self, id: u8) -> bool {
+        let silent = self.faults.silent.contains(&id);
+        self.stats.silenced += u64::from(silent);
+        silent
+    }
+
+    /// How long one reply is held back beyond its return delay.
+    pub(super) fn extra_delay(&mut self) -> Duration {
+        if self.rng.chance(self.faults.delay_rate) {
+            self.stats.delayed += 1;
+            self.faults.delay
+        } else {
+            Duration::ZERO
+        }
+    }
 }

@@ -9,8 +9,8 @@ use std::time::Duration;
 
 use serialport::{SerialPort, TTYPort};
 
-use super::bus::SimBus;
-use crate::dynamixel::packet::{self, Packet};
+use super::bus::{SimBus, LINE_QUIET};
+use crate::dynamixel::packet::Decoder;
 
 impl SimBus {
     /// Serves this bus on a new pseudo-terminal from a background thread.
@@ -33,11 +33,11 @@ fn lock(bus: &Mutex<SimBus>) -> MutexGuard<'_, SimBus> {
 
 /// The server loop: bytes in from the master side, replies out, until `stop`.
 fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
-    let mut decoder = packet::Decoder::new();
+    let mut decoder = Decoder::new();
     let mut buf = [0u8; 1024];
     let mut inbound = Vec::with_capacity(1024);
-    // A short poll keeps the watchdog and the clock moving when the line is idle.
-    let _ = master.set_timeout(Duration::from_millis(2));
+    // A short poll keeps the watchdog and the clock moving when the line is idle, and tells when it went quiet.
+    let _ = master.set_timeout(LINE_QUIET);
     while !stop.load(Ordering::Relaxed) {
         let n = match master.read(&mut buf) {
             Ok(n) => n,
@@ -48,34 +48,23 @@ fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
             }
         };
         if n == 0 && decoder.pending() > 0 {
-            // A servo drops a partial packet when the line goes quiet (e.g. a corrupted LEN
-            // promised more bytes than were sent).
+            // Quiet for a poll with a packet unfinished: a servo drops it.
             decoder.clear();
         }
         inbound.clear();
         inbound.extend_from_slice(&buf[..n]);
-        let mut sim = lock(bus);
-        sim.advance();
-        sim.mangle(&mut inbound);
-        decoder.push(&inbound);
-        // Bad frames are ignored, as a servo ignores an instruction with a bad CRC.
-        let packets: Vec<Packet> = decoder.by_ref().filter_map(Result::ok).collect();
-        drop(sim);
+        let replies = lock(bus).receive(&mut decoder, &mut inbound);
         // Replies due at once go out in one write, as they would follow each other on a real bus.
         let mut outbound = Vec::new();
-        for p in packets {
-            let replies = lock(bus).handle_packet(&p);
-            for mut r in replies {
-                if !r.delay.is_zero() {
-                    if master.write_all(&outbound).is_err() {
-                        break;
-                    }
-                    outbound.clear();
-                    std::thread::sleep(r.delay);
+        for r in replies {
+            if !r.delay.is_zero() {
+                if master.write_all(&outbound).is_err() {
+                    break;
                 }
-                lock(bus).mangle(&mut r.bytes);
-                outbound.extend_from_slice(&r.bytes);
+                outbound.clear();
+                std::thread::sleep(r.delay);
             }
+            outbound.extend_from_slice(&r.bytes);
         }
         // A failed write means the controller closed its end; the next read notices.
         let _ = master.write_all(&outbound);
