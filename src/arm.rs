@@ -13,7 +13,7 @@ use crate::kinematics::{Joints, Kinematics, Refusal};
 use crate::trajectory::{Profile, Setpoint, Trajectory};
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Model number of the XM430-W350.
 pub const XM430_W350: u16 = 1020;
@@ -490,7 +490,7 @@ impl<T: Transport> Arm<T> {
 
     fn stream_checked(&mut self, next: &mut GoalSource<'_>, stop: &AtomicBool) -> Result<StreamReport, ArmError> {
         let period = Duration::from_secs_f64(1.0 / self.spec.control_rate_hz);
-        let mut t0 = Instant::now();
+        let mut t0 = self.client.now();
         let mut report = StreamReport::default();
         let mut last_goal: Option<Joints> = None;
         let mut last_sent = self.read_state()?.joints;
@@ -500,9 +500,9 @@ impl<T: Transport> Arm<T> {
                 return Err(ArmError::Interrupted);
             }
             let due = t0 + period * k as u32;
-            let now = Instant::now();
+            let now = self.client.now();
             if now < due {
-                std::thread::sleep(due - now);
+                self.client.sleep_until(due);
             } else {
                 // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
                 // the backlog at once would step faster than planned).
@@ -538,7 +538,7 @@ impl<T: Transport> Arm<T> {
             }
             last_goal = Some(goal);
         }
-        report.duration_s = t0.elapsed().as_secs_f64();
+        report.duration_s = (self.client.now() - t0).as_secs_f64();
         Ok(report)
     }
 
@@ -568,20 +568,20 @@ impl<T: Transport> Arm<T> {
     }
 
     /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal
-    /// Position back to it so nothing changes (not even the grip of a closed gripper).
+    /// Position back to it so nothing changes (not even the grip of a closed gripper); timed on the transport's clock.
     pub fn bench(&mut self, cycles: usize) -> Result<BenchReport, ArmError> {
         let ids = self.spec.ids();
         let goal = self.client.sync_read_i32(ct::GOAL_POSITION.address, &ids)?;
         let goals: Vec<(u8, i32)> = ids.iter().copied().zip(goal).collect();
         let mut times = Vec::with_capacity(cycles);
-        let t0 = Instant::now();
+        let t0 = self.client.now();
         for _ in 0..cycles {
-            let t = Instant::now();
+            let t = self.client.now();
             self.client.sync_write_i32(ct::GOAL_POSITION.address, &goals)?;
             self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
-            times.push(t.elapsed().as_secs_f64() * 1e6);
+            times.push((self.client.now() - t).as_secs_f64() * 1e6);
         }
-        let total = t0.elapsed().as_secs_f64();
+        let total = (self.client.now() - t0).as_secs_f64();
         times.sort_by(f64::total_cmp);
         let pct = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
         Ok(BenchReport {

@@ -1,9 +1,12 @@
-//! The simulated XM430 bus on a manual clock: control table rules, motion, faults, monitor.
+//! The simulated XM430 bus on a manual clock: control table rules, motion, faults, monitor; and the in-memory line
+//! to it (wire times, faults, the quiet line, events at bus times).
 
 use std::time::Duration;
 
 use sorter::dynamixel::control_table as ct;
 use sorter::dynamixel::packet::{self, Decoder, ErrorCode, Packet};
+use sorter::dynamixel::Transport;
+use sorter::sim::servos::memory::{MemoryBus, MemoryLink};
 use sorter::sim::servos::{Faults, JointLimit, MonitorConfig, SimBus, ViolationKind, Xm430};
 
 /// Sends one instruction (built by `f`) to the bus; the statuses it answers with.
@@ -430,4 +433,153 @@ fn unit_conversions() {
     assert_eq!(ct::register_at(118).unwrap().name, "Goal Position");
     assert!(ct::register_at(66).is_none());
     assert_eq!(ct::ALL.iter().filter(|r| r.area == ct::Area::Eeprom).map(|r| r.address).max(), Some(63));
+}
+
+/// An in-memory line at 1 Mbps to the arm at factory settings (return delay 500 us), with `faults`.
+fn memory_line(faults: &str) -> (MemoryBus, MemoryLink) {
+    let bus = MemoryBus::new(SimBus::default().with_faults(faults.parse().unwrap()));
+    let link = bus.open(1_000_000);
+    (bus, link)
+}
+
+/// What one read of the line brings, waiting at most until `deadline_s` of bus time.
+fn receive_next(link: &mut MemoryLink, deadline_s: f64) -> Vec<u8> {
+    let epoch = link.now() - Duration::from_secs_f64(link.bus().now_s());
+    let mut buf = [0u8; 512];
+    let n = link.receive(&mut buf, epoch + Duration::from_secs_f64(deadline_s)).unwrap();
+    buf[..n].to_vec()
+}
+
+/// Everything the line delivers until `deadline_s` of bus time (the clock then stands at the deadline).
+fn receive_until(link: &mut MemoryLink, deadline_s: f64) -> Vec<u8> {
+    let mut got = Vec::new();
+    loop {
+        let chunk = receive_next(link, deadline_s);
+        if chunk.is_empty() {
+            return got;
+        }
+        got.extend_from_slice(&chunk);
+    }
+}
+
+fn ping_bytes(id: u8) -> Vec<u8> {
+    let mut tx = Vec::new();
+    packet::ping(&mut tx, id);
+    tx
+}
+
+#[test]
+fn the_memory_line_takes_the_wire_time_and_the_return_delay_on_the_bus_clock() {
+    let (bus, mut link) = memory_line("");
+    let t0 = link.now();
+    link.send(&ping_bytes(11)).unwrap();
+    // 10 bytes at 10 bits a byte at 1 Mbps: 100 us for the ping to reach the servos.
+    assert!((bus.now_s() - 100e-6).abs() < 1e-9, "{}", bus.now_s());
+    // The status: model 1020, firmware 48, after the 500 us return delay and its own 140 us on the wire.
+    let mut want = Vec::new();
+    packet::status(&mut want, 11, 0, &[0xFC, 0x03, 48]);
+    assert_eq!(receive_next(&mut link, 1.0), want);
+    assert!((bus.now_s() - 740e-6).abs() < 1e-9, "{}", bus.now_s());
+    // Nothing more comes: waiting runs the clock to the deadline, and the line's clock is the bus's.
+    assert!(receive_until(&mut link, 0.002).is_empty());
+    assert!((bus.now_s() - 0.002).abs() < 1e-8);
+    assert_eq!((link.now() - t0).as_micros(), 2000);
+    link.sleep_until(t0 + Duration::from_millis(5));
+    assert!((bus.now_s() - 0.005).abs() < 1e-8);
+    // A broadcast ping: every servo in ID order, each after its return delay and the one before it.
+    link.send(&ping_bytes(0xFE)).unwrap();
+    let mut d = Decoder::new();
+    for _ in 0..5 {
+        d.push(&receive_next(&mut link, 1.0));
+    }
+    let ids: Vec<u8> = d.map(|p| p.unwrap().id).collect();
+    assert_eq!(ids, [11, 12, 13, 14, 15]);
+    assert!((bus.now_s() - (0.005 + 100e-6 + 5.0 * 640e-6)).abs() < 1e-8, "{}", bus.now_s());
+}
+
+#[test]
+fn the_memory_line_applies_the_bus_faults_in_both_directions() {
+    // Every byte dropped on the way: nothing reaches the servos, nothing comes back.
+    let (bus, mut link) = memory_line("drop=1");
+    link.send(&ping_bytes(11)).unwrap();
+    assert!(receive_until(&mut link, 0.01).is_empty());
+    assert_eq!(bus.lock().fault_stats().dropped, 10);
+    // Corrupted replies: bits flipped in both directions, so frames fail their CRC or never form.
+    let (bus, mut link) = memory_line("corrupt=0.02,seed=5");
+    let mut decoder = Decoder::new();
+    for _ in 0..200 {
+        link.send(&ping_bytes(12)).unwrap();
+        decoder.push(&receive_until(&mut link, bus.now_s() + 0.003));
+    }
+    let frames: Vec<_> = decoder.collect();
+    let good = frames.iter().filter(|f| f.is_ok()).count();
+    assert!(good > 50 && good < 200, "{good} good of {}", frames.len());
+    assert!(frames.iter().any(|f| f.is_err()), "no corrupted frame seen");
+    assert!(bus.lock().fault_stats().corrupted > 50);
+    // A held-back reply comes late; input discarded before it arrives does not lose it, after it does.
+    let (bus, mut link) = memory_line("delay=1:5ms");
+    link.send(&ping_bytes(13)).unwrap();
+    assert!(receive_until(&mut link, 0.002).is_empty());
+    link.discard_input().unwrap();
+    assert_eq!(receive_next(&mut link, 0.01).len(), 14);
+    assert!((bus.now_s() - (100e-6 + 5.5e-3 + 140e-6)).abs() < 1e-8, "{}", bus.now_s());
+    link.send(&ping_bytes(13)).unwrap();
+    link.sleep_until(link.now() + Duration::from_millis(10));
+    link.discard_input().unwrap();
+    assert!(receive_until(&mut link, bus.now_s() + 0.01).is_empty());
+    assert_eq!(bus.lock().fault_stats().delayed, 2);
+    // A silent servo acts and never answers.
+    let (bus, mut link) = memory_line("silent=14");
+    let mut tx = Vec::new();
+    packet::write(&mut tx, 14, ct::LED.address, &[1]);
+    link.send(&tx).unwrap();
+    assert!(receive_until(&mut link, 0.01).is_empty());
+    assert_eq!(bus.lock().servo(14).unwrap().get(&ct::LED), 1);
+}
+
+#[test]
+fn a_partial_packet_is_dropped_once_the_line_goes_quiet() {
+    let (_bus, mut link) = memory_line("");
+    // A packet whose LEN promises 100 bytes that never come: the servos wait for them...
+    let mut bogus = ping_bytes(11);
+    bogus[5] = 100;
+    link.send(&bogus).unwrap();
+    // ...so a ping right behind it is taken for its body and not answered...
+    link.send(&ping_bytes(11)).unwrap();
+    assert!(receive_until(&mut link, 0.001).is_empty());
+    // ...but once the line has been quiet for 2 ms the partial packet is forgotten.
+    link.sleep_until(link.now() + Duration::from_millis(2));
+    link.send(&ping_bytes(11)).unwrap();
+    assert_eq!(receive_until(&mut link, 0.01).len(), 14);
+}
+
+#[test]
+fn events_happen_at_their_bus_times() {
+    let bus = MemoryBus::new(SimBus::default());
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let log = std::sync::Arc::clone(&seen);
+    bus.at(0.0105, move |b| {
+        b.servo_mut(11).unwrap().put(&ct::LED, 1);
+        log.lock().unwrap().push(b.now());
+    });
+    let ticks = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let counter = std::sync::Arc::clone(&ticks);
+    bus.every(Duration::from_millis(2), move |_| {
+        counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    });
+    bus.advance(Duration::from_millis(9));
+    assert_eq!(bus.lock().servo(11).unwrap().get(&ct::LED), 0);
+    assert_eq!(ticks.load(std::sync::atomic::Ordering::Relaxed), 4);
+    bus.advance(Duration::from_millis(12));
+    assert_eq!(*seen.lock().unwrap(), [0.0105]);
+    assert_eq!(ticks.load(std::sync::atomic::Ordering::Relaxed), 10);
+    // Running until a condition: a servo's move to a goal, on the bus clock.
+    bus.lock().servo_mut(12).unwrap().write(ct::TORQUE_ENABLE.address, &[1]).unwrap();
+    bus.lock().servo_mut(12).unwrap().write(ct::GOAL_POSITION.address, &2548i32.to_le_bytes()).unwrap();
+    let t0 = bus.now_s();
+    assert!(bus.run_until(Duration::from_secs(1), |b| !b.servo(12).unwrap().moving()));
+    // 500 counts at the Velocity Limit (350 units, 1336 counts/s) take 0.374 s.
+    let took = bus.now_s() - t0;
+    assert!((took - 500.0 / (350.0 * V)).abs() < 0.002, "{took} s");
+    assert!(!bus.run_until(Duration::from_millis(50), |b| b.servo(12).unwrap().goal() == 0));
 }

@@ -285,13 +285,13 @@ impl<T: Transport> Client<T> {
     /// A client over `port` with `config`.
     pub fn new(port: T, config: ClientConfig) -> Self {
         Client {
+            last_deadline: port.now(),
             port,
             config,
             tx: Vec::with_capacity(256),
             rx: [0; 512],
             decoder: Decoder::new(),
             stats: ClientStats::default(),
-            last_deadline: Instant::now(),
             dirty: true,
         }
     }
@@ -314,6 +314,16 @@ impl<T: Transport> Client<T> {
     /// The transport.
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.port
+    }
+
+    /// The time on the transport's clock (see [`Transport::now`]).
+    pub fn now(&self) -> Instant {
+        self.port.now()
+    }
+
+    /// Waits until `t` on the transport's clock.
+    pub fn sleep_until(&mut self, t: Instant) {
+        self.port.sleep_until(t);
     }
 
     /// The wait for `replies` statuses carrying `param_bytes` data bytes in all, after sending
@@ -359,7 +369,7 @@ impl<T: Transport> Client<T> {
         }
         self.send(op)?;
         let timeout = self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes);
-        let deadline = Instant::now() + timeout;
+        let deadline = self.port.now() + timeout;
         self.last_deadline = deadline;
         let mut next = 0;
         let mut missing = Vec::new();
@@ -367,7 +377,7 @@ impl<T: Transport> Client<T> {
         let mut alert = None;
         while next < expect.ids.len() {
             let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
-            if n == 0 && Instant::now() >= deadline {
+            if n == 0 && self.port.now() >= deadline {
                 break;
             }
             self.decoder.push(&self.rx[..n]);
@@ -458,7 +468,7 @@ impl<T: Transport> Client<T> {
 
     /// Reads and throws away input until `deadline`, so late replies do not pollute a retry.
     fn drain_until(&mut self, deadline: Instant) {
-        while Instant::now() < deadline {
+        while self.port.now() < deadline {
             if self.port.receive(&mut self.rx, deadline).is_err() {
                 break;
             }

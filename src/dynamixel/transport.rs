@@ -1,5 +1,6 @@
 //! The byte transport under the client: a serial port, a pseudo-terminal, or anything else that
-//! moves bytes with a read deadline.
+//! moves bytes with a read deadline. The transport also keeps the time the client and the arm go by: the
+//! machine's clock for a port, a simulated clock for a simulated line.
 
 use std::io::{self, Read, Write};
 use std::time::Instant;
@@ -17,6 +18,14 @@ pub trait Transport: Send {
     fn discard_input(&mut self) -> io::Result<()>;
     /// The line's baud rate as the port reports it (a pseudo-terminal reports whatever was set).
     fn baud(&self) -> io::Result<u32>;
+    /// The time on this line's clock (the machine's, unless the line is simulated).
+    fn now(&self) -> Instant {
+        Instant::now()
+    }
+    /// Waits until `t` on this line's clock.
+    fn sleep_until(&mut self, t: Instant) {
+        std::thread::sleep(t.saturating_duration_since(Instant::now()));
+    }
 }
 
 /// Implements [`Transport`] for serial-port types through their `SerialPort` methods.

@@ -2,7 +2,8 @@
 //! behind a pseudo-terminal, with fault injection, a goal log and an independent safety monitor.
 //!
 //! The simulator shares only the wire format and the control table with the controller: the
-//! controller opens [`SimHandle::path`] like any serial port.
+//! controller opens [`SimHandle::path`] like any serial port. For tests of the controller's logic,
+//! [`memory`] is a line in memory to the same bus, on its simulated clock.
 //!
 //! Modelled: the control table with factory values and access rules (Access error for
 //! read-only and undefined addresses and for EEPROM writes with torque on, Data Range, Data
@@ -21,11 +22,12 @@
 
 mod bus;
 mod faults;
+pub mod memory;
 mod monitor;
 mod pty;
 mod xm430;
 
-pub use bus::{GripperState, Reply, SimBus, GOAL_LOG_CAPACITY};
+pub use bus::{GripperState, Reply, SimBus, GOAL_LOG_CAPACITY, LINE_QUIET};
 pub use faults::{FaultSpecError, FaultStats, Faults};
 pub use monitor::{GoalCheck, GoalSample, JointLimit, Monitor, MonitorConfig, Violation, ViolationKind};
 pub use pty::SimHandle;
