@@ -2,9 +2,12 @@
 //! Python driving `sorter bus sim` (ping, register reads and writes, a goal reached, sync and bulk transfers; the
 //! SDK is installed from PyPI into a venv under target/ on first use).
 
+mod common;
+
+use common::{sorter, sorter_command, temp_dir};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const SDK: &str = "dynamixel-sdk==4.1.0";
 
@@ -23,33 +26,17 @@ fn sdk_python() -> PathBuf {
     python
 }
 
-fn sorter(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap()
-}
-
-/// A fresh temporary folder for one test.
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 /// `sorter bus sim --link PATH [extra]`, waited for until the link exists.
 fn start_sim(link: &Path, extra: &[&str]) -> Child {
-    let child = Command::new(env!("CARGO_BIN_EXE_sorter"))
+    let child = sorter_command()
         .args(["bus", "sim", "--link"])
         .arg(link)
         .args(extra)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .expect("start sorter bus sim");
-    let t0 = Instant::now();
-    while link.symlink_metadata().is_err() {
-        assert!(t0.elapsed() < Duration::from_secs(10), "bus sim made no link");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::wait_for("bus sim to make its link", Duration::from_secs(10), || link.symlink_metadata().is_ok());
     child
 }
 

@@ -13,19 +13,16 @@ use sorter::vision::storage::{self, CameraFile};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn config() -> Config {
-    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
-}
+mod common;
+
+use common::{config, sorter};
 
 fn pattern(c: &Config) -> Pattern {
     Pattern { cols: c.board.inner_corners[0], rows: c.board.inner_corners[1], square_mm: c.board.square_mm }
 }
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-cal-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::temp_dir(&format!("cal-{name}"))
 }
 
 /// Renders `views` calibration photos (and `frames` cell frames) into a fresh folder; returns it and the truth.
@@ -38,10 +35,6 @@ fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (PathBuf, Valu
 
 fn matrix(v: &Value) -> Matrix4<f64> {
     Matrix4::from_fn(|r, c| v[r][c].as_f64().unwrap())
-}
-
-fn sorter(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap()
 }
 
 fn calibrate_and_compare(lens: Lens, model: Model) {

@@ -1,15 +1,9 @@
 //! The `sorter` binary as a user runs it: output, JSON contracts, exit statuses.
 
-use serde_json::Value;
-use std::process::{Command, Output};
+mod common;
 
-fn sorter(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run sorter")
-}
+use common::sorter;
+use serde_json::Value;
 
 fn json(args: &[&str]) -> Value {
     let out = sorter(args);
@@ -82,8 +76,7 @@ fn kin_jacobian_reports_the_matrix_and_manipulability() {
 
 #[test]
 fn a_bad_config_exits_2_naming_the_key() {
-    let dir = std::env::temp_dir().join(format!("sorter-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("cli");
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml")).unwrap();
     let bad = dir.join("bad.toml");
     std::fs::write(&bad, text.replace("hand_mm = 133.4", "hand_mm = \"long\"")).unwrap();

@@ -1,5 +1,7 @@
 //! Loading the shipped config, and every refusal naming its key.
 
+mod common;
+
 use sorter::config::{Config, ConfigError};
 use std::path::Path;
 use toml::Value;
@@ -150,8 +152,7 @@ fn a_camera_resolution_of_zero_is_refused() {
 #[test]
 fn scenarios_are_checked_against_the_config() {
     let c = Config::load(Path::new(SHIPPED)).unwrap();
-    let dir = std::env::temp_dir().join(format!("sorter-scenario-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("scenario");
     let check = |text: &str| {
         let p = dir.join("s.toml");
         std::fs::write(&p, text).unwrap();

@@ -12,9 +12,9 @@ use sorter::vision::detect::{Detection, Detector, Frame, Kind};
 use sorter::vision::localize::Localizer;
 use std::path::Path;
 
-fn config() -> Config {
-    Config::load(Path::new("config/sorter.toml")).unwrap()
-}
+mod common;
+
+use common::{config, sorter};
 
 /// A ball (or other shape) of a colour at a board-frame position.
 struct Placed {
@@ -286,7 +286,7 @@ hsv = [[95, 120, 70, 130, 255, 255]]
 bin = "yellow"
 "#;
     let tuned = format!("{}{colors}\n{}", &text[..start], &text[end..]);
-    let dir = tempdir("smarties");
+    let dir = common::temp_dir("detect-smarties");
     let path = dir.join("sorter.toml");
     std::fs::write(&path, tuned).unwrap();
     let c = Config::load(&path).unwrap();
@@ -324,12 +324,6 @@ bin = "yellow"
     assert!(others.len() <= 1 && others.iter().all(|d| d.color == "green" && d.pixel.x < 40.0), "{others:?}");
 }
 
-fn tempdir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-detect-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 /// The detector's own HSV conversion is OpenCV's, bit for bit, for every one of the 2^24 colours (so ranges measured
 /// with OpenCV tools mean the same).
 #[test]
@@ -355,14 +349,6 @@ fn hsv_matches_opencv_for_every_colour() {
     assert_eq!(wrong, 0);
 }
 
-fn sorter(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_sorter"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run sorter")
-}
-
 fn ok(args: &[&str]) -> String {
     let out = sorter(args);
     assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
@@ -373,7 +359,7 @@ fn ok(args: &[&str]) -> String {
 /// the demo scenario, against the renderer's truth; and bad input refused with exit status 2.
 #[test]
 fn the_commands_detect_and_dry_run_agree_with_the_truth() {
-    let dir = tempdir("cli");
+    let dir = common::temp_dir("detect-cli");
     let d = |p: &str| dir.join(p).to_str().unwrap().to_string();
     ok(&["sim", "render", "--out", &d("empty"), "--calibration-views", "18"]);
     ok(&["calibrate", "--images", &d("empty"), "--out", &d("camera.yml")]);

@@ -1,0 +1,107 @@
+//! Helpers shared by the test files: the shipped config, the binary as a user runs it, fresh temporary folders,
+//! waiting for a condition in real time, and the simulated arm and world on an in-memory line driven by the bus's
+//! simulated clock. Each test file uses a part of them.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use sorter::arm::{Arm, ArmError, ArmSpec};
+use sorter::config::Config;
+use sorter::sim::scenario::Scenario;
+use sorter::sim::servos::memory::{MemoryBus, MemoryLink};
+use sorter::sim::world::World;
+
+/// The shipped config, config/sorter.toml.
+pub fn config() -> Config {
+    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
+}
+
+/// The `sorter` binary, to run in the crate's folder (where config/ and scenarios/ are).
+pub fn sorter_command() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_sorter"));
+    command.current_dir(env!("CARGO_MANIFEST_DIR"));
+    command
+}
+
+/// Runs `sorter` with `args` to the end.
+pub fn sorter(args: &[&str]) -> Output {
+    sorter_command().args(args).output().expect("run sorter")
+}
+
+/// A fresh, empty temporary folder for one test: `sorter-NAME-PID` in the system's temporary folder.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sorter-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Waits in real time until `done` holds, checking every 5 ms; fails the test, naming `what`, after `limit` (make
+/// it generous: it only bounds a test that would otherwise hang).
+pub fn wait_for(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !done() {
+        assert!(t0.elapsed() < limit, "waited {limit:?} for {what}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// The shipped config's simulated arm ([`sorter::sim::arm_bus`]) with the fault spec `faults`, on its simulated
+/// clock for in-memory lines.
+pub fn memory_bus(faults: &str) -> MemoryBus {
+    MemoryBus::new(sorter::sim::arm_bus(&config()).with_faults(faults.parse().unwrap()))
+}
+
+/// The arm of the shipped config connected over an in-memory line to `bus` (nothing written yet).
+pub fn connect(bus: &MemoryBus) -> Result<Arm<MemoryLink>, ArmError> {
+    let spec = ArmSpec::from_config(&config());
+    Arm::connect(bus.open(spec.baud), spec)
+}
+
+/// [`connect`], configured, torque on.
+pub fn ready(bus: &MemoryBus) -> Arm<MemoryLink> {
+    let mut arm = connect(bus).unwrap();
+    arm.configure().unwrap();
+    arm.torque(true).unwrap();
+    arm
+}
+
+/// Runs the bus clock until no servo is moving (the last goals reached, or a gripper stopped on an object); fails
+/// the test if that takes more than 5 s of bus time.
+pub fn settle(bus: &MemoryBus) {
+    let still = bus.run_until(Duration::from_secs(5), |b| (0..=253).filter_map(|id| b.servo(id)).all(|s| !s.moving()));
+    assert!(still, "servos still moving after 5 s of bus time");
+}
+
+/// How often the world is stepped against the servos (as the running simulated cell does).
+const WORLD_STEP: Duration = Duration::from_millis(2);
+
+/// The simulated world of a scenario stepped against the simulated arm's servos on the bus clock, every 2 ms of
+/// bus time: the running cell's physics, deterministic. Lock order: the bus, then the world.
+pub struct SimWorld {
+    pub bus: MemoryBus,
+    world: Arc<Mutex<World>>,
+}
+
+impl SimWorld {
+    /// The world of `scenario` in the shipped config's cell, and its arm's bus with no faults.
+    pub fn start(scenario: &Scenario) -> SimWorld {
+        let bus = memory_bus("");
+        let world = Arc::new(Mutex::new(World::new(&config(), scenario).unwrap()));
+        let stepped = Arc::clone(&world);
+        bus.every(WORLD_STEP, move |b| stepped.lock().unwrap().step(b.now(), b));
+        SimWorld { bus, world }
+    }
+
+    /// The world, stepped to the bus's present time.
+    pub fn world(&self) -> MutexGuard<'_, World> {
+        let mut bus = self.bus.lock();
+        let mut world = self.world.lock().unwrap();
+        let t_s = bus.now();
+        world.step(t_s, &mut bus);
+        world
+    }
+}
