@@ -1,46 +1,24 @@
-//! The arm layer against the simulated servos over a real pseudo-terminal: configuration, streaming, and every
-//! way a move must stop or never start.
+//! The arm layer against the simulated servos: configuration, streaming, and every way a move must stop or never
+//! start, on an in-memory line on the bus's simulated clock (faults and interruptions at exact bus times); and a
+//! streamed move and a lost reply through the real serial stack on a pseudo-terminal in the `pty_` tests.
 
+mod common;
+
+use common::{config, connect, memory_bus, ready, settle};
 use sorter::arm::{check_setpoints, Arm, ArmError, ArmSpec};
-use sorter::config::Config;
 use sorter::dynamixel::control_table as ct;
 use sorter::dynamixel::Error as BusError;
 use sorter::kinematics::{Joints, Pose};
-use sorter::sim::servos::{Faults, SimHandle};
+use sorter::sim::servos::memory::MemoryBus;
+use sorter::sim::servos::{SimBus, SimHandle};
 use sorter::trajectory::{Profile, Trajectory};
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
-
-fn config() -> Config {
-    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
-}
-
-fn sim(faults: &str) -> SimHandle {
-    let faults: Faults = faults.parse().unwrap();
-    sorter::sim::arm_bus(&config()).with_faults(faults).spawn().unwrap()
-}
-
-/// The arm's spec, with a reply margin for a loaded machine (tests run side by side on two cores).
-fn spec() -> ArmSpec {
-    ArmSpec { reply_margin: Duration::from_millis(20), ..ArmSpec::from_config(&config()) }
-}
-
-fn connect(sim: &SimHandle) -> Result<Arm<serialport::TTYPort>, ArmError> {
-    let spec = spec();
-    Arm::connect(sim.open(spec.baud).unwrap(), spec)
-}
-
-fn ready(sim: &SimHandle) -> Arm<serialport::TTYPort> {
-    let mut arm = connect(sim).unwrap();
-    arm.configure().unwrap();
-    arm.torque(true).unwrap();
-    arm
-}
+use std::sync::Arc;
+use std::time::Duration;
 
 #[test]
 fn configure_sets_the_servos_up_and_a_move_reaches_its_target() {
-    let sim = sim("");
+    let sim = memory_bus("");
     let mut arm = ready(&sim);
     {
         let bus = sim.lock();
@@ -62,13 +40,13 @@ fn configure_sets_the_servos_up_and_a_move_reaches_its_target() {
     let stop = AtomicBool::new(false);
     let report = arm.move_to(target, &c.motion_limits(), 0.0, &stop).unwrap();
     assert!(report.setpoints > 10);
-    std::thread::sleep(Duration::from_millis(100));
+    settle(&sim);
     let end = arm.read_state().unwrap().joints;
     assert!(end.max_abs_diff(&target) < 0.003, "{:?} vs {:?}", end.to_deg(), target.to_deg());
     let p = c.kinematics().fk(&end).position_mm;
     assert!((p - nalgebra::Vector3::new(200.0, 50.0, 30.0)).norm() < 1.0, "{p}");
     arm.gripper(false).unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    settle(&sim);
     let g = arm.read_state().unwrap().gripper_rad;
     assert!((g - 50f64.to_radians()).abs() < 0.01, "gripper at {} deg", g.to_degrees());
     assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
@@ -76,10 +54,10 @@ fn configure_sets_the_servos_up_and_a_move_reaches_its_target() {
 
 #[test]
 fn a_refused_plan_sends_nothing() {
-    let sim = sim("");
+    let sim = memory_bus("");
     let mut arm = ready(&sim);
     let spec = arm.spec().clone();
-    let logged = |sim: &SimHandle| (11..=14).map(|id| sim.lock().goal_log(id).map_or(0, |l| l.len())).sum::<usize>();
+    let logged = |sim: &MemoryBus| (11..=14).map(|id| sim.lock().goal_log(id).map_or(0, |l| l.len())).sum::<usize>();
     let before = logged(&sim);
     let here = arm.read_state().unwrap().joints;
     // Through q4's limit (the hand tilting back past 114.5 deg).
@@ -109,53 +87,61 @@ fn a_refused_plan_sends_nothing() {
 
 #[test]
 fn a_silent_servo_is_named_at_connect() {
-    let sim = sim("silent=13");
+    let sim = memory_bus("silent=13");
     let e = connect(&sim).err().unwrap();
     let msg = e.to_string();
     assert!(matches!(e, ArmError::Silent { ref missing, .. } if missing == &[13]), "{msg}");
     assert!(msg.contains("servo(s) 13") && msg.contains("found 11, 12, 14, 15"), "{msg}");
 }
 
-/// Streams a 3 s move in a thread while `interfere` acts on the simulator after `after_ms`.
-fn stream_with(faults: &str, after_ms: u64, interfere: impl FnOnce(&SimHandle, &AtomicBool)) -> (ArmError, SimHandle) {
-    let sim = sim(faults);
+/// The 3 s move of the stream tests: from `here` to (40, 20, 10, 30) deg at 100 Hz.
+fn three_second_plan(here: Joints) -> Vec<sorter::trajectory::Setpoint> {
+    let target = Joints::from_deg([40.0, 20.0, 10.0, 30.0]);
+    Trajectory::joint(here, target, Profile::Quintic, &config().motion_limits(), 3.0).sample_at_rate(100.0)
+}
+
+/// Streams the 3 s move while `interfere` acts on the simulator `after_s` of bus time into it (given the stop
+/// flag, as Ctrl-C sets it): the error that ended the stream, the bus, and how long (s of bus time) after the
+/// interference the stream ended.
+fn stream_with(
+    after_s: f64,
+    interfere: impl FnOnce(&mut SimBus, &AtomicBool) + Send + 'static,
+) -> (ArmError, MemoryBus, f64) {
+    let sim = memory_bus("");
     let mut arm = ready(&sim);
     let here = arm.read_state().unwrap().joints;
-    let c = config();
-    let plan =
-        Trajectory::joint(here, Joints::from_deg([40.0, 20.0, 10.0, 30.0]), Profile::Quintic, &c.motion_limits(), 3.0)
-            .sample_at_rate(100.0);
-    let stop = AtomicBool::new(false);
-    let err = std::thread::scope(|s| {
-        let h = s.spawn(|| arm.stream(&plan, &stop));
-        std::thread::sleep(Duration::from_millis(after_ms));
-        interfere(&sim, &stop);
-        h.join().unwrap().unwrap_err()
-    });
-    (err, sim)
+    let plan = three_second_plan(here);
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = Arc::clone(&stop);
+    let at_s = sim.now_s() + after_s;
+    sim.at(at_s, move |bus| interfere(bus, &flag));
+    let err = arm.stream(&plan, &stop).unwrap_err();
+    let ended_after_s = sim.now_s() - at_s;
+    (err, sim, ended_after_s)
 }
 
 #[test]
 fn an_alert_stops_the_move_with_the_decoded_hardware_error() {
-    let (e, _sim) = stream_with("", 200, |sim, _| sim.lock().servo_mut(12).unwrap().inject_hardware_error(0x04));
+    let (e, _sim, _) = stream_with(0.2, |bus, _| bus.servo_mut(12).unwrap().inject_hardware_error(0x04));
     assert!(matches!(e, ArmError::Hardware { id: 12, .. }), "{e}");
     assert!(e.to_string().contains("overheating"), "{e}");
 }
 
 #[test]
 fn a_lost_reply_stops_the_move_naming_the_servo() {
-    let start = Instant::now();
-    let (e, _sim) = stream_with("", 200, |sim, _| sim.lock().faults_mut().silent.push(14));
+    let (e, _sim, ended_after_s) = stream_with(0.2, |bus, _| bus.faults_mut().silent.push(14));
     assert!(matches!(e, ArmError::Bus(BusError::NoStatus { ref ids, .. }) if ids == &[14]), "{e}");
     assert!(e.to_string().contains("servo 14"), "{e}");
-    assert!(start.elapsed() < Duration::from_secs(2), "stopped only after {:?}", start.elapsed());
+    // At once, not at the move's end 2.8 s later: after the state read and its 8 retries, and the attempt (with
+    // its retries) to turn servo 14's watchdog off again, some 0.1 s of reply timeouts.
+    assert!(ended_after_s < 0.25, "stopped {ended_after_s:.3} s after servo 14 fell silent");
 }
 
 #[test]
 fn ctrl_c_stops_streaming_and_holds_position() {
-    let (e, sim) = stream_with("", 1500, |_, stop| stop.store(true, Ordering::Relaxed));
+    let (e, sim, _) = stream_with(1.5, |_, stop| stop.store(true, Ordering::Relaxed));
     assert!(matches!(e, ArmError::Interrupted), "{e}");
-    std::thread::sleep(Duration::from_millis(200));
+    settle(&sim);
     let bus = sim.lock();
     for id in 11..=14 {
         let s = bus.servo(id).unwrap();
@@ -170,8 +156,7 @@ fn ctrl_c_stops_streaming_and_holds_position() {
 
 #[test]
 fn a_blocked_joint_stops_on_the_following_error() {
-    let (e, _sim) = stream_with("", 200, |sim, _| {
-        let mut bus = sim.lock();
+    let (e, _sim, _) = stream_with(0.2, |bus, _| {
         let s = bus.servo_mut(11).unwrap();
         let here = s.position().round() as i32;
         s.set_obstacle(Some(here + 5));
@@ -182,7 +167,7 @@ fn a_blocked_joint_stops_on_the_following_error() {
 
 #[test]
 fn eeprom_changes_with_torque_on_are_refused_not_forced() {
-    let sim = sim("");
+    let sim = memory_bus("");
     let mut arm = connect(&sim).unwrap();
     arm.torque(true).unwrap();
     let e = arm.configure().unwrap_err();
@@ -193,11 +178,10 @@ fn eeprom_changes_with_torque_on_are_refused_not_forced() {
 
 #[test]
 fn a_thirty_second_stream_survives_one_percent_corruption_both_ways() {
-    let sim = sim("corrupt=0.01,seed=11");
+    let sim = memory_bus("corrupt=0.01,seed=11");
     // The config's own reply margin: retries must be quick enough that the Bus Watchdog (100 ms) keeps hearing
     // valid instructions while a third of the packets arrive corrupted.
-    let spec = ArmSpec::from_config(&config());
-    let mut arm = Arm::connect(sim.open(spec.baud).unwrap(), spec).unwrap();
+    let mut arm = connect(&sim).unwrap();
     // At 1% per byte a 94-byte cycle fails more often than not: allow retries enough for the odd bad run.
     arm.client_mut().config_mut().read_retries = 12;
     arm.configure().unwrap();
@@ -221,7 +205,7 @@ fn a_thirty_second_stream_survives_one_percent_corruption_both_ways() {
 
 #[test]
 fn a_refused_setpoint_that_is_not_a_number_never_reaches_the_wire() {
-    let spec = spec();
+    let spec = ArmSpec::from_config(&config());
     let here = Joints::default();
     let bad = sorter::trajectory::Setpoint { t_s: 0.0, joints: Joints([f64::NAN, 0.0, 0.0, 0.0]), velocity: here };
     let e = check_setpoints(&spec, &here, &[bad], 100.0).unwrap_err();
@@ -230,10 +214,10 @@ fn a_refused_setpoint_that_is_not_a_number_never_reaches_the_wire() {
 
 #[test]
 fn the_bench_changes_no_goal_not_even_a_closed_grip() {
-    let sim = sim("");
+    let sim = memory_bus("");
     let mut arm = ready(&sim);
     arm.gripper(false).unwrap();
-    let goals = |sim: &SimHandle| (11..=15).map(|id| sim.lock().servo(id).unwrap().goal()).collect::<Vec<_>>();
+    let goals = |sim: &MemoryBus| (11..=15).map(|id| sim.lock().servo(id).unwrap().goal()).collect::<Vec<_>>();
     let before = goals(&sim);
     let r = arm.bench(200).unwrap();
     assert_eq!(r.cycles, 200);
@@ -242,9 +226,58 @@ fn the_bench_changes_no_goal_not_even_a_closed_grip() {
 
 #[test]
 fn a_fired_bus_watchdog_is_named_not_mistaken_for_a_blocked_joint() {
-    let (e, _sim) = stream_with("", 300, |sim, _| {
-        sim.lock().servo_mut(11).unwrap().put(&ct::BUS_WATCHDOG, i64::from(ct::BUS_WATCHDOG_ERROR));
+    let (e, _sim, _) = stream_with(0.3, |bus, _| {
+        bus.servo_mut(11).unwrap().put(&ct::BUS_WATCHDOG, i64::from(ct::BUS_WATCHDOG_ERROR));
     });
     assert!(matches!(e, ArmError::WatchdogFired { id: 11, .. }), "{e}");
     assert!(e.to_string().contains("Bus Watchdog fired"), "{e}");
+}
+
+/// The shipped config's simulated arm behind a real pseudo-terminal, and the arm on it, configured, torque on,
+/// with a reply margin for a loaded machine (tests run side by side on two cores).
+fn pty_arm() -> (SimHandle, Arm<serialport::TTYPort>) {
+    let sim = sorter::sim::arm_bus(&config()).spawn().unwrap();
+    let spec = ArmSpec { reply_margin: Duration::from_millis(20), ..ArmSpec::from_config(&config()) };
+    let mut arm = Arm::connect(sim.open(spec.baud).unwrap(), spec).unwrap();
+    arm.configure().unwrap();
+    arm.torque(true).unwrap();
+    (sim, arm)
+}
+
+/// The real serial stack in real time: a streamed move reaches its target with no safety violation.
+#[test]
+fn pty_realtime_a_streamed_move_reaches_its_target() {
+    let (sim, mut arm) = pty_arm();
+    let here = arm.read_state().unwrap().joints;
+    let plan = three_second_plan(here);
+    let target = plan.last().unwrap().joints;
+    let report = arm.stream(&plan, &AtomicBool::new(false)).unwrap();
+    assert_eq!(report.setpoints, plan.len());
+    common::wait_for("the joints to stop", Duration::from_secs(10), || {
+        let bus = sim.lock();
+        (11..=14).all(|id| !bus.servo(id).unwrap().moving())
+    });
+    let end = arm.read_state().unwrap().joints;
+    assert!(end.max_abs_diff(&target) < 0.003, "{:?} vs {:?}", end.to_deg(), target.to_deg());
+    assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
+}
+
+/// The real serial stack in real time: a servo that falls silent mid-stream stops the move, named.
+#[test]
+fn pty_realtime_a_lost_reply_stops_the_move_naming_the_servo() {
+    let (sim, mut arm) = pty_arm();
+    let here = arm.read_state().unwrap().joints;
+    let plan = three_second_plan(here);
+    let err = std::thread::scope(|s| {
+        let streaming = s.spawn(|| arm.stream(&plan, &AtomicBool::new(false)));
+        common::wait_for("the stream to start", Duration::from_secs(10), || {
+            sim.lock().goal_log(11).is_some_and(|log| log.len() > 5)
+        });
+        sim.lock().faults_mut().silent.push(14);
+        streaming.join().unwrap().unwrap_err()
+    });
+    assert!(matches!(err, ArmError::Bus(BusError::NoStatus { ref ids, .. }) if ids == &[14]), "{err}");
+    // Stopped well before the move's end: the servos were not sent the whole plan.
+    let sent = sim.lock().goal_log(11).unwrap().len();
+    assert!(sent < plan.len(), "{sent} of {} goals sent", plan.len());
 }

@@ -1,27 +1,29 @@
-//! The client against the simulated bus over a real pseudo-terminal.
+//! The client against the simulated bus: its logic on an in-memory line on the bus's simulated clock (exact
+//! timeouts, repeatable faults), and the real serial stack on a pseudo-terminal in the `pty_` tests.
+
+mod common;
 
 use std::time::{Duration, Instant};
 
 use serialport::TTYPort;
 use sorter::dynamixel::control_table as ct;
 use sorter::dynamixel::packet::{ErrorCode, FactoryReset};
-use sorter::dynamixel::{Client, ClientConfig, Error};
+use sorter::dynamixel::{Client, ClientConfig, Error, Transport};
+use sorter::sim::servos::memory::{MemoryBus, MemoryLink};
 use sorter::sim::servos::{SimBus, SimHandle};
 
 const ARM: [u8; 5] = [11, 12, 13, 14, 15];
 
-fn start(bus: SimBus, config: ClientConfig) -> (SimHandle, Client<TTYPort>) {
-    let sim = bus.spawn().expect("spawn the simulated bus");
-    let port = sim.open(config.baud).expect("open the pty");
-    (sim, Client::new(port, config))
+/// `bus` on an in-memory line, and a client over it with `config`.
+fn start(bus: SimBus, config: ClientConfig) -> (MemoryBus, Client<MemoryLink>) {
+    let bus = MemoryBus::new(bus);
+    let link = bus.open(config.baud);
+    (bus, Client::new(link, config))
 }
 
-/// The arm at factory settings. The margin is wider than the default 3 ms: on a loaded
-/// two-core test runner a pty thread's scheduling jitter exceeds a USB adapter's latency, and
-/// these tests are about behaviour, not timing (the timing tests set their own).
-fn arm() -> (SimHandle, Client<TTYPort>) {
-    let margin = Duration::from_millis(20);
-    start(SimBus::default(), ClientConfig { margin, ..ClientConfig::default() })
+/// The arm at factory settings, the client at its defaults.
+fn arm() -> (MemoryBus, Client<MemoryLink>) {
+    start(SimBus::default(), ClientConfig::default())
 }
 
 #[test]
@@ -46,19 +48,20 @@ fn ping_scan_read_write() {
     let servo = s.servo(12).unwrap();
     assert_eq!((servo.get(&ct::LED), servo.get(&ct::PROFILE_VELOCITY)), (1, 77));
     drop(s);
-    // The pty path is a real device node; the timeout is computed, not a flat pad.
-    assert!(sim.path().starts_with("/dev/"));
-    // 14 bytes out, 15 back (+1 worst-case stuffing) at 10 bits/byte at 1 Mbps = 300 us,
-    // + 500 us return delay, + the margin.
+    // The timeout is computed, not a flat pad: 14 bytes out, 15 back (+1 worst-case stuffing) at 10 bits/byte at
+    // 1 Mbps = 300 us, + 500 us return delay, + the margin.
     let t = c.reply_timeout(14, 1, 4) - c.config().margin;
     assert_eq!(t, Duration::from_micros(300 + 500));
     assert!(c.stats().transactions >= 10);
-    sim.stop();
+    // On the bus clock a read takes its wire time and the return delay: 14 bytes out, 15 back, 500 us.
+    let t0 = sim.now_s();
+    c.read_u32(11, ct::PRESENT_POSITION.address).unwrap();
+    assert!((sim.now_s() - t0 - 790e-6).abs() < 1e-6, "{} us", (sim.now_s() - t0) * 1e6);
 }
 
 #[test]
 fn reg_write_action_reboot_factory_reset_clear() {
-    let (sim, mut c) = arm();
+    let (_sim, mut c) = arm();
     c.reg_write(11, ct::LED.address, &[1]).unwrap();
     assert_eq!(c.read_u8(11, ct::REGISTERED_INSTRUCTION.address).unwrap(), 1);
     assert_eq!(c.read_u8(11, ct::LED.address).unwrap(), 0);
@@ -74,40 +77,49 @@ fn reg_write_action_reboot_factory_reset_clear() {
         Err(Error::Servo { id: 12, code: ErrorCode::Instruction, .. }) => {}
         other => panic!("{other:?}"),
     }
-    drop(sim);
+}
+
+/// A condition on the simulator's truth.
+type Truth<'a> = &'a dyn Fn(&SimBus) -> bool;
+
+/// Sync and bulk writes reach the servos (they move to the goals written) and sync and bulk reads bring back what
+/// was asked, in the order asked. `wait` waits until a condition on the simulator's truth holds.
+fn sync_and_bulk<T: Transport>(c: &mut Client<T>, wait: &dyn Fn(Truth<'_>)) {
+    let at =
+        |id: u8, counts: i32| move |b: &SimBus| b.servo(id).unwrap().get(&ct::PRESENT_POSITION) == i64::from(counts);
+    c.write(0xFE, ct::RETURN_DELAY_TIME.address, &[0]).unwrap();
+    c.config_mut().return_delay = Duration::ZERO;
+    c.sync_write(ct::TORQUE_ENABLE.address, 1, &ARM.map(|id| (id, [1u8]))).unwrap();
+    c.sync_write_i32(116, &[(11, 2100), (12, 2000), (13, 2048), (14, 1900), (15, 2300)]).unwrap();
+    wait(&|b| at(11, 2100)(b) && at(12, 2000)(b) && at(14, 1900)(b) && at(15, 2300)(b));
+    assert_eq!(c.sync_read_i32(132, &[15, 11, 14]).unwrap(), [2300, 2100, 1900]);
+    let raw = c.sync_read(116, 4, &ARM).unwrap();
+    assert_eq!(raw[1], 2000u32.to_le_bytes());
+    c.bulk_write(&[(11, 65, &[1][..]), (13, 116, &2500i32.to_le_bytes()[..])]).unwrap();
+    wait(&|b| at(13, 2500)(b));
+    let got = c.bulk_read(&[(13, 132, 4), (11, 65, 1), (12, 0, 2)]).unwrap();
+    assert_eq!(got, [2500u32.to_le_bytes().to_vec(), vec![1], vec![0xFC, 0x03]]);
+    assert!(matches!(c.sync_write(116, 4, &[(11, [0u8; 2])]), Err(Error::InvalidArgument(_))));
 }
 
 #[test]
 fn sync_and_bulk_transfers() {
     let (sim, mut c) = arm();
-    c.write(0xFE, ct::RETURN_DELAY_TIME.address, &[0]).unwrap();
-    c.config_mut().return_delay = Duration::ZERO;
-    c.sync_write(ct::TORQUE_ENABLE.address, 1, &ARM.map(|id| (id, [1u8]))).unwrap();
-    c.sync_write_i32(116, &[(11, 2100), (12, 2000), (13, 2048), (14, 1900), (15, 2300)]).unwrap();
-    std::thread::sleep(Duration::from_millis(300));
-    assert_eq!(c.sync_read_i32(132, &[15, 11, 14]).unwrap(), [2300, 2100, 1900]);
-    let raw = c.sync_read(116, 4, &ARM).unwrap();
-    assert_eq!(raw[1], 2000u32.to_le_bytes());
-    c.bulk_write(&[(11, 65, &[1][..]), (13, 116, &2500i32.to_le_bytes()[..])]).unwrap();
-    std::thread::sleep(Duration::from_millis(300));
-    let got = c.bulk_read(&[(13, 132, 4), (11, 65, 1), (12, 0, 2)]).unwrap();
-    assert_eq!(got, [2500u32.to_le_bytes().to_vec(), vec![1], vec![0xFC, 0x03]]);
-    assert!(matches!(c.sync_write(116, 4, &[(11, [0u8; 2])]), Err(Error::InvalidArgument(_))));
-    drop(sim);
+    sync_and_bulk(&mut c, &|done| assert!(sim.run_until(Duration::from_secs(2), done), "not reached in 2 s"));
 }
 
 #[test]
 fn a_silent_servo_is_named_within_the_computed_timeout() {
     let bus = SimBus::default().with_faults("silent=13".parse().unwrap());
-    // A wider margin than the default keeps the test honest on a loaded two-core runner.
-    let margin = Duration::from_millis(10);
-    let (sim, mut c) = start(bus, ClientConfig { read_retries: 0, margin, ..ClientConfig::default() });
-    let timeout = c.reply_timeout(19, 5, 20);
-    let t0 = Instant::now();
+    let (sim, mut c) = start(bus, ClientConfig { read_retries: 0, ..ClientConfig::default() });
+    let timeout = c.reply_timeout(19, 5, 20).as_secs_f64();
+    // The sync read's 19 bytes take 190 us on the wire; every status 15 bytes (150 us) after a 500 us delay.
+    let (tx, status) = (190e-6, 650e-6);
+    let t0 = sim.now_s();
     let err = c.sync_read_i32(132, &ARM).unwrap_err();
-    let elapsed = t0.elapsed();
-    // Replies come in order, so 14's status already proves 13 silent: no need to wait it out.
-    assert!(elapsed < timeout + Duration::from_millis(40), "{elapsed:?} vs {timeout:?}");
+    let elapsed = sim.now_s() - t0;
+    // Replies come in order, so 14's status already proves 13 silent: the wait ends with 15's, not the timeout.
+    assert!((elapsed - (tx + 4.0 * status)).abs() < 1e-6, "{elapsed} s vs timeout {timeout} s");
     assert!(matches!(&err, Error::NoStatus { ids, .. } if ids == &[13]), "{err:?}");
     let text = err.to_string();
     assert!(
@@ -115,21 +127,21 @@ fn a_silent_servo_is_named_within_the_computed_timeout() {
             && text.ends_with("ms (sync read of 4 bytes at 132 from ids [11, 12, 13, 14, 15])"),
         "{text}"
     );
-    // Silent last in line: the whole computed timeout passes, and not much more.
-    let t0 = Instant::now();
+    // Silent last in line: the whole computed timeout passes, and no more.
+    let t0 = sim.now_s();
     let err = c.sync_read_i32(132, &[11, 12, 14, 15, 13]).unwrap_err();
-    let elapsed = t0.elapsed();
-    assert!(elapsed >= timeout && elapsed < timeout + Duration::from_millis(40), "{elapsed:?} vs {timeout:?}");
-    assert!(err.to_string().starts_with("no status from servo 13 within 13.5 ms"), "{err}");
-    // With retries, only the silent servo is asked again; still named; retries counted.
+    let elapsed = sim.now_s() - t0;
+    assert!((elapsed - (tx + timeout)).abs() < 1e-6, "{elapsed} s vs timeout {timeout} s");
+    assert!(err.to_string().starts_with("no status from servo 13 within 6.5 ms"), "{err}");
+    // With retries, only the silent servo is asked again; still named; retries counted; three timeouts in all.
     c.config_mut().read_retries = 2;
-    let t0 = Instant::now();
+    let t0 = sim.now_s();
     let err = c.read_u8(13, 65).unwrap_err();
-    assert!(t0.elapsed() < 3 * c.reply_timeout(14, 1, 1) + Duration::from_millis(50));
+    let one = c.reply_timeout(14, 1, 1).as_secs_f64() + 140e-6;
+    assert!((sim.now_s() - t0 - 3.0 * one).abs() < 1e-6, "{} s vs 3 x {one} s", sim.now_s() - t0);
     assert!(err.to_string().contains("servo 13"), "{err}");
     assert_eq!(c.stats().retries, 2);
     assert!(c.ping(12).is_ok());
-    drop(sim);
 }
 
 #[test]
@@ -153,7 +165,6 @@ fn servo_errors_are_typed_and_named() {
     c.reboot(14).unwrap();
     assert_eq!(c.hardware_errors(14).unwrap(), ct::HardwareErrors(0));
     assert_eq!(c.sync_read_i32(132, &ARM).unwrap().len(), 5);
-    drop(sim);
 }
 
 #[test]
@@ -168,11 +179,11 @@ fn streaming_through_a_corrupting_line_succeeds_with_retries() {
     while c.sync_read(64, 1, &ARM).map(|v| v.iter().any(|b| b[0] == 0)).unwrap_or(true) {
         c.sync_write(64, 1, &ARM.map(|id| (id, [1u8]))).unwrap();
     }
-    let t0 = Instant::now();
+    let t0 = sim.now_s();
     let mut last = Vec::new();
     for _ in 0..2000 {
         // A slow sine on every joint: under 1 rad/s, inside every limit.
-        let t = t0.elapsed().as_secs_f64();
+        let t = sim.now_s() - t0;
         let goal = 2048 + (300.0 * (2.0 * t).sin()) as i32;
         c.sync_write_i32(116, &ARM.map(|id| (id, goal))).unwrap();
         last = c.sync_read_i32(132, &ARM).expect("sync read with retries");
@@ -180,7 +191,7 @@ fn streaming_through_a_corrupting_line_succeeds_with_retries() {
     let stats = c.stats();
     let s = sim.lock();
     let faults = s.fault_stats();
-    println!("{stats:?} {faults:?} in {:?}", t0.elapsed());
+    println!("{stats:?} {faults:?} in {:.2} s of bus time", s.now() - t0);
     assert!(faults.corrupted > 500, "{faults:?}");
     assert!(stats.retries > 100, "{stats:?}");
     assert!(stats.frame_errors > 0, "{stats:?}");
@@ -210,4 +221,41 @@ fn late_replies_from_a_timed_out_attempt_do_not_fail_the_retry() {
     let stats = c.stats();
     eprintln!("{stats:?}");
     assert!(stats.timeouts > 10 && stats.stragglers > 10, "{stats:?}");
+}
+
+/// The simulated arm behind a real pseudo-terminal, and a client on it with a margin for a loaded machine.
+fn pty_arm(bus: SimBus) -> (SimHandle, Client<TTYPort>) {
+    let config = ClientConfig { margin: Duration::from_millis(20), ..ClientConfig::default() };
+    let sim = bus.spawn().expect("spawn the simulated bus");
+    let port = sim.open(config.baud).expect("open the pty");
+    (sim, Client::new(port, config))
+}
+
+/// The real serial stack: ping, scan, reads and writes, sync and bulk transfers through a pseudo-terminal.
+#[test]
+fn pty_ping_read_write_and_sync_through_a_real_serial_port() {
+    let (sim, mut c) = pty_arm(SimBus::default());
+    assert!(sim.path().starts_with("/dev/"), "{}", sim.path());
+    assert_eq!(c.ping(13).unwrap().model, 1020);
+    assert_eq!(c.scan().unwrap().iter().map(|p| p.id).collect::<Vec<_>>(), ARM);
+    assert_eq!(c.read_u32(11, ct::PRESENT_POSITION.address).unwrap(), 2048);
+    c.write_u16(12, ct::POSITION_P_GAIN.address, 640).unwrap();
+    assert_eq!(c.read_u16(12, ct::POSITION_P_GAIN.address).unwrap(), 640);
+    sync_and_bulk(&mut c, &|done| common::wait_for("the goals", Duration::from_secs(10), || done(&sim.lock())));
+    sim.stop();
+}
+
+/// The real serial stack in real time: a silent servo is named once the computed timeout has passed (and not
+/// much later: the margin is generous for a loaded machine).
+#[test]
+fn pty_realtime_a_lost_reply_is_named_after_the_computed_timeout() {
+    let (_sim, mut c) = pty_arm(SimBus::default().with_faults("silent=13".parse().unwrap()));
+    c.config_mut().read_retries = 0;
+    let timeout = c.reply_timeout(14, 1, 1);
+    let t0 = Instant::now();
+    let err = c.read_u8(13, 65).unwrap_err();
+    let elapsed = t0.elapsed();
+    assert!(matches!(&err, Error::NoStatus { ids, .. } if ids == &[13]), "{err:?}");
+    assert!(elapsed >= timeout && elapsed < timeout + Duration::from_secs(1), "{elapsed:?} vs {timeout:?}");
+    assert!(c.ping(12).is_ok());
 }

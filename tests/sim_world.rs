@@ -1,41 +1,25 @@
-//! The simulated world and the running simulated cell, driven through the real arm driver over the cell's
-//! pseudo-terminal on the real clock: grasping (balls, a turned cube, nothing), carrying, dropping into a bin, onto
-//! the board and onto the floor, scenario appearances and pushes, and photographs of the cell.
+//! The simulated world and the running simulated cell. The world's physics (grasping balls, a turned cube and
+//! nothing; carrying; dropping into a bin, onto the board and onto the floor; appearances and pushes) driven through
+//! the real arm driver on an in-memory line, stepped against the servos on the bus's simulated clock; the running
+//! cell (its world stepped on the real clock behind a pseudo-terminal) for its pushes and its photographs.
 
+mod common;
+
+use common::{config, ready, settle, SimWorld};
 use nalgebra::{Point2, Point3, Rotation2, Vector2};
 use opencv::core::{Vec3b, CV_8UC3};
 use opencv::prelude::*;
-use sorter::arm::{open_port, Arm, ArmSpec, ArmState};
-use sorter::config::Config;
+use sorter::arm::{Arm, ArmState};
 use sorter::kinematics::Pose;
 use sorter::sim::cell::SimCell;
 use sorter::sim::photos::{self, Lens};
 use sorter::sim::render::CellRenderer;
 use sorter::sim::scenario::{Kind, Scenario, ScenarioObject};
+use sorter::sim::servos::memory::{MemoryBus, MemoryLink};
 use sorter::sim::servos::Faults;
 use sorter::sim::world::{gripper_angle_rad, gripper_opening_mm, width_across_mm, World};
-use std::path::Path;
 use std::sync::atomic::AtomicBool;
-use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 use std::time::Duration;
-
-type Port = serialport::TTYPort;
-
-fn config() -> Config {
-    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
-}
-
-/// Tests that stream to the servos share the machine; the photograph test (whose renderer keeps both cores busy
-/// for most of a second) runs alone, so that it cannot starve their servo threads past the drivers' reply timeouts.
-static MACHINE: RwLock<()> = RwLock::new(());
-
-fn shared_machine() -> RwLockReadGuard<'static, ()> {
-    MACHINE.read().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-
-fn whole_machine() -> RwLockWriteGuard<'static, ()> {
-    MACHINE.write().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
 
 fn ball(color: &str, board_mm: [f64; 2]) -> ScenarioObject {
     ScenarioObject {
@@ -50,46 +34,37 @@ fn ball(color: &str, board_mm: [f64; 2]) -> ScenarioObject {
     }
 }
 
-/// A cell of `objects` and the arm on it, configured, torque on.
-fn cell_and_arm(objects: Vec<ScenarioObject>) -> (SimCell, Arm<Port>) {
-    let c = config();
-    let cell = SimCell::start(&c, &Scenario { objects }, Faults::default()).unwrap();
-    // A reply margin for a loaded machine (tests run side by side on two cores).
-    let spec = ArmSpec { reply_margin: Duration::from_millis(20), ..ArmSpec::from_config(&c) };
-    let mut arm = Arm::connect(open_port(cell.path(), spec.baud).unwrap(), spec).unwrap();
-    arm.configure().unwrap();
-    arm.torque(true).unwrap();
-    (cell, arm)
-}
-
-fn settle(ms: u64) {
-    std::thread::sleep(Duration::from_millis(ms));
+/// The world of `objects` on the bus clock and the arm on it, configured, torque on.
+fn world_and_arm(objects: Vec<ScenarioObject>) -> (SimWorld, Arm<MemoryLink>) {
+    let world = SimWorld::start(&Scenario { objects });
+    let arm = ready(&world.bus);
+    (world, arm)
 }
 
 /// Moves the grasp point to (x, y, z) with the hand pointing down and waits for the servos to settle.
-fn go(arm: &mut Arm<Port>, x: f64, y: f64, z: f64) {
+fn go(arm: &mut Arm<MemoryLink>, x: f64, y: f64, z: f64) {
     let c = config();
     let here = arm.read_state().unwrap().joints;
     let q = c.kinematics().ik(&Pose::new(x, y, z, 90.0), &here).unwrap();
     arm.move_to(q, &c.motion_limits(), 0.0, &AtomicBool::new(false)).unwrap();
-    settle(60);
+    settle(arm.client_mut().transport_mut().bus());
 }
 
-/// Opens or closes the gripper and waits until it has stopped (85 deg takes about 0.25 s).
-fn grip(arm: &mut Arm<Port>, open: bool) -> ArmState {
+/// Opens or closes the gripper and waits until it has stopped (on an object, or at its goal).
+fn grip(arm: &mut Arm<MemoryLink>, open: bool) -> ArmState {
     arm.gripper(open).unwrap();
-    settle(500);
+    settle(arm.client_mut().transport_mut().bus());
     arm.read_state().unwrap()
 }
 
 /// Where FK puts the grasp point for the arm's present joints.
-fn grasp_point(arm: &mut Arm<Port>) -> Point3<f64> {
+fn grasp_point(arm: &mut Arm<MemoryLink>) -> Point3<f64> {
     let q = arm.read_state().unwrap().joints;
     Point3::from(config().kinematics().fk(&q).position_mm)
 }
 
 /// Picks the object centred at `center` (from 40 mm above) and lifts it 50 mm; the gripper state when closed.
-fn pick(arm: &mut Arm<Port>, center: &Point3<f64>) -> ArmState {
+fn pick(arm: &mut Arm<MemoryLink>, center: &Point3<f64>) -> ArmState {
     go(arm, center.x, center.y, center.z + 40.0);
     grip(arm, true);
     go(arm, center.x, center.y, center.z);
@@ -98,16 +73,23 @@ fn pick(arm: &mut Arm<Port>, center: &Point3<f64>) -> ArmState {
     closed
 }
 
-fn final_place(cell: &SimCell, id: usize) -> String {
-    cell.objects()[id].final_place.clone()
+fn final_place(world: &SimWorld, id: usize) -> String {
+    world.world().objects()[id].final_place.clone()
+}
+
+fn position_mm(world: &SimWorld, id: usize) -> Option<Point3<f64>> {
+    world.world().position_mm(id)
+}
+
+fn violations(bus: &MemoryBus) -> Vec<String> {
+    bus.lock().violations().iter().map(|v| v.text.clone()).collect()
 }
 
 #[test]
 fn a_ball_is_grasped_at_its_width_carried_and_dropped_into_its_bin() {
-    let _machine = shared_machine();
     let c = config();
-    let (cell, mut arm) = cell_and_arm(vec![ball("red", [100.0, 50.0])]);
-    let center = cell.position_mm(0).unwrap();
+    let (world, mut arm) = world_and_arm(vec![ball("red", [100.0, 50.0])]);
+    let center = position_mm(&world, 0).unwrap();
     // Board (100, 50) is robot (113 + 50, -83 + 100); the ball rests with its centre at its radius.
     assert!((center - Point3::new(163.0, 17.0, 10.0)).norm() < 1e-9, "{center}");
     go(&mut arm, center.x, center.y, center.z + 40.0);
@@ -119,74 +101,71 @@ fn a_ball_is_grasped_at_its_width_carried_and_dropped_into_its_bin() {
     assert!((deg - 15.0).abs() < 3.0, "gripper stopped at {deg:.2} deg, not near 15 deg");
     let limit = c.gripper.current_limit_ma;
     assert!((closed.gripper_current_ma - limit).abs() < 0.05 * limit, "{} mA", closed.gripper_current_ma);
-    assert_eq!(final_place(&cell, 0), "gripper");
+    assert_eq!(final_place(&world, 0), "gripper");
 
     go(&mut arm, center.x, center.y, 60.0);
     let tool = grasp_point(&mut arm);
-    let held = cell.position_mm(0).unwrap();
+    let held = position_mm(&world, 0).unwrap();
     assert!((held - tool).norm() < 1.0, "held ball at {held}, grasp point at {tool}");
     assert!((held.z - 60.0).abs() < 1.0, "lifted to {held}");
 
     let [x, y, z] = c.bins["red"].position_mm;
     go(&mut arm, x, y, z);
-    let held = cell.position_mm(0).unwrap();
+    let held = position_mm(&world, 0).unwrap();
     assert!((held.xy() - Point2::new(x, y)).norm() < 1.0, "over the bin at {held}");
     let opened = grip(&mut arm, true);
     assert!(opened.gripper_rad.to_degrees() < -30.0, "{}", opened.gripper_rad.to_degrees());
-    let truth = &cell.objects()[0];
+    let truth = &world.world().objects()[0];
     assert_eq!(truth.final_place, "bin:red");
     assert_eq!((truth.expected_bin.as_str(), truth.was_held, truth.position_mm), ("red", true, None));
     let binned = truth.binned_at_s.unwrap();
-    assert!(binned > 0.0 && binned < cell.now_s());
-    assert_eq!(cell.violations(), Vec::<String>::new());
+    assert!(binned > 0.0 && binned < world.bus.now_s());
+    assert_eq!(violations(&world.bus), Vec::<String>::new());
     let json = serde_json::to_value(truth).unwrap();
     assert_eq!((json["final"].as_str(), json["kind"].as_str()), (Some("bin:red"), Some("ball")));
-    cell.stop();
 }
 
 #[test]
 fn closing_on_nothing_holds_nothing_and_drops_land_on_the_board_or_the_floor() {
-    let _machine = shared_machine();
-    let (cell, mut arm) = cell_and_arm(vec![ball("orange", [100.0, 50.0])]);
+    let (world, mut arm) = world_and_arm(vec![ball("orange", [100.0, 50.0])]);
     let closed = grip(&mut arm, false);
     let deg = closed.gripper_rad.to_degrees();
     assert!((deg - 50.0).abs() < 2.0, "closed on nothing at {deg:.2} deg");
     assert!((gripper_opening_mm(closed.gripper_rad) - 6.0).abs() < 1.0);
-    let truth = &cell.objects()[0];
+    let truth = &world.world().objects()[0];
     assert_eq!((truth.final_place.as_str(), truth.was_held), ("board", false));
     grip(&mut arm, true);
 
     // Onto the board, 40 mm off (robot (180, -40) is board (43, 67)), dropped from 20 mm up.
-    pick(&mut arm, &cell.position_mm(0).unwrap());
-    assert_eq!(final_place(&cell, 0), "gripper");
+    pick(&mut arm, &position_mm(&world, 0).unwrap());
+    assert_eq!(final_place(&world, 0), "gripper");
     go(&mut arm, 180.0, -40.0, 30.0);
     let release = grasp_point(&mut arm);
     grip(&mut arm, true);
-    assert_eq!(final_place(&cell, 0), "board");
-    let landed = cell.position_mm(0).unwrap();
+    assert_eq!(final_place(&world, 0), "board");
+    let landed = position_mm(&world, 0).unwrap();
     let under = Point3::new(release.x, release.y, 10.0);
     assert!((landed - under).norm() < 1.0, "landed at {landed}, released over {release}");
     assert!((landed.xy() - Point2::new(180.0, -40.0)).norm() < 2.0, "{landed}");
-    settle(300);
-    assert_eq!(cell.position_mm(0), Some(landed), "a dropped ball stays put");
+    world.bus.advance(Duration::from_millis(300));
+    assert_eq!(position_mm(&world, 0), Some(landed), "a dropped ball stays put");
 
     // Beside the base: off the board (robot x >= 63 mm) and 107 mm from the nearest bin.
     pick(&mut arm, &landed);
     go(&mut arm, 40.0, -100.0, 40.0);
     grip(&mut arm, true);
-    let truth = &cell.objects()[0];
+    let truth = &world.world().objects()[0];
     assert_eq!((truth.final_place.as_str(), truth.position_mm, truth.binned_at_s), ("floor", None, None));
-    assert_eq!(cell.violations(), Vec::<String>::new());
+    assert_eq!(violations(&world.bus), Vec::<String>::new());
 }
 
 #[test]
 fn a_turned_cube_stops_the_fingers_at_its_width_across_them() {
-    let _machine = shared_machine();
     // Cubes lie at 0.35 rad per scenario index: the cube is object 1.
     let mut cube = ball("green", [100.0, 50.0]);
     cube.kind = Kind::Cube;
-    let (cell, mut arm) = cell_and_arm(vec![ball("red", [200.0, 100.0]), cube]);
-    let center = cell.position_mm(1).unwrap();
+    let (world, mut arm) = world_and_arm(vec![ball("red", [200.0, 100.0]), cube]);
+    let center = position_mm(&world, 1).unwrap();
     assert!((center - Point3::new(163.0, 17.0, 10.0)).norm() < 1e-9, "{center}");
     let closed = pick(&mut arm, &center);
     let deg = closed.gripper_rad.to_degrees();
@@ -209,19 +188,23 @@ fn a_turned_cube_stops_the_fingers_at_its_width_across_them() {
         assert!((deg - predicted).abs() < 2.0, "stopped at {deg:.2} deg, {what} predicts {predicted:.2} deg");
     }
     assert!((deg - 15.0).abs() > 8.0, "not stopped as if the cube were 20 mm across: {deg:.2} deg");
-    assert_eq!(final_place(&cell, 1), "gripper");
-    assert_eq!(final_place(&cell, 0), "board");
+    assert_eq!(final_place(&world, 1), "gripper");
+    assert_eq!(final_place(&world, 0), "board");
+}
+
+/// A ball pushed along board +y at 35 mm/s from 0.3 s on, from board (150, 25) to (150, 100).
+fn pushed_ball() -> ScenarioObject {
+    let mut pushed = ball("yellow", [150.0, 25.0]);
+    (pushed.path_mm, pushed.speed_mm_s, pushed.move_after_s) = (vec![[150.0, 25.0], [150.0, 100.0]], 35.0, 0.3);
+    pushed
 }
 
 #[test]
 fn objects_appear_on_time_and_are_pushed_at_their_speed() {
-    let _machine = shared_machine();
     let c = config();
     let mut late = ball("red", [50.0, 25.0]);
     late.appear_after_s = 0.5;
-    let mut pushed = ball("yellow", [150.0, 25.0]);
-    (pushed.path_mm, pushed.speed_mm_s, pushed.move_after_s) = (vec![[150.0, 25.0], [150.0, 100.0]], 35.0, 0.3);
-    let scenario = Scenario { objects: vec![late, pushed.clone()] };
+    let scenario = Scenario { objects: vec![late, pushed_ball()] };
 
     // On a manual clock, exactly.
     let mut bus = sorter::sim::arm_bus(&c).with_manual_clock();
@@ -242,23 +225,33 @@ fn objects_appear_on_time_and_are_pushed_at_their_speed() {
     world.step(10.0, &mut bus);
     let end = world.position_mm(1).unwrap();
     assert!((end - Point3::new(213.0, 67.0, 10.0)).norm() < 1e-9, "stops at the end of its path: {end}");
+}
 
-    // In the running cell, on the bus clock.
-    let cell = SimCell::start(&c, &Scenario { objects: vec![pushed] }, Faults::default()).unwrap();
+/// The running cell steps its world on the bus's real clock: a pushed ball is where its speed puts it at the bus
+/// time it is looked at.
+#[test]
+fn realtime_the_running_cell_pushes_objects_on_the_bus_clock() {
+    let c = config();
+    let cell = SimCell::start(&c, &Scenario { objects: vec![pushed_ball()] }, Faults::default()).unwrap();
     let before = cell.position_mm(0).unwrap();
     assert!((before - Point3::new(138.0, 67.0, 10.0)).norm() < 1e-9, "{before}");
-    while cell.now_s() < 1.3 {
-        settle(5);
-    }
+    common::wait_for("1.3 s of bus time", Duration::from_secs(30), || cell.now_s() >= 1.3);
+    // Looked at between two readings of the bus clock: where the push puts it within that time.
+    let t0 = cell.now_s();
     let p = cell.position_mm(0).unwrap();
-    let t = cell.now_s();
-    let expected = Point3::new(138.0 + 35.0 * (t - 0.3), 67.0, 10.0);
-    assert!((p - expected).norm() < 1.0, "at {t:.3} s: {p}, expected {expected}");
+    let t1 = cell.now_s();
+    let x = |t: f64| 138.0 + 35.0 * (t - 0.3);
+    assert!((p.y - 67.0).abs() < 1e-6 && (p.z - 10.0).abs() < 1e-6, "{p}");
+    assert!(
+        p.x > x(t0) - 1.0 && p.x < x(t1) + 1.0,
+        "between {t0:.3} and {t1:.3} s: {p}, expected x in [{}, {}]",
+        x(t0),
+        x(t1)
+    );
 }
 
 #[test]
 fn a_photograph_shows_the_ball_in_its_colour() {
-    let _machine = whole_machine();
     let c = config();
     let cell = SimCell::start(&c, &Scenario { objects: vec![ball("red", [100.0, 50.0])] }, Faults::default()).unwrap();
     let photo = cell.photograph().unwrap();
