@@ -11,7 +11,7 @@ use opencv::core::{Vec3b, CV_8UC3};
 use opencv::prelude::*;
 use sorter::arm::{Arm, ArmState};
 use sorter::kinematics::Pose;
-use sorter::sim::cell::SimCell;
+use sorter::sim::live::SimCell;
 use sorter::sim::photos::{self, Lens};
 use sorter::sim::render::CellRenderer;
 use sorter::sim::scenario::{Kind, Scenario, ScenarioObject};

@@ -3,14 +3,15 @@
 //! world), and a calibration it made itself by running calibration and registration on rendered photos. The
 //! simulator's truth (where every object ended up, the monitor's violations) is read only afterwards, for the report.
 
-use super::cell::{SimCell, Tracking};
+use super::live::{SimCell, Tracking};
 use super::photos::{self, Lens, PhotoRequest};
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};
 use super::world::WorldObject;
 use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
-use crate::cell::run::{Cell, Options, RunReport};
+use crate::cell::report::RunReport;
+use crate::cell::run::{Cell, Options};
 use crate::config::Config;
 use crate::vision::board::{image_files, load_gray};
 use crate::vision::calibration::{self, Model};
