@@ -1,7 +1,7 @@
 //! Helpers shared by the test files: the shipped config, the binary as a user runs it, fresh temporary folders,
 //! waiting for a condition in real time, and the simulated arm and world on an in-memory line driven by the bus's
 //! simulated clock. Each test file uses a part of them.
-#![allow(dead_code)]
+#![allow(dead_code, reason = "each test file uses a part of these helpers")]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
