@@ -13,7 +13,7 @@ use crate::kinematics::{Joints, Kinematics, Refusal};
 use crate::trajectory::{Profile, Setpoint, Trajectory};
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Model number of the XM430-W350.
 pub const XM430_W350: u16 = 1020;
@@ -93,6 +93,9 @@ pub const GRIPPER_SETTLED_READS: u32 = 3;
 /// Closed on an object, the gripper pushes with at least this share of `gripper.current_limit_ma` (current-based
 /// position mode squeezes with up to the limit); closing on nothing it needs much less once the fingers stop.
 pub const HOLDING_CURRENT: f64 = 0.3;
+
+/// While the joints settle, their state is read this often: a 1 Mbps bus reads all five in about a millisecond.
+const SETTLE_POLL: Duration = Duration::from_millis(10);
 
 /// Why a setpoint was refused before it reached the wire.
 #[derive(Clone, Debug, PartialEq)]
@@ -542,7 +545,7 @@ impl<T: Transport> Arm<T> {
 
     fn stream_checked(&mut self, next: &mut GoalSource<'_>, stop: &AtomicBool) -> Result<StreamReport, ArmError> {
         let period = Duration::from_secs_f64(1.0 / self.spec.control_rate_hz);
-        let mut t0 = Instant::now();
+        let mut t0 = self.client.now();
         let mut report = StreamReport::default();
         let mut last_goal: Option<Joints> = None;
         let mut last_sent = self.read_state()?.joints;
@@ -552,9 +555,9 @@ impl<T: Transport> Arm<T> {
                 return Err(ArmError::Interrupted);
             }
             let due = t0 + period * k as u32;
-            let now = Instant::now();
+            let now = self.client.now();
             if now < due {
-                std::thread::sleep(due - now);
+                self.client.sleep_until(due);
             } else {
                 // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
                 // the backlog at once would step faster than planned).
@@ -590,7 +593,7 @@ impl<T: Transport> Arm<T> {
             }
             last_goal = Some(goal);
         }
-        report.duration_s = t0.elapsed().as_secs_f64();
+        report.duration_s = (self.client.now() - t0).as_secs_f64();
         Ok(report)
     }
 
@@ -623,15 +626,16 @@ impl<T: Transport> Arm<T> {
     /// whether it had stopped.
     pub fn grip(&mut self, open: bool, within: Duration, stop: &AtomicBool) -> Result<(f64, bool), ArmError> {
         self.gripper(open)?;
-        let deadline = Instant::now() + within;
+        let deadline = self.client.now() + within;
         let mut last = f64::NAN;
         let mut still = 0;
         loop {
-            std::thread::sleep(GRIPPER_POLL);
+            let next = self.client.now() + GRIPPER_POLL;
+            self.client.sleep_until(next);
             let now = self.read_state()?.gripper_rad.to_degrees();
             still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
             last = now;
-            if still >= GRIPPER_SETTLED_READS || Instant::now() >= deadline {
+            if still >= GRIPPER_SETTLED_READS || self.client.now() >= deadline {
                 return Ok((now, still >= GRIPPER_SETTLED_READS));
             }
             if stop.load(Ordering::Relaxed) {
@@ -642,32 +646,33 @@ impl<T: Transport> Arm<T> {
 
     /// Waits until every joint is within `tolerance_rad` of `target` and still (or `within` passes); the joints then.
     pub fn settle(&mut self, target: &Joints, tolerance_rad: f64, within: Duration) -> Result<Joints, ArmError> {
-        let deadline = Instant::now() + within;
+        let deadline = self.client.now() + within;
         loop {
             let state = self.read_state()?;
             let still = state.velocity.0.iter().all(|v| v.abs() < 1e-3);
-            if (still && state.joints.max_abs_diff(target) <= tolerance_rad) || Instant::now() >= deadline {
+            if (still && state.joints.max_abs_diff(target) <= tolerance_rad) || self.client.now() >= deadline {
                 return Ok(state.joints);
             }
-            std::thread::sleep(Duration::from_millis(10));
+            let next = self.client.now() + SETTLE_POLL;
+            self.client.sleep_until(next);
         }
     }
 
     /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal
-    /// Position back to it so nothing changes (not even the grip of a closed gripper).
+    /// Position back to it so nothing changes (not even the grip of a closed gripper); timed on the transport's clock.
     pub fn bench(&mut self, cycles: usize) -> Result<BenchReport, ArmError> {
         let ids = self.spec.ids();
         let goal = self.client.sync_read_i32(ct::GOAL_POSITION.address, &ids)?;
         let goals: Vec<(u8, i32)> = ids.iter().copied().zip(goal).collect();
         let mut times = Vec::with_capacity(cycles);
-        let t0 = Instant::now();
+        let t0 = self.client.now();
         for _ in 0..cycles {
-            let t = Instant::now();
+            let t = self.client.now();
             self.client.sync_write_i32(ct::GOAL_POSITION.address, &goals)?;
             self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
-            times.push(t.elapsed().as_secs_f64() * 1e6);
+            times.push((self.client.now() - t).as_secs_f64() * 1e6);
         }
-        let total = t0.elapsed().as_secs_f64();
+        let total = (self.client.now() - t0).as_secs_f64();
         times.sort_by(f64::total_cmp);
         let pct = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
         Ok(BenchReport {
