@@ -59,10 +59,16 @@ fn calibrate_and_compare(lens: Lens, model: Model) {
         "{model:?}: fx {:.3} ({fx}), fy {:.3} ({fy}), cx {:.3} ({cx}), cy {:.3} ({cy}), rms {:.3} px",
         i.fx, i.fy, i.cx, i.cy, cal.rms_px
     );
-    assert!((i.fx / fx - 1.0).abs() < 0.003, "fx {} vs {fx}", i.fx);
-    assert!((i.fy / fy - 1.0).abs() < 0.003, "fy {} vs {fy}", i.fy);
-    assert!((i.cx - cx).abs() < 1.5, "cx {} vs {cx}", i.cx);
-    assert!((i.cy - cy).abs() < 1.5, "cy {} vs {cy}", i.cy);
+    // Measured over four noise seeds (this one, 7, and 1..3): focal lengths within 0.071% (pinhole) and 0.047%
+    // (fisheye) of the truth, the principal point within 0.35 px and 0.22 px; checked at about twice that.
+    let (focal, centre_px) = match model {
+        Model::Pinhole => (0.0015, 0.8),
+        Model::Fisheye => (0.001, 0.5),
+    };
+    assert!((i.fx / fx - 1.0).abs() < focal, "fx {} vs {fx}", i.fx);
+    assert!((i.fy / fy - 1.0).abs() < focal, "fy {} vs {fy}", i.fy);
+    assert!((i.cx - cx).abs() < centre_px, "cx {} vs {cx}", i.cx);
+    assert!((i.cy - cy).abs() < centre_px, "cy {} vs {cy}", i.cy);
     assert!(cal.rms_px < 0.3, "rms {}", cal.rms_px);
     // The lens as a whole, distortion included: a ray through any pixel of the middle of the image (where the
     // views put corners) lands within 1 px of it through the calibrated model (measured: 0.52 pinhole, 0.18 fisheye).
@@ -134,8 +140,10 @@ fn registration_recovers_the_camera_pose_and_resolves_the_symmetric_board_from_t
     let dp = (reg.camera_from_board.inverse() * Point3::origin() - true_pose.inverse() * Point3::origin()).norm();
     let dr = rotation_deg(&reg.camera_from_board, &true_pose);
     println!("registration: position error {dp:.3} mm, rotation error {dr:.4} deg, rms {:.3} px", reg.rms_px);
-    assert!(dp < 1.0 && dr < 0.1, "{dp} mm, {dr} deg");
-    assert!(reg.rms_px < 0.3);
+    // Measured over ten noise seeds: 0.040..0.048 mm, 0.011..0.013 deg, 0.051..0.055 px (this one: 0.041 mm,
+    // 0.0115 deg); checked at about twice the worst.
+    assert!(dp < 0.1 && dr < 0.03, "{dp} mm, {dr} deg");
+    assert!(reg.rms_px < 0.12, "{} px", reg.rms_px);
     // 10 x 4 is symmetric: with the hint at the board's other end, the other reading is chosen, not a silent flip.
     let board_centre = c.robot_from_board() * Point3::new(112.5, 37.5, 0.0);
     let opposite = Point3::new(2.0 * board_centre.x - hint.x, 2.0 * board_centre.y - hint.y, hint.z);

@@ -211,7 +211,8 @@ fn cubes_and_caps_are_objects_grasped_at_their_footprint() {
         ball("orange", 40.0, 40.0),
     ];
     let shot = shoot(&c, photos::cell_camera(&c, Lens::Pinhole), CellRenderer::DEFAULT_LIGHT, &placed, 5);
-    let worst = check(&shot, 3.0, "objects");
+    // Measured: 0.31..0.33 mm over noise seeds 0..11 (0.33 with this one); checked at 2.4 times that.
+    let worst = check(&shot, 0.8, "objects");
     eprintln!("objects: worst footprint error {worst:.2} mm");
 }
 
@@ -453,8 +454,9 @@ fn png_decoding_matches_opencv() {
     }
 }
 
-/// Objects' widths across the gripper's closing direction, from one oblique photo: within 3 mm of the truth for
-/// cubes at several turns and the cap, in several directions.
+/// Objects' widths across the gripper's closing direction, from one oblique photo: for cubes at several turns and the
+/// cap, in several directions, within 2.6 mm of the truth (twice the worst measured, 1.3 mm, the cube square to the
+/// camera; the same over other noise seeds). Both objects must be found in every photo.
 #[test]
 fn object_widths_across_a_direction_are_measured() {
     let c = config();
@@ -468,6 +470,9 @@ fn object_widths_across_a_direction_are_measured() {
             Placed { color: "orange", shape: Shape::CYLINDER, board_mm: [60.0 + 40.0 * k as f64, 75.0] },
         ];
         let shot = shoot(&c, cam, CellRenderer::DEFAULT_LIGHT, &placed, k as u64);
+        let mut found: Vec<&str> = shot.frame.detections.iter().map(|d| d.color.as_str()).collect();
+        found.sort_unstable();
+        assert_eq!(found, ["green", "orange"], "yaw {yaw}: {:?}", shot.frame.rejected);
         for d in &shot.frame.detections {
             for angle in [0.0f64, 0.5, 1.0, 1.57, 2.3] {
                 let dir = nalgebra::Vector2::new(angle.cos(), angle.sin());
@@ -477,7 +482,7 @@ fn object_widths_across_a_direction_are_measured() {
                     _ => 16.0,
                 };
                 worst = worst.max((width - truth).abs());
-                assert!((width - truth).abs() < 3.0, "{} yaw {yaw} dir {angle}: {width:.1} vs {truth:.1}", d.color);
+                assert!((width - truth).abs() < 2.6, "{} yaw {yaw} dir {angle}: {width:.1} vs {truth:.1}", d.color);
             }
         }
     }
