@@ -195,6 +195,13 @@ fn a_corrupted_or_lost_reply_is_asked_again_and_a_persistent_one_is_named() {
     let asked: Vec<Vec<u8>> =
         instructions(&peer.log()).into_iter().filter(|(inst, _)| *inst == 0x82).map(|(_, ids)| ids).collect();
     assert_eq!(asked, [ARM.to_vec(), vec![11, 13]]);
+    // A reply so late that the client has asked again: the late one answers the retry, and the retry's own reply,
+    // which follows, is not taken for the answer to the next read.
+    c.config_mut().return_delay = Duration::ZERO;
+    peer.ask("delay 40 1");
+    assert_eq!(c.read_u32(11, ct::MAX_POSITION_LIMIT.address).unwrap(), 4095);
+    assert_eq!(c.read_u32(11, ct::VELOCITY_LIMIT.address).unwrap(), 350);
+    assert_eq!(c.read_u32(11, ct::MIN_POSITION_LIMIT.address).unwrap(), 0);
     // A servo that stays silent is named.
     peer.ask("silent 13 100");
     let err = c.sync_read_i32(ct::PRESENT_POSITION.address, &ARM).unwrap_err();

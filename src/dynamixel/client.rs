@@ -15,7 +15,9 @@
 //! Reads (ping, read, sync read, bulk read) that time out, arrive corrupted, come from the
 //! wrong ID or report a CRC error are retried up to `read_retries` times (default 2): reading
 //! twice changes nothing. Writes with a status are not retried unless `retry_writes` is set:
-//! a lost status does not mean a lost write. Sync Write and Bulk Write get no status at all;
+//! a lost status does not mean a lost write. After a retried exchange succeeds, the client waits one more reply
+//! time and throws away what comes: the reply it took may have been the earlier attempt's, late, and the retry's
+//! own would otherwise be taken for the answer to the next request. Sync Write and Bulk Write get no status at all;
 //! a sync write of goal positions is idempotent (the same goal twice is the same goal), so a
 //! streaming loop simply sends the next one. Reg Write, Action, Reboot, Factory Reset and Clear
 //! are never retried.
@@ -451,9 +453,22 @@ impl<T: Transport> Client<T> {
                     self.stats.retries += 1;
                     self.drain_until(self.last_deadline);
                 }
-                other => return other,
+                other => {
+                    if attempt > 0 {
+                        self.settle(self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes));
+                    }
+                    return other;
+                }
             }
         }
+    }
+
+    /// After an exchange that was asked again: the late reply to an earlier attempt may have answered the retry,
+    /// and then the retry's own reply is still on its way, indistinguishable from the answer to whatever is asked
+    /// next. Waits one more reply time and throws away what comes, and the next exchange starts by discarding.
+    fn settle(&mut self, timeout: Duration) {
+        self.drain_until(Instant::now() + timeout);
+        self.dirty = true;
     }
 
     /// Reads and throws away input until `deadline`, so late replies do not pollute a retry.
@@ -675,7 +690,12 @@ impl<T: Transport> Client<T> {
                     }
                     waiting = kept;
                 }
-                other => return other,
+                other => {
+                    if attempt > 0 {
+                        self.settle(self.reply_timeout(self.tx.len(), ids.len(), n * ids.len()));
+                    }
+                    return other;
+                }
             }
         }
     }

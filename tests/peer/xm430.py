@@ -11,6 +11,7 @@ Commands:
   set ID ADDR HEX        -> "ok"       poke bytes (e.g. a hardware error into 70)
   corrupt N              -> "ok"       flip a bit in each of the next N statuses sent (after their CRC)
   silent ID N            -> "ok"       ID ignores the next N instructions addressed to it
+  delay MS N             -> "ok"       each of the next N statuses goes out MS ms late (the bus waits meanwhile)
   log                    -> "ok JSON"  the instructions received since the last `log`, oldest first
   quit
 
@@ -296,6 +297,7 @@ class Bus:
         self.servos = {i: Servo(i, model, firmware) for i in ids}
         self.bug = bug
         self.corrupt = 0
+        self.delay = (0.0, 0)
         self.log = []
         self.answering = None
 
@@ -306,6 +308,9 @@ class Bus:
             packet[8] ^= 0x10  # the error byte (or the first one after LEN): the CRC no longer matches
         # The servo waits its Return Delay Time (2 us units) before answering.
         time.sleep(servo.mem[9] * 2e-6)
+        if self.delay[1] > 0:
+            self.delay = (self.delay[0], self.delay[1] - 1)
+            time.sleep(self.delay[0] / 1000.0)
         return bytes(packet)
 
     def answers(self, servo, level):
@@ -430,6 +435,9 @@ def command(bus, line):
         return "ok"
     if name == "corrupt":
         bus.corrupt = int(args[0])
+        return "ok"
+    if name == "delay":
+        bus.delay = (float(args[0]), int(args[1]))
         return "ok"
     if name == "silent":
         bus.servos[int(args[0])].silent = int(args[1])
