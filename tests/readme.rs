@@ -4,6 +4,7 @@
 //! from scenarios/demo.toml, so every object found and every pick planned is checked against that scenario.
 
 use nalgebra::Point3;
+use opencv::prelude::{MatTraitConst, MatTraitConstManual};
 use serde_json::Value;
 use sorter::config::Config;
 use sorter::kinematics::{Joints, Kinematics};
@@ -18,6 +19,10 @@ fn sorter(args: &[&str]) -> Output {
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .expect("run sorter")
+}
+
+fn manifest_path(path: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path).to_str().unwrap().to_string()
 }
 
 fn config() -> Config {
@@ -252,7 +257,7 @@ fn the_detect_example_and_its_tuning_aids() {
     let out = run_example(command, &[("/tmp/seen.png", seen.to_str().unwrap())]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let annotated = sorter::vision::board::load_color(&seen).unwrap();
-    assert_eq!(opencv::prelude::MatTraitConst::size(&annotated).unwrap(), opencv::core::Size::new(1280, 720));
+    assert_eq!(annotated.size().unwrap(), opencv::core::Size::new(1280, 720));
 
     let frame = format!("{RECORDED}/frame_015.jpg");
     let calib = ["--calib", "examples/recorded/camera.yml", "--extrinsics", "examples/recorded/extrinsics.yml"];
@@ -268,7 +273,6 @@ fn the_detect_example_and_its_tuning_aids() {
     for color in c.colors.iter().map(|k| k.name.as_str()) {
         let path = masks.join(format!("mask_{color}.png"));
         let mask = opencv::imgcodecs::imread(path.to_str().unwrap(), opencv::imgcodecs::IMREAD_UNCHANGED).unwrap();
-        use opencv::prelude::{MatTraitConst, MatTraitConstManual};
         assert_eq!((mask.cols(), mask.rows(), mask.channels()), (1280, 720, 1), "{color}");
         let bytes = mask.data_bytes().unwrap();
         assert!(bytes.iter().all(|&b| b == 0 || b == 255), "{color}: not a binary mask");
@@ -280,11 +284,17 @@ fn the_detect_example_and_its_tuning_aids() {
             assert_eq!(at == 255, d["color"] == color, "{color} mask at {d}");
         }
     }
-    // --hsv over a 20 x 20 px square inside each ball: 400 px, percentiles in order, the median within the
-    // colour's configured range, and the suggested range covering the middle 90%.
+    // --hsv over a 20 x 20 px square inside each ball: 400 px, the 5th/50th/95th percentiles of H, S and V those
+    // of OpenCV's own HSV of that square (imread, cvtColor), the median within the colour's configured range, and
+    // the suggested range covering the percentiles.
+    let bgr = opencv::imgcodecs::imread(manifest_path(&frame).as_str(), opencv::imgcodecs::IMREAD_COLOR).unwrap();
+    let mut hsv_image = opencv::core::Mat::default();
+    opencv::imgproc::cvt_color(&bgr, &mut hsv_image, opencv::imgproc::COLOR_BGR2HSV, 0).unwrap();
+    let all = hsv_image.data_bytes().unwrap();
     for d in detections.iter().filter(|d| d["kind"] == "ball") {
         let px = floats(&d["pixel"]);
-        let (x, y) = (((px[0] - 10.0).round() as i64).to_string(), ((px[1] - 10.0).round() as i64).to_string());
+        let (x0, y0) = ((px[0] - 10.0).round() as usize, (px[1] - 10.0).round() as usize);
+        let (x, y) = (x0.to_string(), y0.to_string());
         let mut args = vec!["detect", frame.as_str(), "--hsv", &x, &y, "20", "20"];
         args.extend(calib);
         let text = String::from_utf8_lossy(&sorter(&args).stdout).into_owned();
@@ -293,6 +303,18 @@ fn the_detect_example_and_its_tuning_aids() {
         let hsv = &v["hsv"];
         assert_eq!(hsv["pixels"], 400);
         let [h, s, val] = ["h", "s", "v"].map(|k| floats(&hsv[k]));
+        let percentiles = |channel: usize| {
+            let mut values: Vec<f64> = (y0..y0 + 20)
+                .flat_map(|row| (x0..x0 + 20).map(move |col| (row, col)))
+                .map(|(row, col)| f64::from(all[(row * 1280 + col) * 3 + channel]))
+                .collect();
+            values.sort_by(f64::total_cmp);
+            vec![values[20], values[200], values[380]]
+        };
+        assert_eq!((s.clone(), val.clone()), (percentiles(1), percentiles(2)), "{d}: S and V percentiles");
+        if h[0] <= h[2] {
+            assert_eq!(h, percentiles(0), "{d}: H percentiles");
+        }
         let color = c.colors.iter().find(|k| d["color"] == k.name.as_str()).unwrap();
         let within = |r: &[i64; 6]| {
             let m = [h[1], s[1], val[1]].map(|x| x as i64);
@@ -300,10 +322,9 @@ fn the_detect_example_and_its_tuning_aids() {
         };
         assert!(color.hsv.iter().any(within), "{d}: median HSV {h:?} {s:?} {val:?} outside {:?}", color.hsv);
         let suggested: Vec<[i64; 6]> = serde_json::from_value(hsv["suggested"].clone()).unwrap();
+        let covered =
+            |x: [f64; 3]| suggested.iter().any(|r| (0..3).all(|i| r[i] as f64 <= x[i] && x[i] <= r[i + 3] as f64));
         for q in 0..3 {
-            assert!(s[0] <= s[1] && s[1] <= s[2] && val[0] <= val[1] && val[1] <= val[2], "{hsv}");
-            let covered =
-                |x: [f64; 3]| suggested.iter().any(|r| (0..3).all(|i| r[i] as f64 <= x[i] && x[i] <= r[i + 3] as f64));
             assert!(covered([h[q], s[q], val[q]]), "{d}: percentile {q} not covered by {suggested:?}");
         }
         // The text form, as README shows it.
