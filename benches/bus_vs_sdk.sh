@@ -1,13 +1,17 @@
 #!/usr/bin/env bash
 # `sorter bus bench` beside the official Python SDK's own sync-write + sync-read loop, both against one
-# `sorter bus sim`. Needs the SDK venv that `cargo test --test sdk_interop` makes (target/sdk-venv).
+# `sorter bus sim`. The SDK comes from the venv (target/sdk-venv) that the SDK interop test in tests/bus_cli.rs
+# makes; when it is missing, that test is run first to make it.
 # Usage: benches/bus_vs_sdk.sh [CYCLES]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cycles=${1:-5000}
 cargo build --release -q
 python=target/sdk-venv/bin/python
-[ -x "$python" ] || { echo "no $python: run 'cargo test --test sdk_interop' once" >&2; exit 1; }
+if [ ! -x "$python" ]; then
+  echo "no $python yet: making it with the SDK interop test" >&2
+  cargo test -q --test bus_cli the_official_python_sdk_drives_the_simulated_arm >&2
+fi
 link=$(mktemp -u /tmp/sorter-bench-XXXXXX)
 target/release/sorter bus sim --link "$link" >/dev/null 2>&1 &
 sim=$!
