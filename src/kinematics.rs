@@ -2,7 +2,7 @@
 //! Jacobian, manipulability and a singularity guard.
 //!
 //! Pure math, no I/O. Lengths are millimetres and angles radians throughout this module; the CLI and the config
-//! convert degrees at the edge. Joint conventions follow `hardware.md`: q = 0 is the ROBOTIS init pose (upper arm
+//! convert degrees at the edge. Joint conventions follow `docs/hardware.md`: q = 0 is the ROBOTIS init pose (upper arm
 //! up, forearm and hand horizontal and forward), positive q2..q4 tilt the arm down, and the tool pitch (the hand's
 //! angle below the horizontal, 90 degrees = pointing straight down) is q2 + q3 + q4 with the base facing the target.
 
@@ -10,7 +10,20 @@ use nalgebra::{Matrix4, Matrix4x1, Matrix6x4, SMatrix, Vector3, Vector4, Vector6
 use std::f64::consts::PI;
 use std::fmt;
 
-/// Joint angles q1..q4 in radians.
+/// Joint angles q1..q4 in radians (q = 0 is the ROBOTIS init pose; people and files use degrees).
+///
+/// ```
+/// use sorter::kinematics::Joints;
+/// use std::f64::consts::FRAC_PI_2;
+///
+/// let q = Joints::from_deg([0.0, 90.0, -45.0, 30.0]);
+/// assert!((q.0[1] - FRAC_PI_2).abs() < 1e-12);
+/// assert!((q.to_deg()[2] + 45.0).abs() < 1e-12);
+/// // Halfway from the init pose, joint by joint; the largest single-joint turn bounds the move.
+/// let half = Joints::default().lerp(&q, 0.5);
+/// assert!((half.to_deg()[1] - 45.0).abs() < 1e-12);
+/// assert!((Joints::default().max_abs_diff(&q) - FRAC_PI_2).abs() < 1e-12);
+/// ```
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Joints(pub [f64; 4]);
 
@@ -69,7 +82,7 @@ pub struct Geometry {
 }
 
 impl Geometry {
-    /// The OpenManipulator-X as published (hardware.md).
+    /// The OpenManipulator-X as published (docs/hardware.md).
     pub const OPEN_MANIPULATOR_X: Geometry = Geometry {
         base_mm: 36.076,
         shoulder_mm: 60.25,
@@ -99,7 +112,7 @@ impl Geometry {
         self.upper_arm_mm() + self.forearm_mm + self.hand_mm
     }
 
-    /// The DH rows (theta, d, a, alpha) for joints `q`, as in hardware.md.
+    /// The DH rows (theta, d, a, alpha) for joints `q`, as in docs/hardware.md.
     fn dh_rows(&self, q: &Joints) -> [[f64; 4]; 5] {
         let beta = self.beta_rad();
         [
@@ -120,7 +133,7 @@ pub struct JointLimits {
 }
 
 impl JointLimits {
-    /// ROBOTIS open_manipulator_libs limits (hardware.md).
+    /// ROBOTIS open_manipulator_libs limits (docs/hardware.md).
     pub const ROBOTIS: JointLimits =
         JointLimits { min: Joints([-PI, -2.05, -1.57, -1.8]), max: Joints([PI, 1.57, 1.53, 2.0]) };
 
@@ -272,6 +285,30 @@ impl fmt::Display for IkError {
 impl std::error::Error for IkError {}
 
 /// The arm's kinematic model: geometry plus joint limits.
+///
+/// ```
+/// use nalgebra::Vector3;
+/// use sorter::kinematics::{Joints, Kinematics, Pose};
+///
+/// let kin = Kinematics::default();
+/// // The init pose: upper arm up, forearm and hand level, pointing along x.
+/// let home = kin.fk(&Joints::default());
+/// assert!((home.position_mm - Vector3::new(281.4, 0.0, 224.326)).norm() < 1e-9);
+/// assert_eq!(home.pitch_rad, 0.0);
+///
+/// // Above the board with the hand pointing down: IK, then FK lands on the same pose.
+/// let target = Pose::new(200.0, 50.0, 30.0, 90.0);
+/// let q = kin.ik(&target, &Joints::default())?;
+/// assert!(kin.refusal(&q).is_none());
+/// let reached = kin.fk(&q);
+/// assert!((reached.position_mm - target.position_mm).norm() < 1e-6);
+/// assert!((reached.pitch_rad - target.pitch_rad).abs() < 1e-9);
+///
+/// // Out of reach: the error says by how much.
+/// let far = kin.ik(&Pose::new(600.0, 0.0, 100.0, 90.0), &Joints::default()).unwrap_err();
+/// assert!(far.to_string().contains("600.0 mm from the shoulder > 387.6 mm"), "{far}");
+/// # Ok::<(), sorter::kinematics::IkError>(())
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Kinematics {
     pub geometry: Geometry,
@@ -321,9 +358,9 @@ impl Kinematics {
     }
 
     /// Forward kinematics: the grasp point and hand pitch, computed in the arm's vertical plane (fast path of
-    /// [`Kinematics::frames`], identical up to rounding). The pitch is design.md's: measured in the vertical plane
-    /// through the grasp point, 0 pointing away from the base, so with the grasp point behind the base (the base
-    /// turned around) it is 180 deg - (q2 + q3 + q4), wrapped to (-180, 180].
+    /// [`Kinematics::frames`], identical up to rounding). The pitch is docs/hardware.md's: measured in the vertical
+    /// plane through the grasp point, 0 pointing away from the base, so with the grasp point behind the base (the
+    /// base turned around) it is 180 deg - (q2 + q3 + q4), wrapped to (-180, 180].
     pub fn fk(&self, q: &Joints) -> Pose {
         let g = &self.geometry;
         let [q1, q2, q3, q4] = q.0;
@@ -471,7 +508,7 @@ impl Kinematics {
 
     /// The 4x4 task Jacobian for (x, y, z, pitch): the Jacobian's linear rows and the pitch rate, which is the
     /// angular velocity about the pitch axis (the axis of joints 2..4), i.e. the rate of q2 + q3 + q4. That is the
-    /// rate of design.md's pitch with the base facing the target; reaching over the back, design.md's pitch is
+    /// rate of [`Kinematics::fk`]'s pitch with the base facing the target; reaching over the back, that pitch is
     /// 180 deg - (q2 + q3 + q4) and its rate is the negative. The pitch row is scaled by the hand length so that
     /// every entry is in mm/rad and manipulability does not depend on the choice of angle unit.
     pub fn task_jacobian(&self, q: &Joints) -> Matrix4<f64> {

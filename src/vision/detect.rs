@@ -51,7 +51,7 @@ pub struct Detection {
 }
 
 impl Detection {
-    /// As design.md's `detect` JSON: colour, kind, pixel, radius, and the robot-frame position when known.
+    /// The `detect` JSON (README): colour, kind, pixel, radius, and the robot-frame position when known.
     pub fn json(&self) -> serde_json::Value {
         let mut v = serde_json::json!({
             "color": self.color,
@@ -434,7 +434,7 @@ impl Detector {
     }
 
     /// The colour most of a shape's pixels have, with its share; None if no pixel has a configured colour.
-    fn vote(&self, masks: &Masks, shape: Shape) -> Result<Option<(String, f64)>> {
+    fn vote(&self, masks: &Masks, shape: Shape<'_>) -> Result<Option<(String, f64)>> {
         let (w, h) = (masks.roi.width, masks.roi.height);
         let (rect, inside): (Rect, Mat) = match shape {
             Shape::Disc(c, r) => {
