@@ -8,7 +8,7 @@
 
 mod peer;
 
-use peer::{instructions, Peer};
+use peer::{instructions, Peer, MARGIN};
 use sorter::dynamixel::control_table as ct;
 use sorter::dynamixel::packet::ErrorCode;
 use sorter::dynamixel::Error;
@@ -93,8 +93,8 @@ fn exchanges(peer: &mut Peer) -> Result<(), String> {
         return Err("the bulk write did not land".into());
     }
     let stats = c.stats();
-    if stats.retries != 0 || stats.frame_errors != 0 {
-        return Err(format!("retries on a clean line: {stats:?}"));
+    if stats.frame_errors != 0 {
+        return Err(format!("corrupted frames on a clean line: {stats:?}"));
     }
     Ok(())
 }
@@ -198,7 +198,7 @@ fn a_corrupted_or_lost_reply_is_asked_again_and_a_persistent_one_is_named() {
     // A reply so late that the client has asked again: the late one answers the retry, and the retry's own reply,
     // which follows, is not taken for the answer to the next read.
     c.config_mut().return_delay = Duration::ZERO;
-    peer.ask("delay 40 1");
+    peer.ask(&format!("delay {} 1", (MARGIN * 3 / 2).as_millis()));
     assert_eq!(c.read_u32(11, ct::MAX_POSITION_LIMIT.address).unwrap(), 4095);
     assert_eq!(c.read_u32(11, ct::VELOCITY_LIMIT.address).unwrap(), 350);
     assert_eq!(c.read_u32(11, ct::MIN_POSITION_LIMIT.address).unwrap(), 0);

@@ -11,6 +11,9 @@ use std::path::Path;
 use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 use std::time::Duration;
 
+/// The slack on the reply timeouts of [`Peer::client`].
+pub const MARGIN: Duration = Duration::from_millis(100);
+
 /// The Python servo bus, driven through its stdin.
 pub struct Peer {
     child: Child,
@@ -66,10 +69,11 @@ impl Peer {
         serde_json::from_str::<Value>(&self.ask("log")).unwrap().as_array().unwrap().clone()
     }
 
-    /// A client on the peer's port. The margin is generous: this is about behaviour on a loaded test machine.
+    /// A client on the peer's port. The margin on every reply timeout is wide (a Python process on a loaded
+    /// two-core machine can be late by tens of milliseconds): these tests are about behaviour, not timing.
     pub fn client(&self) -> Client<TTYPort> {
         let port = serialport::new(&self.path, 1_000_000).open_native().expect("open the peer's pty");
-        Client::new(port, ClientConfig { margin: Duration::from_millis(20), ..ClientConfig::default() })
+        Client::new(port, ClientConfig { margin: MARGIN, ..ClientConfig::default() })
     }
 }
 
