@@ -114,7 +114,10 @@ fn a_pushed_ball_is_followed_closely_then_sorted() {
     let t = &report["tracking"];
     let (mean, max, samples) =
         (t["mean_error_mm"].as_f64().unwrap(), t["max_error_mm"].as_f64().unwrap(), t["samples"].as_u64().unwrap());
-    assert!(mean <= 15.0, "mean {mean} mm\n{stderr}");
+    // README's figures, measured on the quiet development machine: mean 1.6 mm, max 11.3 mm (at the path's corner);
+    // checked at about 2.5 times that.
+    assert!(mean <= 4.0, "mean {mean} mm\n{stderr}");
+    assert!(max <= 25.0, "max {max} mm\n{stderr}");
     assert!(samples >= 50, "followed for only {samples} samples\n{stderr}");
     let follows = objects(&report, "follows");
     assert_eq!(follows.len(), 1, "{stderr}");
