@@ -14,19 +14,16 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::AtomicBool;
 
-fn config() -> Config {
-    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
-}
+mod common;
+
+use common::{config, sorter};
 
 fn pattern(c: &Config) -> Pattern {
     Pattern { cols: c.board.inner_corners[0], rows: c.board.inner_corners[1], square_mm: c.board.square_mm }
 }
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-cal-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+    common::temp_dir(&format!("cal-{name}"))
 }
 
 /// Renders `views` calibration photos (and `frames` cell frames) into a fresh folder; returns it and the truth.
@@ -39,10 +36,6 @@ fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (PathBuf, Valu
 
 fn matrix(v: &Value) -> Matrix4<f64> {
     Matrix4::from_fn(|r, c| v[r][c].as_f64().unwrap())
-}
-
-fn sorter(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap()
 }
 
 fn calibrate_and_compare(lens: Lens, model: Model) {
@@ -60,10 +53,16 @@ fn calibrate_and_compare(lens: Lens, model: Model) {
         "{model:?}: fx {:.3} ({fx}), fy {:.3} ({fy}), cx {:.3} ({cx}), cy {:.3} ({cy}), rms {:.3} px",
         i.fx, i.fy, i.cx, i.cy, cal.rms_px
     );
-    assert!((i.fx / fx - 1.0).abs() < 0.003, "fx {} vs {fx}", i.fx);
-    assert!((i.fy / fy - 1.0).abs() < 0.003, "fy {} vs {fy}", i.fy);
-    assert!((i.cx - cx).abs() < 1.5, "cx {} vs {cx}", i.cx);
-    assert!((i.cy - cy).abs() < 1.5, "cy {} vs {cy}", i.cy);
+    // Measured over four noise seeds (this one, 7, and 1..3): focal lengths within 0.071% (pinhole) and 0.047%
+    // (fisheye) of the truth, the principal point within 0.35 px and 0.22 px; checked at about twice that.
+    let (focal, centre_px) = match model {
+        Model::Pinhole => (0.0015, 0.8),
+        Model::Fisheye => (0.001, 0.5),
+    };
+    assert!((i.fx / fx - 1.0).abs() < focal, "fx {} vs {fx}", i.fx);
+    assert!((i.fy / fy - 1.0).abs() < focal, "fy {} vs {fy}", i.fy);
+    assert!((i.cx - cx).abs() < centre_px, "cx {} vs {cx}", i.cx);
+    assert!((i.cy - cy).abs() < centre_px, "cy {} vs {cy}", i.cy);
     assert!(cal.rms_px < 0.3, "rms {}", cal.rms_px);
     // The lens as a whole, distortion included: a ray through any pixel of the middle of the image (where the
     // views put corners) lands within 1 px of it through the calibrated model (measured: 0.52 pinhole, 0.18 fisheye).
@@ -135,8 +134,10 @@ fn registration_recovers_the_camera_pose_and_resolves_the_symmetric_board_from_t
     let dp = (reg.camera_from_board.inverse() * Point3::origin() - true_pose.inverse() * Point3::origin()).norm();
     let dr = rotation_deg(&reg.camera_from_board, &true_pose);
     println!("registration: position error {dp:.3} mm, rotation error {dr:.4} deg, rms {:.3} px", reg.rms_px);
-    assert!(dp < 1.0 && dr < 0.1, "{dp} mm, {dr} deg");
-    assert!(reg.rms_px < 0.3);
+    // Measured over ten noise seeds: 0.040..0.048 mm, 0.011..0.013 deg, 0.051..0.055 px (this one: 0.041 mm,
+    // 0.0115 deg); checked at about twice the worst.
+    assert!(dp < 0.1 && dr < 0.03, "{dp} mm, {dr} deg");
+    assert!(reg.rms_px < 0.12, "{} px", reg.rms_px);
     // 10 x 4 is symmetric: with the hint at the board's other end, the other reading is chosen, not a silent flip.
     let board_centre = c.robot_from_board() * Point3::new(112.5, 37.5, 0.0);
     let opposite = Point3::new(2.0 * board_centre.x - hint.x, 2.0 * board_centre.y - hint.y, hint.z);

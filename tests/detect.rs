@@ -12,9 +12,9 @@ use sorter::vision::detect::{Detection, Detector, Frame, Kind};
 use sorter::vision::localize::Localizer;
 use std::path::Path;
 
-fn config() -> Config {
-    Config::load(Path::new("config/sorter.toml")).unwrap()
-}
+mod common;
+
+use common::{config, sorter};
 
 /// A ball (or other shape) of a colour at a board-frame position.
 struct Placed {
@@ -211,7 +211,8 @@ fn cubes_and_caps_are_objects_grasped_at_their_footprint() {
         ball("orange", 40.0, 40.0),
     ];
     let shot = shoot(&c, photos::cell_camera(&c, Lens::Pinhole), CellRenderer::DEFAULT_LIGHT, &placed, 5);
-    let worst = check(&shot, 3.0, "objects");
+    // Measured: 0.31..0.33 mm over noise seeds 0..11 (0.33 with this one); checked at 2.4 times that.
+    let worst = check(&shot, 0.8, "objects");
     eprintln!("objects: worst footprint error {worst:.2} mm");
 }
 
@@ -286,7 +287,7 @@ hsv = [[95, 120, 70, 130, 255, 255]]
 bin = "yellow"
 "#;
     let tuned = format!("{}{colors}\n{}", &text[..start], &text[end..]);
-    let dir = tempdir("smarties");
+    let dir = common::temp_dir("detect-smarties");
     let path = dir.join("sorter.toml");
     std::fs::write(&path, tuned).unwrap();
     let c = Config::load(&path).unwrap();
@@ -324,12 +325,6 @@ bin = "yellow"
     assert!(others.len() <= 1 && others.iter().all(|d| d.color == "green" && d.pixel.x < 40.0), "{others:?}");
 }
 
-fn tempdir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-detect-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 /// The detector's own HSV conversion is OpenCV's, bit for bit, for every one of the 2^24 colours (so ranges measured
 /// with OpenCV tools mean the same).
 #[test]
@@ -355,14 +350,6 @@ fn hsv_matches_opencv_for_every_colour() {
     assert_eq!(wrong, 0);
 }
 
-fn sorter(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_sorter"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run sorter")
-}
-
 fn ok(args: &[&str]) -> String {
     let out = sorter(args);
     assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
@@ -373,7 +360,7 @@ fn ok(args: &[&str]) -> String {
 /// the demo scenario, against the renderer's truth; and bad input refused with exit status 2.
 #[test]
 fn the_commands_detect_and_dry_run_agree_with_the_truth() {
-    let dir = tempdir("cli");
+    let dir = common::temp_dir("detect-cli");
     let d = |p: &str| dir.join(p).to_str().unwrap().to_string();
     ok(&["sim", "render", "--out", &d("empty"), "--calibration-views", "18"]);
     ok(&["calibrate", "--images", &d("empty"), "--out", &d("camera.yml")]);
@@ -453,8 +440,9 @@ fn png_decoding_matches_opencv() {
     }
 }
 
-/// Objects' widths across the gripper's closing direction, from one oblique photo: within 3 mm of the truth for
-/// cubes at several turns and the cap, in several directions.
+/// Objects' widths across the gripper's closing direction, from one oblique photo: for cubes at several turns and the
+/// cap, in several directions, within 2.6 mm of the truth (twice the worst measured, 1.3 mm, the cube square to the
+/// camera; the same over other noise seeds). Both objects must be found in every photo.
 #[test]
 fn object_widths_across_a_direction_are_measured() {
     let c = config();
@@ -468,6 +456,9 @@ fn object_widths_across_a_direction_are_measured() {
             Placed { color: "orange", shape: Shape::CYLINDER, board_mm: [60.0 + 40.0 * k as f64, 75.0] },
         ];
         let shot = shoot(&c, cam, CellRenderer::DEFAULT_LIGHT, &placed, k as u64);
+        let mut found: Vec<&str> = shot.frame.detections.iter().map(|d| d.color.as_str()).collect();
+        found.sort_unstable();
+        assert_eq!(found, ["green", "orange"], "yaw {yaw}: {:?}", shot.frame.rejected);
         for d in &shot.frame.detections {
             for angle in [0.0f64, 0.5, 1.0, 1.57, 2.3] {
                 let dir = nalgebra::Vector2::new(angle.cos(), angle.sin());
@@ -477,7 +468,7 @@ fn object_widths_across_a_direction_are_measured() {
                     _ => 16.0,
                 };
                 worst = worst.max((width - truth).abs());
-                assert!((width - truth).abs() < 3.0, "{} yaw {yaw} dir {angle}: {width:.1} vs {truth:.1}", d.color);
+                assert!((width - truth).abs() < 2.6, "{} yaw {yaw} dir {angle}: {width:.1} vs {truth:.1}", d.color);
             }
         }
     }

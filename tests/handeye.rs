@@ -3,21 +3,15 @@
 //! missed without it, `--write` keeping the config's comments, and bad input refused with exit status 2 and nothing
 //! written.
 
+mod common;
+
+use common::sorter;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::sync::Mutex;
 
 /// The runs are real-time control loops: one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
-
-fn sorter(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run sorter")
-}
 
 /// Runs `sorter ARGS --json` and returns its JSON and stderr; it must succeed.
 fn json(args: &[&str]) -> (Value, String) {
