@@ -203,6 +203,9 @@ fn table(empty_board: &[u8]) -> Vec<Row> {
             .with("c.toml", config_with(&[("tracking.max_fps", "1e9")])),
         row("links of 1e300 mm", "kin fk 0 0 0 0 --config {dir}/c.toml", 2, "`arm.links.forearm_mm`: must be above 0 and at most 1000 mm")
             .with("c.toml", config_with(&[("arm.links.forearm_mm", "1e300")])),
+        row("hand-eye with 1000 poses", "handeye --poses 1000", 2, "'1000' for '--poses <POSES>': must be 12..=60"),
+        row("a hand-eye residual limit of 1e9 px", "kin fk 0 0 0 0 --config {dir}/c.toml", 2, "`handeye.max_residual_px`: must be above 0 and at most 100 px")
+            .with("c.toml", config_with(&[("handeye.max_residual_px", "1e9")])),
         row("a silent servo the arm does not have", "bus sim --faults silent=99", 2, "silent=99: the arm has no servo 99"),
         row("a reply delayed 1e20 s", "bus sim --faults delay=0.5:99999999999999999999s", 2, "needs a duration up to 1s"),
         row("a scenario speed of 1e9 mm/s", "sim render --out {dir}/out --scenario {dir}/s.toml", 2, "`objects[0].speed_mm_s`: 1000000000 mm/s is more than 500")
@@ -250,6 +253,10 @@ fn table(empty_board: &[u8]) -> Vec<Row> {
             .with("photo.jpg", photo())
             .with("camera.yml", calib())
             .with("extrinsics.yml", extrinsics(4, 4, &bottom)),
+        row("a hand-eye camera pose whose bottom row is not 0 0 0 1", detect, 2, "`robot_from_camera` has bottom row 0 0 0.5 1")
+            .with("photo.jpg", photo())
+            .with("camera.yml", calib())
+            .with("extrinsics.yml", [ext(), b"\nrobot_from_camera: !!opencv-matrix\n   rows: 4\n   cols: 4\n   dt: d\n   data: [ 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0.5, 1. ]\n".to_vec()].concat()),
         row("a lens with k1 = 1e6", detect, 2, "`distortion_coefficients` cannot be a lens's")
             .with("photo.jpg", photo())
             .with("camera.yml", camera_distortion("1.0e6"))
