@@ -131,6 +131,22 @@ pub fn render_photos(
     result
 }
 
+/// `make()` on a thread of its own, given up with [`crate::Interrupted`] as soon as `stop` is set: a cell renderer
+/// pre-renders the static scene when it is made, seconds of work under load with no step to stop at in between.
+fn unless_stopped<R: Send + 'static>(
+    stop: &AtomicBool,
+    make: impl FnOnce() -> R + Send + 'static,
+) -> Result<R, crate::Interrupted> {
+    let worker = std::thread::spawn(make);
+    while !worker.is_finished() {
+        if stop.load(Ordering::Relaxed) {
+            return Err(crate::Interrupted);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    worker.join().map_err(|e| std::panic::resume_unwind(e))
+}
+
 /// [`render_photos`]' work; every file written is added to `written`.
 fn render_into(
     config: &Config,
@@ -150,7 +166,8 @@ fn render_into(
     let park = ArmState { joints: Joints::from_deg(config.motion.park_deg), gripper_opening_mm: 30.0 };
     let mut frames = Vec::new();
     if req.frames > 0 {
-        let renderer = CellRenderer::new(camera, CellScene { robot_from_board, ..cell_scene(config) });
+        let scene = CellScene { robot_from_board, ..cell_scene(config) };
+        let renderer = unless_stopped(stop, move || CellRenderer::new(camera, scene))?;
         for k in 0..req.frames {
             check()?;
             let t = k as f64 / req.fps;
