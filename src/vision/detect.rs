@@ -247,7 +247,7 @@ impl Detector {
     ) -> Result<Vec<Sphere>> {
         let size = bgr.size()?;
         if bgr.typ() != core::CV_8UC3 {
-            return Err(VisionError::NotColour.into());
+            return Err(VisionError::NotColour);
         }
         let roi = match window {
             None => Rect::new(0, 0, size.width, size.height),
