@@ -215,7 +215,7 @@ fn bad_input_is_refused_with_what_and_why() {
         &["calibrate", "--images", d, "--pattern", "9x6"],
         "no 9x6 board found in any of the 6 photos; 10x4 found in 6 of 6 photos",
     );
-    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern nine: expected COLSxROWS");
+    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern: nine: expected COLSxROWS");
     // Too few views.
     for k in 3..6 {
         std::fs::remove_file(dir.join(format!("calib_{k:03}.png"))).unwrap();
@@ -231,8 +231,8 @@ fn bad_input_is_refused_with_what_and_why() {
     // Registering a photo of another size than the calibration.
     let cam = dir.join("cam640.yml");
     let mut i = photos::cell_camera(&config(), Lens::Pinhole).intrinsics;
-    i.width = 640;
-    i.height = 480;
+    // The same lens at half the resolution (a calibration that is whole, for another size of photo).
+    (i.width, i.height, i.fx, i.fy, i.cx, i.cy) = (640, 480, i.fx / 2.0, i.fy / 2.0, i.cx / 2.0, 240.0);
     storage::save_camera(&cam, &CameraFile { intrinsics: i, avg_reprojection_error: 0.1, per_view_errors: vec![] })
         .unwrap();
     fails_with(
