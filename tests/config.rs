@@ -130,13 +130,13 @@ fn other_refusals_name_their_keys() {
 #[test]
 fn a_missing_file_is_named() {
     let e = Config::load(Path::new("/nonexistent/sorter.toml")).unwrap_err();
-    assert!(e.to_string().starts_with("/nonexistent/sorter.toml: cannot read"), "{e}");
+    assert!(e.to_string().starts_with("/nonexistent/sorter.toml: no such file"), "{e}");
 }
 
 #[test]
 fn values_that_would_break_safety_later_are_refused_now() {
     let e = refused(|v| *at(v, &["arm", "min_height_mm"]) = Value::Float(f64::NAN));
-    assert_names(&e, "arm.min_height_mm", "finite");
+    assert_names(&e, "arm.min_height_mm", "must be -100..=200 mm, got NaN");
     let e = refused(|v| *at(v, &["servos", "watchdog_ms"]) = Value::Integer(20));
     assert_names(&e, "servos.watchdog_ms", "too short for motion.control_rate_hz");
     let e = refused(|v| *at(v, &["gripper", "open_deg"]) = Value::Float(-178.0));
@@ -186,15 +186,15 @@ fn scenarios_are_checked_against_the_config() {
 #[test]
 fn cell_and_tracking_settings_are_checked() {
     let e = refused(|v| *at(v, &["cell", "approach_mm"]) = Value::Float(-5.0));
-    assert_names(&e, "cell.approach_mm", "must be a positive number");
+    assert_names(&e, "cell.approach_mm", "must be above 0 and at most 200 mm, got -5");
     let e = refused(|v| *at(v, &["tracking", "still_s"]) = Value::Float(0.0));
-    assert_names(&e, "tracking.still_s", "must be a positive number");
+    assert_names(&e, "tracking.still_s", "must be above 0 and at most 60 s, got 0");
     let e = refused(|v| *at(v, &["cell", "min_grasp_pitch_deg"]) = Value::Float(120.0));
     assert_names(&e, "cell.min_grasp_pitch_deg", "0..90");
     let e = refused(|v| {
         at(v, &["colors", "0"]).as_table_mut().unwrap().insert("object_height_mm".into(), Value::Float(-1.0));
     });
-    assert_names(&e, "colors[0].object_height_mm", "must be a positive number");
+    assert_names(&e, "colors[0].object_height_mm", "must be above 0");
     // A colour's own object height, or the default.
     let mut v = shipped();
     at(&mut v, &["colors", "1"]).as_table_mut().unwrap().insert("object_height_mm".into(), Value::Float(30.0));

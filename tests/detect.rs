@@ -405,7 +405,7 @@ fn the_commands_detect_and_dry_run_agree_with_the_truth() {
     assert_eq!(std::fs::read_dir(dir.join("drawn")).unwrap().count(), 3);
     // Bad input: exit status 2, with the thing and the reason.
     for (args, says) in [
-        (vec!["detect", "/nonexistent.png"], "/nonexistent.png: cannot read it"),
+        (vec!["detect", "/nonexistent.png"], "/nonexistent.png: no such file"),
         (vec!["dry-run", "--images", &frames_dir, "--annotate", &frames_dir], "would overwrite"),
         (
             vec![
