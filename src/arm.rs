@@ -3,8 +3,13 @@
 //!
 //! Every setpoint is checked before it reaches the wire (joint limits, the table, speed); a move whose plan breaks
 //! any check sends nothing. While streaming, the servos' Bus Watchdog is on (they stop by themselves if this
-//! process dies), the following error is watched, an Alert bit is decoded from Hardware Error Status, and a lost
-//! reply stops the move naming the servo.
+//! process dies), the following error is watched, and an Alert bit is decoded from Hardware Error Status.
+//!
+//! A lost or corrupted reply is asked for again, in every exchange (connect, configure, stream, gripper), for as
+//! long as the Bus Watchdog window: meanwhile no new goal is sent, so the servos keep their last one, and the
+//! stream's schedule slides rather than jumping ahead. Only a servo unheard for longer than the window (by then a
+//! deaf one has stopped by itself) stops the arm, naming the servo, and saying so when the replies came
+//! corrupted (a noisy link, not a missing servo).
 
 use crate::config::Config;
 use crate::dynamixel::control_table::{self as ct, Area, HardwareErrors, Register};
@@ -277,16 +282,18 @@ pub struct Arm<T: Transport> {
 impl<T: Transport> Arm<T> {
     /// Pings every servo and checks model and firmware; nothing is written.
     pub fn connect(port: T, spec: ArmSpec) -> Result<Self, ArmError> {
-        // Every write the arm makes sets a register to a value, so repeating one after a lost status is safe.
+        // Every write the arm makes sets a register to a value, so repeating one after a lost status is safe. A
+        // servo is given up once unheard for as long as it would itself wait before stopping.
         let config = ClientConfig {
             baud: spec.baud,
             margin: spec.reply_margin,
             retry_writes: true,
             read_retries: spec.read_retries,
+            patience: spec.watchdog,
             ..ClientConfig::default()
         };
         let mut client = Client::new(port, config);
-        let (mut found, mut missing) = (Vec::new(), Vec::new());
+        let (mut found, mut missing, mut noise) = (Vec::new(), Vec::new(), None);
         for id in spec.ids() {
             match client.ping(id) {
                 Ok(info) => {
@@ -299,8 +306,15 @@ impl<T: Transport> Arm<T> {
                     found.push(id);
                 }
                 Err(BusError::NoStatus { .. }) => missing.push(id),
+                // Replies came but garbled: the link, not the ids or the baud, is the suspect.
+                Err(e @ BusError::Corrupt { .. }) => {
+                    noise.get_or_insert(e);
+                }
                 Err(e) => return Err(e.into()),
             }
+        }
+        if let Some(e) = noise {
+            return Err(e.into());
         }
         if !missing.is_empty() {
             return Err(ArmError::Silent { missing, found, baud: spec.baud });
@@ -372,8 +386,36 @@ impl<T: Transport> Arm<T> {
 
     /// Torque on or off for all five servos.
     pub fn torque(&mut self, on: bool) -> Result<(), ArmError> {
-        for id in self.spec.ids() {
-            self.client.write_register(id, &ct::TORQUE_ENABLE, i64::from(on))?;
+        let items = self.spec.ids().map(|id| (id, i64::from(on)));
+        self.set_each(&ct::TORQUE_ENABLE, &items)
+    }
+
+    /// Sets `reg` on every servo of `items` to its value at once: a sync write (all hear the same packet, so none
+    /// waits on another's retries with its Bus Watchdog running), read back with a sync read and sent again where
+    /// it did not take; a servo that still has not taken it is written alone, so that its refusal is reported.
+    fn set_each(&mut self, reg: &Register, items: &[(u8, i64)]) -> Result<(), ArmError> {
+        const ROUNDS: usize = 3;
+        let mut pending: Vec<(u8, i64)> = items.to_vec();
+        for _ in 0..ROUNDS {
+            let data: Vec<(u8, [u8; 4])> = pending.iter().map(|&(id, v)| (id, reg.encode(v).0)).collect();
+            let data: Vec<(u8, &[u8])> = data.iter().map(|(id, b)| (*id, &b[..usize::from(reg.size)])).collect();
+            self.client.sync_write(reg.address, u16::from(reg.size), &data)?;
+            let ids: Vec<u8> = pending.iter().map(|p| p.0).collect();
+            let now = match self.client.sync_read(reg.address, u16::from(reg.size), &ids) {
+                Ok(now) => now,
+                Err(e) => return Err(self.explain(e)),
+            };
+            let mut k = 0;
+            pending.retain(|&(_, v)| {
+                k += 1;
+                reg.decode(&now[k - 1]) != v
+            });
+            if pending.is_empty() {
+                return Ok(());
+            }
+        }
+        for (id, v) in pending {
+            self.client.write_register(id, reg, v)?;
         }
         Ok(())
     }
@@ -427,16 +469,17 @@ impl<T: Transport> Arm<T> {
 
     fn set_watchdog(&mut self, window: Duration) -> Result<(), ArmError> {
         let units = (window.as_millis() / 20).clamp(0, 127) as i64;
-        for id in self.spec.joint_ids {
-            self.client.write_register(id, &ct::BUS_WATCHDOG, units)?;
-        }
-        Ok(())
+        let items = self.spec.joint_ids.map(|id| (id, units));
+        self.set_each(&ct::BUS_WATCHDOG, &items)
     }
 
-    /// Holds the arm where it is now (goal := present).
+    /// Holds the arm where it is now (goal := present), the goals read back: unlike a streamed goal, a lost one
+    /// would not be made good by the next.
     pub fn hold(&mut self) -> Result<Joints, ArmError> {
         let q = self.read_state()?.joints;
-        self.write_goals(&q)?;
+        let ids = self.spec.joint_ids;
+        let items: [(u8, i64); 4] = std::array::from_fn(|j| (ids[j], i64::from(ct::rad_to_counts(q.0[j]))));
+        self.set_each(&ct::GOAL_POSITION, &items)?;
         Ok(q)
     }
 

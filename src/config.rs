@@ -397,7 +397,7 @@ impl Config {
     }
 
     fn validate_bus(&self) -> Result<(), (String, String)> {
-        const BAUDS: [u32; 8] = [9600, 57600, 115200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000];
+        const BAUDS: [u32; 8] = crate::dynamixel::control_table::BAUD_RATES;
         if !BAUDS.contains(&self.servos.baud) {
             return Err((
                 "servos.baud".into(),

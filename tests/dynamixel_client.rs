@@ -29,7 +29,7 @@ fn ping_scan_read_write() {
     let (sim, mut c) = arm();
     let p = c.ping(13).unwrap();
     assert_eq!((p.id, p.model, p.firmware, p.alert), (13, 1020, 48, false));
-    let found = c.scan().unwrap();
+    let found = c.scan().unwrap().servos;
     assert_eq!(found.iter().map(|p| p.id).collect::<Vec<_>>(), ARM);
     assert!(found.iter().all(|p| p.model == 1020));
     assert_eq!(c.read_u16(11, 0).unwrap(), 1020);

@@ -31,6 +31,28 @@ fn crc_of_the_catalogue_check_string() {
     assert_eq!(packet::crc16(&hex("FF FF FD 00 01 03 00 01")), 0x4E19);
 }
 
+/// The `crc` crate's CRC-16/UMTS is the same CRC (poly 0x8005, init 0, not reflected): the check string and the
+/// CRC of every e-manual packet below agree with the codec's (benches/dynamixel.rs compares their speed).
+#[test]
+fn the_crc_crates_umts_matches_the_emanual() {
+    let umts = crc::Crc::<u16>::new(&crc::CRC_16_UMTS);
+    assert_eq!(umts.checksum(b"123456789"), 0xFEE8);
+    for p in [
+        "FF FF FD 00 01 03 00 01 19 4E",
+        "FF FF FD 00 01 07 00 02 84 00 04 00 1D 15",
+        "FF FF FD 00 01 09 00 03 74 00 00 02 00 00 CA 89",
+        "FF FF FD 00 FE 09 00 82 84 00 04 00 01 02 CE FA",
+        "FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00 82 87",
+        "FF FF FD 00 FE 0D 00 92 01 90 00 02 00 02 92 00 01 00 1A 05",
+        "FF FF FD 00 01 03 00 08 2F 4E",
+    ] {
+        let bytes = hex(p);
+        let (body, crc) = bytes.split_at(bytes.len() - 2);
+        assert_eq!(umts.checksum(body).to_le_bytes(), crc, "{p}");
+        assert_eq!(packet::crc16(body), umts.checksum(body), "{p}");
+    }
+}
+
 #[test]
 fn emanual_instruction_packets_encode_byte_for_byte() {
     let cases: Vec<(Vec<u8>, &str)> = vec![

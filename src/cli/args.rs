@@ -142,12 +142,35 @@ pub struct ScanArgs {
     /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
     #[arg(long)]
     pub port: String,
-    /// Baud rate to ping at (default: the config's servos.baud; new servos ship at 57600).
-    #[arg(long)]
-    pub baud: Option<u32>,
-    /// Print one JSON document instead of text: port, baud, servos [{id, model, firmware}].
+    /// Baud rate to ping at: an XM430 rate (9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000),
+    /// or `all` for each of them in turn (default: the config's servos.baud; new servos ship at 57600).
+    #[arg(long, value_parser = scan_baud)]
+    pub baud: Option<ScanBaud>,
+    /// Print one JSON document instead of text: port, baud, servos [{id, model, firmware}], rounds, replies,
+    /// bad_replies, followed_up, unsure; with `--baud all`, port, servos (each with its baud) and scans [one such
+    /// document per baud].
     #[arg(long)]
     pub json: bool,
+}
+
+/// The baud rate(s) of `sorter bus scan`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ScanBaud {
+    /// Every XM430 rate, lowest first.
+    All,
+    /// One rate.
+    Rate(u32),
+}
+
+fn scan_baud(text: &str) -> Result<ScanBaud, String> {
+    use sorter::dynamixel::control_table::BAUD_RATES;
+    if text == "all" {
+        return Ok(ScanBaud::All);
+    }
+    match text.parse::<u32>() {
+        Ok(rate) if BAUD_RATES.contains(&rate) => Ok(ScanBaud::Rate(rate)),
+        _ => Err(format!("`{text}` is not an XM430 baud rate (one of {BAUD_RATES:?}) or `all`")),
+    }
 }
 
 /// `sorter bus sim`.

@@ -1,6 +1,6 @@
 //! `sorter bus`: scan a bus for servos, serve a simulated arm on a pseudo-terminal, time the control cycle.
 
-use super::args::{self, BenchArgs, Bus, BusSimArgs, ScanArgs};
+use super::args::{self, BenchArgs, Bus, BusSimArgs, ScanArgs, ScanBaud};
 use super::open::connect;
 use super::output::print_json;
 use super::STOP;
@@ -8,7 +8,8 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 use sorter::arm::{self, ArmError, ArmSpec};
 use sorter::config::Config;
-use sorter::dynamixel::{Client, ClientConfig};
+use sorter::dynamixel::control_table::BAUD_RATES;
+use sorter::dynamixel::{Client, ClientConfig, ScanReport};
 use sorter::InputError;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -23,35 +24,93 @@ pub fn run(config: &Config, command: Bus) -> Result<()> {
 }
 
 fn scan(config: &Config, ScanArgs { port, baud, json }: ScanArgs) -> Result<()> {
-    let baud = baud.unwrap_or(config.servos.baud);
+    let bauds = match baud {
+        Some(ScanBaud::All) => BAUD_RATES.to_vec(),
+        Some(ScanBaud::Rate(rate)) => vec![rate],
+        None => vec![config.servos.baud],
+    };
     if let Some(w) = arm::latency_warning(&port) {
         eprintln!("{w}");
     }
-    let link = arm::open_port(&port, baud)?;
     let margin = Duration::from_secs_f64(config.servos.reply_margin_ms / 1e3);
-    let mut client = Client::new(link, ClientConfig { baud, margin, ..ClientConfig::default() });
-    let found = client.scan().with_context(|| format!("scanning {port}"))?;
-    if json {
-        print_json(json!({
-            "port": port,
-            "baud": baud,
-            "servos": found.iter().map(|s| json!({"id": s.id, "model": s.model, "firmware": s.firmware}))
-                .collect::<Vec<_>>(),
-        }))?;
-    } else {
-        for s in &found {
-            let alert = if s.alert { "  ALERT: hardware error" } else { "" };
-            println!("id {:3}  model {:5}  firmware {}{alert}", s.id, s.model, s.firmware);
+    let mut scans = Vec::new();
+    for &baud in &bauds {
+        if STOP.load(Ordering::Relaxed) {
+            bail!("interrupted");
         }
+        let link = arm::open_port(&port, baud)?;
+        let mut client = Client::new(link, ClientConfig { baud, margin, ..ClientConfig::default() });
+        let report = client.scan().with_context(|| format!("scanning {port} at {baud} baud"))?;
+        if !json {
+            for s in &report.servos {
+                let alert = if s.alert { "  ALERT: hardware error" } else { "" };
+                let at = if bauds.len() > 1 { format!("  baud {baud}") } else { String::new() };
+                println!("id {:3}  model {:5}  firmware {}{at}{alert}", s.id, s.model, s.firmware);
+            }
+        }
+        eprintln!("{}", scan_summary(&port, baud, &report));
+        scans.push((baud, report));
     }
-    if found.is_empty() {
+    if json {
+        let doc = |baud: u32, r: &ScanReport| {
+            json!({
+                "baud": baud,
+                "servos": r.servos.iter().map(|s| json!({"id": s.id, "model": s.model, "firmware": s.firmware}))
+                    .collect::<Vec<_>>(),
+                "rounds": r.rounds,
+                "replies": r.replies,
+                "bad_replies": r.bad_replies,
+                "followed_up": r.followed_up,
+                "unsure": r.unsure,
+            })
+        };
+        let mut out = match scans.as_slice() {
+            [(baud, r)] => doc(*baud, r),
+            _ => json!({
+                "servos": scans.iter().flat_map(|(baud, r)| r.servos.iter().map(move |s| {
+                    json!({"id": s.id, "model": s.model, "firmware": s.firmware, "baud": baud})
+                })).collect::<Vec<_>>(),
+                "scans": scans.iter().map(|(baud, r)| doc(*baud, r)).collect::<Vec<_>>(),
+            }),
+        };
+        out["port"] = json!(port);
+        print_json(out)?;
+    }
+    if scans.iter().all(|(_, r)| r.servos.is_empty()) {
+        let noisy = scans.iter().any(|(_, r)| r.bad_replies > 0);
+        let rates = if bauds.len() > 1 { "any XM430 baud".to_string() } else { format!("{} baud", bauds[0]) };
+        if noisy {
+            bail!(
+                "no servo answered intact at {rates} on {port}, but garbled replies came: check the cable, \
+                 termination and baud (`--baud all` tries every rate)"
+            );
+        }
         bail!(
-            "no servo answered at {baud} baud on {port}: check power and cable, try the factory rate \
-             (--baud 57600) or the others (9600, 115200, 2000000...), and on a U2D2 the latency timer"
+            "no servo answered at {rates} on {port}: check power and cable, try the factory rate (--baud 57600) \
+             or every rate (--baud all), and on a U2D2 the latency timer"
         );
     }
-    eprintln!("{} servo(s) at {baud} baud on {port}", found.len());
     Ok(())
+}
+
+/// One line on what a scan at `baud` found and how clean the replies were.
+fn scan_summary(port: &str, baud: u32, r: &ScanReport) -> String {
+    let rounds = format!("{} broadcast round{}", r.rounds, if r.rounds == 1 { "" } else { "s" });
+    let mut line = format!("{} servo(s) at {baud} baud on {port} ({rounds}", r.servos.len());
+    if r.bad_replies == 0 {
+        line += ", every reply intact)";
+        return line;
+    }
+    line += &format!("; {} of {} replies corrupted or cut short", r.bad_replies, r.replies);
+    if !r.followed_up.is_empty() {
+        let ids: Vec<String> = r.followed_up.iter().map(u8::to_string).collect();
+        line += &format!(", ids they named pinged one by one: {}", ids.join(", "));
+    }
+    line += "): check the cable, termination and baud";
+    if r.unsure {
+        line += "; the last round still had bad replies no servo found accounts for, so there may be more servos";
+    }
+    line
 }
 
 /// Serves the simulated arm until Ctrl-C, then says what its safety monitor saw.

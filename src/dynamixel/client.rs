@@ -13,19 +13,46 @@
 //!
 //! # Retries
 //! Reads (ping, read, sync read, bulk read) that time out, arrive corrupted, come from the
-//! wrong ID or report a CRC error are retried up to `read_retries` times (default 2): reading
-//! twice changes nothing. Writes with a status are not retried unless `retry_writes` is set:
-//! a lost status does not mean a lost write. Sync Write and Bulk Write get no status at all;
-//! a sync write of goal positions is idempotent (the same goal twice is the same goal), so a
-//! streaming loop simply sends the next one. Reg Write, Action, Reboot, Factory Reset and Clear
-//! are never retried.
+//! wrong ID or report a CRC error are attempted again (reading twice changes nothing): at least
+//! `read_retries` times (default 2) and, when `patience` is set, until that long has passed since
+//! the first attempt. The arm sets the patience to its Bus Watchdog window, so a servo is given up
+//! only once it has been unheard for longer than it would itself wait for an instruction. Every
+//! attempt keeps its tight timeout, and ends as soon as nothing more is due (every expected byte
+//! has arrived, or the last servo in line has answered), so a corrupted status is not waited out.
+//! A sync-read retry asks only the servos whose status is missing.
+//!
+//! A status that comes after its attempt timed out (a busy machine, a slow adapter) still answers
+//! the same question, so it is taken during a later attempt of the same operation, or by the next
+//! operation if that asks the same thing (the next control cycle's read). Before an operation asks
+//! something else after an attempt timed out, the line is drained until it has been quiet for the
+//! margin, so that a late status does not answer a question it was not sent for (a status later
+//! than that would, if its length fits: a real servo answers within microseconds, and the margin
+//! also covers the USB adapter; only a stalled simulator or process is later).
+//!
+//! Writes with a status are not retried unless `retry_writes` is set: a lost status does not mean
+//! a lost write (setting a register to a value twice is harmless, which is why the arm sets it).
+//! Sync Write and Bulk Write get no status at all; a sync write of goal positions is idempotent
+//! (the same goal twice is the same goal), so a streaming loop simply sends the next one. Reg
+//! Write, Action, Reboot, Factory Reset and Clear are never retried: a second Action or Reboot
+//! is another action.
+//!
+//! When the client gives up, the error says how often it asked and for how long, and when replies
+//! arrived corrupted or cut short, how many of how many: a noisy link is named as noise, not as a
+//! missing servo.
+//!
+//! # Scan
+//! A broadcast ping on a noisy bus can lose any servo's status. [`Client::scan`] repeats it until
+//! two rounds agree (at least two, more while bad replies remain that no servo found accounts
+//! for), pings one by one every ID named by a corrupted or cut-short reply, and says how many
+//! replies were bad.
 
+use std::collections::BTreeMap;
 use std::fmt;
 use std::io;
 use std::time::{Duration, Instant};
 
 use super::control_table::{HardwareErrors, Register, HARDWARE_ERROR_STATUS};
-use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, Status, BROADCAST_ID, MAX_ID};
+use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, Status, BROADCAST_ID, HEADER, MAX_ID};
 use super::transport::Transport;
 
 /// Bytes of a status packet besides its data: header 4, ID, LEN 2, INST, ERR, CRC 2.
@@ -38,8 +65,11 @@ pub struct ClientConfig {
     pub baud: u32,
     /// Slack added to every computed timeout (default 3 ms, see the module docs).
     pub margin: Duration,
-    /// Extra attempts for a read that failed in transit (default 2).
+    /// Extra attempts, at least, for a read that failed in transit (default 2).
     pub read_retries: u32,
+    /// Keep attempting a read that failed in transit until this long has passed since the first attempt
+    /// (default zero: `read_retries` alone decides).
+    pub patience: Duration,
     /// Also retry plain Writes (default false).
     pub retry_writes: bool,
     /// The servos' Return Delay Time (factory 500 us; fast loops set the servos to 0).
@@ -54,6 +84,7 @@ impl Default for ClientConfig {
             baud: 1_000_000,
             margin: Duration::from_millis(3),
             read_retries: 2,
+            patience: Duration::ZERO,
             retry_writes: false,
             return_delay: Duration::from_micros(500),
             status_return_level: 2,
@@ -72,7 +103,8 @@ pub struct ClientStats {
     pub timeouts: u64,
     /// Frames thrown away for a bad CRC or length.
     pub frame_errors: u64,
-    /// Second statuses from a servo already heard in an exchange (late replies of an earlier attempt), ignored.
+    /// Statuses that came too late to count (a second one from a servo already heard, or the answer to an
+    /// earlier question), set aside.
     pub stragglers: u64,
 }
 
@@ -100,21 +132,33 @@ pub enum Error {
         /// The transport's error.
         source: io::Error,
     },
-    /// No valid status from these servos before the timeout.
+    /// Nothing from these servos in any attempt: they are silent (or absent, or at another baud).
     NoStatus {
         /// The silent servos.
         ids: Vec<u8>,
-        /// The timeout that passed.
+        /// The timeout of each attempt.
         waited: Duration,
+        /// How many times the request was sent.
+        attempts: u32,
+        /// From the first attempt to giving up.
+        elapsed: Duration,
         /// The operation.
         context: String,
     },
-    /// Servos whose status was missing while corrupted frames arrived.
+    /// No valid status from these servos while replies arrived corrupted or cut short: the link is bad.
     Corrupt {
         /// The servos with no valid status.
         ids: Vec<u8>,
-        /// The last framing error seen.
-        frame: FrameError,
+        /// Replies that arrived corrupted or cut short.
+        corrupted: u32,
+        /// Replies that arrived, intact or not.
+        replies: u32,
+        /// The last framing error seen, if a frame was rejected (rather than cut short).
+        frame: Option<FrameError>,
+        /// How many times the request was sent.
+        attempts: u32,
+        /// From the first attempt to giving up.
+        elapsed: Duration,
         /// The operation.
         context: String,
     },
@@ -172,12 +216,20 @@ impl fmt::Display for Error {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Error::Io { context, source } => write!(f, "bus I/O error: {source} ({context})"),
-            Error::NoStatus { ids, waited, context } => {
-                write!(f, "no status from {} within {:.1} ms ({context})", servos(ids), waited.as_secs_f64() * 1e3)
+            Error::NoStatus { ids, waited, attempts, elapsed, context } => {
+                write!(f, "no status from {} within {:.1} ms", servos(ids), waited.as_secs_f64() * 1e3)?;
+                if *attempts > 1 {
+                    write!(f, ", asked {attempts} times over {:.0} ms", elapsed.as_secs_f64() * 1e3)?;
+                }
+                write!(f, " ({context})")
             }
-            Error::Corrupt { ids, frame, context } => {
-                write!(f, "corrupted status from {}: {frame} ({context})", servos(ids))
-            }
+            Error::Corrupt { ids, corrupted, replies, attempts, elapsed, context, .. } => write!(
+                f,
+                "no valid status from {} (asked {attempts} times over {:.0} ms): {corrupted} of {replies} replies \
+                 corrupted: check the cable, termination and baud ({context})",
+                servos(ids),
+                elapsed.as_secs_f64() * 1e3
+            ),
             Error::UnexpectedId { expected, got, context } => {
                 write!(f, "status from servo {got} where servo {expected} was due ({context})")
             }
@@ -201,7 +253,7 @@ impl std::error::Error for Error {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
             Error::Io { source, .. } => Some(source),
-            Error::Corrupt { frame, .. } => Some(frame),
+            Error::Corrupt { frame: Some(frame), .. } => Some(frame),
             _ => None,
         }
     }
@@ -254,9 +306,9 @@ impl fmt::Display for Op<'_> {
     }
 }
 
-/// How one exchange treats replies.
+/// How one attempt treats replies.
 struct Expect<'a> {
-    /// Servos expected to answer, in reply order.
+    /// Servos asked in this attempt, in reply order.
     ids: &'a [u8],
     /// Data bytes each reply must carry, by index into `ids` (`None`: any).
     len: &'a dyn Fn(usize) -> Option<usize>,
@@ -266,6 +318,48 @@ struct Expect<'a> {
     alert_ok: bool,
     /// Fail on a status from an ID not due (off for a scan).
     strict: bool,
+    /// Every servo of the operation: a status from one not asked in this attempt is late, not confused.
+    op_ids: &'a [u8],
+}
+
+/// How persistently an operation is attempted after failures in transit.
+#[derive(Clone, Copy)]
+struct Retry {
+    /// Extra attempts, at least.
+    count: u32,
+    /// Attempts go on until this long after the first.
+    patience: Duration,
+}
+
+impl Retry {
+    const NEVER: Retry = Retry { count: 0, patience: Duration::ZERO };
+}
+
+/// What the line may still deliver.
+#[derive(Debug, PartialEq)]
+enum Line {
+    /// Nothing is due.
+    Clean,
+    /// Just opened: whatever is buffered is not ours.
+    Unknown,
+    /// An attempt timed out: its statuses may still come. Holds the question asked (instruction and parameters,
+    /// the ID left out), which a late status still answers.
+    Late(Vec<u8>),
+}
+
+/// What the attempts of one operation saw, for the error when it gives up.
+#[derive(Debug, Default)]
+struct Tally {
+    started: Option<Instant>,
+    attempts: u32,
+    /// Statuses that arrived intact.
+    intact: u32,
+    /// Replies rejected (CRC, length, stuffing), cut short, or garbled past recognition.
+    corrupted: u32,
+    /// The last frame rejected.
+    frame: Option<FrameError>,
+    /// An attempt timed out with statuses missing (rather than ending because nothing more was due).
+    timed_out: bool,
 }
 
 /// The Dynamixel bus master over a [`Transport`].
@@ -276,9 +370,65 @@ pub struct Client<T: Transport> {
     rx: [u8; 512],
     decoder: Decoder,
     stats: ClientStats,
-    last_deadline: Instant,
-    /// The last exchange failed, so late or stray bytes may be waiting.
-    dirty: bool,
+    line: Line,
+    tally: Tally,
+}
+
+/// What [`Client::scan`] found, and how clean the line was.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ScanReport {
+    /// Every servo whose ping status arrived intact (in a broadcast round or a unicast ping), in ID order.
+    pub servos: Vec<PingInfo>,
+    /// Broadcast rounds sent.
+    pub rounds: u32,
+    /// Replies to the broadcast rounds, intact or not.
+    pub replies: u32,
+    /// Of those, the ones that arrived corrupted or cut short.
+    pub bad_replies: u32,
+    /// IDs named by bad replies and not yet found, pinged one by one (each at most once per round).
+    pub followed_up: Vec<u8>,
+    /// The last round still had bad replies that no servo found accounts for: there may be more servos.
+    pub unsure: bool,
+}
+
+/// The most broadcast rounds a scan sends.
+const MAX_SCAN_ROUNDS: u32 = 8;
+
+/// A ping status: header 4, ID, LEN 2 (= 7), INST (0x55), ERR, model 2, firmware, CRC 2.
+const PING_STATUS_LEN: usize = 14;
+
+/// The replies to one broadcast ping in the bytes of its round: the statuses that arrived intact, and for each
+/// one that did not, the ID it names (None when that byte is lost). A reply is recognised by its header or, when
+/// the header is damaged, by the LEN and instruction bytes that follow its ID (`07 00 55`).
+fn ping_replies(raw: &[u8]) -> (Vec<PingInfo>, Vec<Option<u8>>) {
+    // Where replies start, by either landmark.
+    let mut starts: Vec<(usize, Option<u8>)> = Vec::new();
+    for p in 0..raw.len() {
+        if raw[p..].starts_with(&HEADER) {
+            starts.push((p, raw.get(p + 4).copied()));
+        } else if p >= 1 && raw[p..].starts_with(&[0x07, 0x00, 0x55]) {
+            starts.push((p.saturating_sub(5), Some(raw[p - 1])));
+        }
+    }
+    starts.sort_by_key(|s| s.0);
+    // Landmarks of one reply lie within a few bytes of each other (a dropped byte shifts them).
+    starts.dedup_by(|later, earlier| later.0 < earlier.0 + 4);
+    let (mut intact, mut bad) = (Vec::new(), Vec::new());
+    for (k, &(start, id)) in starts.iter().enumerate() {
+        let end = starts.get(k + 1).map_or(raw.len(), |s| s.0).min(start + PING_STATUS_LEN);
+        let mut decoder = Decoder::new();
+        decoder.push(&raw[start..end]);
+        let status = match decoder.next_packet() {
+            Some(Ok(p)) => p.status().filter(|s| s.params.len() == 3).map(|s| ping_info(&s)),
+            _ => None,
+        };
+        match status {
+            Some(info) if !intact.iter().any(|i: &PingInfo| i.id == info.id) => intact.push(info),
+            Some(_) => {}
+            None => bad.push(id.filter(|&id| id <= MAX_ID)),
+        }
+    }
+    (intact, bad)
 }
 
 impl<T: Transport> Client<T> {
@@ -291,8 +441,8 @@ impl<T: Transport> Client<T> {
             rx: [0; 512],
             decoder: Decoder::new(),
             stats: ClientStats::default(),
-            last_deadline: Instant::now(),
-            dirty: true,
+            line: Line::Unknown,
+            tally: Tally::default(),
         }
     }
 
@@ -330,53 +480,108 @@ impl<T: Transport> Client<T> {
         self.port.send(&self.tx).map_err(|source| Error::Io { context: op.to_string(), source })
     }
 
-    /// Sends `self.tx` and collects the expected statuses, handing each one's data to `on_reply`; a failure
-    /// leaves the line marked dirty so the next exchange first discards what may still arrive.
-    fn exchange(
-        &mut self,
-        op: Op<'_>,
-        expect: &Expect<'_>,
-        on_reply: &mut dyn FnMut(usize, &Status<'_>),
-    ) -> Result<(), Error> {
-        let result = self.exchange_once(op, expect, on_reply);
-        self.dirty |= result.is_err();
-        result
+    /// The question in `self.tx`: its instruction and parameters (the ID, LEN and CRC left out).
+    fn question(&self) -> &[u8] {
+        self.tx.get(packet::PREFIX_LEN..self.tx.len().saturating_sub(2)).unwrap_or(&[])
     }
 
-    /// One exchange: send, then collect statuses until all came or the deadline passed.
-    fn exchange_once(
+    /// Starts an operation whose first request is in `self.tx`: unless the line may only deliver late answers
+    /// to this same question, what it still holds is thrown away, waiting until it has been quiet for the margin
+    /// when statuses may still be on their way.
+    fn begin(&mut self, op: Op<'_>) -> Result<(), Error> {
+        self.tally = Tally { started: Some(Instant::now()), ..Tally::default() };
+        let io_err = |source| Error::Io { context: op.to_string(), source };
+        match &self.line {
+            // Nothing is due, so whatever the decoder holds is junk.
+            Line::Clean => self.decoder.clear(),
+            Line::Late(q) if q.as_slice() == self.question() => {}
+            Line::Unknown => {
+                self.port.discard_input().map_err(io_err)?;
+                self.decoder.clear();
+                self.line = Line::Clean;
+            }
+            Line::Late(_) => {
+                self.port.discard_input().map_err(io_err)?;
+                // Quiet for the margin, and for no longer than four margins or the patience (a line that never
+                // falls quiet is noise, which the attempts will meet).
+                let give_up = Instant::now() + self.config.patience.max(self.config.margin * 4);
+                loop {
+                    let deadline = (Instant::now() + self.config.margin).min(give_up);
+                    let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
+                    if n > 0 {
+                        self.stats.stragglers += 1;
+                    }
+                    if n == 0 || Instant::now() >= give_up {
+                        break;
+                    }
+                }
+                self.decoder.clear();
+                self.line = Line::Clean;
+            }
+        }
+        Ok(())
+    }
+
+    /// Ends an operation: if one of its attempts timed out, its statuses may still come.
+    fn end(&mut self) {
+        if self.tally.timed_out && !matches!(self.line, Line::Late(_)) {
+            self.line = Line::Late(self.question().to_vec());
+        }
+    }
+
+    /// One attempt: sends `self.tx`, then collects the statuses due until all came, nothing more is due, or the
+    /// timeout passed, handing each one's data to `on_reply` (by index into `expect.ids`).
+    fn attempt(
         &mut self,
         op: Op<'_>,
         expect: &Expect<'_>,
         on_reply: &mut dyn FnMut(usize, &Status<'_>),
     ) -> Result<(), Error> {
         let io_err = |source| Error::Io { context: op.to_string(), source };
-        self.decoder.clear();
-        // Stale input (late replies) exists only after an exchange that failed; skip the syscall otherwise.
-        if self.dirty {
-            self.port.discard_input().map_err(io_err)?;
-            self.dirty = false;
-        }
+        self.tally.attempts += 1;
         self.send(op)?;
         let timeout = self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes);
         let deadline = Instant::now() + timeout;
-        self.last_deadline = deadline;
-        let mut next = 0;
-        let mut missing = Vec::new();
-        let mut frame = None;
+        // The bytes of every status due, unstuffed: once they have arrived and nothing is half-received, no more
+        // can come for this attempt.
+        let due_bytes: usize = (0..expect.ids.len()).map(|i| STATUS_OVERHEAD + (expect.len)(i).unwrap_or(0)).sum();
+        // The longest LEN a status due can have (INST, ERR, data, CRC, with worst-case stuffing): a frame begun
+        // with a longer one is garbage, however long we waited for the rest of it.
+        let max_len = (0..expect.ids.len())
+            .map(|i| (expect.len)(i).map(|n| 4 + n + n / 3 + 1))
+            .try_fold(0, |m, l| l.map(|l| m.max(l)));
+        let (mut received, mut heard) = (0usize, [false; 256]);
+        let mut left = expect.ids.len();
+        let (frames_before, skipped_before) = (self.stats.frame_errors, self.decoder.skipped());
         let mut alert = None;
-        while next < expect.ids.len() {
+        let mut last_answered = false;
+        while left > 0 {
             let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
             if n == 0 && Instant::now() >= deadline {
+                self.tally.timed_out = true;
                 break;
             }
+            received += n;
             self.decoder.push(&self.rx[..n]);
-            while let Some(item) = self.decoder.next_packet() {
+            loop {
+                let Some(item) = self.decoder.next_packet() else {
+                    match self.decoder.partial() {
+                        Some((id, len)) if max_len.is_some_and(|m| usize::from(len) > m) => {
+                            self.decoder.drop_partial();
+                            self.stats.frame_errors += 1;
+                            self.tally.corrupted += 1;
+                            self.tally.frame = Some(FrameError::Length { id, len });
+                            continue;
+                        }
+                        _ => break,
+                    }
+                };
                 let packet = match item {
                     Ok(p) => p,
                     Err(e) => {
                         self.stats.frame_errors += 1;
-                        frame = Some(e);
+                        self.tally.corrupted += 1;
+                        self.tally.frame = Some(e);
                         continue;
                     }
                 };
@@ -384,22 +589,28 @@ impl<T: Transport> Client<T> {
                 let Some(status) = packet.status() else {
                     continue;
                 };
-                let Some(k) = expect.ids[next..].iter().position(|&id| id == status.id) else {
-                    // A second status from a servo already heard: the late reply of an exchange that timed out
-                    // (its retry is this one). Taking it for a confused bus would fail every retry in turn.
-                    if expect.ids[..next].contains(&status.id) {
-                        self.stats.stragglers += 1;
-                        continue;
-                    }
+                self.tally.intact += 1;
+                let index = expect.ids.iter().position(|&id| id == status.id);
+                let late_line = !matches!(self.line, Line::Clean);
+                if index.is_some_and(|i| heard[i])
+                    || (index.is_none() && (late_line || expect.op_ids.contains(&status.id)))
+                {
+                    // A second status from a servo already heard, or one from a servo not asked now while late
+                    // answers may come: set aside, its bytes not counted as due ones.
+                    self.stats.stragglers += 1;
+                    received = received.saturating_sub(STATUS_OVERHEAD + status.params.len());
+                    continue;
+                }
+                let Some(index) = index else {
                     if expect.strict {
-                        let expected = expect.ids.get(next).copied().unwrap_or(status.id);
+                        let expected = expect.ids.iter().zip(&heard).find(|(_, h)| !**h).map_or(status.id, |(id, _)| *id);
                         return Err(Error::UnexpectedId { expected, got: status.id, context: op.to_string() });
                     }
                     continue;
                 };
-                missing.extend_from_slice(&expect.ids[next..next + k]);
-                let index = next + k;
-                next = index + 1;
+                heard[index] = true;
+                left -= 1;
+                last_answered |= index + 1 == expect.ids.len();
                 if let Some(code) = status.error.code() {
                     let (id, alert) = (status.id, status.error.alert());
                     return Err(Error::Servo { id, code, alert, context: op.to_string() });
@@ -416,16 +627,30 @@ impl<T: Transport> Client<T> {
                 }
                 on_reply(index, &status);
             }
+            // Replies come in line: once the last servo has answered, or every byte due has come, the others'
+            // statuses were lost or garbled, and waiting longer brings nothing.
+            let all_arrived = received >= due_bytes && self.decoder.pending() == 0;
+            if left > 0 && expect.strict && (last_answered || all_arrived) {
+                break;
+            }
         }
-        missing.extend_from_slice(&expect.ids[next..]);
+        if self.stats.frame_errors == frames_before && self.decoder.skipped() > skipped_before {
+            // Bytes that never looked like a frame (a damaged header): at least one reply garbled.
+            self.tally.corrupted += 1;
+        }
         if !expect.strict {
             return Ok(());
         }
-        if !missing.is_empty() {
+        if left > 0 {
             self.stats.timeouts += 1;
-            return Err(match frame {
-                Some(frame) => Error::Corrupt { ids: missing, frame, context: op.to_string() },
-                None => Error::NoStatus { ids: missing, waited: timeout, context: op.to_string() },
+            let missing: Vec<u8> = expect.ids.iter().zip(&heard).filter(|(_, h)| !**h).map(|(id, _)| *id).collect();
+            // Whether it was noise is the operation's judgement, over all its attempts (see `give_up`).
+            return Err(Error::NoStatus {
+                ids: missing,
+                waited: timeout,
+                attempts: 1,
+                elapsed: timeout,
+                context: op.to_string(),
             });
         }
         match alert {
@@ -434,35 +659,58 @@ impl<T: Transport> Client<T> {
         }
     }
 
-    /// [`exchange`](Self::exchange) with up to `retries` more attempts after transient failures,
-    /// letting the previous attempt's stragglers drain first.
+    /// Whether to attempt again after `e`: a failure in transit, and retries or patience left.
+    fn again(&mut self, e: &Error, retry: Retry) -> bool {
+        let elapsed = self.tally.started.map_or(Duration::ZERO, |t| t.elapsed());
+        let more = e.is_transient() && (self.tally.attempts <= retry.count || elapsed < retry.patience);
+        if more {
+            self.stats.retries += 1;
+        }
+        more
+    }
+
+    /// The error of an operation that gave up: how often and how long it asked, and, when replies arrived
+    /// corrupted or cut short, how many of how many (then the link is the suspect, not the servo).
+    fn give_up(&mut self, e: Error) -> Error {
+        self.end();
+        if self.decoder.partial().is_some() {
+            self.tally.corrupted += 1;
+        }
+        let Tally { attempts, intact, corrupted, frame, started, .. } = std::mem::take(&mut self.tally);
+        let elapsed = started.map_or(Duration::ZERO, |t| t.elapsed());
+        match e {
+            Error::NoStatus { ids, context, .. } if corrupted > 0 => {
+                Error::Corrupt { ids, corrupted, replies: intact + corrupted, frame, attempts, elapsed, context }
+            }
+            Error::NoStatus { ids, waited, context, .. } => Error::NoStatus { ids, waited, attempts, elapsed, context },
+            other => other,
+        }
+    }
+
+    /// An operation of one request (in `self.tx`) repeated whole after failures in transit as `retry` allows.
     fn exchange_retrying(
         &mut self,
         op: Op<'_>,
-        retries: u32,
+        retry: Retry,
         expect: &Expect<'_>,
         on_reply: &mut dyn FnMut(usize, &Status<'_>),
     ) -> Result<(), Error> {
-        let mut attempt = 0;
+        self.begin(op)?;
         loop {
-            match self.exchange(op, expect, on_reply) {
-                Err(e) if e.is_transient() && attempt < retries => {
-                    attempt += 1;
-                    self.stats.retries += 1;
-                    self.drain_until(self.last_deadline);
+            match self.attempt(op, expect, on_reply) {
+                Err(e) if self.again(&e, retry) => {}
+                Err(e) => return Err(self.give_up(e)),
+                Ok(()) => {
+                    self.end();
+                    return Ok(());
                 }
-                other => return other,
             }
         }
     }
 
-    /// Reads and throws away input until `deadline`, so late replies do not pollute a retry.
-    fn drain_until(&mut self, deadline: Instant) {
-        while Instant::now() < deadline {
-            if self.port.receive(&mut self.rx, deadline).is_err() {
-                break;
-            }
-        }
+    /// The retry policy of reads.
+    fn read_retry(&self) -> Retry {
+        Retry { count: self.config.read_retries, patience: self.config.patience }
     }
 
     fn replies_expected(&self, id: u8, level: u8) -> bool {
@@ -470,12 +718,13 @@ impl<T: Transport> Client<T> {
     }
 
     /// Sends `self.tx` to `id` and waits for its empty status when the return level says one comes.
-    fn command(&mut self, op: Op<'_>, id: u8, retries: u32, alert_ok: bool) -> Result<(), Error> {
+    fn command(&mut self, op: Op<'_>, id: u8, retry: Retry, alert_ok: bool) -> Result<(), Error> {
         if !self.replies_expected(id, 2) {
             return self.send(op);
         }
-        let expect = Expect { ids: &[id], len: &|_| Some(0), param_bytes: 0, alert_ok, strict: true };
-        self.exchange_retrying(op, retries, &expect, &mut |_, _| {})
+        let ids = [id];
+        let expect = Expect { ids: &ids, len: &|_| Some(0), param_bytes: 0, alert_ok, strict: true, op_ids: &ids };
+        self.exchange_retrying(op, retry, &expect, &mut |_, _| {})
     }
 
     /// Pings `id`: its model number and firmware. A status with the Alert bit still answers.
@@ -483,23 +732,80 @@ impl<T: Transport> Client<T> {
         self.tx.clear();
         packet::ping(&mut self.tx, id);
         let mut info = None;
-        let expect = Expect { ids: &[id], len: &|_| Some(3), param_bytes: 3, alert_ok: true, strict: true };
-        self.exchange_retrying(Op::Ping(id), self.config.read_retries, &expect, &mut |_, s| {
+        let ids = [id];
+        let expect = Expect { ids: &ids, len: &|_| Some(3), param_bytes: 3, alert_ok: true, strict: true, op_ids: &ids };
+        self.exchange_retrying(Op::Ping(id), self.read_retry(), &expect, &mut |_, s| {
             info = Some(ping_info(s));
         })?;
         Ok(info.expect("exchange succeeded without the reply"))
     }
 
-    /// Broadcast ping: every servo that answers before the computed timeout (all 253 possible
-    /// IDs, each after its return delay), in ID order.
-    pub fn scan(&mut self) -> Result<Vec<PingInfo>, Error> {
+    /// One broadcast ping: every reply that arrives before the computed timeout (all 253 possible IDs, each
+    /// after its return delay), intact or not.
+    fn broadcast_round(&mut self) -> Result<(Vec<PingInfo>, Vec<Option<u8>>), Error> {
         self.tx.clear();
         packet::ping(&mut self.tx, BROADCAST_ID);
-        let all: Vec<u8> = (0..=MAX_ID).collect();
-        let mut found = Vec::new();
-        let expect = Expect { ids: &all, len: &|_| Some(3), param_bytes: 3 * all.len(), alert_ok: true, strict: false };
-        self.exchange(Op::Scan, &expect, &mut |_, s| found.push(ping_info(s)))?;
-        Ok(found)
+        self.begin(Op::Scan)?;
+        self.send(Op::Scan)?;
+        let replies = usize::from(MAX_ID) + 1;
+        let deadline = Instant::now() + self.reply_timeout(self.tx.len(), replies, 3 * replies);
+        let mut raw = Vec::with_capacity(replies * PING_STATUS_LEN);
+        loop {
+            let n = self.port.receive(&mut self.rx, deadline).map_err(|source| Error::Io {
+                context: Op::Scan.to_string(),
+                source,
+            })?;
+            if n == 0 && Instant::now() >= deadline {
+                break;
+            }
+            raw.extend_from_slice(&self.rx[..n]);
+        }
+        let (intact, bad) = ping_replies(&raw);
+        self.stats.frame_errors += bad.len() as u64;
+        Ok((intact, bad))
+    }
+
+    /// Finds every servo on the bus, robustly on a noisy line (see the module docs): broadcast rounds until two
+    /// agree and every bad reply is accounted for by a servo found (at most [`MAX_SCAN_ROUNDS`]; an empty bus
+    /// takes three silent rounds), with a unicast ping of each ID named only by bad replies.
+    pub fn scan(&mut self) -> Result<ScanReport, Error> {
+        let mut found: BTreeMap<u8, PingInfo> = BTreeMap::new();
+        let mut report = ScanReport::default();
+        while report.rounds < MAX_SCAN_ROUNDS {
+            let (intact, bad) = self.broadcast_round()?;
+            report.rounds += 1;
+            report.replies += (intact.len() + bad.len()) as u32;
+            report.bad_replies += bad.len() as u32;
+            let mut new = 0;
+            for info in intact {
+                new += u32::from(found.insert(info.id, info).is_none());
+            }
+            let mut asked = Vec::new();
+            for id in bad.iter().flatten().copied() {
+                if found.contains_key(&id) || asked.contains(&id) {
+                    continue;
+                }
+                asked.push(id);
+                if !report.followed_up.contains(&id) {
+                    report.followed_up.push(id);
+                }
+                match self.ping(id) {
+                    Ok(info) => {
+                        new += 1;
+                        found.insert(info.id, info);
+                    }
+                    Err(e) if e.is_transient() => {}
+                    Err(e) => return Err(e),
+                }
+            }
+            report.unsure = bad.iter().any(|id| id.is_none_or(|id| !found.contains_key(&id)));
+            let agreed = report.rounds >= 2 && new == 0 && !report.unsure;
+            if agreed && (!found.is_empty() || report.rounds >= 3) {
+                break;
+            }
+        }
+        report.servos = found.into_values().collect();
+        Ok(report)
     }
 
     /// Reads `buf.len()` bytes at `addr` from `id` into `buf`.
@@ -510,10 +816,10 @@ impl<T: Transport> Client<T> {
         }
         self.tx.clear();
         packet::read(&mut self.tx, id, addr, len);
-        let n = buf.len();
-        let expect = Expect { ids: &[id], len: &|_| Some(n), param_bytes: n, alert_ok: false, strict: true };
+        let (n, ids) = (buf.len(), [id]);
+        let expect = Expect { ids: &ids, len: &|_| Some(n), param_bytes: n, alert_ok: false, strict: true, op_ids: &ids };
         let op = Op::Read { id, addr, len };
-        self.exchange_retrying(op, self.config.read_retries, &expect, &mut |_, s| buf.copy_from_slice(s.params))
+        self.exchange_retrying(op, self.read_retry(), &expect, &mut |_, s| buf.copy_from_slice(s.params))
     }
 
     /// Reads `len` bytes at `addr` from `id`.
@@ -555,10 +861,10 @@ impl<T: Transport> Client<T> {
     pub fn hardware_errors(&mut self, id: u8) -> Result<HardwareErrors, Error> {
         self.tx.clear();
         packet::read(&mut self.tx, id, HARDWARE_ERROR_STATUS.address, 1);
-        let mut bits = 0;
-        let expect = Expect { ids: &[id], len: &|_| Some(1), param_bytes: 1, alert_ok: true, strict: true };
+        let (mut bits, ids) = (0, [id]);
+        let expect = Expect { ids: &ids, len: &|_| Some(1), param_bytes: 1, alert_ok: true, strict: true, op_ids: &ids };
         let op = Op::Read { id, addr: HARDWARE_ERROR_STATUS.address, len: 1 };
-        self.exchange_retrying(op, self.config.read_retries, &expect, &mut |_, s| bits = s.params[0])?;
+        self.exchange_retrying(op, self.read_retry(), &expect, &mut |_, s| bits = s.params[0])?;
         Ok(HardwareErrors(bits))
     }
 
@@ -566,8 +872,8 @@ impl<T: Transport> Client<T> {
     pub fn write(&mut self, id: u8, addr: u16, data: &[u8]) -> Result<(), Error> {
         self.tx.clear();
         packet::write(&mut self.tx, id, addr, data);
-        let retries = if self.config.retry_writes { self.config.read_retries } else { 0 };
-        self.command(Op::Write { kind: "write", id, addr, len: data.len() }, id, retries, false)
+        let retry = if self.config.retry_writes { self.read_retry() } else { Retry::NEVER };
+        self.command(Op::Write { kind: "write", id, addr, len: data.len() }, id, retry, false)
     }
 
     /// Writes one byte.
@@ -595,35 +901,35 @@ impl<T: Transport> Client<T> {
     pub fn reg_write(&mut self, id: u8, addr: u16, data: &[u8]) -> Result<(), Error> {
         self.tx.clear();
         packet::reg_write(&mut self.tx, id, addr, data);
-        self.command(Op::Write { kind: "reg write", id, addr, len: data.len() }, id, 0, false)
+        self.command(Op::Write { kind: "reg write", id, addr, len: data.len() }, id, Retry::NEVER, false)
     }
 
     /// Applies registered writes (broadcast applies them on every servo at once).
     pub fn action(&mut self, id: u8) -> Result<(), Error> {
         self.tx.clear();
         packet::action(&mut self.tx, id);
-        self.command(Op::Plain { kind: "action", id }, id, 0, false)
+        self.command(Op::Plain { kind: "action", id }, id, Retry::NEVER, false)
     }
 
     /// Reboots `id` (clears a hardware error; the status may carry the Alert bit).
     pub fn reboot(&mut self, id: u8) -> Result<(), Error> {
         self.tx.clear();
         packet::reboot(&mut self.tx, id);
-        self.command(Op::Plain { kind: "reboot", id }, id, 0, true)
+        self.command(Op::Plain { kind: "reboot", id }, id, Retry::NEVER, true)
     }
 
     /// Factory-resets `id`, keeping what `mode` says.
     pub fn factory_reset(&mut self, id: u8, mode: FactoryReset) -> Result<(), Error> {
         self.tx.clear();
         packet::factory_reset(&mut self.tx, id, mode);
-        self.command(Op::Plain { kind: "factory reset", id }, id, 0, true)
+        self.command(Op::Plain { kind: "factory reset", id }, id, Retry::NEVER, true)
     }
 
     /// Clears the multi-turn count of `id`.
     pub fn clear_multi_turn(&mut self, id: u8) -> Result<(), Error> {
         self.tx.clear();
         packet::clear_multi_turn(&mut self.tx, id);
-        self.command(Op::Plain { kind: "clear", id }, id, 0, false)
+        self.command(Op::Plain { kind: "clear", id }, id, Retry::NEVER, false)
     }
 
     /// Sync Read of `len` bytes at `addr` from `ids` into `out` (`len` bytes per id, in the
@@ -644,28 +950,31 @@ impl<T: Transport> Client<T> {
         let mut waiting = ids.len().min(pending.len());
         pending[..waiting].copy_from_slice(&ids[..waiting]);
         let op = Op::SyncRead { addr, len, ids };
-        let mut attempt = 0;
+        let retry = self.read_retry();
+        self.tx.clear();
+        packet::sync_read(&mut self.tx, addr, len, ids);
+        self.begin(op)?;
         loop {
-            if waiting == 0 {
-                return Ok(());
-            }
             let asked = &pending[..waiting];
             let mut received = [false; 253];
             self.tx.clear();
             packet::sync_read(&mut self.tx, addr, len, asked);
-            let expect =
-                Expect { ids: asked, len: &|_| Some(n), param_bytes: n * asked.len(), alert_ok: false, strict: true };
-            let result = self.exchange(op, &expect, &mut |i, s| {
+            let expect = Expect {
+                ids: asked,
+                len: &|_| Some(n),
+                param_bytes: n * asked.len(),
+                alert_ok: false,
+                strict: true,
+                op_ids: ids,
+            };
+            let result = self.attempt(op, &expect, &mut |i, s| {
                 if let Some(slot) = ids.iter().position(|&id| id == asked[i]) {
                     out[slot * n..(slot + 1) * n].copy_from_slice(s.params);
                     received[i] = true;
                 }
             });
             match result {
-                Err(e) if e.is_transient() && attempt < self.config.read_retries => {
-                    attempt += 1;
-                    self.stats.retries += 1;
-                    self.drain_until(self.last_deadline);
+                Err(e) if self.again(&e, retry) => {
                     let mut kept = 0;
                     for i in 0..waiting {
                         if !received[i] {
@@ -674,8 +983,17 @@ impl<T: Transport> Client<T> {
                         }
                     }
                     waiting = kept;
+                    if waiting == 0 {
+                        // Every status came, over the attempts (an alert or error would not be transient).
+                        self.end();
+                        return Ok(());
+                    }
                 }
-                other => return other,
+                Err(e) => return Err(self.give_up(e)),
+                Ok(()) => {
+                    self.end();
+                    return Ok(());
+                }
             }
         }
     }
@@ -724,8 +1042,8 @@ impl<T: Transport> Client<T> {
         self.tx.clear();
         packet::bulk_read(&mut self.tx, items);
         let mut out = vec![Vec::new(); items.len()];
-        let expect = Expect { ids: &ids, len: &lens, param_bytes: total, alert_ok: false, strict: true };
-        self.exchange_retrying(Op::BulkRead(items), self.config.read_retries, &expect, &mut |i, s| {
+        let expect = Expect { ids: &ids, len: &lens, param_bytes: total, alert_ok: false, strict: true, op_ids: &ids };
+        self.exchange_retrying(Op::BulkRead(items), self.read_retry(), &expect, &mut |i, s| {
             out[i] = s.params.to_vec()
         })?;
         Ok(out)

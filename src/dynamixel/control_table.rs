@@ -271,19 +271,12 @@ pub fn register_at(addr: u16) -> Option<&'static Register> {
     ALL.iter().find(|r| r.span().contains(&addr))
 }
 
+/// The XM430's baud rates in bit/s, by Baud Rate register value (0..=7).
+pub const BAUD_RATES: [u32; 8] = [9600, 57_600, 115_200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000];
+
 /// Baud rate in bit/s for a Baud Rate register value.
 pub fn baud_from_register(value: u8) -> Option<u32> {
-    Some(match value {
-        0 => 9600,
-        1 => 57_600,
-        2 => 115_200,
-        3 => 1_000_000,
-        4 => 2_000_000,
-        5 => 3_000_000,
-        6 => 4_000_000,
-        7 => 4_500_000,
-        _ => return None,
-    })
+    BAUD_RATES.get(usize::from(value)).copied()
 }
 
 /// Position counts per revolution.

@@ -7,6 +7,6 @@ pub mod device;
 pub mod packet;
 pub mod transport;
 
-pub use client::{Client, ClientConfig, ClientStats, Error, PingInfo};
+pub use client::{Client, ClientConfig, ClientStats, Error, PingInfo, ScanReport};
 pub use packet::{Decoder, ErrorByte, ErrorCode, FrameError, Packet, Status};
 pub use transport::Transport;

@@ -498,6 +498,15 @@ pub enum FrameError {
     },
 }
 
+impl FrameError {
+    /// The ID field of the rejected frame (itself possibly corrupted).
+    pub fn id(&self) -> u8 {
+        match *self {
+            FrameError::Crc { id, .. } | FrameError::Length { id, .. } | FrameError::Stuffing { id } => id,
+        }
+    }
+}
+
 impl fmt::Display for FrameError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match *self {
@@ -558,6 +567,20 @@ impl Decoder {
     /// Bytes skipped so far while hunting for a header (garbage and rejected frames' first byte).
     pub fn skipped(&self) -> u64 {
         self.skipped
+    }
+
+    /// The ID and LEN fields of a frame begun and not finished, if one is buffered (with its LEN).
+    pub fn partial(&self) -> Option<(u8, u16)> {
+        let avail = &self.buf[self.pos..];
+        (avail.len() >= PREFIX_LEN && avail[..4] == HEADER).then(|| (avail[4], u16::from_le_bytes([avail[5], avail[6]])))
+    }
+
+    /// Gives up the frame begun (its header was false, or its LEN claims more than can come): the hunt resumes
+    /// one byte past its header, so frames it seemed to swallow are still found.
+    pub fn drop_partial(&mut self) {
+        if self.partial().is_some() {
+            self.skip(1);
+        }
     }
 
     fn skip(&mut self, n: usize) {
