@@ -6,7 +6,8 @@ use super::output::{fmt3, print_json};
 use super::STOP;
 use anyhow::{Context, Result};
 use sorter::cell;
-use sorter::cell::run::{Cell, Options as RunOptions, Outcome, RunReport, Status};
+use sorter::cell::report::{Outcome, RunReport, RunStatus};
+use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::config::Config;
 use sorter::sim::scenario::Scenario;
 use sorter::sim::session;
@@ -119,9 +120,9 @@ fn hardware(
 fn print_summary(report: &RunReport) {
     let count = |o: Outcome| report.objects.iter().filter(|x| x.outcome == o).count();
     let status = match &report.status {
-        Status::Done => "done".to_string(),
-        Status::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
-        Status::Failed(e) => format!("stopped: {e}"),
+        RunStatus::Done => "done".to_string(),
+        RunStatus::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
+        RunStatus::Failed(e) => format!("stopped: {e}"),
     };
     println!(
         "{status}: {} sorted, {} skipped, {} missed, {} left on the board, in {:.1} s over {} photos ({:.1} per minute)",

@@ -52,7 +52,7 @@ use std::io;
 use std::time::{Duration, Instant};
 
 use super::control_table::{HardwareErrors, Register, HARDWARE_ERROR_STATUS};
-use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, Status, BROADCAST_ID, HEADER, MAX_ID};
+use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, StatusPacket, BROADCAST_ID, HEADER, MAX_ID};
 use super::transport::Transport;
 
 /// Bytes of a status packet besides its data: header 4, ID, LEN 2, INST, ERR, CRC 2.
@@ -363,6 +363,29 @@ struct Tally {
 }
 
 /// The Dynamixel bus master over a [`Transport`].
+///
+/// ```
+/// use sorter::dynamixel::{control_table as ct, Client, ClientConfig};
+/// use sorter::sim::servos::SimBus;
+/// use std::time::Duration;
+///
+/// // Five simulated XM430-W350s (ids 11..15) behind a pseudo-terminal, opened like any serial port.
+/// let sim = SimBus::default().spawn()?;
+/// // A wide reply margin: the simulator shares the machine with everything else running.
+/// let config = ClientConfig { margin: Duration::from_millis(50), ..ClientConfig::default() };
+/// let mut client = Client::new(sim.open(config.baud)?, config);
+///
+/// let servo = client.ping(11)?;
+/// assert_eq!((servo.id, servo.model), (11, 1020));
+/// assert_eq!(client.read_register(11, &ct::RETURN_DELAY_TIME)?, 250); // factory: 500 us
+/// // One sync read for all five: every servo rests at raw 2048 (0 rad).
+/// let positions = client.sync_read_i32(ct::PRESENT_POSITION.address, &[11, 12, 13, 14, 15])?;
+/// assert_eq!(positions, [2048; 5]);
+/// // A silent id is named in the error.
+/// let silent = client.ping(42).unwrap_err();
+/// assert!(silent.to_string().contains("no status from servo 42"), "{silent}");
+/// # Ok::<(), Box<dyn std::error::Error>>(())
+/// ```
 pub struct Client<T: Transport> {
     port: T,
     config: ClientConfig,
@@ -535,7 +558,7 @@ impl<T: Transport> Client<T> {
         &mut self,
         op: Op<'_>,
         expect: &Expect<'_>,
-        on_reply: &mut dyn FnMut(usize, &Status<'_>),
+        on_reply: &mut dyn FnMut(usize, &StatusPacket<'_>),
     ) -> Result<(), Error> {
         let io_err = |source| Error::Io { context: op.to_string(), source };
         self.tally.attempts += 1;
@@ -603,7 +626,8 @@ impl<T: Transport> Client<T> {
                 }
                 let Some(index) = index else {
                     if expect.strict {
-                        let expected = expect.ids.iter().zip(&heard).find(|(_, h)| !**h).map_or(status.id, |(id, _)| *id);
+                        let expected =
+                            expect.ids.iter().zip(&heard).find(|(_, h)| !**h).map_or(status.id, |(id, _)| *id);
                         return Err(Error::UnexpectedId { expected, got: status.id, context: op.to_string() });
                     }
                     continue;
@@ -693,7 +717,7 @@ impl<T: Transport> Client<T> {
         op: Op<'_>,
         retry: Retry,
         expect: &Expect<'_>,
-        on_reply: &mut dyn FnMut(usize, &Status<'_>),
+        on_reply: &mut dyn FnMut(usize, &StatusPacket<'_>),
     ) -> Result<(), Error> {
         self.begin(op)?;
         loop {
@@ -733,7 +757,8 @@ impl<T: Transport> Client<T> {
         packet::ping(&mut self.tx, id);
         let mut info = None;
         let ids = [id];
-        let expect = Expect { ids: &ids, len: &|_| Some(3), param_bytes: 3, alert_ok: true, strict: true, op_ids: &ids };
+        let expect =
+            Expect { ids: &ids, len: &|_| Some(3), param_bytes: 3, alert_ok: true, strict: true, op_ids: &ids };
         self.exchange_retrying(Op::Ping(id), self.read_retry(), &expect, &mut |_, s| {
             info = Some(ping_info(s));
         })?;
@@ -751,10 +776,10 @@ impl<T: Transport> Client<T> {
         let deadline = Instant::now() + self.reply_timeout(self.tx.len(), replies, 3 * replies);
         let mut raw = Vec::with_capacity(replies * PING_STATUS_LEN);
         loop {
-            let n = self.port.receive(&mut self.rx, deadline).map_err(|source| Error::Io {
-                context: Op::Scan.to_string(),
-                source,
-            })?;
+            let n = self
+                .port
+                .receive(&mut self.rx, deadline)
+                .map_err(|source| Error::Io { context: Op::Scan.to_string(), source })?;
             if n == 0 && Instant::now() >= deadline {
                 break;
             }
@@ -817,7 +842,8 @@ impl<T: Transport> Client<T> {
         self.tx.clear();
         packet::read(&mut self.tx, id, addr, len);
         let (n, ids) = (buf.len(), [id]);
-        let expect = Expect { ids: &ids, len: &|_| Some(n), param_bytes: n, alert_ok: false, strict: true, op_ids: &ids };
+        let expect =
+            Expect { ids: &ids, len: &|_| Some(n), param_bytes: n, alert_ok: false, strict: true, op_ids: &ids };
         let op = Op::Read { id, addr, len };
         self.exchange_retrying(op, self.read_retry(), &expect, &mut |_, s| buf.copy_from_slice(s.params))
     }
@@ -862,7 +888,8 @@ impl<T: Transport> Client<T> {
         self.tx.clear();
         packet::read(&mut self.tx, id, HARDWARE_ERROR_STATUS.address, 1);
         let (mut bits, ids) = (0, [id]);
-        let expect = Expect { ids: &ids, len: &|_| Some(1), param_bytes: 1, alert_ok: true, strict: true, op_ids: &ids };
+        let expect =
+            Expect { ids: &ids, len: &|_| Some(1), param_bytes: 1, alert_ok: true, strict: true, op_ids: &ids };
         let op = Op::Read { id, addr: HARDWARE_ERROR_STATUS.address, len: 1 };
         self.exchange_retrying(op, self.read_retry(), &expect, &mut |_, s| bits = s.params[0])?;
         Ok(HardwareErrors(bits))
@@ -1057,7 +1084,7 @@ impl<T: Transport> Client<T> {
     }
 }
 
-fn ping_info(s: &Status<'_>) -> PingInfo {
+fn ping_info(s: &StatusPacket<'_>) -> PingInfo {
     PingInfo {
         id: s.id,
         model: u16::from_le_bytes([s.params[0], s.params[1]]),

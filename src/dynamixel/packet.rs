@@ -353,9 +353,9 @@ pub struct Packet {
 
 impl Packet {
     /// This packet as a status reply, if it is one (instruction 0x55 with an error byte).
-    pub fn status(&self) -> Option<Status<'_>> {
+    pub fn status(&self) -> Option<StatusPacket<'_>> {
         match (self.instruction, self.params.split_first()) {
-            (0x55, Some((&error, params))) => Some(Status { id: self.id, error: ErrorByte(error), params }),
+            (0x55, Some((&error, params))) => Some(StatusPacket { id: self.id, error: ErrorByte(error), params }),
             _ => None,
         }
     }
@@ -363,7 +363,7 @@ impl Packet {
 
 /// A status reply borrowed from a [`Packet`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Status<'a> {
+pub struct StatusPacket<'a> {
     /// The replying device.
     pub id: u8,
     /// Its error byte.
@@ -572,7 +572,8 @@ impl Decoder {
     /// The ID and LEN fields of a frame begun and not finished, if one is buffered (with its LEN).
     pub fn partial(&self) -> Option<(u8, u16)> {
         let avail = &self.buf[self.pos..];
-        (avail.len() >= PREFIX_LEN && avail[..4] == HEADER).then(|| (avail[4], u16::from_le_bytes([avail[5], avail[6]])))
+        (avail.len() >= PREFIX_LEN && avail[..4] == HEADER)
+            .then(|| (avail[4], u16::from_le_bytes([avail[5], avail[6]])))
     }
 
     /// Gives up the frame begun (its header was false, or its LEN claims more than can come): the hunt resumes
