@@ -24,10 +24,10 @@
 //! A status that comes after its attempt timed out (a busy machine, a slow adapter) still answers
 //! the same question, so it is taken during a later attempt of the same operation, or by the next
 //! operation if that asks the same thing (the next control cycle's read). Before an operation asks
-//! something else after an attempt timed out, the line is drained until it has been quiet for the
-//! margin, so that a late status does not answer a question it was not sent for (a status later
-//! than that would, if its length fits: a real servo answers within microseconds, and the margin
-//! also covers the USB adapter; only a stalled simulator or process is later).
+//! something else after an attempt timed out, a barrier makes sure no late status can answer it:
+//! each servo that may still owe one is asked for the 7 bytes at address 0 (model, model
+//! information, firmware), a length nothing else asks for; a servo answers in the order it was
+//! asked, so whatever it sends before that answer is late and set aside.
 //!
 //! Writes with a status are not retried unless `retry_writes` is set: a lost status does not mean
 //! a lost write (setting a register to a value twice is harmless, which is why the arm sets it).
@@ -342,10 +342,19 @@ enum Line {
     Clean,
     /// Just opened: whatever is buffered is not ours.
     Unknown,
-    /// An attempt timed out: its statuses may still come. Holds the question asked (instruction and parameters,
-    /// the ID left out), which a late status still answers.
-    Late(Vec<u8>),
+    /// An attempt timed out: statuses of the servos `owing` may still come, answering `question` (instruction and
+    /// parameters, the ID left out).
+    Late {
+        /// The question they answer.
+        question: Vec<u8>,
+        /// The servos that may still send one.
+        owing: Vec<u8>,
+    },
 }
+
+/// A barrier reads this many bytes at address 0 (model number, model information, firmware): no other operation
+/// asks for as many, so its answer is told apart from a late status.
+const BARRIER_LEN: u16 = 7;
 
 /// What the attempts of one operation saw, for the error when it gives up.
 #[derive(Debug, Default)]
@@ -358,8 +367,11 @@ struct Tally {
     corrupted: u32,
     /// The last frame rejected.
     frame: Option<FrameError>,
-    /// An attempt timed out with statuses missing (rather than ending because nothing more was due).
-    timed_out: bool,
+    /// Servos whose status was missing when an attempt timed out (rather than ending because nothing more was
+    /// due): their statuses may still come.
+    owing: Vec<u8>,
+    /// The operation's question (its first request's instruction and parameters).
+    question: Vec<u8>,
 }
 
 /// The Dynamixel bus master over a [`Transport`].
@@ -509,46 +521,88 @@ impl<T: Transport> Client<T> {
     }
 
     /// Starts an operation whose first request is in `self.tx`: unless the line may only deliver late answers
-    /// to this same question, what it still holds is thrown away, waiting until it has been quiet for the margin
-    /// when statuses may still be on their way.
+    /// to this same question, what it has buffered is thrown away, and a barrier waits out what servos may still
+    /// send.
     fn begin(&mut self, op: Op<'_>) -> Result<(), Error> {
-        self.tally = Tally { started: Some(Instant::now()), ..Tally::default() };
         let io_err = |source| Error::Io { context: op.to_string(), source };
-        match &self.line {
+        match std::mem::replace(&mut self.line, Line::Clean) {
             // Nothing is due, so whatever the decoder holds is junk.
             Line::Clean => self.decoder.clear(),
-            Line::Late(q) if q.as_slice() == self.question() => {}
+            Line::Late { question, owing } if question.as_slice() == self.question() => {
+                self.line = Line::Late { question, owing };
+            }
             Line::Unknown => {
                 self.port.discard_input().map_err(io_err)?;
                 self.decoder.clear();
-                self.line = Line::Clean;
             }
-            Line::Late(_) => {
+            Line::Late { owing, .. } => {
                 self.port.discard_input().map_err(io_err)?;
-                // Quiet for the margin, and for no longer than four margins or the patience (a line that never
-                // falls quiet is noise, which the attempts will meet).
-                let give_up = Instant::now() + self.config.patience.max(self.config.margin * 4);
-                loop {
-                    let deadline = (Instant::now() + self.config.margin).min(give_up);
-                    let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
-                    if n > 0 {
-                        self.stats.stragglers += 1;
-                    }
-                    if n == 0 || Instant::now() >= give_up {
-                        break;
-                    }
-                }
                 self.decoder.clear();
-                self.line = Line::Clean;
+                let request = std::mem::take(&mut self.tx);
+                let barrier = self.barrier(&owing);
+                self.tx = request;
+                barrier?;
             }
         }
+        self.tally = Tally { started: Some(Instant::now()), question: self.question().to_vec(), ..Tally::default() };
         Ok(())
     }
 
-    /// Ends an operation: if one of its attempts timed out, its statuses may still come.
+    /// Asks each of `owing` for the [`BARRIER_LEN`] bytes at address 0 until it answers with as many, setting aside
+    /// every other status: a servo answers in order, so all it owed has come (or was lost) by then. A servo that
+    /// does not answer for the patience (at least four margins) is left: silent, it owes nothing that could come.
+    fn barrier(&mut self, owing: &[u8]) -> Result<(), Error> {
+        let give_up = Instant::now() + self.config.patience.max(self.config.margin * 4);
+        let mut pending: Vec<u8> = owing.to_vec();
+        while !pending.is_empty() && Instant::now() < give_up {
+            self.tx.clear();
+            packet::sync_read(&mut self.tx, 0, BARRIER_LEN, &pending);
+            let asked = pending.clone();
+            let op = Op::SyncRead { addr: 0, len: BARRIER_LEN, ids: &asked };
+            self.send(op)?;
+            let rx_bytes = usize::from(BARRIER_LEN) * pending.len();
+            let deadline = Instant::now() + self.reply_timeout(self.tx.len(), pending.len(), rx_bytes);
+            while !pending.is_empty() {
+                let n = self
+                    .port
+                    .receive(&mut self.rx, deadline)
+                    .map_err(|source| Error::Io { context: op.to_string(), source })?;
+                if n == 0 && Instant::now() >= deadline {
+                    break;
+                }
+                self.decoder.push(&self.rx[..n]);
+                while let Some(item) = self.decoder.next_packet() {
+                    let Some(status) = item.ok().and_then(|p| p.status().map(|s| (s.id, s.params.len()))) else {
+                        continue;
+                    };
+                    match pending.iter().position(|&id| id == status.0) {
+                        Some(i) if status.1 == usize::from(BARRIER_LEN) => {
+                            pending.remove(i);
+                        }
+                        _ => self.stats.stragglers += 1,
+                    }
+                }
+            }
+        }
+        self.decoder.clear();
+        Ok(())
+    }
+
+    /// Ends an operation: the servos whose status was missing when an attempt timed out may still send it.
     fn end(&mut self) {
-        if self.tally.timed_out && !matches!(self.line, Line::Late(_)) {
-            self.line = Line::Late(self.question().to_vec());
+        let owing = std::mem::take(&mut self.tally.owing);
+        if owing.is_empty() {
+            return;
+        }
+        match &mut self.line {
+            Line::Late { question, owing: known } if *question == self.tally.question => {
+                for id in owing {
+                    if !known.contains(&id) {
+                        known.push(id);
+                    }
+                }
+            }
+            _ => self.line = Line::Late { question: self.tally.question.clone(), owing },
         }
     }
 
@@ -577,11 +631,11 @@ impl<T: Transport> Client<T> {
         let mut left = expect.ids.len();
         let (frames_before, skipped_before) = (self.stats.frame_errors, self.decoder.skipped());
         let mut alert = None;
-        let mut last_answered = false;
+        let (mut last_answered, mut timed_out) = (false, false);
         while left > 0 {
             let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
             if n == 0 && Instant::now() >= deadline {
-                self.tally.timed_out = true;
+                timed_out = true;
                 break;
             }
             received += n;
@@ -615,11 +669,14 @@ impl<T: Transport> Client<T> {
                 self.tally.intact += 1;
                 let index = expect.ids.iter().position(|&id| id == status.id);
                 let late_line = !matches!(self.line, Line::Clean);
+                let barrier_answer = status.params.len() == usize::from(BARRIER_LEN)
+                    && index.and_then(|i| (expect.len)(i)).is_some_and(|n| n != usize::from(BARRIER_LEN));
                 if index.is_some_and(|i| heard[i])
                     || (index.is_none() && (late_line || expect.op_ids.contains(&status.id)))
+                    || barrier_answer
                 {
-                    // A second status from a servo already heard, or one from a servo not asked now while late
-                    // answers may come: set aside, its bytes not counted as due ones.
+                    // A second status from a servo already heard, one from a servo not asked now while late answers
+                    // may come, or the late answer to a barrier: set aside, its bytes not counted as due ones.
                     self.stats.stragglers += 1;
                     received = received.saturating_sub(STATUS_OVERHEAD + status.params.len());
                     continue;
@@ -668,6 +725,13 @@ impl<T: Transport> Client<T> {
         if left > 0 {
             self.stats.timeouts += 1;
             let missing: Vec<u8> = expect.ids.iter().zip(&heard).filter(|(_, h)| !**h).map(|(id, _)| *id).collect();
+            if timed_out {
+                for &id in &missing {
+                    if !self.tally.owing.contains(&id) {
+                        self.tally.owing.push(id);
+                    }
+                }
+            }
             // Whether it was noise is the operation's judgement, over all its attempts (see `give_up`).
             return Err(Error::NoStatus {
                 ids: missing,
