@@ -211,3 +211,73 @@ fn late_replies_from_a_timed_out_attempt_do_not_fail_the_retry() {
     eprintln!("{stats:?}");
     assert!(stats.timeouts > 10 && stats.stragglers > 10, "{stats:?}");
 }
+
+/// A third of the ping replies corrupted (a ping status is 14 bytes: 2.85% of the bytes flipped spoils a third of
+/// them, and a quarter of the broadcast requests too): every scan still finds exactly the five servos and counts the
+/// bad replies, over many seeds.
+#[test]
+fn a_scan_through_a_corrupting_line_finds_every_servo_over_many_seeds() {
+    let (mut replies, mut bad, mut rounds) = (0, 0, 0);
+    let seeds = 40;
+    for seed in 0..seeds {
+        let faults = format!("corrupt=0.0285,seed={seed}").parse().unwrap();
+        let config = ClientConfig { margin: Duration::from_millis(20), ..ClientConfig::default() };
+        let (sim, mut c) = start(SimBus::default().with_faults(faults), config);
+        let report = c.scan().expect("scan");
+        let ids: Vec<u8> = report.servos.iter().map(|p| p.id).collect();
+        assert_eq!(ids, ARM, "seed {seed}: {report:?}");
+        assert!(report.servos.iter().all(|p| p.model == 1020 && p.firmware == 48), "seed {seed}: {report:?}");
+        assert!(!report.unsure, "seed {seed}: {report:?}");
+        (replies, bad, rounds) = (replies + report.replies, bad + report.bad_replies, rounds + report.rounds);
+        drop(sim);
+    }
+    eprintln!("{seeds} scans: {rounds} rounds, {bad} of {replies} replies bad");
+    // The line was as bad as stated: about a third of the replies that came were corrupted.
+    assert!((0.2..0.45).contains(&(f64::from(bad) / f64::from(replies))), "{bad} of {replies}");
+}
+
+/// Through 1% dropped and 1% corrupted bytes each way, a five-servo sync read (a control cycle's read) always
+/// succeeds within the patience the arm gives it (its Bus Watchdog window), however many attempts that takes.
+#[test]
+fn sync_reads_through_a_dropping_and_corrupting_line_succeed_within_the_patience() {
+    let bus = SimBus::default().with_faults("drop=0.01,corrupt=0.01,seed=11".parse().unwrap());
+    let config = ClientConfig {
+        return_delay: Duration::ZERO,
+        patience: Duration::from_millis(100),
+        read_retries: 2,
+        ..ClientConfig::default()
+    };
+    let (sim, mut c) = start(bus, config);
+    for id in ARM {
+        sim.lock().servo_mut(id).unwrap().put(&ct::RETURN_DELAY_TIME, 0);
+    }
+    for i in 0..1000 {
+        let read = c.sync_read(126, 10, &ARM);
+        assert_eq!(read.unwrap_or_else(|e| panic!("read {i}: {e}")).len(), 5);
+    }
+    let stats = c.stats();
+    let faults = sim.lock().fault_stats();
+    eprintln!("{stats:?} {faults:?}");
+    assert!(faults.dropped > 300 && faults.corrupted > 300, "{faults:?}");
+    assert!(stats.retries > 100, "{stats:?}");
+}
+
+/// At 5% dropped and 5% corrupted bytes the link is too bad to use, and the error says so: replies came, corrupted,
+/// so the cable is the suspect, not a missing servo.
+#[test]
+fn a_hopeless_line_is_named_as_noise_not_as_a_missing_servo() {
+    let bus = SimBus::default().with_faults("drop=0.05,corrupt=0.05,seed=5".parse().unwrap());
+    let config = ClientConfig { read_retries: 0, patience: Duration::from_millis(100), ..ClientConfig::default() };
+    let (sim, mut c) = start(bus, config);
+    let mut named = 0;
+    for _ in 0..20 {
+        if let Err(e) = c.sync_read(126, 10, &ARM) {
+            let text = e.to_string();
+            assert!(!text.contains("no status"), "{text}");
+            assert!(text.contains("replies corrupted: check the cable, termination and baud"), "{text}");
+            named += 1;
+        }
+    }
+    assert!(named > 0);
+    drop(sim);
+}

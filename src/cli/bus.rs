@@ -108,7 +108,7 @@ fn scan_summary(port: &str, baud: u32, r: &ScanReport) -> String {
     }
     line += "): check the cable, termination and baud";
     if r.unsure {
-        line += "; the last round still had bad replies no servo found accounts for, so there may be more servos";
+        line += "; the last round still had bad replies no servo found accounts for (or missed a servo found), so there may be more servos";
     }
     line
 }

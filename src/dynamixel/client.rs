@@ -43,8 +43,8 @@
 //! # Scan
 //! A broadcast ping on a noisy bus can lose any servo's status. [`Client::scan`] repeats it until
 //! two rounds agree (at least two, more while bad replies remain that no servo found accounts
-//! for), pings one by one every ID named by a corrupted or cut-short reply, and says how many
-//! replies were bad.
+//! for, or a servo found was not heard in the last round), pings one by one every ID named by a
+//! corrupted or cut-short reply, and says how many replies were bad.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -422,7 +422,8 @@ pub struct ScanReport {
     pub bad_replies: u32,
     /// IDs named by bad replies and not yet found, pinged one by one (each at most once per round).
     pub followed_up: Vec<u8>,
-    /// The last round still had bad replies that no servo found accounts for: there may be more servos.
+    /// The last round still had bad replies that no servo found accounts for, or did not hear from every servo
+    /// found: there may be more servos.
     pub unsure: bool,
 }
 
@@ -669,8 +670,9 @@ impl<T: Transport> Client<T> {
                 self.tally.intact += 1;
                 let index = expect.ids.iter().position(|&id| id == status.id);
                 let late_line = !matches!(self.line, Line::Clean);
+                // A barrier asked again may be answered twice: the second answer comes during a later operation.
                 let barrier_answer = status.params.len() == usize::from(BARRIER_LEN)
-                    && index.and_then(|i| (expect.len)(i)).is_some_and(|n| n != usize::from(BARRIER_LEN));
+                    && index.map_or(true, |i| (expect.len)(i).is_some_and(|n| n != usize::from(BARRIER_LEN)));
                 if index.is_some_and(|i| heard[i])
                     || (index.is_none() && (late_line || expect.op_ids.contains(&status.id)))
                     || barrier_answer
@@ -855,7 +857,8 @@ impl<T: Transport> Client<T> {
     }
 
     /// Finds every servo on the bus, robustly on a noisy line (see the module docs): broadcast rounds until two
-    /// agree and every bad reply is accounted for by a servo found (at most [`MAX_SCAN_ROUNDS`]; an empty bus
+    /// agree, every servo found was heard in the last and every bad reply is accounted for by a servo found (at
+    /// most [`MAX_SCAN_ROUNDS`]; an empty bus
     /// takes three silent rounds), with a unicast ping of each ID named only by bad replies.
     pub fn scan(&mut self) -> Result<ScanReport, Error> {
         let mut found: BTreeMap<u8, PingInfo> = BTreeMap::new();
@@ -866,7 +869,9 @@ impl<T: Transport> Client<T> {
             report.replies += (intact.len() + bad.len()) as u32;
             report.bad_replies += bad.len() as u32;
             let mut new = 0;
+            let mut heard: Vec<u8> = bad.iter().flatten().copied().collect();
             for info in intact {
+                heard.push(info.id);
                 new += u32::from(found.insert(info.id, info).is_none());
             }
             let mut asked = Vec::new();
@@ -887,7 +892,10 @@ impl<T: Transport> Client<T> {
                     Err(e) => return Err(e),
                 }
             }
-            report.unsure = bad.iter().any(|id| id.is_none_or(|id| !found.contains_key(&id)));
+            // A bad reply no servo found accounts for, or a servo found that this round did not hear from (its
+            // request or reply lost), leaves the round unsure: it cannot confirm the last one.
+            report.unsure = bad.iter().any(|id| id.is_none_or(|id| !found.contains_key(&id)))
+                || found.keys().any(|id| !heard.contains(id));
             let agreed = report.rounds >= 2 && new == 0 && !report.unsure;
             if agreed && (!found.is_empty() || report.rounds >= 3) {
                 break;
