@@ -18,7 +18,7 @@ use crate::kinematics::{Joints, Kinematics, Refusal};
 use crate::trajectory::{Profile, Setpoint, Trajectory};
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Model number of the XM430-W350.
 pub const XM430_W350: u16 = 1020;
@@ -69,12 +69,38 @@ impl ArmSpec {
         }
     }
 
+    /// Whether a closed gripper holds something: it stopped (`settled`) at `closed_deg`, at least `margin_deg` short
+    /// of fully closed, and pushes with at least `HOLDING_CURRENT` of its current limit (current-based position mode
+    /// squeezes with up to the limit; closed on nothing it ends near closed and pushes on nothing).
+    pub fn holds(&self, closed_deg: f64, settled: bool, current_ma: f64, margin_deg: f64) -> bool {
+        settled
+            && closed_deg < self.gripper_closed_rad.to_degrees() - margin_deg
+            && current_ma.abs() >= HOLDING_CURRENT * self.gripper_current_limit_ma
+    }
+
     /// All five ids, joints then gripper.
     pub fn ids(&self) -> [u8; 5] {
         let j = self.joint_ids;
         [j[0], j[1], j[2], j[3], self.gripper_id]
     }
 }
+
+/// While the gripper moves, its position is read this often: 30 reads in the cell's `cell.gripper_s` (0.6 s), each a
+/// millisecond or two of a 1 Mbps bus.
+pub const GRIPPER_POLL: Duration = Duration::from_millis(20);
+/// Two reads of the gripper less than this apart (deg) are "still": over three encoder counts, so a count of
+/// noise is not motion, and far less than a closing gripper moves in `GRIPPER_POLL`.
+pub const GRIPPER_SETTLED_DEG: f64 = 0.3;
+/// The gripper has stopped (closed on an object or on itself, or open) after this many still reads in a row
+/// (60 ms), not when it merely slows at the end of its profile.
+pub const GRIPPER_SETTLED_READS: u32 = 3;
+
+/// Closed on an object, the gripper pushes with at least this share of `gripper.current_limit_ma` (current-based
+/// position mode squeezes with up to the limit); closing on nothing it needs much less once the fingers stop.
+pub const HOLDING_CURRENT: f64 = 0.3;
+
+/// While the joints settle, their state is read this often: a 1 Mbps bus reads all five in about a millisecond.
+const SETTLE_POLL: Duration = Duration::from_millis(10);
 
 /// Why a setpoint was refused before it reached the wire.
 #[derive(Clone, Debug, PartialEq)]
@@ -562,7 +588,7 @@ impl<T: Transport> Arm<T> {
 
     fn stream_checked(&mut self, next: &mut GoalSource<'_>, stop: &AtomicBool) -> Result<StreamReport, ArmError> {
         let period = Duration::from_secs_f64(1.0 / self.spec.control_rate_hz);
-        let mut t0 = Instant::now();
+        let mut t0 = self.client.now();
         let mut report = StreamReport::default();
         let mut last_goal: Option<Joints> = None;
         let mut last_sent = self.read_state()?.joints;
@@ -572,9 +598,9 @@ impl<T: Transport> Arm<T> {
                 return Err(ArmError::Interrupted);
             }
             let due = t0 + period * k as u32;
-            let now = Instant::now();
+            let now = self.client.now();
             if now < due {
-                std::thread::sleep(due - now);
+                self.client.sleep_until(due);
             } else {
                 // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
                 // the backlog at once would step faster than planned).
@@ -610,7 +636,7 @@ impl<T: Transport> Arm<T> {
             }
             last_goal = Some(goal);
         }
-        report.duration_s = t0.elapsed().as_secs_f64();
+        report.duration_s = (self.client.now() - t0).as_secs_f64();
         Ok(report)
     }
 
@@ -639,21 +665,57 @@ impl<T: Transport> Arm<T> {
         Ok(())
     }
 
+    /// Opens or closes the gripper and waits until it stops moving (or `within` passes): where it is (deg), and
+    /// whether it had stopped.
+    pub fn grip(&mut self, open: bool, within: Duration, stop: &AtomicBool) -> Result<(f64, bool), ArmError> {
+        self.gripper(open)?;
+        let deadline = self.client.now() + within;
+        let mut last = f64::NAN;
+        let mut still = 0;
+        loop {
+            let next = self.client.now() + GRIPPER_POLL;
+            self.client.sleep_until(next);
+            let now = self.read_state()?.gripper_rad.to_degrees();
+            still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
+            last = now;
+            if still >= GRIPPER_SETTLED_READS || self.client.now() >= deadline {
+                return Ok((now, still >= GRIPPER_SETTLED_READS));
+            }
+            if stop.load(Ordering::Relaxed) {
+                return Err(ArmError::Interrupted);
+            }
+        }
+    }
+
+    /// Waits until every joint is within `tolerance_rad` of `target` and still (or `within` passes); the joints then.
+    pub fn settle(&mut self, target: &Joints, tolerance_rad: f64, within: Duration) -> Result<Joints, ArmError> {
+        let deadline = self.client.now() + within;
+        loop {
+            let state = self.read_state()?;
+            let still = state.velocity.0.iter().all(|v| v.abs() < 1e-3);
+            if (still && state.joints.max_abs_diff(target) <= tolerance_rad) || self.client.now() >= deadline {
+                return Ok(state.joints);
+            }
+            let next = self.client.now() + SETTLE_POLL;
+            self.client.sleep_until(next);
+        }
+    }
+
     /// `cycles` control cycles of sync write + sync read for all five servos, writing each servo's own Goal
-    /// Position back to it so nothing changes (not even the grip of a closed gripper).
+    /// Position back to it so nothing changes (not even the grip of a closed gripper); timed on the transport's clock.
     pub fn bench(&mut self, cycles: usize) -> Result<BenchReport, ArmError> {
         let ids = self.spec.ids();
         let goal = self.client.sync_read_i32(ct::GOAL_POSITION.address, &ids)?;
         let goals: Vec<(u8, i32)> = ids.iter().copied().zip(goal).collect();
         let mut times = Vec::with_capacity(cycles);
-        let t0 = Instant::now();
+        let t0 = self.client.now();
         for _ in 0..cycles {
-            let t = Instant::now();
+            let t = self.client.now();
             self.client.sync_write_i32(ct::GOAL_POSITION.address, &goals)?;
             self.client.sync_read_i32(ct::PRESENT_POSITION.address, &ids)?;
-            times.push(t.elapsed().as_secs_f64() * 1e6);
+            times.push((self.client.now() - t).as_secs_f64() * 1e6);
         }
-        let total = t0.elapsed().as_secs_f64();
+        let total = (self.client.now() - t0).as_secs_f64();
         times.sort_by(f64::total_cmp);
         let pct = |p: f64| times[((times.len() - 1) as f64 * p).round() as usize];
         Ok(BenchReport {

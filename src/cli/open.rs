@@ -1,11 +1,14 @@
-//! What several commands open from their flags: the arm on a serial port, the camera's localizer from its files.
+//! What several commands open from their flags: the arm on a serial port, the camera with its calibration, the
+//! camera's localizer from its files.
 
 use super::args::LocalizerArgs;
 use anyhow::{Context, Result};
 use sorter::arm::{self, Arm, ArmSpec};
+use sorter::camera::FrameSource;
 use sorter::config::Config;
 use sorter::vision::localize::Localizer;
-use sorter::vision::storage;
+use sorter::vision::storage::{self, CameraFile};
+use sorter::InputError;
 
 /// Connects to the arm on `port`, warning about a slow FTDI latency timer.
 pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> {
@@ -15,6 +18,26 @@ pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> 
     }
     let link = arm::open_port(port, spec.baud)?;
     Arm::connect(link, spec).with_context(|| format!("connecting to the arm on {port}"))
+}
+
+/// The camera of a real cell and its calibration, which must be for the camera's resolution.
+pub fn open_camera(config: &Config, source: Option<String>) -> Result<(Box<dyn FrameSource + Send>, CameraFile)> {
+    let source = source.unwrap_or_else(|| config.camera.source.clone());
+    let camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
+    let calib = storage::load_camera(&config.camera.calibration)?;
+    let i = &calib.intrinsics;
+    if (i.width, i.height) != (config.camera.width, config.camera.height) {
+        return Err(InputError(format!(
+            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
+            config.camera.calibration.display(),
+            i.width,
+            i.height,
+            config.camera.width,
+            config.camera.height
+        ))
+        .into());
+    }
+    Ok((camera, calib))
 }
 
 /// The localizer from the given calibration files, or the config's if both exist; None (pixels only) otherwise.

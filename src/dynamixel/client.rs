@@ -502,6 +502,16 @@ impl<T: Transport> Client<T> {
         &mut self.port
     }
 
+    /// The time on the transport's clock (see [`Transport::now`]).
+    pub fn now(&self) -> Instant {
+        self.port.now()
+    }
+
+    /// Waits until `t` on the transport's clock.
+    pub fn sleep_until(&mut self, t: Instant) {
+        self.port.sleep_until(t);
+    }
+
     /// The wait for `replies` statuses carrying `param_bytes` data bytes in all, after sending
     /// `tx_bytes` (see the module docs for the formula).
     pub fn reply_timeout(&self, tx_bytes: usize, replies: usize, param_bytes: usize) -> Duration {
@@ -545,7 +555,7 @@ impl<T: Transport> Client<T> {
                 barrier?;
             }
         }
-        self.tally = Tally { started: Some(Instant::now()), question: self.question().to_vec(), ..Tally::default() };
+        self.tally = Tally { started: Some(self.port.now()), question: self.question().to_vec(), ..Tally::default() };
         Ok(())
     }
 
@@ -553,22 +563,22 @@ impl<T: Transport> Client<T> {
     /// every other status: a servo answers in order, so all it owed has come (or was lost) by then. A servo that
     /// does not answer for the patience (at least four margins) is left: silent, it owes nothing that could come.
     fn barrier(&mut self, owing: &[u8]) -> Result<(), Error> {
-        let give_up = Instant::now() + self.config.patience.max(self.config.margin * 4);
+        let give_up = self.port.now() + self.config.patience.max(self.config.margin * 4);
         let mut pending: Vec<u8> = owing.to_vec();
-        while !pending.is_empty() && Instant::now() < give_up {
+        while !pending.is_empty() && self.port.now() < give_up {
             self.tx.clear();
             packet::sync_read(&mut self.tx, 0, BARRIER_LEN, &pending);
             let asked = pending.clone();
             let op = Op::SyncRead { addr: 0, len: BARRIER_LEN, ids: &asked };
             self.send(op)?;
             let rx_bytes = usize::from(BARRIER_LEN) * pending.len();
-            let deadline = Instant::now() + self.reply_timeout(self.tx.len(), pending.len(), rx_bytes);
+            let deadline = self.port.now() + self.reply_timeout(self.tx.len(), pending.len(), rx_bytes);
             while !pending.is_empty() {
                 let n = self
                     .port
                     .receive(&mut self.rx, deadline)
                     .map_err(|source| Error::Io { context: op.to_string(), source })?;
-                if n == 0 && Instant::now() >= deadline {
+                if n == 0 && self.port.now() >= deadline {
                     break;
                 }
                 self.decoder.push(&self.rx[..n]);
@@ -619,7 +629,7 @@ impl<T: Transport> Client<T> {
         self.tally.attempts += 1;
         self.send(op)?;
         let timeout = self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes);
-        let deadline = Instant::now() + timeout;
+        let deadline = self.port.now() + timeout;
         // The bytes of every status due, unstuffed: once they have arrived and nothing is half-received, no more
         // can come for this attempt.
         let due_bytes: usize = (0..expect.ids.len()).map(|i| STATUS_OVERHEAD + (expect.len)(i).unwrap_or(0)).sum();
@@ -635,7 +645,7 @@ impl<T: Transport> Client<T> {
         let (mut last_answered, mut timed_out) = (false, false);
         while left > 0 {
             let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
-            if n == 0 && Instant::now() >= deadline {
+            if n == 0 && self.port.now() >= deadline {
                 timed_out = true;
                 break;
             }
@@ -751,7 +761,7 @@ impl<T: Transport> Client<T> {
 
     /// Whether to attempt again after `e`: a failure in transit, and retries or patience left.
     fn again(&mut self, e: &Error, retry: Retry) -> bool {
-        let elapsed = self.tally.started.map_or(Duration::ZERO, |t| t.elapsed());
+        let elapsed = self.tally.started.map_or(Duration::ZERO, |t| self.port.now().saturating_duration_since(t));
         let more = e.is_transient() && (self.tally.attempts <= retry.count || elapsed < retry.patience);
         if more {
             self.stats.retries += 1;
@@ -767,7 +777,7 @@ impl<T: Transport> Client<T> {
             self.tally.corrupted += 1;
         }
         let Tally { attempts, intact, corrupted, frame, started, .. } = std::mem::take(&mut self.tally);
-        let elapsed = started.map_or(Duration::ZERO, |t| t.elapsed());
+        let elapsed = started.map_or(Duration::ZERO, |t| self.port.now().saturating_duration_since(t));
         match e {
             Error::NoStatus { ids, context, .. } if corrupted > 0 => {
                 Error::Corrupt { ids, corrupted, replies: intact + corrupted, frame, attempts, elapsed, context }
@@ -839,14 +849,14 @@ impl<T: Transport> Client<T> {
         self.begin(Op::Scan)?;
         self.send(Op::Scan)?;
         let replies = usize::from(MAX_ID) + 1;
-        let deadline = Instant::now() + self.reply_timeout(self.tx.len(), replies, 3 * replies);
+        let deadline = self.port.now() + self.reply_timeout(self.tx.len(), replies, 3 * replies);
         let mut raw = Vec::with_capacity(replies * PING_STATUS_LEN);
         loop {
             let n = self
                 .port
                 .receive(&mut self.rx, deadline)
                 .map_err(|source| Error::Io { context: Op::Scan.to_string(), source })?;
-            if n == 0 && Instant::now() >= deadline {
+            if n == 0 && self.port.now() >= deadline {
                 break;
             }
             raw.extend_from_slice(&self.rx[..n]);
