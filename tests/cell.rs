@@ -11,7 +11,34 @@ use std::sync::Mutex;
 static SERIAL: Mutex<()> = Mutex::new(());
 
 fn run(args: &[&str]) -> (Value, String) {
+    run_loaded(args, false)
+}
+
+/// A busy loop on every core (as many as the machine has), running until dropped.
+struct Busy(Vec<std::process::Child>);
+
+impl Busy {
+    fn start() -> Busy {
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let spin =
+            || std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().expect("spawn a loop");
+        Busy((0..cores).map(|_| spin()).collect())
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        for child in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// `sorter run --json` with `args`, with every core kept busy meanwhile when `busy`.
+fn run_loaded(args: &[&str], busy: bool) -> (Value, String) {
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let _busy = busy.then(Busy::start);
     let out = common::sorter_command().args(["run", "--json"]).args(args).output().expect("run sorter");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{args:?}: {stderr}");
@@ -99,6 +126,26 @@ fn bus_faults_are_ridden_out() {
     check(&report, &stderr, &[]);
     let faults = &report["faults"];
     assert!(faults["dropped"].as_u64().unwrap() + faults["corrupted"].as_u64().unwrap() > 20, "{faults}");
+}
+
+/// The --help example's noise, 1% of the bytes dropped and 1% corrupted each way: the default scenario is still
+/// sorted completely, with no violation, the faults really injected.
+#[test]
+fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
+    let (report, stderr) = run(&["--faults", "drop=0.01,corrupt=0.01,seed=3"]);
+    check(&report, &stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 8);
+    let faults = &report["faults"];
+    assert!(faults["dropped"].as_u64().unwrap() > 500 && faults["corrupted"].as_u64().unwrap() > 500, "{faults}");
+}
+
+/// A busy loop on every core while the default scenario is sorted: the servos' replies come late, the cell asks
+/// again, and it still sorts everything with no violation.
+#[test]
+fn realtime_the_default_scenario_is_sorted_while_every_core_is_busy() {
+    let (report, stderr) = run_loaded(&[], true);
+    check(&report, &stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 8);
 }
 
 #[test]

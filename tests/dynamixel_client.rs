@@ -332,3 +332,17 @@ fn a_hopeless_line_is_named_as_noise_not_as_a_missing_servo() {
     }
     assert!(named > 0);
 }
+
+/// The same noise through the real serial stack in real time: a five-servo sync read still always succeeds within
+/// the patience (the simulated servos answer on time, the client asks again).
+#[test]
+fn pty_realtime_sync_reads_through_a_dropping_and_corrupting_line_succeed_within_the_patience() {
+    let (sim, mut c) = pty_arm(SimBus::default().with_faults("drop=0.01,corrupt=0.01,seed=11".parse().unwrap()));
+    c.config_mut().patience = Duration::from_millis(100);
+    c.config_mut().margin = Duration::from_millis(5);
+    for i in 0..500 {
+        let read = c.sync_read(126, 10, &ARM);
+        assert_eq!(read.unwrap_or_else(|e| panic!("read {i}: {e} ({:?})", c.stats())).len(), 5);
+    }
+    eprintln!("{:?} {:?}", c.stats(), sim.lock().fault_stats());
+}

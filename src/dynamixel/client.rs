@@ -407,6 +407,9 @@ pub struct Client<T: Transport> {
     stats: ClientStats,
     line: Line,
     tally: Tally,
+    /// Replies seen on this line so far, intact and corrupted (or cut short): what a silent operation on a line
+    /// known to be noisy is judged by.
+    line_replies: (u32, u32),
 }
 
 /// What [`Client::scan`] found, and how clean the line was.
@@ -423,9 +426,13 @@ pub struct ScanReport {
     /// IDs named by bad replies and not yet found, pinged one by one (each at most once per round).
     pub followed_up: Vec<u8>,
     /// The last round still had bad replies that no servo found accounts for, or did not hear from every servo
-    /// found: there may be more servos.
+    /// found, or some round had more replies than servos were found: there may be more servos.
     pub unsure: bool,
 }
+
+/// Silent broadcast rounds before a scan concludes that no servo is there (a line that corrupts a third of the
+/// replies loses a quarter of the requests: five lost in a row is a chance in a thousand).
+const EMPTY_BUS_ROUNDS: u32 = 5;
 
 /// The most broadcast rounds a scan sends.
 const MAX_SCAN_ROUNDS: u32 = 8;
@@ -479,6 +486,7 @@ impl<T: Transport> Client<T> {
             stats: ClientStats::default(),
             line: Line::Unknown,
             tally: Tally::default(),
+            line_replies: (0, 0),
         }
     }
 
@@ -601,6 +609,8 @@ impl<T: Transport> Client<T> {
 
     /// Ends an operation: the servos whose status was missing when an attempt timed out may still send it.
     fn end(&mut self) {
+        self.line_replies.0 += std::mem::take(&mut self.tally.intact);
+        self.line_replies.1 += std::mem::take(&mut self.tally.corrupted);
         let owing = std::mem::take(&mut self.tally.owing);
         if owing.is_empty() {
             return;
@@ -771,12 +781,18 @@ impl<T: Transport> Client<T> {
 
     /// The error of an operation that gave up: how often and how long it asked, and, when replies arrived
     /// corrupted or cut short, how many of how many (then the link is the suspect, not the servo).
+    /// A silent operation on a line that has delivered corrupted replies before (its requests may have been what
+    /// was corrupted this time) is judged by the line's record.
     fn give_up(&mut self, e: Error) -> Error {
-        self.end();
         if self.decoder.partial().is_some() {
             self.tally.corrupted += 1;
         }
-        let Tally { attempts, intact, corrupted, frame, started, .. } = std::mem::take(&mut self.tally);
+        let (mut intact, mut corrupted) = (self.tally.intact, self.tally.corrupted);
+        self.end();
+        if corrupted == 0 {
+            (intact, corrupted) = self.line_replies;
+        }
+        let Tally { attempts, frame, started, .. } = std::mem::take(&mut self.tally);
         let elapsed = started.map_or(Duration::ZERO, |t| self.port.now().saturating_duration_since(t));
         match e {
             Error::NoStatus { ids, context, .. } if corrupted > 0 => {
@@ -869,27 +885,36 @@ impl<T: Transport> Client<T> {
     /// Finds every servo on the bus, robustly on a noisy line (see the module docs): broadcast rounds until two
     /// agree, every servo found was heard in the last and every bad reply is accounted for by a servo found (at
     /// most [`MAX_SCAN_ROUNDS`]; an empty bus
-    /// takes three silent rounds), with a unicast ping of each ID named only by bad replies.
+    /// takes five silent rounds, as a noisy line can lose a request), with a unicast ping of each ID named only by bad replies.
     pub fn scan(&mut self) -> Result<ScanReport, Error> {
         let mut found: BTreeMap<u8, PingInfo> = BTreeMap::new();
         let mut report = ScanReport::default();
+        // Each servo answers a round once: the most replies of any round is how many servos there are at least.
+        let mut most_replies = 0;
         while report.rounds < MAX_SCAN_ROUNDS {
             let (intact, bad) = self.broadcast_round()?;
+            most_replies = most_replies.max(intact.len() + bad.len());
             report.rounds += 1;
             report.replies += (intact.len() + bad.len()) as u32;
             report.bad_replies += bad.len() as u32;
             let mut new = 0;
-            let mut heard: Vec<u8> = bad.iter().flatten().copied().collect();
+            let mut heard: Vec<u8> = intact.iter().map(|info| info.id).collect();
             for info in intact {
-                heard.push(info.id);
                 new += u32::from(found.insert(info.id, info).is_none());
             }
-            let mut asked = Vec::new();
-            for id in bad.iter().flatten().copied() {
-                if found.contains_key(&id) || asked.contains(&id) {
+            // A servo answers once a round: a bad reply stands for the servo it names, unless that servo's reply
+            // came intact or another bad reply already stood for it (then its ID byte was what was corrupted). One
+            // naming a servo not found yet is followed up with a unicast ping.
+            let mut unaccounted = false;
+            for named in bad {
+                let Some(id) = named.filter(|id| !heard.contains(id)) else {
+                    unaccounted = true;
+                    continue;
+                };
+                heard.push(id);
+                if found.contains_key(&id) {
                     continue;
                 }
-                asked.push(id);
                 if !report.followed_up.contains(&id) {
                     report.followed_up.push(id);
                 }
@@ -898,16 +923,16 @@ impl<T: Transport> Client<T> {
                         new += 1;
                         found.insert(info.id, info);
                     }
-                    Err(e) if e.is_transient() => {}
+                    Err(e) if e.is_transient() => unaccounted = true,
                     Err(e) => return Err(e),
                 }
             }
-            // A bad reply no servo found accounts for, or a servo found that this round did not hear from (its
-            // request or reply lost), leaves the round unsure: it cannot confirm the last one.
-            report.unsure = bad.iter().any(|id| id.is_none_or(|id| !found.contains_key(&id)))
-                || found.keys().any(|id| !heard.contains(id));
+            // A bad reply no servo accounts for, a servo found that this round did not hear from (its request or
+            // reply lost), or fewer servos found than some round had replies, leaves the round unsure: it cannot
+            // confirm the last one.
+            report.unsure = unaccounted || found.keys().any(|id| !heard.contains(id)) || found.len() < most_replies;
             let agreed = report.rounds >= 2 && new == 0 && !report.unsure;
-            if agreed && (!found.is_empty() || report.rounds >= 3) {
+            if agreed && (!found.is_empty() || report.rounds >= EMPTY_BUS_ROUNDS) {
                 break;
             }
         }

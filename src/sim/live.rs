@@ -96,6 +96,9 @@ impl SimCell {
         let stepper = {
             let shared = Arc::clone(&shared);
             std::thread::Builder::new().name("sim-world".into()).spawn(move || {
+                // The world steps against the servos under their lock: at the servos' priority, so that a busy
+                // machine cannot hold the lock, and with it the servos' answers, behind other processes.
+                super::servos::raise_priority();
                 let mut k = 0u32;
                 while !shared.stop.load(Ordering::Relaxed) {
                     let world = shared.world_now();
