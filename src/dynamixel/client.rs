@@ -692,7 +692,7 @@ impl<T: Transport> Client<T> {
                 let late_line = !matches!(self.line, Line::Clean);
                 // A barrier asked again may be answered twice: the second answer comes during a later operation.
                 let barrier_answer = status.params.len() == usize::from(BARRIER_LEN)
-                    && index.map_or(true, |i| (expect.len)(i).is_some_and(|n| n != usize::from(BARRIER_LEN)));
+                    && index.is_none_or(|i| (expect.len)(i).is_some_and(|n| n != usize::from(BARRIER_LEN)));
                 if index.is_some_and(|i| heard[i])
                     || (index.is_none() && (late_line || expect.op_ids.contains(&status.id)))
                     || barrier_answer
