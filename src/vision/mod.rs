@@ -7,5 +7,6 @@ pub mod calibration;
 pub mod color;
 pub mod detect;
 pub mod localize;
+pub mod origin;
 pub mod registration;
 pub mod storage;

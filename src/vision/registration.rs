@@ -1,9 +1,11 @@
-//! The camera's pose from one photo of the board lying on the table: planar PnP (IPPE), refined by
-//! Levenberg-Marquardt, with the 180-degree ambiguity of a symmetric board resolved from where the config says
-//! the camera roughly is, never by a silent flip.
+//! The camera's pose from one photo of the board lying on the table: the corners put in the board's order by its
+//! physical origin ([`super::origin`]), planar PnP (IPPE), refined by Levenberg-Marquardt. Where the board's own
+//! squares cannot choose its origin (a symmetric board), the reading that puts the camera nearest where the config
+//! says it roughly is wins, if it wins clearly; where they can, the hint only warns.
 
-use super::board::{self, Pattern};
+use super::board::{self, Corners, Detector, Pattern};
 use super::calibration::view_error;
+use super::origin::{self, Orientation};
 use crate::projection::Intrinsics;
 use crate::InputError;
 use anyhow::Result;
@@ -20,10 +22,79 @@ pub struct Registration {
     pub rms_px: f64,
     /// The camera's centre in the robot frame (mm).
     pub camera_in_robot_mm: Point3<f64>,
-    /// The detector reported the corners from the board's far end; they were reordered to match the config.
+    /// The inner corners in the board's order: corner (i, j), at (i, j) squares along x and y from the origin, at
+    /// index j * cols + i (pixels).
+    pub corners_px: Vec<Point2<f64>>,
+    /// Which detector found them.
+    pub detector: Detector,
+    /// The detector listed the corners in another order than the board's (from another corner, or along other
+    /// axes); they were put in the board's order.
     pub reordered: bool,
-    /// How far the camera is from the configured hint (mm): large means the config or the board is off.
+    /// What chose the origin among the corners that could be it.
+    pub origin_from: OriginFrom,
+    /// The smallest grey-level difference by which a corner square was told black or white (None: none was).
+    pub contrast_grey: Option<f64>,
+    /// How far the camera is from `camera.position_hint_mm` (mm): large means the hint or the board's pose in the
+    /// config is off.
     pub hint_distance_mm: f64,
+    /// How far the camera would be from the hint were the origin at the opposite corner (the board turned 180
+    /// degrees; mm).
+    pub turned_hint_distance_mm: f64,
+}
+
+/// What chose the board's origin.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OriginFrom {
+    /// The colours of the corner squares: the only corner that meets the definition (an asymmetric board).
+    Squares,
+    /// The camera hint, between corners that all meet the definition (a symmetric board).
+    Hint,
+}
+
+impl OriginFrom {
+    pub fn name(self) -> &'static str {
+        match self {
+            OriginFrom::Squares => "squares",
+            OriginFrom::Hint => "hint",
+        }
+    }
+}
+
+/// A camera further than this from `camera.position_hint_mm` is worth a warning (mm).
+pub const HINT_WARN_MM: f64 = 150.0;
+
+/// On a symmetric board, the reading nearest the hint must be nearer than every other by this much (mm).
+pub const HINT_MARGIN_MM: f64 = 100.0;
+
+impl Registration {
+    /// A warning when the camera is far from the hint, naming the distance: the config's board pose or hint is off
+    /// (never a reason to turn an asymmetric board's origin).
+    pub fn hint_warning(&self) -> Option<String> {
+        if self.hint_distance_mm <= HINT_WARN_MM {
+            return None;
+        }
+        let d = self.hint_distance_mm;
+        Some(match self.origin_from {
+            OriginFrom::Squares => {
+                let mut text = format!(
+                    "the camera is {d:.0} mm from camera.position_hint_mm. The board's origin is where its squares \
+                     put it (the corner diagonal to its black corner square: `sorter register --annotate` shows it), \
+                     so camera.position_hint_mm or board.robot_from_board is off"
+                );
+                if self.turned_hint_distance_mm < d {
+                    text += &format!(
+                        "; with the origin at the opposite corner the camera would be {:.0} mm from the hint: was \
+                         board.robot_from_board measured from that corner?",
+                        self.turned_hint_distance_mm
+                    );
+                }
+                text
+            }
+            OriginFrom::Hint => {
+                format!("the camera is {d:.0} mm from camera.position_hint_mm; check the board's pose in the config")
+            }
+        })
+    }
 }
 
 /// Planar PnP candidates for corners in `order`: IPPE's solutions, each refined, with its error.
@@ -77,8 +148,9 @@ fn candidates(
 }
 
 /// The pose of the camera from one grayscale photo of the board. `robot_from_board` is the configured board pose;
-/// `camera_hint_robot_mm` is roughly where the camera is in the robot frame, which decides which end of a
-/// symmetric board is its origin. Refuses a pose that puts the camera under the table or behind the board.
+/// `camera_hint_robot_mm` is roughly where the camera is in the robot frame, which chooses between the corners of
+/// a symmetric board that could be its origin. Refuses a pose that puts the camera under the table or behind the
+/// board.
 pub fn register(
     gray: &Mat,
     intrinsics: &Intrinsics,
@@ -86,6 +158,14 @@ pub fn register(
     robot_from_board: &Isometry3<f64>,
     camera_hint_robot_mm: &Point3<f64>,
 ) -> Result<Registration> {
+    check_size(gray, intrinsics)?;
+    let Some(found) = board::find_corners(gray, pattern)? else {
+        return Err(InputError(format!("no {pattern} board found in the photo")).into());
+    };
+    register_corners(gray, &found, intrinsics, pattern, robot_from_board, camera_hint_robot_mm)
+}
+
+fn check_size(gray: &Mat, intrinsics: &Intrinsics) -> Result<()> {
     let (w, h) = (gray.cols() as u32, gray.rows() as u32);
     if (w, h) != (intrinsics.width, intrinsics.height) {
         return Err(InputError(format!(
@@ -94,33 +174,50 @@ pub fn register(
         ))
         .into());
     }
-    let Some(found) = board::find_corners(gray, pattern)? else {
-        return Err(InputError(format!("no {pattern} board found in the photo")).into());
-    };
+    Ok(())
+}
+
+/// One reading's pose of the camera.
+#[derive(Clone)]
+struct Solution {
+    /// Index of the reading.
+    reading: usize,
+    pose: Isometry3<f64>,
+    rms_px: f64,
+    camera_in_robot: Point3<f64>,
+}
+
+/// As [`register`], with the corners already found in `gray` by either detector, in its order.
+pub fn register_corners(
+    gray: &Mat,
+    found: &Corners,
+    intrinsics: &Intrinsics,
+    pattern: &Pattern,
+    robot_from_board: &Isometry3<f64>,
+    camera_hint_robot_mm: &Point3<f64>,
+) -> Result<Registration> {
+    check_size(gray, intrinsics)?;
+    let Orientation { readings, contrast_grey, .. } = origin::orient(gray, pattern, found)?;
     let object = pattern.object_points();
-    let mut options = vec![(false, found.points.clone())];
-    if pattern.is_symmetric() {
-        options.push((true, found.points.iter().rev().copied().collect()));
-    }
     let mut all = Vec::new();
-    for (reordered, corners) in &options {
-        for (pose, err) in candidates(intrinsics, &object, corners)? {
-            all.push((pose, err, *reordered));
+    for (k, reading) in readings.iter().enumerate() {
+        for (pose, err) in candidates(intrinsics, &object, &reading.corners_px)? {
+            all.push((k, pose, err));
         }
     }
-    let best_err = all.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+    let best_err = all.iter().map(|c| c.2).fold(f64::INFINITY, f64::min);
     let mut refusals = Vec::new();
-    let mut chosen: Option<(Registration, f64)> = None;
-    for (pose, err, reordered) in all {
+    // Per reading, its best pose that is physically possible.
+    let mut best: Vec<Option<Solution>> = vec![None; readings.len()];
+    for (reading, pose, rms_px) in all {
         // IPPE's second solution of a plane is usually a mirror with a clearly larger error.
-        if err > 2.0 * best_err + 0.05 {
+        if rms_px > 2.0 * best_err + 0.05 {
             continue;
         }
-        let board_from_camera = pose.inverse();
-        let in_board = board_from_camera * Point3::origin();
-        let in_robot = robot_from_board * in_board;
-        if in_robot.z <= 0.0 {
-            refusals.push(format!("camera under the table (z = {:.0} mm)", in_robot.z));
+        let in_board = pose.inverse() * Point3::origin();
+        let camera_in_robot = robot_from_board * in_board;
+        if camera_in_robot.z <= 0.0 {
+            refusals.push(format!("camera under the table (z = {:.0} mm)", camera_in_robot.z));
             continue;
         }
         // The board's visible face looks along its -z (its z points into the table).
@@ -128,21 +225,53 @@ pub fn register(
             refusals.push("camera behind the board".to_string());
             continue;
         }
-        let distance = (in_robot - camera_hint_robot_mm).norm();
-        let reg = Registration {
-            camera_from_board: pose,
-            rms_px: err,
-            camera_in_robot_mm: in_robot,
-            reordered,
-            hint_distance_mm: distance,
-        };
-        if chosen.as_ref().is_none_or(|(_, d)| distance < *d) {
-            chosen = Some((reg, distance));
+        if best[reading].as_ref().is_none_or(|b| rms_px < b.rms_px) {
+            best[reading] = Some(Solution { reading, pose, rms_px, camera_in_robot });
         }
     }
-    refusals.sort();
-    refusals.dedup();
-    chosen
-        .map(|(r, _)| r)
-        .ok_or_else(|| InputError(format!("the board's pose puts the {}: refusing it", refusals.join(" or "))).into())
+    let mut solutions: Vec<Solution> = best.into_iter().flatten().collect();
+    if solutions.is_empty() {
+        refusals.sort();
+        refusals.dedup();
+        return Err(InputError(format!("the board's pose puts the {}: refusing it", refusals.join(" or "))).into());
+    }
+    let distance = |c: &Point3<f64>| (c - camera_hint_robot_mm).norm();
+    solutions.sort_by(|a, b| distance(&a.camera_in_robot).total_cmp(&distance(&b.camera_in_robot)));
+    if let [first, second, ..] = solutions.as_slice() {
+        let (first, second) = (first.camera_in_robot, second.camera_in_robot);
+        if distance(&second) - distance(&first) < HINT_MARGIN_MM {
+            let at = |c: &Point3<f64>| format!("({:.0}, {:.0}, {:.0})", c.x, c.y, c.z);
+            return Err(InputError(format!(
+                "the {pattern} board looks the same turned about its centre, and camera.position_hint_mm cannot \
+                 choose its origin: its readings put the camera at {} and {} mm, {:.0} and {:.0} mm from the hint \
+                 (one must be nearer by {HINT_MARGIN_MM:.0} mm). Set the hint nearer where the camera is (with the \
+                 camera off the board's centre line), or use a board with one count odd and the other even, whose \
+                 squares give its origin",
+                at(&first),
+                at(&second),
+                distance(&first),
+                distance(&second)
+            ))
+            .into());
+        }
+    }
+    let Solution { reading, pose, rms_px, camera_in_robot } = solutions.swap_remove(0);
+    let reading = &readings[reading];
+    // The same camera seen from the board's opposite corner: (x, y) -> (far - x, far - y).
+    let far = |n: u32| f64::from(n - 1) * pattern.square_mm;
+    let in_board = pose.inverse() * Point3::origin();
+    let turned =
+        robot_from_board * Point3::new(far(pattern.cols) - in_board.x, far(pattern.rows) - in_board.y, in_board.z);
+    Ok(Registration {
+        camera_from_board: pose,
+        rms_px,
+        camera_in_robot_mm: camera_in_robot,
+        corners_px: reading.corners_px.clone(),
+        detector: found.detector,
+        reordered: reading.symmetry != origin::Symmetry::AS_DETECTED,
+        origin_from: if readings.len() == 1 { OriginFrom::Squares } else { OriginFrom::Hint },
+        contrast_grey,
+        hint_distance_mm: distance(&camera_in_robot),
+        turned_hint_distance_mm: distance(&turned),
+    })
 }
