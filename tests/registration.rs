@@ -5,13 +5,19 @@
 use nalgebra::{Isometry3, Point2, Point3, Vector3};
 use opencv::core::Mat;
 use opencv::imgproc;
+use opencv::prelude::MatTraitConst;
+use sorter::cell::startup;
 use sorter::config::Config;
 use sorter::kinematics::Kinematics;
 use sorter::projection::Camera;
+use sorter::sim::photos::{self, Lens, PhotoRequest};
 use sorter::sim::render::{default_cell_camera, Board, CellRenderer, CellScene};
+use sorter::sim::scenario::Scenario;
 use sorter::vision::board::{self, Corners, Pattern};
 use sorter::vision::registration;
-use std::path::Path;
+use sorter::vision::storage::{self, CameraFile, ExtrinsicsFile};
+use std::path::{Path, PathBuf};
+use std::process::Command;
 
 fn config() -> Config {
     Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
@@ -195,4 +201,117 @@ fn a_hint_far_off_for_an_asymmetric_board_is_a_warning_not_a_flip() {
     // Turned about the board's centre, the camera would be where the hint is.
     assert!(reg.turned_hint_distance_mm < 10.0, "{}", reg.turned_hint_distance_mm);
     assert!(warning.contains("opposite corner"), "{warning}");
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sorter-registration-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A copy of the shipped config in `dir` with a 9x6 board, 640x480 photos, its calibration files in `dir` and the
+/// camera hint at `hint`; the config and its path.
+fn nine_by_six(dir: &Path, hint: [f64; 3]) -> (Config, PathBuf) {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml")).unwrap();
+    let text = text
+        .replace("inner_corners = [10, 4]", "inner_corners = [9, 6]")
+        .replace("width = 1280", "width = 640")
+        .replace("height = 720", "height = 480")
+        .replace("position_hint_mm = [113, 282, 180]", &format!("position_hint_mm = {hint:?}"))
+        .replace("\"calib/", &format!("\"{}/", dir.display()));
+    let path = dir.join("nine.toml");
+    std::fs::write(&path, text).unwrap();
+    (Config::load(&path).unwrap(), path)
+}
+
+/// `sorter register --annotate` on a rendered 9x6 board with the hint at the board's other end: the registration is
+/// the renderer's truth, the warning names the distance, the picture is written; and it never writes over the photo.
+#[test]
+fn register_annotates_and_warns_but_never_writes_over_its_photo() {
+    let dir = temp_dir("cli");
+    let (c, config_path) = nine_by_six(&dir, [113.0, -200.0, 180.0]);
+    let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 0, lens: Lens::Pinhole, seed: 4 };
+    let truth = photos::render_photos(&c, &Scenario::default(), &dir, &req).unwrap();
+    let intrinsics = photos::cell_camera(&c, Lens::Pinhole).intrinsics;
+    let file = CameraFile { intrinsics, avg_reprojection_error: 0.1, per_view_errors: Vec::new() };
+    storage::save_camera(&c.camera.calibration, &file).unwrap();
+    let frame = dir.join("frame_000.png");
+    let picture = dir.join("frame_annotated.png");
+    let sorter = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_sorter")).arg("--config").arg(&config_path).args(args).output().unwrap()
+    };
+    let out = sorter(&["register", frame.to_str().unwrap(), "--annotate", picture.to_str().unwrap()]);
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{stderr}");
+    println!("{stdout}{stderr}");
+    assert!(stdout.contains("origin: the inner corner diagonal to the black corner square"), "{stdout}");
+    let eye: Vec<f64> =
+        truth["camera"]["position_robot_mm"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let distance = ((eye[0] - 113.0).powi(2) + (eye[1] + 200.0).powi(2) + (eye[2] - 180.0).powi(2)).sqrt();
+    assert!(
+        stderr.contains(&format!("warning: the camera is {distance:.0} mm from camera.position_hint_mm")),
+        "{stderr}"
+    );
+    let stored = storage::load_extrinsics(&c.camera.extrinsics).unwrap();
+    let true_pose = photos::cell_camera(&c, Lens::Pinhole).camera_from_world * c.robot_from_board();
+    let (mm, deg) = origin_error(&stored.camera_from_board, &true_pose);
+    assert!(mm < 1.0 && deg < 0.1, "{mm} mm, {deg} deg");
+    let drawn = board::load_color(&picture).unwrap();
+    assert_eq!((drawn.cols(), drawn.rows()), (640, 480));
+    // Over the photo itself, by any name: refused, and nothing written.
+    let before = std::fs::read(&frame).unwrap();
+    let fresh = dir.join("fresh.yml");
+    let same = dir.join(".").join("frame_000.png");
+    let out = sorter(&[
+        "register",
+        frame.to_str().unwrap(),
+        "--annotate",
+        same.to_str().unwrap(),
+        "--out",
+        fresh.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("that is the input photo"), "{stderr}");
+    assert_eq!(std::fs::read(&frame).unwrap(), before);
+    assert!(!fresh.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The start-up check registers as `register` does: a stored registration with the board's origin at its other end
+/// is refused, saying so; the right one passes.
+#[test]
+fn the_start_up_check_refuses_a_registration_with_the_origin_at_the_other_end() {
+    let dir = temp_dir("startup");
+    let (c, _) = nine_by_six(&dir, [113.0, 282.0, 180.0]);
+    let camera = photos::cell_camera(&c, Lens::Pinhole);
+    let calib = CameraFile { intrinsics: camera.intrinsics, avg_reprojection_error: 0.1, per_view_errors: Vec::new() };
+    let renderer = CellRenderer::new(camera, photos::cell_scene(&c));
+    let photo = renderer.render(&[], None, 2).to_mat().unwrap();
+    let truth = camera.camera_from_world * c.robot_from_board();
+    // The board turned end for end about its centre.
+    let centre = Vector3::new(4.0 * 25.0, 2.5 * 25.0, 0.0);
+    let turned = truth
+        * Isometry3::translation(centre.x, centre.y, 0.0)
+        * Isometry3::rotation(Vector3::z() * std::f64::consts::PI)
+        * Isometry3::translation(-centre.x, -centre.y, 0.0);
+    let mut log = Vec::new();
+    for (pose, ok) in [(turned, false), (truth, true)] {
+        storage::save_extrinsics(
+            &c.camera.extrinsics,
+            &ExtrinsicsFile { camera_from_board: pose, reprojection_error: 0.1 },
+        )
+        .unwrap();
+        let result = startup::check_registration(&c, &calib, &photo, false, &mut |l| log.push(l.to_string()));
+        match result {
+            Ok(()) => assert!(ok, "the turned registration passed: {log:?}"),
+            Err(e) => {
+                assert!(!ok, "{e:#}");
+                assert!(e.to_string().contains("origin at its opposite corner"), "{e:#}");
+            }
+        }
+    }
+    assert!(log.iter().any(|l| l.starts_with("registration checked")), "{log:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

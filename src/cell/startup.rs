@@ -14,9 +14,10 @@ use opencv::imgproc;
 const AGREE_MM: f64 = 3.0;
 const AGREE_DEG: f64 = 0.5;
 
-/// Registers the camera from `photo` and compares with `camera.extrinsics`; with `register`, saves the fresh one
-/// instead. A photo in which the board is hidden (by objects on it) cannot check anything: it is said so, and the
-/// stored registration is used (but `register` then fails).
+/// Registers the camera from `photo` (the board's origin found as `sorter register` finds it) and compares with
+/// `camera.extrinsics`; with `register`, saves the fresh one instead. A photo in which the board or its corner
+/// squares are hidden (by objects on it) cannot check anything: it is said so, with the reason, and the stored
+/// registration is used (but `register` then fails).
 pub fn check_registration(
     config: &Config,
     calib: &CameraFile,
@@ -36,6 +37,9 @@ pub fn check_registration(
             let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px };
             storage::save_extrinsics(path, &file)?;
             log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
+            if let Some(w) = reg.hint_warning() {
+                log(&format!("warning: {w}"));
+            }
             Ok(())
         }
         (Err(e), true) => Err(e.context("--register: the first photo must show the whole, empty board")),
@@ -44,20 +48,23 @@ pub fn check_registration(
             let delta = stored.camera_from_board.inverse() * reg.camera_from_board;
             let (mm, deg) = (delta.translation.vector.norm(), delta.rotation.angle().to_degrees());
             if mm > AGREE_MM || deg > AGREE_DEG {
+                // A board turned end for end about its normal: the stored registration has its origin elsewhere.
+                let turned = (deg - 180.0).abs() < 2.0 && delta.rotation.axis().is_some_and(|a| a.z.abs() > 0.99);
                 return Err(InputError(format!(
                     "{}: the camera or the board has moved since it was registered ({mm:.1} mm, {deg:.2} deg from \
-                     what the camera sees now); run with --register on an empty board",
-                    path.display()
+                     what the camera sees now{}); run with --register on an empty board",
+                    path.display(),
+                    if turned { ": the stored registration has the board's origin at its opposite corner" } else { "" }
                 ))
                 .into());
             }
             log(&format!("registration checked: within {mm:.1} mm and {deg:.2} deg of {}", path.display()));
             Ok(())
         }
-        (Err(_), false) => {
+        (Err(e), false) => {
             storage::load_extrinsics(path)?;
             log(&format!(
-                "note: the board is not fully visible (objects on it?), so {} could not be checked",
+                "note: {} could not be checked against this photo ({e:#}; objects on the board?)",
                 path.display()
             ));
             Ok(())

@@ -217,8 +217,13 @@ pub struct RegisterArgs {
     /// Where to write the registration (default: the config's camera.extrinsics).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also write the photo with the board's frame drawn on it (the origin, the x and y axes, every corner
+    /// numbered), to check the origin before measuring the board's pose from it; never over IMAGE itself.
+    #[arg(long, value_name = "OUT.png")]
+    pub annotate: Option<PathBuf>,
     /// Print one JSON document instead of text: camera_from_board (4x4, mm), reprojection_error_px,
-    /// camera_position_robot_mm, reordered, hint_distance_mm, output.
+    /// camera_position_robot_mm, detector, reordered, origin_from, contrast_grey, hint_distance_mm, warning,
+    /// annotated, output.
     #[arg(long)]
     pub json: bool,
 }

@@ -6,44 +6,78 @@ use anyhow::{Context, Result};
 use serde_json::json;
 use sorter::config::Config;
 use sorter::kinematics::rows;
+use sorter::vision::registration::{OriginFrom, Registration};
 use sorter::vision::storage::{self, ExtrinsicsFile};
-use sorter::vision::{board, registration};
+use sorter::vision::{annotate, board, registration};
 
-/// Registers the camera from `image` and writes the registration.
-pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterArgs) -> Result<()> {
+/// Registers the camera from `image` and writes the registration, and with `--annotate` the photo with the board's
+/// frame drawn on it (first: if it cannot be written, the old registration stays as it was).
+pub fn run(config: &Config, RegisterArgs { image, calib, out, annotate, json }: RegisterArgs) -> Result<()> {
     let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
     let out = out.unwrap_or_else(|| config.camera.extrinsics.clone());
+    if let Some(picture) = &annotate {
+        storage::refuse_overwriting(&image, picture, "--annotate")?;
+    }
     let camera = storage::load_camera(&calib)?;
     let gray = board::load_gray(&image)?;
     let pattern = args::pattern(config, None, None)?;
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
     let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .with_context(|| format!("registering {}", image.display()))?;
+    if let Some(picture) = &annotate {
+        let bgr = board::load_color(&image)?;
+        storage::write_png(picture, &annotate::registration(&bgr, &reg, &camera.intrinsics, &pattern)?)?;
+    }
     storage::save_extrinsics(
         &out,
         &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
     )?;
     let p = reg.camera_in_robot_mm;
+    let warning = reg.hint_warning();
     if json {
         return print_json(json!({
             "camera_from_board": rows(&reg.camera_from_board.to_homogeneous()),
             "reprojection_error_px": reg.rms_px,
             "camera_position_robot_mm": [p.x, p.y, p.z],
+            "detector": reg.detector.name(),
             "reordered": reg.reordered,
+            "origin_from": reg.origin_from.name(),
+            "contrast_grey": reg.contrast_grey,
             "hint_distance_mm": reg.hint_distance_mm,
+            "warning": warning,
+            "annotated": annotate,
             "output": out,
         }));
     }
     println!("camera at ({}) mm in the robot frame, reprojection error {:.3} px", fmt3(&[p.x, p.y, p.z]), reg.rms_px);
+    println!("origin: {}", describe_origin(&reg, &pattern));
     if reg.reordered {
-        println!("note: the detector listed the corners from the board's far end; reordered to match the config");
-    }
-    if reg.hint_distance_mm > 150.0 {
-        eprintln!(
-            "warning: that is {:.0} mm from camera.position_hint_mm; check the board's pose in the config",
-            reg.hint_distance_mm
+        println!(
+            "note: the {} detector listed the corners in another order; they were put in the board's order",
+            reg.detector.name()
         );
+    }
+    if let Some(w) = warning {
+        eprintln!("warning: {w}");
+    }
+    if let Some(picture) = &annotate {
+        println!("wrote {} (the board's origin, axes and corner numbers on the photo)", picture.display());
     }
     println!("wrote {}", out.display());
     Ok(())
+}
+
+/// How the origin was found, in a line.
+fn describe_origin(reg: &Registration, pattern: &board::Pattern) -> String {
+    match reg.origin_from {
+        OriginFrom::Squares => format!(
+            "the inner corner diagonal to the black corner square, by the squares' colours{}",
+            reg.contrast_grey.map_or(String::new(), |c| format!(" (told apart by {c:.0} grey levels)"))
+        ),
+        OriginFrom::Hint => format!(
+            "the black corner that puts the camera nearest camera.position_hint_mm, {:.0} mm from it (a {pattern} \
+             board looks the same turned about its centre)",
+            reg.hint_distance_mm
+        ),
+    }
 }

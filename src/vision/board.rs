@@ -74,6 +74,16 @@ pub enum Detector {
     Classic,
 }
 
+impl Detector {
+    /// "sector" or "classic".
+    pub fn name(self) -> &'static str {
+        match self {
+            Detector::Sector => "sector",
+            Detector::Classic => "classic",
+        }
+    }
+}
+
 /// The inner corners found in one photo, in OpenCV's order (pixels).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Corners {

@@ -3,6 +3,7 @@
 //! again, and report what a person needs to judge the result.
 
 use super::board::{self, Corners, Detector, Pattern};
+use super::origin;
 use crate::projection::{Distortion, Intrinsics};
 use crate::InputError;
 use anyhow::{Context, Result};
@@ -94,7 +95,7 @@ pub fn detect(files: &[PathBuf], pattern: &Pattern, mut progress: impl FnMut(usi
             continue;
         }
         match board::find_corners(gray, pattern)? {
-            Some(corners) => views.push(View { file: name, corners }),
+            Some(corners) => views.push(View { file: name, corners: board_order(gray, pattern, corners) }),
             None => rejected.push(Rejected { file: name, reason: format!("no {pattern} board found") }),
         }
     }
@@ -103,6 +104,16 @@ pub fn detect(files: &[PathBuf], pattern: &Pattern, mut progress: impl FnMut(usi
         return Err(InputError(no_board_message(&same_size, pattern)?).into());
     }
     Ok(Detection { views, rejected, width, height })
+}
+
+/// The corners in the board's order where the photo shows its origin ([`origin::orient`]; the first reading of a
+/// symmetric board), so every view's pose is of the board's own frame; where it does not (glare on a hand-held
+/// board), the detector's order, since the lens does not depend on which corner is the origin.
+fn board_order(gray: &Mat, pattern: &Pattern, corners: Corners) -> Corners {
+    match origin::orient(gray, pattern, &corners) {
+        Ok(o) => Corners { points: o.readings[0].corners_px.clone(), ..corners },
+        Err(_) => corners,
+    }
 }
 
 /// "no 9x6 board found in any of the 14 photos; 10x4 found in 12 of 14 photos".

@@ -71,6 +71,21 @@ pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     result
 }
 
+/// Refuses to write `output` (given with `flag`) over `input`: the same path, or another name for the same file.
+pub fn refuse_overwriting(input: &Path, output: &Path, flag: &str) -> Result<()> {
+    use std::os::unix::fs::MetadataExt;
+    let id = |p: &Path| std::fs::metadata(p).ok().map(|m| (m.dev(), m.ino()));
+    if input == output || id(output).is_some() && id(output) == id(input) {
+        return Err(InputError(format!(
+            "{flag} {}: that is the input photo {}; give another file to write",
+            output.display(),
+            input.display()
+        ))
+        .into());
+    }
+    Ok(())
+}
+
 /// Encodes an image as PNG and writes it atomically.
 pub fn write_png(path: &Path, image: &Mat) -> Result<()> {
     let mut buf = core::Vector::<u8>::new();
