@@ -214,14 +214,18 @@ fn temp_dir(name: &str) -> PathBuf {
 /// camera hint at `hint`; the config and its path.
 fn nine_by_six(dir: &Path, hint: [f64; 3]) -> (Config, PathBuf) {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml")).unwrap();
-    let text = text
-        .replace("inner_corners = [10, 4]", "inner_corners = [9, 6]")
-        .replace("width = 1280", "width = 640")
-        .replace("height = 720", "height = 480")
-        .replace("position_hint_mm = [113, 282, 180]", &format!("position_hint_mm = {hint:?}"))
-        .replace("\"calib/", &format!("\"{}/", dir.display()));
+    let mut v: toml::Value = text.parse().unwrap();
+    let mut set = |table: &str, key: &str, value: toml::Value| {
+        *v.get_mut(table).and_then(|t| t.get_mut(key)).unwrap_or_else(|| panic!("no {table}.{key}")) = value;
+    };
+    set("board", "inner_corners", toml::Value::try_from([9, 6]).unwrap());
+    set("camera", "width", 640.into());
+    set("camera", "height", 480.into());
+    set("camera", "position_hint_mm", toml::Value::try_from(hint).unwrap());
+    set("camera", "calibration", dir.join("camera.yml").to_str().unwrap().into());
+    set("camera", "extrinsics", dir.join("extrinsics.yml").to_str().unwrap().into());
     let path = dir.join("nine.toml");
-    std::fs::write(&path, text).unwrap();
+    std::fs::write(&path, toml::to_string(&v).unwrap()).unwrap();
     (Config::load(&path).unwrap(), path)
 }
 
