@@ -211,4 +211,10 @@ fn bad_input_is_refused_and_nothing_is_written() {
     assert!(e.contains("marker was not seen"), "{e}");
     assert_eq!(std::fs::read_to_string(&blind).unwrap(), before);
     assert!(!dir.join("extrinsics.yml").exists());
+    // The simulated camera's pose never replaces a registration already stored, and nothing moves first.
+    std::fs::write(dir.join("extrinsics.yml"), "a real cell's registration").unwrap();
+    let e = refused(&["--config", blind.to_str().unwrap(), "handeye", "--write"]);
+    assert!(e.contains("would replace") && e.contains("extrinsics.yml"), "{e}");
+    assert_eq!(std::fs::read_to_string(dir.join("extrinsics.yml")).unwrap(), "a real cell's registration");
+    assert!(!e.contains("measuring the board"), "{e}");
 }

@@ -40,6 +40,15 @@ pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
         }
         Some(port) => HandeyeCell::Hardware { port, camera },
     };
+    if write && matches!(target, HandeyeCell::Simulated(_)) && config.camera.extrinsics.exists() {
+        // The simulated camera's pose must not replace a real cell's registration.
+        return Err(InputError(format!(
+            "--write on the simulated cell would replace {} with the simulated camera's pose: point \
+             camera.extrinsics at another file, or measure the real cell with --port",
+            config.camera.extrinsics.display()
+        ))
+        .into());
+    }
     measure_and_print(config, config_path, target, measure, write, json)
 }
 
