@@ -3,21 +3,15 @@
 //! missed without it, `--write` keeping the config's comments, and bad input refused with exit status 2 and nothing
 //! written.
 
+mod common;
+
+use common::sorter;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::sync::Mutex;
 
 /// The runs are real-time control loops: one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
-
-fn sorter(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run sorter")
-}
 
 /// Runs `sorter ARGS --json` and returns its JSON and stderr; it must succeed.
 fn json(args: &[&str]) -> (Value, String) {
@@ -217,4 +211,10 @@ fn bad_input_is_refused_and_nothing_is_written() {
     assert!(e.contains("marker was not seen"), "{e}");
     assert_eq!(std::fs::read_to_string(&blind).unwrap(), before);
     assert!(!dir.join("extrinsics.yml").exists());
+    // The simulated camera's pose never replaces a registration already stored, and nothing moves first.
+    std::fs::write(dir.join("extrinsics.yml"), "a real cell's registration").unwrap();
+    let e = refused(&["--config", blind.to_str().unwrap(), "handeye", "--write"]);
+    assert!(e.contains("would replace") && e.contains("extrinsics.yml"), "{e}");
+    assert_eq!(std::fs::read_to_string(dir.join("extrinsics.yml")).unwrap(), "a real cell's registration");
+    assert!(!e.contains("measuring the board"), "{e}");
 }
