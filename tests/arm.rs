@@ -132,9 +132,10 @@ fn a_lost_reply_stops_the_move_naming_the_servo() {
     let (e, _sim, ended_after_s) = stream_with(0.2, |bus, _| bus.faults_mut().silent.push(14));
     assert!(matches!(e, ArmError::Bus(BusError::NoStatus { ref ids, .. }) if ids == &[14]), "{e}");
     assert!(e.to_string().contains("servo 14"), "{e}");
-    // At once, not at the move's end 2.8 s later: after the state read and its 8 retries, and the attempt (with
-    // its retries) to turn servo 14's watchdog off again, some 0.1 s of reply timeouts.
-    assert!(ended_after_s < 0.25, "stopped {ended_after_s:.3} s after servo 14 fell silent");
+    // Soon, not at the move's end 2.8 s later: after the state read is asked again for the watchdog window (0.1 s),
+    // then the barrier that waits out servo 14's late status (up to a window), and the attempt to turn its watchdog
+    // off again (another window): about 0.3 s of reply timeouts on the bus clock.
+    assert!(ended_after_s < 0.35, "stopped {ended_after_s:.3} s after servo 14 fell silent");
 }
 
 #[test]

@@ -109,7 +109,7 @@ fn ping_reads_writes_sync_and_bulk_transfers_agree_with_an_independent_servo() {
 fn the_checks_fail_against_a_servo_with_a_wrong_crc_or_a_wrong_field() {
     for (bug, says) in [
         // Every status rejected: the client reports the servo whose statuses were corrupted.
-        ("crc", "ping 13: corrupted status from servo 13"),
+        ("crc", "ping 13: no valid status from servo 13"),
         // A status with another instruction code is no status: nothing came.
         ("inst", "ping 13: no status from servo 13"),
         // A field in the wrong byte order is read as what it says.
@@ -249,14 +249,10 @@ fn sorter_scans_and_moves_an_independent_arm() {
         assert_eq!(peer.table(id, ct::OPERATING_MODE.address, 1), [3], "servo {id}");
         assert_eq!(peer.table(id, ct::BUS_WATCHDOG.address, 1), [0], "servo {id}");
     }
-    // While streaming the watchdog was on: 100 ms, 5 units of 20 ms, written to every joint.
-    let watchdog: Vec<u64> = peer
-        .log()
-        .iter()
-        .filter(|e| e["inst"] == 3 && e["params"].as_str().is_some_and(|p| p == "620005"))
-        .map(|e| e["id"].as_u64().unwrap())
-        .collect();
-    assert_eq!(watchdog, [11, 12, 13, 14]);
+    // While streaming the watchdog was on: 100 ms, 5 units of 20 ms, written to every joint in one sync write
+    // (address 98, one byte, then id and value for 11..14).
+    let watchdog = peer.log().iter().filter(|e| e["inst"] == 0x83 && e["params"] == "620001000b050c050d050e05").count();
+    assert_eq!(watchdog, 1);
     assert_eq!(peer.table(15, ct::OPERATING_MODE.address, 1), [5]);
     // q2's limits, -117.4..89.9 deg, in counts.
     assert_eq!(peer.table_i32(12, ct::MIN_POSITION_LIMIT.address), ct::rad_to_counts((-117.4f64).to_radians()));

@@ -781,15 +781,15 @@ impl<T: Transport> Client<T> {
 
     /// The error of an operation that gave up: how often and how long it asked, and, when replies arrived
     /// corrupted or cut short, how many of how many (then the link is the suspect, not the servo).
-    /// A silent operation on a line that has delivered corrupted replies before (its requests may have been what
-    /// was corrupted this time) is judged by the line's record.
+    /// An operation that heard nothing at all, on a line that has delivered corrupted replies before (its requests
+    /// may have been what was corrupted this time), is judged by the line's record.
     fn give_up(&mut self, e: Error) -> Error {
         if self.decoder.partial().is_some() {
             self.tally.corrupted += 1;
         }
         let (mut intact, mut corrupted) = (self.tally.intact, self.tally.corrupted);
         self.end();
-        if corrupted == 0 {
+        if corrupted == 0 && intact == 0 {
             (intact, corrupted) = self.line_replies;
         }
         let Tally { attempts, frame, started, .. } = std::mem::take(&mut self.tally);
