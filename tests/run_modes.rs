@@ -17,7 +17,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Runs with a moving arm are real-time control loops: one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -212,20 +212,15 @@ impl Drop for Running {
 
 /// `sorter bus sim --link PATH`, waited for until the link exists.
 fn start_bus_sim(link: &Path) -> Running {
-    let child = Command::new(env!("CARGO_BIN_EXE_sorter"))
+    let child = common::sorter_command()
         .args(["bus", "sim", "--link"])
         .arg(link)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .expect("start sorter bus sim");
     let sim = Running(Some(child));
-    let t0 = Instant::now();
-    while link.symlink_metadata().is_err() {
-        assert!(t0.elapsed() < Duration::from_secs(10), "bus sim made no link");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::wait_for("bus sim's link", Duration::from_secs(10), || link.symlink_metadata().is_ok());
     sim
 }
 
@@ -287,10 +282,9 @@ fn watch_keeps_looking_after_the_board_is_empty_until_ctrl_c() {
     std::fs::write(&scenario, "[[objects]]\ncolor = \"red\"\nboard_mm = [100.0, 40.0]\nappear_after_s = 5.0\n")
         .unwrap();
     let annotate = dir.join("passes");
-    let child = Command::new(env!("CARGO_BIN_EXE_sorter"))
+    let child = common::sorter_command()
         .args(["run", "--watch", "--json", "--scenario", scenario.to_str().unwrap(), "--annotate"])
         .arg(&annotate)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
