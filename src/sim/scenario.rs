@@ -1,7 +1,11 @@
 //! Scenarios for the simulated cell (TOML, docs/architecture.md): objects on the board with their colour, kind and
 //! board position, optionally appearing later or pushed along a path.
 
+use super::footprint::Footprint;
+use super::photos::{board, shape};
+use super::render::{Bin, BASE_HALF_MM};
 use crate::config::{Config, ConfigError};
+use nalgebra::{Point2, Point3};
 use serde::Deserialize;
 use std::path::Path;
 
@@ -90,7 +94,8 @@ impl ScenarioObject {
 
 impl Scenario {
     /// Reads and checks a scenario against the config: every colour must be configured, numbers finite, times
-    /// and speeds not negative. Errors name the file, the key and the reason.
+    /// and speeds not negative, and every object where one can lie (see [`Scenario::check_places`]). Errors name the
+    /// file, the key and the reason.
     pub fn load(path: &Path, config: &Config) -> Result<Scenario, ConfigError> {
         let err = |key: String, reason: String| ConfigError { file: path.to_owned(), key, reason };
         let text = std::fs::read_to_string(path).map_err(|e| err(String::new(), format!("cannot read: {e}")))?;
@@ -130,7 +135,94 @@ impl Scenario {
             if !o.path_mm.is_empty() && o.speed_mm_s == 0.0 {
                 return Err(err(format!("objects[{i}].speed_mm_s"), "a path needs a speed above 0".into()));
             }
+            if o.path_mm.len() == 1 {
+                return Err(err(format!("objects[{i}].path_mm"), "a path needs at least two points".into()));
+            }
         }
+        scenario.check_places(config).map_err(|(key, reason)| err(key, reason))?;
         Ok(scenario)
+    }
+
+    /// Where the objects are, as the simulator could not show it otherwise: each lies wholly on the board (its
+    /// white border included) at its position and along its path, not under the arm's base, not in a bin, and not
+    /// overlapping another object (at their positions, whenever each appears; a pushed one all along its path
+    /// against those that are not pushed). The first object that breaks a rule, as (key, reason).
+    pub fn check_places(&self, config: &Config) -> Result<(), (String, String)> {
+        let robot_from_board = config.robot_from_board();
+        let (lo, hi) = board(config).outline();
+        let on_table = |p: [f64; 2]| (robot_from_board * Point3::new(p[0], p[1], 0.0)).xy();
+        let base = Footprint::Square { center: Point2::origin(), half_mm: BASE_HALF_MM, yaw_rad: 0.0 };
+        let bins: Vec<(&String, Footprint)> = config
+            .bins
+            .iter()
+            .map(|(name, b)| {
+                let bin = Bin::under_drop_point(&Point3::from(b.position_mm));
+                (name, Footprint::Disc { center: bin.center_mm, radius_mm: bin.radius_mm })
+            })
+            .collect();
+        let name = |i: usize| {
+            let o = &self.objects[i];
+            format!("objects[{i}] (a {} {} at [{}, {}] mm)", o.color, o.kind.name(), o.board_mm[0], o.board_mm[1])
+        };
+        let footprints: Vec<Footprint> = (0..self.objects.len())
+            .map(|i| {
+                let o = &self.objects[i];
+                Footprint::of(&shape(o, config.objects.ball_radius_mm, i), on_table(o.board_mm))
+            })
+            .collect();
+        for (i, o) in self.objects.iter().enumerate() {
+            let key = format!("objects[{i}].board_mm");
+            // Every place it takes: where it starts, and every millimetre of its path.
+            let mut places = vec![(false, o.board_mm)];
+            for w in o.path_mm.windows(2) {
+                let steps = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]).ceil().max(1.0) as usize;
+                places.extend((1..=steps).map(|k| {
+                    let f = k as f64 / steps as f64;
+                    (true, [w[0][0] + (w[1][0] - w[0][0]) * f, w[0][1] + (w[1][1] - w[0][1]) * f])
+                }));
+            }
+            for (pushed, p) in places {
+                let here = footprints[i].at(on_table(p));
+                let at = if pushed { format!(" pushed to [{:.1}, {:.1}] mm", p[0], p[1]) } else { String::new() };
+                let beyond = here.outside_mm(&robot_from_board, lo, hi);
+                if beyond > 1e-6 {
+                    return Err((
+                        key,
+                        format!(
+                            "{}{at} lies off the board by {beyond:.1} mm (the board with its white border spans \
+                             x {}..{} and y {}..{} mm)",
+                            name(i),
+                            lo.x,
+                            hi.x,
+                            lo.y,
+                            hi.y
+                        ),
+                    ));
+                }
+                if here.overlaps(&base) {
+                    let r = on_table(p);
+                    return Err((
+                        key,
+                        format!(
+                            "{}{at} lies under the arm's base (at ({:.1}, {:.1}) mm in the robot frame; the base is a \
+                             {:.0} mm square around the origin)",
+                            name(i),
+                            r.x,
+                            r.y,
+                            2.0 * BASE_HALF_MM
+                        ),
+                    ));
+                }
+                if let Some((bin, _)) = bins.iter().find(|(_, b)| here.overlaps(b)) {
+                    return Err((key, format!("{}{at} lies in bin `{bin}`", name(i))));
+                }
+                let others =
+                    (0..self.objects.len()).filter(|&j| j != i && !(pushed && !self.objects[j].path_mm.is_empty()));
+                if let Some(j) = others.into_iter().find(|&j| here.overlaps(&footprints[j])) {
+                    return Err((key, format!("{}{at} overlaps {}: objects cannot overlap", name(i), name(j))));
+                }
+            }
+        }
+        Ok(())
     }
 }

@@ -20,7 +20,7 @@ mod scene;
 pub use board_view::{calibration_poses, BoardViewRenderer};
 pub use cell_view::{default_cell_camera, CellRenderer, CellScene, DEFAULT_CAMERA_EYE_BOARD_MM};
 pub use raster::Image;
-pub use scene::{ArmState, Bin, Board, Light, NamedColor, Object, Rgb, Shape};
+pub use scene::{ArmState, Bin, Board, Light, NamedColor, Object, Rgb, Shape, BASE_HALF_MM};
 
 /// Standard deviation of the sensor noise, in 8-bit levels.
 pub const NOISE_SIGMA: f32 = 2.0;

@@ -212,6 +212,9 @@ pub struct ArmState {
     pub gripper_opening_mm: f64,
 }
 
+/// Half the side of the arm's base on the table (mm): a square around the robot frame's origin.
+pub const BASE_HALF_MM: f64 = 28.0;
+
 /// Surfaces of the arm.
 const SERVO: [f32; 3] = [44.0, 44.0, 48.0];
 const LINK: [f32; 3] = [196.0, 198.0, 202.0];
@@ -238,7 +241,7 @@ pub(super) fn arm_solids(kin: &Kinematics, arm: &ArmState) -> Vec<(Solid, [f32; 
             Solid::Box {
                 center: o[1] * 0.5,
                 axes: nalgebra::Matrix3::identity(),
-                half: Vector3::new(28.0, 28.0, o[1].z / 2.0),
+                half: Vector3::new(BASE_HALF_MM, BASE_HALF_MM, o[1].z / 2.0),
             },
             SERVO,
         ),
