@@ -3,7 +3,7 @@
 use crate::vision::annotate::annotate;
 use crate::vision::board::load_color;
 use crate::vision::detect::{Detector, Frame};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -26,15 +26,8 @@ pub fn perceive<T: Send + Clone>(
     then: &(dyn Fn(&Frame) -> T + Sync),
 ) -> Result<Vec<FrameResult<T>>> {
     if let Some(dir) = annotate_dir {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        let out = dir.canonicalize()?;
-        if files.iter().any(|f| f.parent().and_then(|p| p.canonicalize().ok()).as_deref() == Some(&out)) {
-            return Err(crate::InputError(format!(
-                "--annotate {}: that is where the frames are; drawing there would overwrite them",
-                dir.display()
-            ))
-            .into());
-        }
+        let inputs: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+        crate::vision::storage::check_output_dir("--annotate", dir, &inputs)?;
     }
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);

@@ -1,5 +1,6 @@
 //! Start-up checks of a real cell before anything moves: the stored registration must agree with what the camera
-//! sees now (a bumped camera or board would send the arm to the wrong places), or be made again on request.
+//! sees now (a bumped camera or board would send the arm to the wrong places), or be made again, or be trusted
+//! unchecked, on request.
 
 use super::tuning::{AGREE_DEG, AGREE_MM};
 use crate::config::Config;
@@ -11,23 +12,41 @@ use anyhow::Result;
 use opencv::core::Mat;
 use opencv::imgproc;
 
-/// Registers the camera from `photo` and compares with `camera.extrinsics`; with `register`, saves the fresh one
-/// instead. A photo in which the board is hidden (by objects on it) cannot check anything: it is said so, and the
-/// stored registration is used (but `register` then fails).
+/// What the start-up does with the stored registration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Registration {
+    /// Check it against the first photo, which must show the whole board (`sorter run --port`).
+    Check,
+    /// Register again from the first photo (of the whole, empty board) and save it (`--register`).
+    Register,
+    /// Trust it unchecked (`--skip-registration-check`).
+    Trust,
+}
+
+/// Registers the camera from `photo` and compares with `camera.extrinsics`; with [`Registration::Register`], saves
+/// the fresh one instead; with [`Registration::Trust`], only loads the stored one. A photo in which the board is
+/// hidden (by objects on it) cannot check anything, and nothing may move on an unchecked registration unless the
+/// user said so: that is an [`InputError`] saying what to do.
 pub fn check_registration(
     config: &Config,
     calib: &CameraFile,
     photo: &Mat,
-    register: bool,
+    mode: Registration,
     log: &mut dyn FnMut(&str),
 ) -> Result<()> {
+    let path = &config.camera.extrinsics;
+    if mode == Registration::Trust {
+        storage::load_extrinsics(path)?;
+        log(&format!("note: {} not checked against the camera (--skip-registration-check)", path.display()));
+        return Ok(());
+    }
+    let register = mode == Registration::Register;
     let mut gray = Mat::default();
     imgproc::cvt_color(photo, &mut gray, imgproc::COLOR_BGR2GRAY, 0)?;
     let [cols, rows] = config.board.inner_corners;
     let pattern = Pattern { cols, rows, square_mm: config.board.square_mm };
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
     let fresh = registration::register(&gray, &calib.intrinsics, &pattern, &config.robot_from_board(), &hint);
-    let path = &config.camera.extrinsics;
     match (fresh, register) {
         (Ok(reg), true) => {
             let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px };
@@ -51,13 +70,15 @@ pub fn check_registration(
             log(&format!("registration checked: within {mm:.1} mm and {deg:.2} deg of {}", path.display()));
             Ok(())
         }
-        (Err(_), false) => {
+        (Err(e), false) => {
             storage::load_extrinsics(path)?;
-            log(&format!(
-                "note: the board is not fully visible (objects on it?), so {} could not be checked",
+            Err(InputError(format!(
+                "{} cannot be checked against the first photo ({e:#}; objects on the board?), and nothing moves on \
+                 an unchecked registration: clear the board, or run with --register on the empty board, or pass \
+                 --skip-registration-check to trust it as it is",
                 path.display()
-            ));
-            Ok(())
+            ))
+            .into())
         }
     }
 }

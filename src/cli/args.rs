@@ -236,6 +236,10 @@ pub struct RunArgs {
     /// With --port: register the camera again from its first photo (of the empty board) and save it.
     #[arg(long)]
     pub register: bool,
+    /// With --port: move without checking the stored registration against the first photo (which needs the whole
+    /// board in view); the arm then goes where the stored registration says, even if the camera was bumped.
+    #[arg(long, conflicts_with = "register")]
+    pub skip_registration_check: bool,
     /// Without --port: the simulated cell's objects (default: scenarios/demo.toml).
     #[arg(long)]
     pub scenario: Option<PathBuf>,

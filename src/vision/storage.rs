@@ -71,6 +71,28 @@ pub fn write_file_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     result
 }
 
+/// Makes sure folder `dir`, given as `flag`, can take a command's output before the command does anything: created
+/// if missing, a folder, writable (a probe file is written and removed), and not the folder of any of `inputs` (the
+/// output would be mixed with, or overwrite, what is being read). A bad folder is an [`InputError`] naming it.
+pub fn check_output_dir(flag: &str, dir: &Path, inputs: &[&Path]) -> Result<()> {
+    let bad = |why: String| -> anyhow::Error { InputError(format!("{flag} {}: {why}", dir.display())).into() };
+    std::fs::create_dir_all(dir).map_err(|e| bad(format!("cannot create the folder: {e}")))?;
+    let out = dir.canonicalize().map_err(|e| bad(e.to_string()))?;
+    let folder = |p: &Path| {
+        let parent = p.parent().filter(|f| !f.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        if p.is_dir() { p } else { parent }.canonicalize().ok()
+    };
+    if let Some(input) = inputs.iter().find(|p| folder(p).as_deref() == Some(out.as_path())) {
+        return Err(bad(format!(
+            "that is the folder of the input {}: writing there would overwrite it or mix the output with it",
+            input.display()
+        )));
+    }
+    let probe = dir.join(format!(".sorter-write-check-{}", std::process::id()));
+    std::fs::write(&probe, b"").map_err(|e| bad(format!("cannot write there: {e}")))?;
+    std::fs::remove_file(&probe).map_err(|e| bad(format!("cannot remove {}: {e}", probe.display())))
+}
+
 /// Encodes an image as PNG and writes it atomically.
 pub fn write_png(path: &Path, image: &Mat) -> Result<()> {
     let mut buf = core::Vector::<u8>::new();
