@@ -26,10 +26,11 @@ fn objects(report: &Value, key: &str) -> Vec<Value> {
     report[key].as_array().unwrap_or_else(|| panic!("no {key} in {report}")).clone()
 }
 
-/// Every world object in its expected bin except those listed (by world id), zero violations, and the controller
-/// reporting as sorted exactly what the simulator has in the right bins.
+/// Every world object in its expected bin except those listed (by world id), zero violations, the controller
+/// reporting as sorted exactly what the simulator has in the right bins, and the run done only if the board is clear.
 fn check(report: &Value, stderr: &str, not_binned: &[usize]) {
-    assert_eq!(report["status"], "done", "{stderr}");
+    let status = if not_binned.is_empty() { "done" } else { "not_cleared" };
+    assert_eq!(report["status"], status, "{stderr}");
     assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
     let world = objects(&report["world"], "objects");
     let mut binned = 0;

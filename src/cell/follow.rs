@@ -56,7 +56,7 @@ impl<T: Transport> Cell<'_, T> {
         let candidates = report
             .objects
             .iter()
-            .filter(|o| o.color == mover.color && o.outcome != Outcome::Sorted)
+            .filter(|o| o.color == mover.color && !o.outcome.left_in_gripper())
             .map(|o| (o.id, (Point3::from(o.robot_mm) - seen).xy().norm()));
         nearest_within(candidates, MOVER_KNOWN_MM).unwrap_or_else(|| {
             let id = report.objects.len();

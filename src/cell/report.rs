@@ -13,7 +13,7 @@ use std::time::Instant;
 pub enum Outcome {
     /// Still on the board when the run ended (not yet tried, or too close to another last time).
     OnBoard,
-    /// Held, carried and released over its bin.
+    /// Held, carried and let go over its own colour's bin, and gone from its place in the photo after.
     Sorted,
     /// Not picked, and why.
     Skipped,
@@ -21,6 +21,26 @@ pub enum Outcome {
     Missed,
     /// Not seen in the last photo (moved off the board, or taken away).
     Gone,
+    /// Held and let go over its bin, but not confirmed: the photo after showed something else where it was, or no
+    /// photo came after (the reason says which).
+    Dropped,
+    /// In the gripper when the run stopped.
+    Held,
+    /// Left the board in the gripper along with the object the cell went for (within the fingers' span in the photo
+    /// before, not seen in the photo after), so it was let go over that object's bin (`dropped_in`).
+    Carried,
+}
+
+impl Outcome {
+    /// Whether an object with this outcome is on the board as far as the cell knows (seen, not taken away).
+    pub fn on_board(&self) -> bool {
+        matches!(self, Outcome::OnBoard | Outcome::Skipped | Outcome::Missed)
+    }
+
+    /// Whether an object with this outcome left the board in the gripper.
+    pub fn left_in_gripper(&self) -> bool {
+        matches!(self, Outcome::Sorted | Outcome::Dropped | Outcome::Held | Outcome::Carried)
+    }
 }
 
 /// Time spent on one attempt at an object (s; planning in ms).
@@ -34,6 +54,9 @@ pub struct PickTiming {
     pub held: bool,
     /// The gripper's current once closed (mA).
     pub gripper_ma: f64,
+    /// When the gripper was told to open over the bin, if it got that far holding the object.
+    #[serde(skip)]
+    pub released: Option<Instant>,
 }
 
 /// One object as the controller saw it.
@@ -58,6 +81,69 @@ pub struct ObjectRecord {
     /// For an object that is not a ball: its width across the gripper's closing direction where it was last seen.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub width_across_mm: Option<f64>,
+    /// The bin it was let go over (sorted, dropped or carried).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dropped_in: Option<String>,
+}
+
+/// A region of a configured colour that one photo showed and the detector could not take for objects (touching
+/// balls of several colours, a piece too small or too large for an object), and why.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RegionRecord {
+    pub pixel: [f64; 2],
+    /// Its centroid on the table at a ball's centre height (robot frame, mm), and how far it reaches from there.
+    pub robot_mm: Option<[f64; 3]>,
+    pub reach_mm: Option<f64>,
+    pub reason: String,
+}
+
+/// What the photo after a drop made of it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// No photo since (only while the run goes on: at the end such a drop is `Unconfirmed`).
+    Pending,
+    /// The object's place is clear: it is sorted.
+    Confirmed,
+    /// The object is still where it was: something else was carried and let go over the bin.
+    StillOnBoard,
+    /// Something else is where the object was, or no photo came after: what was carried is not known.
+    Unconfirmed,
+}
+
+/// One time the gripper let go over a bin of something it had confirmed held.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DropRecord {
+    /// The object the cell went for, and the bin of its colour it was let go over.
+    pub object: usize,
+    pub bin: String,
+    /// When the gripper opened over the bin (s from the run's start).
+    pub t_s: f64,
+    /// Where the object was picked (robot frame, mm).
+    pub picked_at_mm: [f64; 3],
+    pub verdict: Verdict,
+    /// What the photo after showed, when the drop is not confirmed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// Objects that left the board with it: within the fingers' span in the photo before, not seen after.
+    pub carried: Vec<usize>,
+    /// The objects within the fingers' span in the photo before.
+    #[serde(skip)]
+    pub beside: Vec<usize>,
+}
+
+/// What the last photo showed on the board: the objects left there, and the regions not taken for objects.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Left {
+    pub objects: Vec<usize>,
+    pub regions: Vec<RegionRecord>,
+}
+
+impl Left {
+    /// Whether the last photo showed nothing of a configured colour on the board.
+    pub fn is_empty(&self) -> bool {
+        self.objects.is_empty() && self.regions.is_empty()
+    }
 }
 
 /// One photograph and the colour picked after it.
@@ -71,17 +157,22 @@ pub struct PassRecord {
     pub detected: usize,
     /// The colour picked in this pass (none if nothing could be).
     pub color: Option<String>,
-    /// The objects tried in this pass (sorted, missed or skipped: see each object).
+    /// The objects tried in this pass (see each object's outcome).
     pub attempted: Vec<usize>,
+    /// The regions of a configured colour its photo showed that are not objects (specks left out).
+    pub rejected: Vec<RegionRecord>,
 }
 
 /// How the run ended.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RunStatus {
-    /// The board showed nothing to pick for `cell.empty_photos` photos.
+    /// The board is clear: the last photo showed nothing of a configured colour on it.
     #[default]
     Done,
+    /// Nothing more could be picked, but the last photo still showed objects or regions of a configured colour on
+    /// the board (each in `left`, with its outcome and reason).
+    NotCleared,
     /// Ctrl-C: the arm holds where it was.
     Interrupted,
     /// A failure stopped it (the message).
@@ -105,6 +196,10 @@ pub struct RunReport {
     pub time_s: TimeBreakdown,
     /// Every time the cell followed a moving object.
     pub follows: Vec<FollowRecord>,
+    /// Every time the gripper let go of something held over a bin, and what the photo after made of it.
+    pub drops: Vec<DropRecord>,
+    /// What the last photo showed on the board (none if no photo was taken).
+    pub left: Option<Left>,
 }
 
 /// One stretch of following a moving object, as the controller saw it.
@@ -143,10 +238,12 @@ pub struct TimeBreakdown {
     pub waiting: f64,
 }
 impl RunStatus {
-    /// How a run with this result ended: an interruption anywhere in the error's chain is Ctrl-C.
-    fn of(result: &Result<()>) -> RunStatus {
+    /// How a run with this result ended, with `left` what its last photo showed on the board: an interruption
+    /// anywhere in the error's chain is Ctrl-C; a run that ended by itself is done only if the board is clear.
+    fn of(result: &Result<()>, left: Option<&Left>) -> RunStatus {
         match result {
-            Ok(()) => RunStatus::Done,
+            Ok(()) if left.is_some_and(Left::is_empty) => RunStatus::Done,
+            Ok(()) => RunStatus::NotCleared,
             Err(e) if e.chain().any(|c| matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Interrupted))) => {
                 RunStatus::Interrupted
             }
@@ -156,16 +253,39 @@ impl RunStatus {
 }
 
 impl RunReport {
-    /// Closes the report of a run begun at `start` that ended with `result`: how it ended, the objects the last
-    /// photo did not show gone, the elapsed time, the bus's retries and the sorting rate.
+    /// The report of a run that failed before it began (nothing moved, nothing photographed).
+    pub fn failed(error: &anyhow::Error) -> RunReport {
+        RunReport { status: RunStatus::Failed(format!("{error:#}")), ..RunReport::default() }
+    }
+
+    /// Closes the report of a run begun at `start` that ended with `result`: drops no photo came after are not
+    /// confirmed, the objects the last photo did not show are gone, what it did show is left; how the run ended, the
+    /// elapsed time, the bus's retries and the sorting rate (to the last confirmed drop).
     pub(super) fn finish(&mut self, result: &Result<()>, start: Instant, bus_retries: u64) {
-        self.status = RunStatus::of(result);
+        for d in self.drops.iter_mut().filter(|d| d.verdict == Verdict::Pending) {
+            d.verdict = Verdict::Unconfirmed;
+            d.reason = Some("no photo after the drop".into());
+            let o = &mut self.objects[d.object];
+            o.reason = Some(format!("let go over bin {}, but no photo after the drop confirmed it", d.bin));
+        }
         let last_pass = self.passes.len();
         for o in self.objects.iter_mut().filter(|o| o.outcome == Outcome::OnBoard && o.last_seen < last_pass) {
             (o.outcome, o.reason) = (Outcome::Gone, Some(format!("last seen in pass {}", o.last_seen)));
         }
+        self.left = self.passes.last().map(|last| Left {
+            objects: self
+                .objects
+                .iter()
+                .filter(|o| o.outcome.on_board() && o.last_seen == last_pass)
+                .map(|o| o.id)
+                .collect(),
+            regions: last.rejected.clone(),
+        });
+        self.status = RunStatus::of(result, self.left.as_ref());
         self.elapsed_s = start.elapsed().as_secs_f64();
         self.bus_retries = bus_retries;
+        let confirmed = self.drops.iter().filter(|d| d.verdict == Verdict::Confirmed);
+        self.last_sorted_s = confirmed.map(|d| d.t_s).fold(0.0, f64::max);
         let sorted = self.objects.iter().filter(|o| o.outcome == Outcome::Sorted).count();
         let t = self.last_sorted_s;
         self.sorted_per_min = if t > 0.0 { sorted as f64 * 60.0 / t } else { 0.0 };

@@ -6,7 +6,9 @@
 
 use super::feed::Feed;
 use super::plan::{nearest, PickPlan, Planner, Skip};
-use super::report::{ObjectRecord, Outcome, PassRecord, PickTiming, RunReport, TimeBreakdown};
+use super::report::{
+    DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, RegionRecord, RunReport, TimeBreakdown, Verdict,
+};
 use super::tuning::{
     AT_GOAL_RAD, GRIPPER_POLL, GRIPPER_SETTLED_DEG, GRIPPER_SETTLED_READS, HOLDING_CURRENT, IDLE_FPS, MOVED_MM,
     SAME_OBJECT_MM, STOP_POLL,
@@ -97,7 +99,9 @@ impl<T: Transport> Cell<'_, T> {
                 }
                 empty += 1;
                 if self.done_after(empty, options) {
-                    (self.log)(&format!("pass {pass}: nothing to pick; done"));
+                    let last = report.passes.last();
+                    let clear = last.is_some_and(|p| p.detected == 0 && p.rejected.is_empty());
+                    (self.log)(&format!("pass {pass}: nothing to pick; {}", ending(clear)));
                     return Ok(());
                 }
                 (self.log)(&format!("pass {pass}: nothing to pick; looking again"));
@@ -108,19 +112,20 @@ impl<T: Transport> Cell<'_, T> {
             let config = self.config;
             let color = &config.colors[k].name;
             record.color = Some(color.clone());
-            if self.pick_color(run, report, &seen, color, &mut record)? {
+            let picked = self.pick_color(run, report, &seen, color, &mut record);
+            let clear = record.detected == 0 && record.rejected.is_empty();
+            report.passes.push(record);
+            if picked? {
                 empty = 0;
             } else {
                 // Everything there was skipped: as good as an empty board until something changes.
                 empty += 1;
                 if self.done_after(empty, options) {
-                    report.passes.push(record);
-                    (self.log)(&format!("pass {pass}: nothing that can be picked; done"));
+                    (self.log)(&format!("pass {pass}: nothing that can be picked; {}", ending(clear)));
                     return Ok(());
                 }
                 self.wait_empty(&mut report.time_s)?;
             }
-            report.passes.push(record);
         }
     }
 
@@ -152,7 +157,22 @@ impl<T: Transport> Cell<'_, T> {
                 &annotate(&shot.photo, frame, self.detector.colors())?,
             )?;
         }
+        let rejected: Vec<RegionRecord> = frame
+            .rejected
+            .iter()
+            .filter(|r| !r.speck)
+            .map(|r| {
+                let placed = self.detector.region_on_table(r);
+                RegionRecord {
+                    pixel: [r.pixel.x, r.pixel.y],
+                    robot_mm: placed.map(|(c, _)| [c.x, c.y, c.z]),
+                    reach_mm: placed.map(|(_, reach)| reach),
+                    reason: r.reason.clone(),
+                }
+            })
+            .collect();
         let seen = self.update(report, &frame.detections, pass);
+        self.judge_drops(report, &seen, &rejected);
         let record = PassRecord {
             pass,
             t_s: run.start.elapsed().as_secs_f64(),
@@ -161,6 +181,7 @@ impl<T: Transport> Cell<'_, T> {
             detected: frame.detections.len(),
             color: None,
             attempted: Vec::new(),
+            rejected,
         };
         Ok((record, seen))
     }
@@ -199,8 +220,12 @@ impl<T: Transport> Cell<'_, T> {
     ) -> Result<bool> {
         let mut todo: Vec<usize> =
             report.objects.iter().filter(|o| pickable(o, seen) && o.color == color).map(|o| o.id).collect();
+        let regions = match record.rejected.len() {
+            0 => String::new(),
+            n => format!(" and {n} region(s) not taken for objects"),
+        };
         (self.log)(&format!(
-            "pass {}: {} object(s) seen, picking {} {color}",
+            "pass {}: {} object(s){regions} seen, picking {} {color}",
             record.pass,
             record.detected,
             todo.len()
@@ -212,6 +237,10 @@ impl<T: Transport> Cell<'_, T> {
                 return Ok(true);
             }
             let Some(id) = self.take_nearest(&run.planner, report, &mut todo)? else { break };
+            if near_pending_drop(report, id) {
+                // Where an object was just picked: the next photo says first what that pick took.
+                continue;
+            }
             let others = neighbours(&run.planner, report, seen, id);
             moved |= self.attempt(run, report, id, &others)?;
             record.attempted.push(id);
@@ -227,8 +256,8 @@ impl<T: Transport> Cell<'_, T> {
         Ok(nearest(&here, &places).map(|i| todo.swap_remove(i)))
     }
 
-    /// Tries to pick object `id` with `neighbours` (position and half width, mm) beside it, and notes when it was
-    /// sorted; whether the arm moved for it (it did not if the pick was skipped).
+    /// Tries to pick object `id` with `neighbours` (position and half width, mm) beside it; a drop over its bin is
+    /// noted for the next photo to judge. Whether the arm moved for it (it did not if the pick was skipped).
     pub(super) fn attempt(
         &mut self,
         run: &Run<'_>,
@@ -237,11 +266,77 @@ impl<T: Transport> Cell<'_, T> {
         neighbours: &[(Point3<f64>, f64)],
     ) -> Result<bool> {
         let tries = report.objects[id].attempts.len();
-        self.pick(&run.planner, &mut report.objects[id], neighbours, &mut report.time_s)?;
-        if report.objects[id].outcome == Outcome::Sorted {
-            report.last_sorted_s = run.start.elapsed().as_secs_f64();
+        let picked_at_mm = report.objects[id].robot_mm;
+        let beside = within_fingers(report, id, self.config.cell.open_width_mm / 2.0);
+        let result = self.pick(&run.planner, &mut report.objects[id], neighbours, &mut report.time_s);
+        let object = &report.objects[id];
+        if let Some(t) = object.attempts.get(tries).and_then(|a| a.released) {
+            report.drops.push(DropRecord {
+                object: id,
+                bin: object.bin.clone(),
+                t_s: t.saturating_duration_since(run.start).as_secs_f64(),
+                picked_at_mm,
+                verdict: Verdict::Pending,
+                reason: None,
+                carried: Vec::new(),
+                beside,
+            });
         }
+        result?;
         Ok(report.objects[id].attempts.len() > tries)
+    }
+
+    /// Judges the drops since the last photo by this one, which showed the objects `seen` and the `regions` not taken
+    /// for objects: a drop is confirmed (its object sorted) if the object's place is clear; if the object is still
+    /// there, something else was carried; if something else is there, what was carried is not known. Objects within
+    /// the fingers' span at the pick that this photo does not show were carried along.
+    fn judge_drops(&mut self, report: &mut RunReport, seen: &[usize], regions: &[RegionRecord]) {
+        for k in 0..report.drops.len() {
+            if report.drops[k].verdict != Verdict::Pending {
+                continue;
+            }
+            let d = &report.drops[k];
+            let (id, bin, at) = (d.object, d.bin.clone(), Point3::from(d.picked_at_mm));
+            let near = |p: &[f64; 3]| (Point3::from(*p) - at).xy().norm() < SAME_OBJECT_MM;
+            let carried: Vec<usize> = d
+                .beside
+                .iter()
+                .copied()
+                .filter(|b| !seen.contains(b) && report.objects[*b].outcome.on_board())
+                .collect();
+            let there = seen.iter().map(|&n| &report.objects[n]).find(|o| o.id != id && near(&o.robot_mm));
+            let (verdict, reason) = if seen.contains(&id) {
+                (Verdict::StillOnBoard, Some("it is still where it was: something else was carried".to_string()))
+            } else if let Some(o) = there {
+                (Verdict::Unconfirmed, Some(format!("the photo after shows a {} {} where it was", o.color, o.kind)))
+            } else if let Some(r) = regions.iter().find(|r| r.robot_mm.as_ref().is_some_and(near)) {
+                (Verdict::Unconfirmed, Some(format!("the photo after shows a region where it was ({})", r.reason)))
+            } else {
+                (Verdict::Confirmed, None)
+            };
+            let o = &mut report.objects[id];
+            let what = describe(o);
+            match verdict {
+                Verdict::StillOnBoard => (o.outcome, o.reason, o.dropped_in) = (Outcome::OnBoard, None, None),
+                Verdict::Unconfirmed => {
+                    o.reason = Some(format!("let go over bin {bin}, but {}", reason.as_deref().unwrap_or_default()));
+                }
+                _ => (o.outcome, o.reason) = (Outcome::Sorted, None),
+            }
+            if let Some(why) = &reason {
+                (self.log)(&format!("  {what}: the drop over bin {bin} is not confirmed: {why}"));
+            }
+            for &b in &carried {
+                let o = &mut report.objects[b];
+                o.outcome = Outcome::Carried;
+                o.reason =
+                    Some(format!("left the board in the gripper with object {id} ({what}), let go over bin {bin}"));
+                o.dropped_in = Some(bin.clone());
+                (self.log)(&format!("  {}: carried along with object {id} into bin {bin}", describe(o)));
+            }
+            let d = &mut report.drops[k];
+            (d.verdict, d.reason, d.carried) = (verdict, reason, carried);
+        }
     }
 
     /// Where the gripper's grasp point is now (robot frame, mm).
@@ -264,6 +359,7 @@ impl<T: Transport> Cell<'_, T> {
             last_seen: pass,
             blocked_by: None,
             width_across_mm: None,
+            dropped_in: None,
         }
     }
 
@@ -280,14 +376,16 @@ impl<T: Transport> Cell<'_, T> {
     /// Matches a photo's detections to the objects known so far (same colour, within `SAME_OBJECT_MM`) and adds
     /// the new ones; the ids of the objects seen.
     fn update(&self, report: &mut RunReport, detections: &[Detection], pass: usize) -> Vec<usize> {
-        let on_board = |o: &ObjectRecord| matches!(o.outcome, Outcome::OnBoard | Outcome::Skipped | Outcome::Missed);
+        // A dropped object the next photo has not yet judged may still be where it was (not anywhere else).
+        let pending: Vec<usize> =
+            report.drops.iter().filter(|d| d.verdict == Verdict::Pending).map(|d| d.object).collect();
         let located: Vec<(&Detection, Point3<f64>)> =
             detections.iter().filter_map(|d| d.robot_mm.map(|p| (d, p))).collect();
         let mut matched: Vec<Option<usize>> = vec![None; located.len()];
         // Each detection is the nearest known object of its colour where it was (within `SAME_OBJECT_MM`); then
         // those left are objects that moved: the nearest known one of their colour not seen in this photo (within
         // `MOVED_MM`). The rest are new.
-        for limit in [SAME_OBJECT_MM, MOVED_MM] {
+        for (limit, moved) in [(SAME_OBJECT_MM, false), (MOVED_MM, true)] {
             for (k, (d, p)) in located.iter().enumerate() {
                 if matched[k].is_some() {
                     continue;
@@ -295,7 +393,8 @@ impl<T: Transport> Cell<'_, T> {
                 let candidates = report
                     .objects
                     .iter()
-                    .filter(|o| o.color == d.color && on_board(o) && !matched.contains(&Some(o.id)))
+                    .filter(|o| o.outcome.on_board() || !moved && pending.contains(&o.id))
+                    .filter(|o| o.color == d.color && !matched.contains(&Some(o.id)))
                     .map(|o| (o.id, (Point3::from(o.robot_mm) - p).xy().norm()));
                 matched[k] = nearest_within(candidates, limit);
             }
@@ -350,17 +449,28 @@ impl<T: Transport> Cell<'_, T> {
         time.motion += timing.motion_s;
         time.gripper += timing.gripper_s;
         timing.total_s = t.elapsed().as_secs_f64();
-        moved?;
-        let p = object.robot_mm;
-        let what = format!("{} {} at ({:.1}, {:.1}, {:.1}) mm", object.color, object.kind, p[0], p[1], p[2]);
+        if let Err(e) = moved {
+            if timing.held {
+                // Stopped with the object in the gripper, or as it was being let go over its bin.
+                let released = timing.released.is_some();
+                object.outcome = if released { Outcome::Dropped } else { Outcome::Held };
+                object.dropped_in = released.then(|| object.bin.clone());
+                object.reason = Some(format!("in the gripper when the run stopped ({e:#})"));
+                object.attempts.push(timing);
+            }
+            return Err(e);
+        }
+        let what = describe(object);
         match timing.held {
             true => {
                 (self.log)(&format!(
-                    "  {what} -> bin {}: sorted in {:.2} s (motion {:.2} s, gripper {:.2} s, plan {:.1} ms, pitch {:.0})",
+                    "  {what} -> bin {}: dropped in {:.2} s (motion {:.2} s, gripper {:.2} s, plan {:.1} ms, pitch {:.0})",
                     object.bin, timing.total_s, timing.motion_s, timing.gripper_s, timing.plan_ms, timing.pitch_deg
                 ));
-                object.outcome = Outcome::Sorted;
+                // Sorted once the next photo shows its place clear.
+                object.outcome = Outcome::Dropped;
                 object.reason = None;
+                object.dropped_in = Some(object.bin.clone());
                 object.attempts.push(timing);
             }
             false => {
@@ -377,11 +487,7 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     fn skip(&mut self, object: &mut ObjectRecord, reason: String) -> Result<()> {
-        let p = object.robot_mm;
-        (self.log)(&format!(
-            "  {} {} at ({:.1}, {:.1}, {:.1}) mm: skipped, {reason}",
-            object.color, object.kind, p[0], p[1], p[2]
-        ));
+        (self.log)(&format!("  {}: skipped, {reason}", describe(object)));
         object.outcome = Outcome::Skipped;
         object.reason = Some(reason);
         Ok(())
@@ -411,6 +517,7 @@ impl<T: Transport> Cell<'_, T> {
         }
         timing.motion_s += self.arm.stream(&plan.carry, self.stop)?.duration_s;
         let t = Instant::now();
+        timing.released = Some(t);
         self.gripper(true)?;
         timing.gripper_s += t.elapsed().as_secs_f64();
         Ok(())
@@ -472,11 +579,11 @@ fn pickable(o: &ObjectRecord, seen: &[usize]) -> bool {
 }
 
 /// What is beside object `id` (position and half width, mm): everything else the pass's photo showed, but what has
-/// been sorted since.
+/// been taken away since.
 fn neighbours(planner: &Planner, report: &RunReport, seen: &[usize], id: usize) -> Vec<(Point3<f64>, f64)> {
     seen.iter()
         .map(|&n| &report.objects[n])
-        .filter(|o| o.id != id && o.outcome != Outcome::Sorted)
+        .filter(|o| o.id != id && !o.outcome.left_in_gripper())
         .map(|o| (Point3::from(o.robot_mm), planner.half_width_mm(o.kind)))
         .collect()
 }
@@ -484,4 +591,43 @@ fn neighbours(planner: &Planner, report: &RunReport, seen: &[usize], id: usize) 
 /// The item of `candidates` (each with its distance) nearest, if closer than `limit`.
 pub(super) fn nearest_within<I>(candidates: impl Iterator<Item = (I, f64)>, limit: f64) -> Option<I> {
     candidates.filter(|(_, d)| *d < limit).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(item, _)| item)
+}
+
+/// Whether object `id` is within `SAME_OBJECT_MM` of where an object was picked since the last photo.
+fn near_pending_drop(report: &RunReport, id: usize) -> bool {
+    let at = Point3::from(report.objects[id].robot_mm);
+    report
+        .drops
+        .iter()
+        .filter(|d| d.verdict == Verdict::Pending)
+        .any(|d| (Point3::from(d.picked_at_mm) - at).xy().norm() < SAME_OBJECT_MM)
+}
+
+/// The other objects on the board seen in the same photo as object `id` whose centres lie within `span_mm` of it:
+/// between the fingers when they close on it.
+fn within_fingers(report: &RunReport, id: usize, span_mm: f64) -> Vec<usize> {
+    let target = &report.objects[id];
+    let at = Point3::from(target.robot_mm);
+    report
+        .objects
+        .iter()
+        .filter(|o| o.id != id && o.outcome.on_board() && o.last_seen == target.last_seen)
+        .filter(|o| (Point3::from(o.robot_mm) - at).xy().norm() < span_mm)
+        .map(|o| o.id)
+        .collect()
+}
+
+/// An object for the log: colour, kind and where it was last seen.
+fn describe(o: &ObjectRecord) -> String {
+    let p = o.robot_mm;
+    format!("{} {} at ({:.1}, {:.1}, {:.1}) mm", o.color, o.kind, p[0], p[1], p[2])
+}
+
+/// How a run that stops by itself ends in the log: done if its last photo showed nothing on the board.
+fn ending(clear: bool) -> &'static str {
+    if clear {
+        "done"
+    } else {
+        "stopping with things left on the board"
+    }
 }

@@ -1,4 +1,5 @@
-//! `sorter run`: the sorting cell, simulated in this process (no `--port`) or on the real arm and camera.
+//! `sorter run`: the sorting cell, simulated in this process (no `--port`) or on the real arm and camera. With
+//! `--json` there is a report whatever happens: a run that fails before it begins has one saying why.
 
 use super::args::{self, RunArgs};
 use super::open::connect;
@@ -8,84 +9,130 @@ use anyhow::{Context, Result};
 use sorter::cell;
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
+use sorter::cell::startup::Registration;
 use sorter::config::Config;
 use sorter::sim::scenario::Scenario;
-use sorter::sim::session;
+use sorter::sim::session::{self, SimReport};
 use sorter::vision::detect::Detector;
 use sorter::vision::storage;
 use sorter::InputError;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// The simulated cell's objects when no --scenario is given.
 const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
-/// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags.
+/// What a run reports: the controller's account, and on the simulated cell the simulator's beside it.
+enum Report {
+    Simulated(SimReport),
+    Real(RunReport),
+}
+
+/// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
+/// report is printed as JSON or as a summary; with `--json`, a run that failed before it began prints a report of
+/// the failure. The exit status is the run's.
 pub fn run(config: &Config, a: RunArgs) -> Result<()> {
-    let RunArgs { port, camera, register, scenario, faults, watch, annotate, json } = a;
+    let json = a.json;
+    let (report, result) = match start(config, a) {
+        Ok((report, result)) => (Some(report), result),
+        Err(e) => (None, Err(e)),
+    };
+    match (report, &result) {
+        (Some(Report::Simulated(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
+        (Some(Report::Real(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
+        (None, Err(e)) if json => print_json(serde_json::to_value(RunReport::failed(e))?)?,
+        (Some(Report::Simulated(r)), _) => print_simulated(&r),
+        (Some(Report::Real(r)), _) => print_summary(&r),
+        (None, _) => {}
+    }
+    result
+}
+
+/// Checks the arguments and runs the cell they ask for: its report and how it ended, or an error before there was
+/// anything to report.
+fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
+    let RunArgs { port, camera, register, skip_registration_check, scenario, faults, watch, annotate, json: _ } = a;
     let options = RunOptions { watch, annotate };
     match port {
         None => {
-            if camera.is_some() || register {
-                return Err(InputError("--camera and --register need --port (a real arm)".into()).into());
+            if camera.is_some() || register || skip_registration_check {
+                return Err(InputError(
+                    "--camera, --register and --skip-registration-check need --port (a real arm)".into(),
+                )
+                .into());
             }
-            simulated(config, scenario, faults.as_deref(), &options, json)
+            let (report, result) = simulated(config, scenario, faults.as_deref(), &options)?;
+            Ok((Report::Simulated(report), result))
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
                 return Err(InputError("--scenario and --faults are for the simulated cell (no --port)".into()).into());
             }
-            hardware(config, &port, camera, register, &options, json)
+            let registration = match (register, skip_registration_check) {
+                (true, _) => Registration::Register,
+                (false, true) => Registration::Trust,
+                (false, false) => Registration::Check,
+            };
+            let (report, result) = hardware(config, &port, camera, registration, &options)?;
+            Ok((Report::Real(report), result))
         }
     }
 }
 
-/// The simulated cell, end to end: its report, and the simulator's truth.
+/// Every folder the run writes into, checked before anything moves; `input` is where its photos come from.
+fn check_outputs(options: &RunOptions, input: Option<&Path>) -> Result<()> {
+    if let Some(dir) = &options.annotate {
+        storage::check_output_dir("--annotate", dir, &input.into_iter().collect::<Vec<_>>())?;
+    }
+    Ok(())
+}
+
+/// The simulated cell, end to end: its report with the simulator's truth, and how it ended.
 fn simulated(
     config: &Config,
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
-    json: bool,
-) -> Result<()> {
+) -> Result<(SimReport, Result<()>)> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
     let scenario = Scenario::load(&path, config)?;
     let faults = args::faults(faults)?;
+    check_outputs(options, None)?;
     eprintln!(
         "sorter: running the simulated cell ({} objects from {}): simulated servos on a pseudo-terminal, rendered camera",
         scenario.objects.len(),
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    let (report, result) = session::run(config, &scenario, faults, options, &STOP, &mut log)?;
-    if json {
-        print_json(serde_json::to_value(&report)?)?;
-    } else {
-        print_summary(&report.run);
-        let binned = report.world.objects.iter().filter(|o| o.final_place == format!("bin:{}", o.expected_bin)).count();
-        println!(
-            "simulator: {binned} of {} objects in their bins, {} monitor violation(s); calibration from rendered photos ({})",
-            report.world.objects.len(),
-            report.violations,
-            report.calibration.display()
-        );
-        for o in report.world.objects.iter().filter(|o| o.final_place != format!("bin:{}", o.expected_bin)) {
-            println!("  object {} ({} {}) ended on {}", o.id, o.color, o.kind, o.final_place);
-        }
-    }
-    result
+    session::run(config, &scenario, faults, options, &STOP, &mut log)
 }
 
-/// The cell on a real arm and camera, after the start-up checks.
+/// The simulated cell's summary: the controller's, then the simulator's truth.
+fn print_simulated(report: &SimReport) {
+    print_summary(&report.run);
+    let in_bin = |o: &&sorter::sim::world::WorldObject| o.final_place == format!("bin:{}", o.expected_bin);
+    let binned = report.world.objects.iter().filter(in_bin).count();
+    println!(
+        "simulator: {binned} of {} objects in their bins, {} monitor violation(s); calibration from rendered photos ({})",
+        report.world.objects.len(),
+        report.violations,
+        report.calibration.display()
+    );
+    for o in report.world.objects.iter().filter(|o| !in_bin(o)) {
+        println!("  object {} ({} {}) ended on {}", o.id, o.color, o.kind, o.final_place);
+    }
+}
+
+/// The cell on a real arm and camera, after the start-up checks (which move nothing): its report and how it ended.
 fn hardware(
     config: &Config,
     port: &str,
     camera: Option<String>,
-    register: bool,
+    registration: Registration,
     options: &RunOptions,
-    json: bool,
-) -> Result<()> {
-    let mut arm = connect(config, port)?;
+) -> Result<(RunReport, Result<()>)> {
     let source = camera.unwrap_or_else(|| config.camera.source.clone());
+    check_outputs(options, Some(Path::new(&source)).filter(|p| p.is_dir()))?;
+    let mut arm = connect(config, port)?;
     let mut camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
     let calib = storage::load_camera(&config.camera.calibration)?;
     let i = &calib.intrinsics;
@@ -101,35 +148,48 @@ fn hardware(
         .into());
     }
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
-    cell::startup::check_registration(config, &calib, &first, register, &mut |l| eprintln!("{l}"))?;
+    cell::startup::check_registration(config, &calib, &first, registration, &mut |l| eprintln!("{l}"))?;
     let localizer = storage::load_localizer(config, &config.camera.calibration, &config.camera.extrinsics)?;
     let detector = Detector::new(config, Some(localizer), true);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
-    let (report, result) = cell.run(camera.as_mut(), options);
-    if json {
-        print_json(serde_json::to_value(&report)?)?;
-    } else {
-        print_summary(&report);
-    }
-    result
+    Ok(cell.run(camera.as_mut(), options))
 }
 
-/// The run report's text summary: the counts, where the time went, and each object that was not sorted.
+/// The run report's text summary: how it ended, the counts, where the time went, and each object that was not
+/// sorted and each region the last photo showed, with why.
 fn print_summary(report: &RunReport) {
     let count = |o: Outcome| report.objects.iter().filter(|x| x.outcome == o).count();
     let status = match &report.status {
         RunStatus::Done => "done".to_string(),
+        RunStatus::NotCleared => "stopped, the board is not clear".to_string(),
         RunStatus::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
         RunStatus::Failed(e) => format!("stopped: {e}"),
     };
-    println!(
-        "{status}: {} sorted, {} skipped, {} missed, {} left on the board, in {:.1} s over {} photos ({:.1} per minute)",
+    let mut counts = format!(
+        "{} sorted, {} skipped, {} missed",
         count(Outcome::Sorted),
         count(Outcome::Skipped),
-        count(Outcome::Missed),
-        count(Outcome::OnBoard),
+        count(Outcome::Missed)
+    );
+    for (outcome, what) in [
+        (Outcome::Dropped, "dropped but not confirmed"),
+        (Outcome::Carried, "carried along"),
+        (Outcome::Held, "in the gripper"),
+        (Outcome::Gone, "gone"),
+    ] {
+        if count(outcome.clone()) > 0 {
+            counts += &format!(", {} {what}", count(outcome));
+        }
+    }
+    let left = match report.left.as_ref().map(|l| (l.objects.len(), l.regions.len())) {
+        None => "no photo taken".to_string(),
+        Some((n, 0)) => format!("{n} left on the board"),
+        Some((n, m)) => format!("{n} object(s) and {m} region(s) not taken for objects left on the board"),
+    };
+    println!(
+        "{status}: {counts}, {left}, in {:.1} s over {} photos ({:.1} per minute)",
         report.elapsed_s,
         report.passes.len(),
         report.sorted_per_min
@@ -139,7 +199,15 @@ fn print_summary(report: &RunReport) {
         "time: motion {:.1} s, gripper {:.1} s, photos {:.1} s, parking {:.1} s, planning {:.3} s, waiting {:.1} s",
         t.motion, t.gripper, t.photos, t.parking, t.planning, t.waiting
     );
-    for o in report.objects.iter().filter(|o| o.reason.is_some()) {
-        println!("  {} {} at ({}): {}", o.color, o.kind, fmt3(&o.robot_mm), o.reason.as_deref().unwrap_or(""));
+    for o in report.objects.iter().filter(|o| o.outcome != Outcome::Sorted) {
+        let why = o.reason.clone().unwrap_or_else(|| "on the board, not yet tried".into());
+        println!("  {} {} at ({}): {why}", o.color, o.kind, fmt3(&o.robot_mm));
+    }
+    for r in report.left.iter().flat_map(|l| &l.regions) {
+        let at = match (r.robot_mm, r.reach_mm) {
+            (Some(p), Some(reach)) => format!("at ({}), {:.0} mm across", fmt3(&p), 2.0 * reach),
+            _ => format!("at pixel ({:.0}, {:.0})", r.pixel[0], r.pixel[1]),
+        };
+        println!("  a region {at}, not taken for objects: {}", r.reason);
     }
 }

@@ -121,7 +121,9 @@ fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extr
     )
 }
 
-/// Runs the simulated cell on `scenario` to the end (or Ctrl-C); the report, and the failure if there was one.
+/// Runs the simulated cell on `scenario` to the end (or Ctrl-C); the report, and the failure if there was one. Once
+/// the simulator has started there is a report whatever happens (a connection that fails included); an error
+/// before that (the camera's calibration) has none.
 pub fn run(
     config: &Config,
     scenario: &Scenario,
@@ -134,13 +136,19 @@ pub fn run(
     let detector = Detector::new(config, Some(localizer), true);
     let sim = SimCell::start(config, scenario, faults)?;
     let spec = ArmSpec::from_config(config);
-    let port = arm::open_port(sim.path(), spec.baud)?;
-    let mut arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
-    let mut camera = Photos(&sim);
-    let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop, log };
     // The run's clock starts now; the report's times are from here.
     let t0 = sim.now_s();
-    let (run, result) = cell.run(&mut camera, options);
+    let connected = arm::open_port(sim.path(), spec.baud)
+        .map_err(anyhow::Error::from)
+        .and_then(|port| Arm::connect(port, spec).context("connecting to the simulated arm"));
+    let (run, result) = match connected {
+        Ok(mut arm) => {
+            let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop, log };
+            cell.run(&mut Photos(&sim), options)
+        }
+        // Nothing ran, but the simulator's account is still the report's.
+        Err(e) => (RunReport::failed(&e), Err(e)),
+    };
     let stretches: Vec<(f64, f64, [f64; 3])> =
         run.follows.iter().filter(|f| f.cycles > 0).map(|f| (t0 + f.started_s, t0 + f.ended_s, f.start_mm)).collect();
     let tracking = sim.tracking(&stretches);

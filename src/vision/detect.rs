@@ -72,6 +72,18 @@ impl Detection {
 pub struct Rejected {
     pub pixel: Point2<f64>,
     pub reason: String,
+    /// Its outline in the photo (px).
+    pub outline_px: Vec<Point2<f64>>,
+    /// Smaller than a quarter of the smallest ball's disc there: a speck of colour, not a thing on the board.
+    pub speck: bool,
+}
+
+impl Rejected {
+    /// A region of the masks (an outer contour in ROI pixels, the ROI at `offset` in the photo) rejected for `reason`.
+    fn region(contour: &Vector<Point>, offset: Vector2<f64>, pixel: Point2<f64>, reason: String) -> Rejected {
+        let outline_px = contour.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
+        Rejected { pixel, reason, outline_px, speck: false }
+    }
 }
 
 /// What one photo shows.
@@ -147,6 +159,15 @@ impl Detector {
         let l = self.localizer?;
         (d.kind == Kind::Object)
             .then(|| l.prism_width_mm(&d.outline_px, self.object_height_mm(&d.color), direction).ok())?
+    }
+
+    /// Where a rejected region lies on the table: its centroid at a ball's centre height (robot frame, mm) and how
+    /// far its outline reaches from there (mm, at that height); None without a calibrated, registered camera.
+    pub fn region_on_table(&self, r: &Rejected) -> Option<(Point3<f64>, f64)> {
+        let l = self.localizer?;
+        let center = l.on_plane(r.pixel, l.ball_radius_mm).ok()?;
+        let reach = r.outline_px.iter().filter_map(|p| l.on_plane(*p, l.ball_radius_mm).ok());
+        Some((center, reach.map(|p| (p - center).xy().norm()).fold(0.0, f64::max)))
     }
 
     /// The height of a colour's objects that are not balls (mm).
@@ -242,13 +263,11 @@ impl Detector {
         let points: Vec<Point2<f64>> =
             contour.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
         if area < SPECK * std::f64::consts::PI * r_lo * r_lo {
-            frame.rejected.push(Rejected {
-                pixel: centroid,
-                reason: format!(
-                    "a speck: {area:.0} px² where a ball would be at least {:.0}",
-                    std::f64::consts::PI * r_lo * r_lo
-                ),
-            });
+            let reason = format!(
+                "a speck: {area:.0} px² where a ball would be at least {:.0}",
+                std::f64::consts::PI * r_lo * r_lo
+            );
+            frame.rejected.push(Rejected { speck: true, ..Rejected::region(contour, offset, centroid, reason) });
             return Ok(());
         }
         let (mut balls, discs, explained) = self.balls(masks, &points, (r_lo, r_hi))?;
@@ -276,10 +295,9 @@ impl Detector {
                     return self.object(masks, contour, (r_lo, r_hi), frame);
                 } else {
                     let m = imgproc::moments(&rest, false)?;
-                    frame.rejected.push(Rejected {
-                        pixel: Point2::new(m.m10 / m.m00, m.m01 / m.m00) + offset,
-                        reason: format!("a piece of {area:.0} px² beside a ball: neither a ball nor object-sized"),
-                    });
+                    let pixel = Point2::new(m.m10 / m.m00, m.m01 / m.m00) + offset;
+                    let reason = format!("a piece of {area:.0} px² beside a ball: neither a ball nor object-sized");
+                    frame.rejected.push(Rejected::region(&rest, offset, pixel, reason));
                 }
             }
         }
@@ -331,36 +349,31 @@ impl Detector {
             if on as f64 >= MIN_EXPLAINED * points.len() as f64 {
                 // r_lo and r_hi are the expected radius times SIZE_TOLERANCE.
                 let size = r * (SIZE_TOLERANCE.0 + SIZE_TOLERANCE.1) / (r_lo + r_hi);
-                frame.rejected.push(Rejected {
-                    pixel: centroid,
-                    reason: format!("round but {size:.2} times the size of a ball there ({r:.1} px)"),
-                });
+                let reason = format!("round but {size:.2} times the size of a ball there ({r:.1} px)");
+                frame.rejected.push(Rejected::region(contour, offset, centroid, reason));
                 return Ok(());
             }
         }
         if disc < r_lo || disc > 2.5 * r_hi {
-            frame.rejected.push(Rejected {
-                pixel: centroid,
-                reason: format!(
-                    "not a ball and not object-sized: as large as a disc of {disc:.1} px, objects are {r_lo:.1}..{:.1}",
-                    2.5 * r_hi
-                ),
-            });
+            let reason = format!(
+                "not a ball and not object-sized: as large as a disc of {disc:.1} px, objects are {r_lo:.1}..{:.1}",
+                2.5 * r_hi
+            );
+            frame.rejected.push(Rejected::region(contour, offset, centroid, reason));
             return Ok(());
         }
         let Some((color, share)) = self.vote(masks, Shape::Contour(contour))? else { return Ok(()) };
         if share < MIN_OBJECT_SHARE {
             let reason = format!("mixed colours: at most {:.0}% of it is {color}", share * 100.0);
-            frame.rejected.push(Rejected { pixel: centroid, reason });
+            frame.rejected.push(Rejected::region(contour, offset, centroid, reason));
             return Ok(());
         }
         let grasp_height_mm = self.object_height_mm(&color) / 2.0;
         let robot_mm = match self.localizer.map(|l| l.on_plane(centroid, grasp_height_mm)) {
             Some(Ok(p)) => Some(p),
             Some(Err(e)) => {
-                frame
-                    .rejected
-                    .push(Rejected { pixel: centroid, reason: format!("cannot be placed on the table: {e}") });
+                let reason = format!("cannot be placed on the table: {e}");
+                frame.rejected.push(Rejected::region(contour, offset, centroid, reason));
                 return Ok(());
             }
             None => None,
@@ -379,7 +392,7 @@ impl Detector {
     }
 
     /// A fitted circle as a ball: its colour, its size check and its centre in the robot frame; or why it is none.
-    fn ball(&self, masks: &Masks, points: &[Point2<f64>], c: FittedCircle) -> Result<Result<Detection, Rejected>> {
+    fn ball(&self, masks: &Masks, points: &[Point2<f64>], c: FittedCircle) -> Result<Result<Detection, String>> {
         let offset = Vector2::new(f64::from(masks.roi.x), f64::from(masks.roi.y));
         // The edge lies between pixels: half a pixel out from the boundary pixels' centres.
         let edge: Vec<Point2<f64>> = c
@@ -393,7 +406,7 @@ impl Detector {
             .collect();
         let radius = c.radius + 0.5;
         let Some((color, share)) = self.vote(masks, Shape::Disc(c.center - offset, radius))? else {
-            return Ok(Err(Rejected { pixel: c.center, reason: "no configured colour".into() }));
+            return Ok(Err("no configured colour".into()));
         };
         let mut robot_mm = None;
         if let Some(l) = self.localizer {
@@ -401,18 +414,15 @@ impl Detector {
                 Ok(fix) => fix,
                 Err(e) => {
                     let reason = format!("a {color} circle that cannot be placed on the table: {e}");
-                    return Ok(Err(Rejected { pixel: c.center, reason }));
+                    return Ok(Err(reason));
                 }
             };
             if !(BALL_SIZE_RATIO.0..=BALL_SIZE_RATIO.1).contains(&fix.size_ratio) {
-                return Ok(Err(Rejected {
-                    pixel: c.center,
-                    reason: format!(
-                        "a {color} circle of {radius:.1} px is {:.2} times the size of a {} mm ball there",
-                        1.0 / fix.size_ratio,
-                        l.ball_radius_mm
-                    ),
-                }));
+                return Ok(Err(format!(
+                    "a {color} circle of {radius:.1} px is {:.2} times the size of a {} mm ball there",
+                    1.0 / fix.size_ratio,
+                    l.ball_radius_mm
+                )));
             }
             robot_mm = Some(fix.center_mm);
         }
