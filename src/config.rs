@@ -27,7 +27,45 @@ pub struct Config {
     pub bins: BTreeMap<String, BinConfig>,
     pub cell: CellConfig,
     pub tracking: TrackingConfig,
+    /// Measuring the board's pose with the arm (`sorter handeye`); optional.
+    #[serde(default)]
+    pub handeye: HandEyeConfig,
 }
+
+/// Hand-eye calibration and touch-off.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct HandEyeConfig {
+    /// The marker held in the gripper: a ball of this configured colour (default: the first of `[[colors]]`).
+    pub marker_color: Option<String>,
+    /// Marker poses photographed (at least 12).
+    pub poses: usize,
+    /// A result is refused if a pose's reprojection residual is above this, or their mean above half of it (px).
+    pub max_residual_px: f64,
+    /// ...or a marker's distance from its sighting's ray above this, or their mean above half of it (mm).
+    pub max_residual_mm: f64,
+    /// Touch-off: how far the point that touches (the closed fingertips) lies past the grasp point along the hand
+    /// (mm).
+    pub touch_tip_mm: f64,
+    /// Touch-off: a corner touched farther than this from the fitted board is refused (mm).
+    pub touch_max_residual_mm: f64,
+}
+
+impl Default for HandEyeConfig {
+    fn default() -> Self {
+        HandEyeConfig {
+            marker_color: None,
+            poses: 16,
+            max_residual_px: 1.5,
+            max_residual_mm: 1.0,
+            touch_tip_mm: 0.0,
+            touch_max_residual_mm: 3.0,
+        }
+    }
+}
+
+/// The fewest marker poses hand-eye calibration takes.
+pub const MIN_HANDEYE_POSES: usize = 12;
 
 /// Following an object that moves.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -161,12 +199,22 @@ pub struct BoardConfig {
     pub robot_from_board: RigidConfig,
 }
 
-/// A rigid transform as written in the config.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+/// A rigid transform as written in the config (and in JSON reports).
+#[derive(Clone, Debug, Deserialize, PartialEq, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct RigidConfig {
     pub rotation: [[f64; 3]; 3],
     pub translation_mm: [f64; 3],
+}
+
+impl From<&Isometry3<f64>> for RigidConfig {
+    fn from(m: &Isometry3<f64>) -> Self {
+        let r = m.rotation.to_rotation_matrix();
+        RigidConfig {
+            rotation: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
+            translation_mm: m.translation.vector.into(),
+        }
+    }
 }
 
 /// Object sizes.
@@ -353,7 +401,38 @@ impl Config {
         self.validate_bus()?;
         self.validate_board()?;
         self.validate_cell()?;
+        self.validate_handeye()?;
         self.validate_colors(&kin)
+    }
+
+    fn validate_handeye(&self) -> Result<(), (String, String)> {
+        let h = &self.handeye;
+        if let Some(name) = &h.marker_color {
+            if !self.colors.iter().any(|c| &c.name == name) {
+                let known: Vec<&str> = self.colors.iter().map(|c| c.name.as_str()).collect();
+                return Err((
+                    "handeye.marker_color".into(),
+                    format!("colour `{name}` is not configured (the config has {})", known.join(", ")),
+                ));
+            }
+        }
+        if !(MIN_HANDEYE_POSES..=60).contains(&h.poses) {
+            return Err(("handeye.poses".into(), format!("{} poses: must be {MIN_HANDEYE_POSES}..=60", h.poses)));
+        }
+        all_positive(&[
+            ("handeye.max_residual_px", h.max_residual_px),
+            ("handeye.max_residual_mm", h.max_residual_mm),
+            ("handeye.touch_max_residual_mm", h.touch_max_residual_mm),
+        ])?;
+        if !(h.touch_tip_mm.is_finite() && (0.0..=60.0).contains(&h.touch_tip_mm)) {
+            return Err(("handeye.touch_tip_mm".into(), format!("{} mm: must be 0..60", h.touch_tip_mm)));
+        }
+        Ok(())
+    }
+
+    /// The hand-eye marker's colour: `handeye.marker_color`, or the first configured colour.
+    pub fn marker_color(&self) -> &str {
+        self.handeye.marker_color.as_deref().unwrap_or(&self.colors[0].name)
     }
 
     fn validate_cell(&self) -> Result<(), (String, String)> {
@@ -577,6 +656,45 @@ impl Config {
     /// The singularity guard; DLS damping at the singularity is one hand length.
     pub fn singularity_guard(&self) -> SingularityGuard {
         SingularityGuard { threshold: self.motion.singularity_threshold, max_damping_mm: self.arm.links.hand_mm }
+    }
+
+    /// Config text `text` (of `file`) with `[board.robot_from_board]` set to `pose`, every comment and all the layout
+    /// kept; the result is checked as a config.
+    pub fn with_board_pose(text: &str, file: &Path, pose: &Isometry3<f64>) -> Result<String, ConfigError> {
+        let err = |reason: String| ConfigError { file: file.to_owned(), key: "board.robot_from_board".into(), reason };
+        let mut doc: toml_edit::DocumentMut = text.parse().map_err(|e| err(format!("cannot parse: {e}")))?;
+        let rigid = RigidConfig::from(pose);
+        let round = |v: f64, places: i32| {
+            let k = 10f64.powi(places);
+            // No negative zeros in the file.
+            (v * k).round() / k + 0.0
+        };
+        let rows: toml_edit::Array =
+            rigid.rotation.iter().map(|row| row.iter().map(|&v| round(v, 9)).collect::<toml_edit::Array>()).collect();
+        let translation: toml_edit::Array = rigid.translation_mm.iter().map(|&v| round(v, 4)).collect();
+        let table = doc
+            .get_mut("board")
+            .and_then(|b| b.get_mut("robot_from_board"))
+            .and_then(|t| t.as_table_like_mut())
+            .ok_or_else(|| err("no [board.robot_from_board] table to update".into()))?;
+        for (key, array) in [("rotation", rows), ("translation_mm", translation)] {
+            let mut value = toml_edit::Value::Array(array);
+            // In place, so that the key keeps the comments above it and the value the one after it.
+            match table.get_mut(key) {
+                Some(item) => {
+                    if let Some(old) = item.as_value() {
+                        *value.decor_mut() = old.decor().clone();
+                    }
+                    *item = toml_edit::Item::Value(value);
+                }
+                None => {
+                    table.insert(key, toml_edit::Item::Value(value));
+                }
+            }
+        }
+        let out = doc.to_string();
+        Config::parse(&out, file)?;
+        Ok(out)
     }
 
     /// The board's pose in the robot frame (validated proper on load).

@@ -178,7 +178,7 @@ fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
     let mut log = |line: &str| eprintln!("{line}");
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let (report, result) =
-        sorter::sim::session::run(&config, &scenario, Default::default(), &Default::default(), &stop, &mut log)
+        sorter::sim::session::run(&config, &scenario, Default::default(), &Default::default(), None, &stop, &mut log)
             .unwrap();
     result.unwrap();
     let report = serde_json::to_value(&report).unwrap();

@@ -49,7 +49,11 @@ pub fn check_registration(
     let fresh = registration::register(&gray, &calib.intrinsics, &pattern, &config.robot_from_board(), &hint);
     match (fresh, register) {
         (Ok(reg), true) => {
-            let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px };
+            let file = ExtrinsicsFile {
+                camera_from_board: reg.camera_from_board,
+                reprojection_error: reg.rms_px,
+                robot_from_camera: None,
+            };
             storage::save_extrinsics(path, &file)?;
             log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
             Ok(())

@@ -82,20 +82,6 @@ pub const FINGER_ROOM_MM: f64 = 2.0;
 /// handful of inverse kinematics solves per pick, and a pitch within 5 deg of the steepest one that reaches.
 pub const PITCH_STEP_DEG: f64 = 5.0;
 
-/// While the gripper moves, its position is read this often: 30 reads in `cell.gripper_s` (0.6 s), each a
-/// millisecond or two of a 1 Mbps bus.
-pub const GRIPPER_POLL: Duration = Duration::from_millis(20);
-/// Two reads of the gripper less than this apart (deg) are "still": over three encoder counts, so a count of
-/// noise is not motion, and far less than a closing gripper moves in `GRIPPER_POLL`.
-pub const GRIPPER_SETTLED_DEG: f64 = 0.3;
-/// The gripper has stopped (closed on an object or on itself, or open) after this many still reads in a row
-/// (60 ms), not when it merely slows at the end of its profile.
-pub const GRIPPER_SETTLED_READS: u32 = 3;
-
-/// Closed on an object, the gripper pushes with at least this share of `gripper.current_limit_ma` (current-based
-/// position mode squeezes with up to the limit); closing on nothing it needs much less once the fingers stop.
-pub const HOLDING_CURRENT: f64 = 0.3;
-
 // Moving and waiting.
 
 /// A joint within this (rad) of its goal is there, and no move is planned: under one encoder count (0.0015 rad).

@@ -2,7 +2,7 @@
 //! `--json` there is a report whatever happens: a run that fails before it begins has one saying why.
 
 use super::args::{self, RunArgs};
-use super::open::connect;
+use super::open::{connect, open_camera};
 use super::output::{fmt3, print_json};
 use super::STOP;
 use anyhow::{Context, Result};
@@ -11,9 +11,11 @@ use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::cell::startup::Registration;
 use sorter::config::Config;
+use sorter::handeye::{self, HandEye};
 use sorter::sim::scenario::Scenario;
-use sorter::sim::session::{self, SimReport};
+use sorter::sim::session::{self, Measure, SimReport};
 use sorter::vision::detect::Detector;
+use sorter::vision::localize::Localizer;
 use sorter::vision::storage;
 use sorter::InputError;
 use std::path::{Path, PathBuf};
@@ -21,10 +23,11 @@ use std::path::{Path, PathBuf};
 /// The simulated cell's objects when no --scenario is given.
 const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
-/// What a run reports: the controller's account, and on the simulated cell the simulator's beside it.
+/// What a run reports: the controller's account, and on the simulated cell the simulator's beside it; on the real
+/// cell the board's pose as measured first (`--handeye`).
 enum Report {
     Simulated(SimReport),
-    Real(RunReport),
+    Real(RunReport, Option<HandEye>),
 }
 
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
@@ -38,10 +41,16 @@ pub fn run(config: &Config, a: RunArgs) -> Result<()> {
     };
     match (report, &result) {
         (Some(Report::Simulated(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
-        (Some(Report::Real(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
+        (Some(Report::Real(r, measured)), _) if json => {
+            let mut v = serde_json::to_value(&r)?;
+            if let Some(m) = &measured {
+                v["handeye"] = serde_json::to_value(m)?;
+            }
+            print_json(v)?;
+        }
         (None, Err(e)) if json => print_json(serde_json::to_value(RunReport::failed(e))?)?,
         (Some(Report::Simulated(r)), _) => print_simulated(&r),
-        (Some(Report::Real(r)), _) => print_summary(&r),
+        (Some(Report::Real(r, _)), _) => print_summary(&r),
         (None, _) => {}
     }
     result
@@ -50,8 +59,20 @@ pub fn run(config: &Config, a: RunArgs) -> Result<()> {
 /// Checks the arguments and runs the cell they ask for: its report and how it ended, or an error before there was
 /// anything to report.
 fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
-    let RunArgs { port, camera, register, skip_registration_check, scenario, faults, watch, annotate, json: _ } = a;
+    let RunArgs {
+        port,
+        camera,
+        register,
+        skip_registration_check,
+        scenario,
+        faults,
+        watch,
+        handeye,
+        annotate,
+        json: _,
+    } = a;
     let options = RunOptions { watch, annotate };
+    let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
     match port {
         None => {
             if camera.is_some() || register || skip_registration_check {
@@ -60,7 +81,7 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 )
                 .into());
             }
-            let (report, result) = simulated(config, scenario, faults.as_deref(), &options)?;
+            let (report, result) = simulated(config, scenario, faults.as_deref(), &options, measure)?;
             Ok((Report::Simulated(report), result))
         }
         Some(port) => {
@@ -72,8 +93,8 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 (false, true) => Registration::Trust,
                 (false, false) => Registration::Check,
             };
-            let (report, result) = hardware(config, &port, camera, registration, &options)?;
-            Ok((Report::Real(report), result))
+            let (report, measured, result) = hardware(config, &port, camera, registration, &options, measure)?;
+            Ok((Report::Real(report, measured), result))
         }
     }
 }
@@ -86,12 +107,14 @@ fn check_outputs(options: &RunOptions, input: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-/// The simulated cell, end to end: its report with the simulator's truth, and how it ended.
+/// The simulated cell, end to end (with `measure`, the board's pose measured first): its report with the
+/// simulator's truth, and how it ended.
 fn simulated(
     config: &Config,
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
+    measure: Option<Measure>,
 ) -> Result<(SimReport, Result<()>)> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
     let scenario = Scenario::load(&path, config)?;
@@ -103,7 +126,7 @@ fn simulated(
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    session::run(config, &scenario, faults, options, &STOP, &mut log)
+    session::run(config, &scenario, faults, options, measure, &STOP, &mut log)
 }
 
 /// The simulated cell's summary: the controller's, then the simulator's truth.
@@ -122,39 +145,41 @@ fn print_simulated(report: &SimReport) {
     }
 }
 
-/// The cell on a real arm and camera, after the start-up checks (which move nothing): its report and how it ended.
+/// The cell on a real arm and camera, after the start-up checks (which move nothing); with `measure`, the board's
+/// pose measured first. Its report, the measurement, and how it ended.
 fn hardware(
     config: &Config,
     port: &str,
     camera: Option<String>,
     registration: Registration,
     options: &RunOptions,
-) -> Result<(RunReport, Result<()>)> {
+    measure: Option<Measure>,
+) -> Result<(RunReport, Option<HandEye>, Result<()>)> {
     let source = camera.unwrap_or_else(|| config.camera.source.clone());
     check_outputs(options, Some(Path::new(&source)).filter(|p| p.is_dir()))?;
     let mut arm = connect(config, port)?;
-    let mut camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
-    let calib = storage::load_camera(&config.camera.calibration)?;
-    let i = &calib.intrinsics;
-    if (i.width, i.height) != (config.camera.width, config.camera.height) {
-        return Err(InputError(format!(
-            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
-            config.camera.calibration.display(),
-            i.width,
-            i.height,
-            config.camera.width,
-            config.camera.height
-        ))
-        .into());
-    }
+    let (mut camera, calib) = open_camera(config, Some(source))?;
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
     cell::startup::check_registration(config, &calib, &first, registration, &mut |l| eprintln!("{l}"))?;
-    let localizer = storage::load_localizer(config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut config = config.clone();
+    let mut localizer = storage::load_localizer(&config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut measured = None;
+    if let Some(Measure::Marker { poses }) = measure {
+        let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
+        let setup = handeye::Setup { config: &config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
+        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal)?;
+        let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
+        localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
+        config.board.robot_from_board = (&m.board).into();
+        measured = Some(m);
+    }
+    let config = &config;
     let detector = Detector::new(config, Some(localizer), true);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
-    Ok(cell.run(camera.as_mut(), options))
+    let (report, result) = cell.run(camera.as_mut(), options);
+    Ok((report, measured, result))
 }
 
 /// The run report's text summary: how it ended, the counts, where the time went, and each object that was not

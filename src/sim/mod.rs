@@ -4,6 +4,7 @@
 
 pub mod footprint;
 pub mod live;
+pub mod operator;
 pub mod photos;
 pub mod render;
 pub mod scenario;
