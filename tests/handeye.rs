@@ -115,7 +115,9 @@ fn hand_eye_calibration_finds_the_board_the_camera_and_the_marker() {
 #[test]
 fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
     let (report, stderr) = json(&["run", "--scenario", "scenarios/board-error.toml"]);
-    assert_eq!(report["status"], "done", "{stderr}");
+    // The balls are all still there: the board is not cleared, and every one is left on it.
+    assert_eq!(report["status"], "not_cleared", "{stderr}");
+    assert_eq!(report["left"]["objects"].as_array().map(Vec::len), Some(3), "{stderr}");
     let world = report["world"]["objects"].as_array().unwrap();
     let objects = report["objects"].as_array().unwrap();
     // Every pick misses by about the board's error, and the report says so: nothing sorted, all missed.

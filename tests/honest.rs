@@ -40,7 +40,7 @@ fn temp_dir(name: &str) -> PathBuf {
 fn scenario_file(dir: &Path, name: &str, balls: &[(&str, [f64; 2])]) -> PathBuf {
     let text: String = balls
         .iter()
-        .map(|(color, [x, y])| format!("[[objects]]\ncolor = \"{color}\"\nboard_mm = [{x:.1}, {y:.1}]\n\n"))
+        .map(|(color, [x, y])| format!("[[objects]]\ncolor = \"{color}\"\nboard_mm = [{x:.3}, {y:.3}]\n\n"))
         .collect();
     let path = dir.join(name);
     std::fs::write(&path, text).unwrap();
@@ -135,13 +135,14 @@ fn a_board_covered_in_touching_balls_reports_them_left() {
 
 #[test]
 fn the_summary_says_the_board_is_not_clear_and_why() {
-    // Seven balls of four colours packed in a hexagon: one region of mixed colours, nothing the cell can pick.
+    // Seven balls of four colours packed in a hexagon, 0.1 mm apart: one region of mixed colours, nothing the cell
+    // can pick.
     let dir = temp_dir("cluster");
     let c = [120.0, 40.0];
     let mut balls = vec![("red", c)];
     for k in 0..6 {
         let a = f64::from(k) * std::f64::consts::FRAC_PI_3;
-        balls.push((COLORS[k as usize % 4], [c[0] + 20.0 * a.cos(), c[1] + 20.0 * a.sin()]));
+        balls.push((COLORS[k as usize % 4], [c[0] + 20.1 * a.cos(), c[1] + 20.1 * a.sin()]));
     }
     let file = scenario_file(&dir, "cluster.toml", &balls);
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -211,7 +212,7 @@ fn scenario_files_refuse_objects_where_they_cannot_be_naming_each() {
     let cases: Vec<(&str, String, bool, &str)> = vec![
         (
             "overlap",
-            ball(40.0, 20.0) + &ball(10.0, 10.0) + &ball(25.0, 15.0),
+            ball(60.0, 60.0) + &ball(10.0, 10.0) + &ball(25.0, 15.0),
             false,
             "`objects[1].board_mm`: objects[1] (a red ball at [10, 10] mm) overlaps objects[2]",
         ),
@@ -250,6 +251,12 @@ fn scenario_files_refuse_objects_where_they_cannot_be_naming_each() {
             "[[objects]]\ncolor = \"red\"\nboard_mm = [1.0, 2.0, 3.0]\n".into(),
             false,
             "`objects[0].board_mm`: invalid length 3",
+        ),
+        (
+            "short-point",
+            ball(40.0, 20.0) + "path_mm = [[40.0, 20.0], [50.0]]\nspeed_mm_s = 20.0\n",
+            false,
+            "`objects[0].path_mm[1]`: invalid length 1",
         ),
         (
             "word",

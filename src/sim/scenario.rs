@@ -7,7 +7,7 @@ use super::photos::{board, shape};
 use super::render::{Bin, BASE_HALF_MM};
 use crate::config::{Config, ConfigError};
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use serde::Deserialize;
+use serde::{de, Deserialize, Deserializer};
 use std::path::Path;
 
 /// A scenario: the objects the simulated cell starts with or gets later.
@@ -108,12 +108,13 @@ pub struct ScenarioObject {
     pub color: String,
     #[serde(default)]
     pub kind: Kind,
+    #[serde(deserialize_with = "point")]
     pub board_mm: [f64; 2],
     /// Placed on the board this long after the start (s).
     #[serde(default)]
     pub appear_after_s: f64,
     /// Pushed along this polyline (board frame, mm, starting at `board_mm`)...
-    #[serde(default)]
+    #[serde(default, deserialize_with = "points")]
     pub path_mm: Vec<[f64; 2]>,
     /// ...at this speed (mm/s)...
     #[serde(default)]
@@ -124,6 +125,27 @@ pub struct ScenarioObject {
     /// A cube's edge (mm; default `CUBE_MM`).
     #[serde(default)]
     pub size_mm: Option<f64>,
+}
+
+/// A board position as written in a scenario: exactly two numbers (an array of another length is refused, not cut
+/// short).
+struct Position([f64; 2]);
+
+impl<'de> Deserialize<'de> for Position {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        let p = <[f64; 2]>::try_from(v.as_slice())
+            .map_err(|_| de::Error::invalid_length(v.len(), &"two numbers, [x, y] in mm"))?;
+        Ok(Position(p))
+    }
+}
+
+fn point<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+    Position::deserialize(d).map(|p| p.0)
+}
+
+fn points<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<[f64; 2]>, D::Error> {
+    Ok(Vec::<Position>::deserialize(d)?.into_iter().map(|p| p.0).collect())
 }
 
 /// The scenarios' cube: 20 mm.
