@@ -3,11 +3,12 @@
 //! refuse what the simulator could not show, nothing moves on an unchecked registration or into an unusable output
 //! folder, and `run --json` prints a report whatever happens.
 
+mod common;
+
+use common::{config, sorter, temp_dir};
 use serde_json::Value;
-use sorter::config::Config;
 use sorter::sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 use std::sync::atomic::AtomicBool;
 use std::sync::Mutex;
 
@@ -15,26 +16,6 @@ use std::sync::Mutex;
 static SERIAL: Mutex<()> = Mutex::new(());
 
 const COLORS: [&str; 4] = ["red", "orange", "yellow", "green"];
-
-fn sorter(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sorter"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run sorter")
-}
-
-fn config() -> Config {
-    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
-}
-
-/// A fresh temporary folder for one test.
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-honest-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// A scenario file of balls at board positions, each with its colour.
 fn scenario_file(dir: &Path, name: &str, balls: &[(&str, [f64; 2])]) -> PathBuf {
@@ -111,7 +92,7 @@ fn assert_accounted(report: &Value, stderr: &str) {
 fn a_board_of_44_touching_balls_is_not_reported_done_and_every_ball_left_is_accounted_for() {
     // 11 x 4 balls 22 mm apart, colours mixed: touching clusters of several colours are regions the detector cannot
     // take for objects (it used to end "done: ... 0 left on the board" with 29 balls still there).
-    let dir = temp_dir("b44");
+    let dir = temp_dir("honest-b44");
     let file = scenario_file(&dir, "b44.toml", &grid([0.0, 0.0], 11, 4, 22.0));
     let (report, stderr) = run_json(&["--scenario", file.to_str().unwrap()]);
     assert_accounted(&report, &stderr);
@@ -126,7 +107,7 @@ fn a_board_of_44_touching_balls_is_not_reported_done_and_every_ball_left_is_acco
 fn a_board_covered_in_touching_balls_reports_them_left() {
     // 16 x 8 balls touching (20 mm apart), the whole board and its border: once it reported "done: 0 sorted, 0
     // skipped, 0 missed, 0 left on the board" for a board it could not see one ball on.
-    let dir = temp_dir("b128");
+    let dir = temp_dir("honest-b128");
     let file = scenario_file(&dir, "b128.toml", &grid([-40.0, -40.0], 16, 8, 20.0));
     let (report, stderr) = run_json(&["--scenario", file.to_str().unwrap()]);
     assert_accounted(&report, &stderr);
@@ -137,7 +118,7 @@ fn a_board_covered_in_touching_balls_reports_them_left() {
 fn the_summary_says_the_board_is_not_clear_and_why() {
     // Seven balls of four colours packed in a hexagon, 0.1 mm apart: one region of mixed colours, nothing the cell
     // can pick.
-    let dir = temp_dir("cluster");
+    let dir = temp_dir("honest-cluster");
     let c = [120.0, 40.0];
     let mut balls = vec![("red", c)];
     for k in 0..6 {
@@ -163,7 +144,7 @@ fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
     // to the simulator directly, it shows the gripper taking one object where the photo saw another.
     let text = "[[objects]]\ncolor = \"green\"\nboard_mm = [100.0, 40.0]\n\n[[objects]]\ncolor = \"red\"\n\
                 board_mm = [106.0, 40.0]\n\n[[objects]]\ncolor = \"yellow\"\nboard_mm = [100.0, 46.0]\n";
-    let dir = temp_dir("overlap");
+    let dir = temp_dir("honest-overlap");
     std::fs::write(dir.join("overlap.toml"), text).unwrap();
     let out = sorter(&["run", "--scenario", dir.join("overlap.toml").to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -201,7 +182,7 @@ fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
 
 #[test]
 fn scenario_files_refuse_objects_where_they_cannot_be_naming_each() {
-    let dir = temp_dir("places");
+    let dir = temp_dir("honest-places");
     // A board that reaches under the base and to the red bin, for those two rules (the shipped one reaches neither).
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml")).unwrap();
     let near = text.replace("translation_mm = [113, -83, 0]", "translation_mm = [-20, -100, 0]");
@@ -328,7 +309,7 @@ fn moved(bus: &sorter::sim::servos::SimHandle) -> bool {
 #[test]
 fn nothing_moves_on_a_registration_that_cannot_be_checked() {
     // The recorded frames show the board with objects on it, hiding corners: the registration cannot be checked.
-    let dir = temp_dir("startup");
+    let dir = temp_dir("honest-startup");
     let config_file = recorded_config(&dir);
     let config = config_file.to_str().unwrap();
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -364,7 +345,7 @@ fn nothing_moves_on_a_registration_that_cannot_be_checked() {
 
 #[test]
 fn output_folders_are_checked_before_anything_moves() {
-    let dir = temp_dir("outputs");
+    let dir = temp_dir("honest-outputs");
     let config_file = recorded_config(&dir);
     let config = config_file.to_str().unwrap();
     std::fs::write(dir.join("a-file"), "").unwrap();
@@ -410,7 +391,7 @@ fn run_json_prints_a_report_when_the_start_fails() {
     assert!(world.len() == 3 && world.iter().all(|o| o["final"] == "board"), "{world:?}");
 
     // The real cell: a camera that cannot be opened, and a calibration that is not there.
-    let dir = temp_dir("start");
+    let dir = temp_dir("honest-start");
     let config_file = recorded_config(&dir);
     let missing = std::fs::read_to_string(&config_file).unwrap().replace("camera.yml", "missing.yml");
     std::fs::write(dir.join("missing.toml"), missing).unwrap();
