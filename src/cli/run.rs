@@ -26,8 +26,8 @@ const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 /// What a run reports: the controller's account, and on the simulated cell the simulator's beside it; on the real
 /// cell the board's pose as measured first (`--handeye`).
 enum Report {
-    Simulated(SimReport),
-    Real(RunReport, Option<HandEye>),
+    Simulated(Box<SimReport>),
+    Real(Box<RunReport>, Option<Box<HandEye>>),
 }
 
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
@@ -82,7 +82,7 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 .into());
             }
             let (report, result) = simulated(config, scenario, faults.as_deref(), &options, measure)?;
-            Ok((Report::Simulated(report), result))
+            Ok((Report::Simulated(Box::new(report)), result))
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
@@ -94,7 +94,7 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 (false, false) => Registration::Check,
             };
             let (report, measured, result) = hardware(config, &port, camera, registration, &options, measure)?;
-            Ok((Report::Real(report, measured), result))
+            Ok((Report::Real(Box::new(report), measured.map(Box::new)), result))
         }
     }
 }

@@ -309,7 +309,7 @@ impl Scenario {
                     return Err((key, format!("{}{at} lies in bin `{bin}`", name(i))));
                 }
                 let others =
-                    (0..self.objects.len()).filter(|&j| j != i && !(pushed && !self.objects[j].path_mm.is_empty()));
+                    (0..self.objects.len()).filter(|&j| j != i && (!pushed || self.objects[j].path_mm.is_empty()));
                 if let Some(j) = others.into_iter().find(|&j| here.overlaps(&footprints[j])) {
                     return Err((key, format!("{}{at} overlaps {}: objects cannot overlap", name(i), name(j))));
                 }
