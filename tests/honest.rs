@@ -118,16 +118,8 @@ fn a_board_covered_in_touching_balls_reports_them_left() {
 fn the_summary_says_the_board_is_not_clear_and_why() {
     // Seven balls of four colours packed in a hexagon, 0.1 mm apart: one region of mixed colours, nothing the cell
     // can pick.
-    let dir = temp_dir("honest-cluster");
-    let c = [120.0, 40.0];
-    let mut balls = vec![("red", c)];
-    for k in 0..6 {
-        let a = f64::from(k) * std::f64::consts::FRAC_PI_3;
-        balls.push((COLORS[k as usize % 4], [c[0] + 20.1 * a.cos(), c[1] + 20.1 * a.sin()]));
-    }
-    let file = scenario_file(&dir, "cluster.toml", &balls);
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let out = sorter(&["run", "--scenario", file.to_str().unwrap()]);
+    let out = sorter(&["run", "--scenario", "scenarios/mixed-cluster.toml"]);
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{stderr}");
     let first = stdout.lines().next().unwrap_or_default();

@@ -89,6 +89,8 @@ impl<T: Transport> Cell<'_, T> {
             let (mut record, seen) = self.photograph(run, options, report)?;
             let pass = record.pass;
             let Some(k) = self.next_color(report, &seen, turn) else {
+                let clear = record.detected == 0 && record.rejected.is_empty();
+                let regions = regions_seen(&record);
                 report.passes.push(record);
                 if self.follow_movers(run, report)? {
                     empty = 0;
@@ -96,12 +98,10 @@ impl<T: Transport> Cell<'_, T> {
                 }
                 empty += 1;
                 if self.done_after(empty, options) {
-                    let last = report.passes.last();
-                    let clear = last.is_some_and(|p| p.detected == 0 && p.rejected.is_empty());
-                    (self.log)(&format!("pass {pass}: nothing to pick; {}", ending(clear)));
+                    (self.log)(&format!("pass {pass}: nothing to pick{regions}; {}", ending(clear)));
                     return Ok(());
                 }
-                (self.log)(&format!("pass {pass}: nothing to pick; looking again"));
+                (self.log)(&format!("pass {pass}: nothing to pick{regions}; looking again"));
                 self.wait_empty(&mut report.time_s)?;
                 continue;
             };
@@ -217,14 +217,11 @@ impl<T: Transport> Cell<'_, T> {
     ) -> Result<bool> {
         let mut todo: Vec<usize> =
             report.objects.iter().filter(|o| pickable(o, seen) && o.color == color).map(|o| o.id).collect();
-        let regions = match record.rejected.len() {
-            0 => String::new(),
-            n => format!(" and {n} region(s) not taken for objects"),
-        };
         (self.log)(&format!(
-            "pass {}: {} object(s){regions} seen, picking {} {color}",
+            "pass {}: {} object(s){} seen, picking {} {color}",
             record.pass,
             record.detected,
+            regions_seen(record),
             todo.len()
         ));
         let mut moved = false;
@@ -600,6 +597,14 @@ fn within_fingers(report: &RunReport, id: usize, span_mm: f64) -> Vec<usize> {
 fn describe(o: &ObjectRecord) -> String {
     let p = o.robot_mm;
     format!("{} {} at ({:.1}, {:.1}, {:.1}) mm", o.color, o.kind, p[0], p[1], p[2])
+}
+
+/// The regions a pass's photo showed that are not objects, for the log ("" if none).
+fn regions_seen(record: &PassRecord) -> String {
+    match record.rejected.len() {
+        0 => String::new(),
+        n => format!(" and {n} region(s) not taken for objects"),
+    }
 }
 
 /// How a run that stops by itself ends in the log: done if its last photo showed nothing on the board.
