@@ -230,7 +230,7 @@ fn print_summary(report: &RunReport) {
     }
     for r in report.left.iter().flat_map(|l| &l.regions) {
         let at = match (r.robot_mm, r.reach_mm) {
-            (Some(p), Some(reach)) => format!("at ({}), {:.0} mm across", fmt3(&p), 2.0 * reach),
+            (Some(p), Some(reach)) => format!("at ({}), reaching {reach:.0} mm from there", fmt3(&p)),
             _ => format!("at pixel ({:.0}, {:.0})", r.pixel[0], r.pixel[1]),
         };
         println!("  a region {at}, not taken for objects: {}", r.reason);
