@@ -23,10 +23,11 @@ pub enum Registration {
     Trust,
 }
 
-/// Registers the camera from `photo` and compares with `camera.extrinsics`; with [`Registration::Register`], saves
-/// the fresh one instead; with [`Registration::Trust`], only loads the stored one. A photo in which the board is
-/// hidden (by objects on it) cannot check anything, and nothing may move on an unchecked registration unless the
-/// user said so: that is an [`InputError`] saying what to do.
+/// Registers the camera from `photo` (the board's origin found as `sorter register` finds it) and compares with
+/// `camera.extrinsics`; with [`Registration::Register`], saves the fresh one instead; with [`Registration::Trust`],
+/// only loads the stored one. A photo in which the board or its corner squares are hidden (by objects on it) cannot
+/// check anything, and nothing may move on an unchecked registration unless the user said so: that is an
+/// [`InputError`] saying why and what to do.
 pub fn check_registration(
     config: &Config,
     calib: &CameraFile,
@@ -56,6 +57,9 @@ pub fn check_registration(
             };
             storage::save_extrinsics(path, &file)?;
             log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
+            if let Some(w) = reg.hint_warning() {
+                log(&format!("warning: {w}"));
+            }
             Ok(())
         }
         (Err(e), true) => Err(e.context("--register: the first photo must show the whole, empty board")),
@@ -64,10 +68,13 @@ pub fn check_registration(
             let delta = stored.camera_from_board.inverse() * reg.camera_from_board;
             let (mm, deg) = (delta.translation.vector.norm(), delta.rotation.angle().to_degrees());
             if mm > AGREE_MM || deg > AGREE_DEG {
+                // A board turned end for end about its normal: the stored registration has its origin elsewhere.
+                let turned = (deg - 180.0).abs() < 2.0 && delta.rotation.axis().is_some_and(|a| a.z.abs() > 0.99);
                 return Err(InputError(format!(
                     "{}: the camera or the board has moved since it was registered ({mm:.1} mm, {deg:.2} deg from \
-                     what the camera sees now); run with --register on an empty board",
-                    path.display()
+                     what the camera sees now{}); run with --register on an empty board",
+                    path.display(),
+                    if turned { ": the stored registration has the board's origin at its opposite corner" } else { "" }
                 ))
                 .into());
             }
