@@ -269,17 +269,38 @@ impl RunReport {
             o.reason = Some(format!("let go over bin {}, but no photo after the drop confirmed it", d.bin));
         }
         let last_pass = self.passes.len();
-        for o in self.objects.iter_mut().filter(|o| o.outcome == Outcome::OnBoard && o.last_seen < last_pass) {
-            (o.outcome, o.reason) = (Outcome::Gone, Some(format!("last seen in pass {}", o.last_seen)));
+        let regions = self.passes.last().map(|p| p.rejected.clone()).unwrap_or_default();
+        // An object the last photo did not show but whose place lies inside a region of it is still there, merged
+        // into the region (touching others); only one whose place is clear is gone.
+        let within = |o: &ObjectRecord| {
+            regions.iter().find(|r| {
+                r.robot_mm
+                    .zip(r.reach_mm)
+                    .is_some_and(|(c, reach)| (c[0] - o.robot_mm[0]).hypot(c[1] - o.robot_mm[1]) <= reach)
+            })
+        };
+        for o in self.objects.iter_mut().filter(|o| o.outcome.on_board() && o.last_seen < last_pass) {
+            match within(o) {
+                Some(r) => {
+                    o.reason = Some(format!(
+                        "last seen in pass {}, now inside a region not taken for objects ({})",
+                        o.last_seen, r.reason
+                    ))
+                }
+                None if o.outcome == Outcome::OnBoard => {
+                    (o.outcome, o.reason) = (Outcome::Gone, Some(format!("last seen in pass {}", o.last_seen)))
+                }
+                None => {}
+            }
         }
-        self.left = self.passes.last().map(|last| Left {
+        self.left = self.passes.last().map(|_| Left {
             objects: self
                 .objects
                 .iter()
-                .filter(|o| o.outcome.on_board() && o.last_seen == last_pass)
+                .filter(|o| o.outcome.on_board() && (o.last_seen == last_pass || within(o).is_some()))
                 .map(|o| o.id)
                 .collect(),
-            regions: last.rejected.clone(),
+            regions: regions.clone(),
         });
         self.status = RunStatus::of(result, self.left.as_ref());
         self.elapsed_s = start.elapsed().as_secs_f64();
