@@ -297,7 +297,9 @@ fn the_start_up_check_refuses_a_registration_with_the_origin_at_the_other_end() 
             &ExtrinsicsFile { camera_from_board: pose, reprojection_error: 0.1, robot_from_camera: None },
         )
         .unwrap();
-        let result = startup::check_registration(&c, &calib, &photo, false, &mut |l| log.push(l.to_string()));
+        let result = startup::check_registration(&c, &calib, &photo, startup::Registration::Check, &mut |l| {
+            log.push(l.to_string())
+        });
         match result {
             Ok(()) => assert!(ok, "the turned registration passed: {log:?}"),
             Err(e) => {

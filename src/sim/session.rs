@@ -237,13 +237,11 @@ fn measure_on<T: crate::dynamixel::Transport>(
     Ok(Measured { handeye: measured, simulator })
 }
 
-/// The simulated cell of `scenario` started, and the controller's arm connected to it.
-fn start(config: &Config, scenario: &Scenario, faults: Faults) -> Result<(SimCell, Arm<serialport::TTYPort>)> {
-    let sim = SimCell::start(config, scenario, faults)?;
+/// The controller's arm connected to the simulated cell.
+fn connect(config: &Config, sim: &SimCell) -> Result<Arm<serialport::TTYPort>> {
     let spec = ArmSpec::from_config(config);
     let port = arm::open_port(sim.path(), spec.baud)?;
-    let arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
-    Ok((sim, arm))
+    Arm::connect(port, spec).context("connecting to the simulated arm")
 }
 
 /// `sorter handeye` without hardware: the board's pose measured on the simulated cell of `scenario`, judged by the
@@ -256,12 +254,15 @@ pub fn handeye(
     log: &mut dyn FnMut(&str),
 ) -> Result<Measured> {
     let (camera, extrinsics) = calibration(config, scenario, log)?;
-    let (sim, mut arm) = start(config, scenario, Faults::default())?;
+    let sim = SimCell::start(config, scenario, Faults::default())?;
+    let mut arm = connect(config, &sim)?;
     measure_on(&sim, &mut arm, config, scenario, measure, (&camera, &extrinsics), stop, log)
 }
 
 /// Runs the simulated cell on `scenario` to the end (or Ctrl-C); with `handeye`, measures the board's pose first and
-/// sorts with it. The report, and the failure if there was one.
+/// sorts with it. The report, and the failure if there was one. Once the simulator has started there is a report
+/// whatever happens (a connection or a measurement that fails included); an error before that (the camera's
+/// calibration) has none.
 pub fn run(
     config: &Config,
     scenario: &Scenario,
@@ -272,29 +273,36 @@ pub fn run(
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
     let (calibration, extrinsics) = calibration(config, scenario, log)?;
-    let (sim, mut arm) = start(config, scenario, faults)?;
-    let measured = match handeye {
-        Some(m) => Some(measure_on(&sim, &mut arm, config, scenario, m, (&calibration, &extrinsics), stop, log)?),
-        None => None,
-    };
-    // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
-    let mut config = config.clone();
-    let localizer = match &measured {
-        Some(m) => {
-            config.board.robot_from_board = (&m.handeye.board).into();
-            let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
-            let intrinsics = storage::load_camera(&calibration)?.intrinsics;
-            Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm)
+    let sim = SimCell::start(config, scenario, faults)?;
+    let mut measured = None;
+    let mut sort = || -> Result<(f64, (RunReport, Result<()>))> {
+        let mut arm = connect(config, &sim)?;
+        if let Some(m) = handeye {
+            let paths = (calibration.as_path(), extrinsics.as_path());
+            measured = Some(measure_on(&sim, &mut arm, config, scenario, m, paths, stop, log)?);
         }
-        None => storage::load_localizer(&config, &calibration, &extrinsics)?,
+        // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
+        let mut config = config.clone();
+        let localizer = match &measured {
+            Some(m) => {
+                config.board.robot_from_board = (&m.handeye.board).into();
+                let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
+                let intrinsics = storage::load_camera(&calibration)?.intrinsics;
+                Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm)
+            }
+            None => storage::load_localizer(&config, &calibration, &extrinsics)?,
+        };
+        let detector = Detector::new(&config, Some(localizer), true);
+        let mut cell = Cell { arm: &mut arm, detector: &detector, config: &config, stop, log };
+        // The run's clock starts now; the report's times are from here.
+        let t0 = sim.now_s();
+        Ok((t0, cell.run(&mut Photos(&sim), options)))
     };
-    let config = &config;
-    let detector = Detector::new(config, Some(localizer), true);
-    let mut camera = Photos(&sim);
-    let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop, log };
-    // The run's clock starts now; the report's times are from here.
-    let t0 = sim.now_s();
-    let (run, result) = cell.run(&mut camera, options);
+    let (t0, (run, result)) = match sort() {
+        Ok(sorted) => sorted,
+        // Nothing was sorted, but the simulator's account is still the report's.
+        Err(e) => (sim.now_s(), (RunReport::failed(&e), Err(e))),
+    };
     let stretches: Vec<(f64, f64, [f64; 3])> =
         run.follows.iter().filter(|f| f.cycles > 0).map(|f| (t0 + f.started_s, t0 + f.ended_s, f.start_mm)).collect();
     let tracking = sim.tracking(&stretches);
