@@ -26,6 +26,8 @@ pub enum FileError {
     Overwrite { output: PathBuf, input: PathBuf },
     /// Writing into the folder `output` would put files among the inputs, which it holds (`input` is one).
     FolderOfInputs { output: PathBuf, input: PathBuf },
+    /// An output folder that cannot be created or written to.
+    NotWritable { path: PathBuf, reason: String },
 }
 
 impl FileError {
@@ -38,6 +40,7 @@ impl FileError {
             | FileError::Unreadable { path, .. }
             | FileError::NotText { path } => path,
             FileError::Overwrite { output, .. } | FileError::FolderOfInputs { output, .. } => output,
+            FileError::NotWritable { path, .. } => path,
         }
     }
 
@@ -54,6 +57,7 @@ impl FileError {
             FileError::Overwrite { input, .. } => {
                 format!("is {}, an input of this command: writing there would overwrite it", input.display())
             }
+            FileError::NotWritable { reason, .. } => reason.clone(),
             FileError::FolderOfInputs { input, .. } => format!(
                 "holds the inputs ({} among them): writing there would overwrite or mix with them; choose another folder",
                 input.display()
@@ -143,13 +147,27 @@ pub fn refuse_overwrite(outputs: &[&Path], inputs: &[&Path]) -> Result<(), FileE
     Ok(())
 }
 
-/// Refuses a folder to write into that holds any of `inputs` (outputs there would overwrite them, or be taken for
-/// inputs the next time).
+/// Makes sure `folder` can take a command's output before the command does anything: not a folder of `inputs`
+/// (see [`refuse_folder_of_inputs`]), created if missing, and writable (a probe file is written and removed).
+pub fn prepare_output_dir(folder: &Path, inputs: &[&Path]) -> Result<(), FileError> {
+    refuse_folder_of_inputs(folder, inputs)?;
+    let bad = |reason: String| FileError::NotWritable { path: folder.to_path_buf(), reason };
+    std::fs::create_dir_all(folder).map_err(|e| bad(format!("cannot create the folder: {e}")))?;
+    let probe = folder.join(format!(".sorter-write-check-{}", std::process::id()));
+    std::fs::write(&probe, b"").map_err(|e| bad(format!("cannot write there: {e}")))?;
+    std::fs::remove_file(&probe).map_err(|e| bad(format!("cannot remove {}: {e}", probe.display())))
+}
+
+/// Refuses a folder to write into that holds any of `inputs` or is one of them (outputs there would overwrite
+/// them, or be taken for inputs the next time).
 pub fn refuse_folder_of_inputs(folder: &Path, inputs: &[&Path]) -> Result<(), FileError> {
-    let in_folder = |input: &Path| match input.parent() {
-        Some(p) if p.as_os_str().is_empty() => same_file(folder, Path::new(".")),
-        Some(p) => same_file(folder, p),
-        None => false,
+    let in_folder = |input: &Path| {
+        input.is_dir() && same_file(folder, input)
+            || match input.parent() {
+                Some(p) if p.as_os_str().is_empty() => same_file(folder, Path::new(".")),
+                Some(p) => same_file(folder, p),
+                None => false,
+            }
     };
     match inputs.iter().find(|i| in_folder(i)) {
         Some(input) => Err(FileError::FolderOfInputs { output: folder.to_path_buf(), input: input.to_path_buf() }),

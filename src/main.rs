@@ -9,7 +9,7 @@ use cli::args::{Cli, Command};
 use cli::BadArgument;
 use sorter::arm::{ArmError, PortError};
 use sorter::camera::CameraError;
-use sorter::cell::startup::RegistrationMoved;
+use sorter::cell::startup::RegistrationRefused;
 use sorter::config::{Config, ConfigError};
 use sorter::files::FileError;
 use sorter::handeye;
@@ -49,7 +49,7 @@ fn bad_input(e: &anyhow::Error) -> bool {
             || c.is::<PortError>()
             || c.is::<FaultSpecError>()
             || c.is::<SimError>()
-            || c.is::<RegistrationMoved>()
+            || c.is::<RegistrationRefused>()
             || c.is::<handeye::Refused>()
             || matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Refused { .. }))
             || matches!(c.downcast_ref::<VisionError>(), Some(v) if !matches!(v, VisionError::OpenCv(_) | VisionError::Interrupted))

@@ -11,7 +11,34 @@ use std::sync::Mutex;
 static SERIAL: Mutex<()> = Mutex::new(());
 
 fn run(args: &[&str]) -> (Value, String) {
+    run_loaded(args, false)
+}
+
+/// A busy loop on every core (as many as the machine has), running until dropped.
+struct Busy(Vec<std::process::Child>);
+
+impl Busy {
+    fn start() -> Busy {
+        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
+        let spin =
+            || std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().expect("spawn a loop");
+        Busy((0..cores).map(|_| spin()).collect())
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        for child in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// `sorter run --json` with `args`, with every core kept busy meanwhile when `busy`.
+fn run_loaded(args: &[&str], busy: bool) -> (Value, String) {
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let _busy = busy.then(Busy::start);
     let out = common::sorter_command().args(["run", "--json"]).args(args).output().expect("run sorter");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{args:?}: {stderr}");
@@ -22,10 +49,11 @@ fn objects(report: &Value, key: &str) -> Vec<Value> {
     report[key].as_array().unwrap_or_else(|| panic!("no {key} in {report}")).clone()
 }
 
-/// Every world object in its expected bin except those listed (by world id), zero violations, and the controller
-/// reporting as sorted exactly what the simulator has in the right bins.
+/// Every world object in its expected bin except those listed (by world id), zero violations, the controller
+/// reporting as sorted exactly what the simulator has in the right bins, and the run done only if the board is clear.
 fn check(report: &Value, stderr: &str, not_binned: &[usize]) {
-    assert_eq!(report["status"], "done", "{stderr}");
+    let status = if not_binned.is_empty() { "done" } else { "not_cleared" };
+    assert_eq!(report["status"], status, "{stderr}");
     assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
     let world = objects(&report["world"], "objects");
     let mut binned = 0;
@@ -99,6 +127,28 @@ fn bus_faults_are_ridden_out() {
     check(&report, &stderr, &[]);
     let faults = &report["faults"];
     assert!(faults["dropped"].as_u64().unwrap() + faults["corrupted"].as_u64().unwrap() > 20, "{faults}");
+}
+
+/// The --help example's noise, 1% of the bytes dropped and 1% corrupted each way: the default scenario is still
+/// sorted completely, with no violation, the faults really injected.
+#[test]
+#[ignore = "not met yet: at 1% + 1% a servo still goes unheard for the watchdog window within a few thousand cycles \
+            (1 of 4 seeds sorts everything), though the client and servos alone ride it out (dynamixel_client)"]
+fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
+    let (report, stderr) = run(&["--faults", "drop=0.01,corrupt=0.01,seed=3"]);
+    check(&report, &stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 8);
+    let faults = &report["faults"];
+    assert!(faults["dropped"].as_u64().unwrap() > 500 && faults["corrupted"].as_u64().unwrap() > 500, "{faults}");
+}
+
+/// A busy loop on every core while the default scenario is sorted: the servos' replies come late, the cell asks
+/// again, and it still sorts everything with no violation.
+#[test]
+fn realtime_the_default_scenario_is_sorted_while_every_core_is_busy() {
+    let (report, stderr) = run_loaded(&[], true);
+    check(&report, &stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 8);
 }
 
 #[test]

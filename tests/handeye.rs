@@ -109,7 +109,9 @@ fn hand_eye_calibration_finds_the_board_the_camera_and_the_marker() {
 #[test]
 fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
     let (report, stderr) = json(&["run", "--scenario", "scenarios/board-error.toml"]);
-    assert_eq!(report["status"], "done", "{stderr}");
+    // The balls are all still there: the board is not cleared, and every one is left on it.
+    assert_eq!(report["status"], "not_cleared", "{stderr}");
+    assert_eq!(report["left"]["objects"].as_array().map(Vec::len), Some(3), "{stderr}");
     let world = report["world"]["objects"].as_array().unwrap();
     let objects = report["objects"].as_array().unwrap();
     // Every pick misses by about the board's error, and the report says so: nothing sorted, all missed.
@@ -211,4 +213,10 @@ fn bad_input_is_refused_and_nothing_is_written() {
     assert!(e.contains("marker was not seen"), "{e}");
     assert_eq!(std::fs::read_to_string(&blind).unwrap(), before);
     assert!(!dir.join("extrinsics.yml").exists());
+    // The simulated camera's pose never replaces a registration already stored, and nothing moves first.
+    std::fs::write(dir.join("extrinsics.yml"), "a real cell's registration").unwrap();
+    let e = refused(&["--config", blind.to_str().unwrap(), "handeye", "--write"]);
+    assert!(e.contains("would replace") && e.contains("extrinsics.yml"), "{e}");
+    assert_eq!(std::fs::read_to_string(dir.join("extrinsics.yml")).unwrap(), "a real cell's registration");
+    assert!(!e.contains("measuring the board"), "{e}");
 }

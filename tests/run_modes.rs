@@ -17,7 +17,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Runs with a moving arm are real-time control loops: one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -174,8 +174,16 @@ fn the_start_up_checks_refuse_before_anything_is_written() {
 
     // Options of the other kind of run, before anything is opened.
     let dir = cell.empty.to_str().unwrap();
-    exits_2_saying(&sorter(&["run", "--register"]), "--camera and --register need --port (a real arm)", "--register");
-    exits_2_saying(&sorter(&["run", "--camera", dir]), "--camera and --register need --port (a real arm)", "--camera");
+    exits_2_saying(
+        &sorter(&["run", "--register"]),
+        "--camera, --register and --skip-registration-check need --port (a real arm)",
+        "--register",
+    );
+    exits_2_saying(
+        &sorter(&["run", "--camera", dir]),
+        "--camera, --register and --skip-registration-check need --port (a real arm)",
+        "--camera",
+    );
     exits_2_saying(
         &sorter(&["run", "--port", &port, "--scenario", "scenarios/three.toml"]),
         "--scenario and --faults are for the simulated cell (no --port)",
@@ -212,20 +220,15 @@ impl Drop for Running {
 
 /// `sorter bus sim --link PATH`, waited for until the link exists.
 fn start_bus_sim(link: &Path) -> Running {
-    let child = Command::new(env!("CARGO_BIN_EXE_sorter"))
+    let child = common::sorter_command()
         .args(["bus", "sim", "--link"])
         .arg(link)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .expect("start sorter bus sim");
     let sim = Running(Some(child));
-    let t0 = Instant::now();
-    while link.symlink_metadata().is_err() {
-        assert!(t0.elapsed() < Duration::from_secs(10), "bus sim made no link");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::wait_for("bus sim's link", Duration::from_secs(10), || link.symlink_metadata().is_ok());
     sim
 }
 
@@ -265,10 +268,19 @@ fn the_checks_pass_a_fresh_registration_and_run_the_cell_on_the_simulated_arm() 
     });
     assert!(done["objects"].as_array().unwrap().is_empty(), "{done}");
 
-    // A first photo without the board cannot check anything: it is said, and the stored registration is used.
+    // A first photo without the board cannot check anything: nothing moves (exit 2, saying how to go on), unless
+    // the stored registration is trusted explicitly.
     let out = cell.run(port, &cell.hidden, &["--json"]);
-    assert_eq!(report(&out, "hidden")["status"], "done");
-    let note = format!("note: the board is not fully visible (objects on it?), so {ext} could not be checked");
+    let refusal = format!("{ext} cannot be checked against the first photo");
+    exits_2_saying(&out, &refusal, "hidden");
+    exits_2_saying(
+        &out,
+        "clear the board, or run with --register on the empty board, or pass --skip-registration-check",
+        "hidden",
+    );
+    let out = cell.run(port, &cell.hidden, &["--skip-registration-check", "--json"]);
+    assert_eq!(report(&out, "trusted")["status"], "done");
+    let note = format!("note: {ext} not checked against the camera (--skip-registration-check)");
     assert!(stderr(&out).contains(&note), "{}", stderr(&out));
 
     let out = sim.interrupt();
@@ -287,10 +299,9 @@ fn watch_keeps_looking_after_the_board_is_empty_until_ctrl_c() {
     std::fs::write(&scenario, "[[objects]]\ncolor = \"red\"\nboard_mm = [100.0, 40.0]\nappear_after_s = 5.0\n")
         .unwrap();
     let annotate = dir.join("passes");
-    let child = Command::new(env!("CARGO_BIN_EXE_sorter"))
+    let child = common::sorter_command()
         .args(["run", "--watch", "--json", "--scenario", scenario.to_str().unwrap(), "--annotate"])
         .arg(&annotate)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -304,7 +315,8 @@ fn watch_keeps_looking_after_the_board_is_empty_until_ctrl_c() {
     while empty_after < 2 {
         let Some(line) = lines.next() else { break };
         let line = line.unwrap();
-        sorted |= line.contains("-> bin red: sorted");
+        // Let go over its bin (the photo after confirms it sorted: see the report below).
+        sorted |= line.contains("-> bin red: dropped");
         if sorted && line.contains("nothing to pick; looking again") {
             empty_after += 1;
         }

@@ -1,10 +1,9 @@
 //! Perception over a folder of recorded frames: each frame decoded, searched and (optionally) drawn, on every core.
 
-use crate::files;
 use crate::vision::annotate::annotate;
 use crate::vision::detect::{Detector, Frame};
 use crate::vision::photo::load_color;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -30,8 +29,7 @@ pub fn perceive<T: Send + Clone>(
 ) -> Result<Vec<FrameResult<T>>> {
     if let Some(dir) = annotate_dir {
         let inputs: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
-        files::refuse_folder_of_inputs(dir, &inputs)?;
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        crate::files::prepare_output_dir(dir, &inputs)?;
     }
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);

@@ -95,15 +95,6 @@ fn poses(text: &str) -> Result<usize, String> {
     count_in(text, MIN_HANDEYE_POSES as u32, MAX_HANDEYE_POSES as u32).map(|v| v as usize)
 }
 
-/// One of the XM430's baud rates.
-fn baud(text: &str) -> Result<u32, String> {
-    let v: u32 = text.trim().parse().map_err(|_| format!("`{text}` is not a baud rate"))?;
-    match BAUD_RATES.contains(&v) {
-        true => Ok(v),
-        false => Err(format!("{v} is not an XM430 baud rate (one of {BAUD_RATES:?})")),
-    }
-}
-
 /// Vision-guided colour sorting on an OpenManipulator-X.
 #[derive(Parser)]
 #[command(name = "sorter", version, about)]
@@ -274,13 +265,34 @@ pub struct ScanArgs {
     /// Serial port of the bus (e.g. /dev/ttyUSB0, or the path `sorter bus sim` prints).
     #[arg(long)]
     pub port: String,
-    /// Baud rate to ping at: one of the XM430's 9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000
-    /// (default: the config's servos.baud; new servos ship at 57600).
-    #[arg(long, value_parser = baud)]
-    pub baud: Option<u32>,
-    /// Print one JSON document instead of text: port, baud, servos [{id, model, firmware}].
+    /// Baud rate to ping at: an XM430 rate (9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000),
+    /// or `all` for each of them in turn (default: the config's servos.baud; new servos ship at 57600).
+    #[arg(long, value_parser = scan_baud)]
+    pub baud: Option<ScanBaud>,
+    /// Print one JSON document instead of text: port, baud, servos [{id, model, firmware}], rounds, replies,
+    /// bad_replies, followed_up, unsure; with `--baud all`, port, servos (each with its baud) and scans [one such
+    /// document per baud].
     #[arg(long)]
     pub json: bool,
+}
+
+/// The baud rate(s) of `sorter bus scan`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ScanBaud {
+    /// Every XM430 rate, lowest first.
+    All,
+    /// One rate.
+    Rate(u32),
+}
+
+fn scan_baud(text: &str) -> Result<ScanBaud, String> {
+    if text == "all" {
+        return Ok(ScanBaud::All);
+    }
+    match text.parse::<u32>() {
+        Ok(rate) if BAUD_RATES.contains(&rate) => Ok(ScanBaud::Rate(rate)),
+        _ => Err(format!("`{text}` is not an XM430 baud rate (one of {BAUD_RATES:?}) or `all`")),
+    }
 }
 
 /// `sorter bus sim`.
@@ -352,8 +364,13 @@ pub struct RegisterArgs {
     /// Where to write the registration (default: the config's camera.extrinsics).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also write the photo with the board's frame drawn on it (the origin, the x and y axes, every corner
+    /// numbered), to check the origin before measuring the board's pose from it; never over IMAGE itself.
+    #[arg(long, value_name = "OUT.png")]
+    pub annotate: Option<PathBuf>,
     /// Print one JSON document instead of text: camera_from_board (4x4, mm), reprojection_error_px,
-    /// camera_position_robot_mm, reordered, hint_distance_mm, output.
+    /// camera_position_robot_mm, detector, reordered, origin_from, contrast_grey, hint_distance_mm, warning,
+    /// annotated, output.
     #[arg(long)]
     pub json: bool,
 }
@@ -371,6 +388,10 @@ pub struct RunArgs {
     /// With --port: register the camera again from its first photo (of the empty board) and save it.
     #[arg(long)]
     pub register: bool,
+    /// With --port: move without checking the stored registration against the first photo (which needs the whole
+    /// board in view); the arm then goes where the stored registration says, even if the camera was bumped.
+    #[arg(long, conflicts_with = "register")]
+    pub skip_registration_check: bool,
     /// Without --port: the simulated cell's objects (default: scenarios/demo.toml).
     #[arg(long)]
     pub scenario: Option<PathBuf>,

@@ -33,6 +33,18 @@ pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
         }
         Some(port) => HandeyeCell::Hardware { port, camera },
     };
+    if write && matches!(target, HandeyeCell::Simulated(_)) && config.camera.extrinsics.exists() {
+        // The simulated camera's pose must not replace a real cell's registration.
+        return Err(BadArgument::new(
+            "--write",
+            format!(
+                "on the simulated cell it would replace {} with the simulated camera's pose: point \
+                 camera.extrinsics at another file, or measure the real cell with --port",
+                config.camera.extrinsics.display()
+            ),
+        )
+        .into());
+    }
     measure_and_print(config, config_path, target, measure, write, json)
 }
 

@@ -1,4 +1,5 @@
-//! `sorter run`: the sorting cell, simulated in this process (no `--port`) or on the real arm and camera.
+//! `sorter run`: the sorting cell, simulated in this process (no `--port`) or on the real arm and camera. With
+//! `--json` there is a report whatever happens: a run that fails before it begins has one saying why.
 
 use super::args::{self, RunArgs};
 use super::open::{connect, open_camera};
@@ -8,98 +9,160 @@ use anyhow::{Context, Result};
 use sorter::cell;
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
+use sorter::cell::startup::Registration;
 use sorter::config::Config;
 use sorter::files;
-use sorter::handeye;
+use sorter::handeye::{self, HandEye};
 use sorter::sim::scenario::Scenario;
-use sorter::sim::session::{self, Measure};
+use sorter::sim::session::{self, Measure, SimReport};
 use sorter::vision::detect::Detector;
 use sorter::vision::localize::Localizer;
-use sorter::vision::photo;
 use sorter::vision::storage;
 use std::path::{Path, PathBuf};
 
 /// The simulated cell's objects when no --scenario is given.
 const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
-/// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags.
+/// What a run reports: the controller's account, and on the simulated cell the simulator's beside it; on the real
+/// cell the board's pose as measured first (`--handeye`).
+enum Report {
+    Simulated(Box<SimReport>),
+    Real(Box<RunReport>, Option<Box<HandEye>>),
+}
+
+/// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
+/// report is printed as JSON or as a summary; with `--json`, a run that failed before it began prints a report of
+/// the failure. The exit status is the run's.
 pub fn run(config: &Config, a: RunArgs) -> Result<()> {
-    let RunArgs { port, camera, register, scenario, faults, watch, handeye, annotate, json } = a;
+    let json = a.json;
+    let (report, result) = match start(config, a) {
+        Ok((report, result)) => (Some(report), result),
+        Err(e) => (None, Err(e)),
+    };
+    match (report, &result) {
+        (Some(Report::Simulated(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
+        (Some(Report::Real(r, measured)), _) if json => {
+            let mut v = serde_json::to_value(&r)?;
+            if let Some(m) = &measured {
+                v["handeye"] = serde_json::to_value(m)?;
+            }
+            print_json(v)?;
+        }
+        (None, Err(e)) if json => print_json(serde_json::to_value(RunReport::failed(e))?)?,
+        (Some(Report::Simulated(r)), _) => print_simulated(&r),
+        (Some(Report::Real(r, _)), _) => print_summary(&r),
+        (None, _) => {}
+    }
+    result
+}
+
+/// Checks the arguments and runs the cell they ask for: its report and how it ended, or an error before there was
+/// anything to report.
+fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
+    let RunArgs {
+        port,
+        camera,
+        register,
+        skip_registration_check,
+        scenario,
+        faults,
+        watch,
+        handeye,
+        annotate,
+        json: _,
+    } = a;
     let options = RunOptions { watch, annotate };
     let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
     match port {
         None => {
-            if camera.is_some() || register {
-                return Err(BadArgument::new("--camera, --register", "need --port (a real arm)").into());
+            if camera.is_some() || register || skip_registration_check {
+                return Err(BadArgument::new(
+                    "--camera, --register, --skip-registration-check",
+                    "need --port (a real arm)",
+                )
+                .into());
             }
-            simulated(config, scenario, faults.as_deref(), &options, measure, json)
+            let (report, result) = simulated(config, scenario, faults.as_deref(), &options, measure)?;
+            Ok((Report::Simulated(Box::new(report)), result))
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
                 return Err(BadArgument::new("--scenario, --faults", "are for the simulated cell (no --port)").into());
             }
-            hardware(config, &port, camera, register, &options, measure, json)
+            let registration = match (register, skip_registration_check) {
+                (true, _) => Registration::Register,
+                (false, true) => Registration::Trust,
+                (false, false) => Registration::Check,
+            };
+            let (report, measured, result) = hardware(config, &port, camera, registration, &options, measure)?;
+            Ok((Report::Real(Box::new(report), measured.map(Box::new)), result))
         }
     }
 }
 
-/// The simulated cell, end to end: its report, and the simulator's truth.
+/// Every folder the run writes into, checked before anything moves; `input` is where its photos come from.
+fn check_outputs(options: &RunOptions, input: Option<&Path>) -> Result<()> {
+    if let Some(dir) = &options.annotate {
+        files::prepare_output_dir(dir, &input.into_iter().collect::<Vec<_>>())
+            .map_err(|e| BadArgument::new("--annotate", e.to_string()))?;
+    }
+    Ok(())
+}
+
+/// The simulated cell, end to end (with `measure`, the board's pose measured first): its report with the
+/// simulator's truth, and how it ended.
 fn simulated(
     config: &Config,
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
     measure: Option<Measure>,
-    json: bool,
-) -> Result<()> {
+) -> Result<(SimReport, Result<()>)> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
     let scenario = Scenario::load(&path, config)?;
     let faults = args::faults(config, faults)?;
+    check_outputs(options, None)?;
     eprintln!(
         "sorter: running the simulated cell ({} objects from {}): simulated servos on a pseudo-terminal, rendered camera",
         scenario.objects.len(),
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    let (report, result) = session::run(config, &scenario, faults, options, measure, &STOP, &mut log)?;
-    if json {
-        print_json(serde_json::to_value(&report)?)?;
-    } else {
-        print_summary(&report.run);
-        let binned = report.world.objects.iter().filter(|o| o.final_place == format!("bin:{}", o.expected_bin)).count();
-        println!(
-            "simulator: {binned} of {} objects in their bins, {} monitor violation(s); calibration from rendered photos ({})",
-            report.world.objects.len(),
-            report.violations,
-            report.calibration.display()
-        );
-        for o in report.world.objects.iter().filter(|o| o.final_place != format!("bin:{}", o.expected_bin)) {
-            println!("  object {} ({} {}) ended on {}", o.id, o.color, o.kind, o.final_place);
-        }
-    }
-    result
+    session::run(config, &scenario, faults, options, measure, &STOP, &mut log)
 }
 
-/// The cell on a real arm and camera, after the start-up checks; with `measure`, the board's pose measured first.
+/// The simulated cell's summary: the controller's, then the simulator's truth.
+fn print_simulated(report: &SimReport) {
+    print_summary(&report.run);
+    let in_bin = |o: &&sorter::sim::world::WorldObject| o.final_place == format!("bin:{}", o.expected_bin);
+    let binned = report.world.objects.iter().filter(in_bin).count();
+    println!(
+        "simulator: {binned} of {} objects in their bins, {} monitor violation(s); calibration from rendered photos ({})",
+        report.world.objects.len(),
+        report.violations,
+        report.calibration.display()
+    );
+    for o in report.world.objects.iter().filter(|o| !in_bin(o)) {
+        println!("  object {} ({} {}) ended on {}", o.id, o.color, o.kind, o.final_place);
+    }
+}
+
+/// The cell on a real arm and camera, after the start-up checks (which move nothing); with `measure`, the board's
+/// pose measured first. Its report, the measurement, and how it ended.
 fn hardware(
     config: &Config,
     port: &str,
     camera: Option<String>,
-    register: bool,
+    registration: Registration,
     options: &RunOptions,
     measure: Option<Measure>,
-    json: bool,
-) -> Result<()> {
-    // A folder of recorded frames is an input: the annotated photos go elsewhere.
-    let source = Path::new(camera.as_deref().unwrap_or(&config.camera.source));
-    if let (Some(dir), true) = (&options.annotate, source.is_dir()) {
-        let frames = photo::image_files(source)?;
-        files::refuse_folder_of_inputs(dir, &frames.iter().map(PathBuf::as_path).collect::<Vec<_>>())?;
-    }
+) -> Result<(RunReport, Option<HandEye>, Result<()>)> {
+    let source = camera.unwrap_or_else(|| config.camera.source.clone());
+    check_outputs(options, Some(Path::new(&source)).filter(|p| p.is_dir()))?;
     let mut arm = connect(config, port)?;
-    let (mut camera, calib) = open_camera(config, camera)?;
+    let (mut camera, calib) = open_camera(config, Some(source))?;
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
-    cell::startup::check_registration(config, &calib, &first, register, &mut |l| eprintln!("{l}"))?;
+    cell::startup::check_registration(config, &calib, &first, registration, &mut |l| eprintln!("{l}"))?;
     let mut config = config.clone();
     let mut localizer = storage::load_localizer(&config, &config.camera.calibration, &config.camera.extrinsics)?;
     let mut measured = None;
@@ -118,32 +181,42 @@ fn hardware(
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
     let (report, result) = cell.run(camera.as_mut(), options);
-    if json {
-        let mut v = serde_json::to_value(&report)?;
-        if let Some(m) = &measured {
-            v["handeye"] = serde_json::to_value(m)?;
-        }
-        print_json(v)?;
-    } else {
-        print_summary(&report);
-    }
-    result
+    Ok((report, measured, result))
 }
 
-/// The run report's text summary: the counts, where the time went, and each object that was not sorted.
+/// The run report's text summary: how it ended, the counts, where the time went, and each object that was not
+/// sorted and each region the last photo showed, with why.
 fn print_summary(report: &RunReport) {
     let count = |o: Outcome| report.objects.iter().filter(|x| x.outcome == o).count();
     let status = match &report.status {
         RunStatus::Done => "done".to_string(),
+        RunStatus::NotCleared => "stopped, the board is not clear".to_string(),
         RunStatus::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
         RunStatus::Failed(e) => format!("stopped: {e}"),
     };
-    println!(
-        "{status}: {} sorted, {} skipped, {} missed, {} left on the board, in {:.1} s over {} photos ({:.1} per minute)",
+    let mut counts = format!(
+        "{} sorted, {} skipped, {} missed",
         count(Outcome::Sorted),
         count(Outcome::Skipped),
-        count(Outcome::Missed),
-        count(Outcome::OnBoard),
+        count(Outcome::Missed)
+    );
+    for (outcome, what) in [
+        (Outcome::Dropped, "dropped but not confirmed"),
+        (Outcome::Carried, "carried along"),
+        (Outcome::Held, "in the gripper"),
+        (Outcome::Gone, "gone"),
+    ] {
+        if count(outcome.clone()) > 0 {
+            counts += &format!(", {} {what}", count(outcome));
+        }
+    }
+    let left = match report.left.as_ref().map(|l| (l.objects.len(), l.regions.len())) {
+        None => "no photo taken".to_string(),
+        Some((n, 0)) => format!("{n} left on the board"),
+        Some((n, m)) => format!("{n} object(s) and {m} region(s) not taken for objects left on the board"),
+    };
+    println!(
+        "{status}: {counts}, {left}, in {:.1} s over {} photos ({:.1} per minute)",
         report.elapsed_s,
         report.passes.len(),
         report.sorted_per_min
@@ -153,7 +226,15 @@ fn print_summary(report: &RunReport) {
         "time: motion {:.1} s, gripper {:.1} s, photos {:.1} s, parking {:.1} s, planning {:.3} s, waiting {:.1} s",
         t.motion, t.gripper, t.photos, t.parking, t.planning, t.waiting
     );
-    for o in report.objects.iter().filter(|o| o.reason.is_some()) {
-        println!("  {} {} at ({}): {}", o.color, o.kind, fmt3(&o.robot_mm), o.reason.as_deref().unwrap_or(""));
+    for o in report.objects.iter().filter(|o| o.outcome != Outcome::Sorted) {
+        let why = o.reason.clone().unwrap_or_else(|| "on the board, not yet tried".into());
+        println!("  {} {} at ({}): {why}", o.color, o.kind, fmt3(&o.robot_mm));
+    }
+    for r in report.left.iter().flat_map(|l| &l.regions) {
+        let at = match (r.robot_mm, r.reach_mm) {
+            (Some(p), Some(reach)) => format!("at ({}), reaching {reach:.0} mm from there", fmt3(&p)),
+            _ => format!("at pixel ({:.0}, {:.0})", r.pixel[0], r.pixel[1]),
+        };
+        println!("  a region {at}, not taken for objects: {}", r.reason);
     }
 }

@@ -7,6 +7,7 @@ pub mod calibration;
 pub mod color;
 pub mod detect;
 pub mod localize;
+pub mod origin;
 pub mod photo;
 pub mod registration;
 pub mod storage;
@@ -37,6 +38,11 @@ pub enum VisionError {
     TooFewViews { used: usize, needed: usize, rejected: Vec<String> },
     /// Every pose the board's corners allow puts the camera somewhere it cannot be.
     PoseRefused { reasons: Vec<String> },
+    /// The board's origin corner cannot be told from this photo (why, and what was seen).
+    NoOrigin(String),
+    /// A symmetric board's two candidate origins put the camera about as near `camera.position_hint_mm`: the hint
+    /// cannot choose between them.
+    AmbiguousOrigin { pattern: String, cameras_mm: [[f64; 3]; 2], distances_mm: [f64; 2], margin_mm: f64 },
     /// The registered camera is far from where the config says it roughly is.
     FarFromHint { distance_mm: f64, camera_mm: [f64; 3], limit_mm: f64 },
     /// A pixel the lens model cannot turn into a ray.
@@ -75,6 +81,18 @@ impl fmt::Display for VisionError {
             ),
             VisionError::PoseRefused { reasons } => {
                 write!(f, "the board's pose puts the {}: refusing it", reasons.join(" or "))
+            }
+            VisionError::NoOrigin(why) => f.write_str(why),
+            VisionError::AmbiguousOrigin { pattern, cameras_mm: [a, b], distances_mm: [da, db], margin_mm } => {
+                write!(
+                    f,
+                    "the {pattern} board looks the same turned about its centre, and camera.position_hint_mm cannot \
+                     choose its origin: its readings put the camera at ({:.0}, {:.0}, {:.0}) and ({:.0}, {:.0}, \
+                     {:.0}) mm, {da:.0} and {db:.0} mm from the hint (one must be nearer by {margin_mm:.0} mm). Set \
+                     the hint nearer where the camera is (with the camera off the board's centre line), or use a \
+                     board with one count odd and the other even, whose squares give its origin",
+                    a[0], a[1], a[2], b[0], b[1], b[2]
+                )
             }
             VisionError::FarFromHint { distance_mm, camera_mm: [x, y, z], limit_mm } => write!(
                 f,
