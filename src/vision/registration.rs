@@ -236,6 +236,14 @@ pub fn register_corners(
     solutions.sort_by(|a, b| distance(&a.camera_in_robot).total_cmp(&distance(&b.camera_in_robot)));
     if let [first, second, ..] = solutions.as_slice() {
         let (first, second) = (first.camera_in_robot, second.camera_in_robot);
+        if distance(&first) > MAX_HINT_DISTANCE_MM {
+            // Neither reading is anywhere near the hint: the calibration, the board's pose or the hint is wrong.
+            return Err(VisionError::FarFromHint {
+                distance_mm: distance(&first),
+                camera_mm: [first.x, first.y, first.z],
+                limit_mm: MAX_HINT_DISTANCE_MM,
+            });
+        }
         if distance(&second) - distance(&first) < HINT_MARGIN_MM {
             return Err(VisionError::AmbiguousOrigin {
                 pattern: pattern.to_string(),
