@@ -675,7 +675,7 @@ fn detect(
         storage::write_png(out, &annotate::annotate(&bgr, &frame, detector.colors())?)?;
     }
     if let Some(dir) = &tools.masks {
-        let (_, masks) = detector.masks(&bgr)?;
+        let masks = detector.masks(&bgr)?.masks;
         let size = opencv::prelude::MatTraitConst::size(&bgr)?;
         for (k, c) in config.colors.iter().enumerate() {
             let mask = color::full_mask(&masks, k, size.width, size.height)?;
@@ -683,7 +683,10 @@ fn detect(
         }
     }
     let spread = match tools.hsv.as_deref() {
-        Some(&[x, y, w, h]) => Some(color::hsv_spread(&bgr, opencv::core::Rect::new(x, y, w, h))?),
+        Some(&[x, y, w, h]) => {
+            let map = frame.white_balance.as_ref().and_then(|wb| wb.map());
+            Some(color::hsv_spread(&bgr, opencv::core::Rect::new(x, y, w, h), map.as_ref())?)
+        }
         _ => None,
     };
     if json {

@@ -1,5 +1,6 @@
 //! Colour masks from the config's HSV ranges, and the HSV spread of a region to help set those ranges.
 
+use super::white_balance::ChannelMap;
 use crate::config::ColorConfig;
 use anyhow::Result;
 use opencv::core::{self, Mat, Rect, Scalar};
@@ -104,25 +105,20 @@ pub struct Masks {
     pub any: Mat,
 }
 
-/// The masks of `bgr` inside `roi`, keeping only pixels where `region` (ROI-sized, if given) is set.
-pub fn masks(bgr: &Mat, classifier: &Classifier, roi: Rect, region: Option<&Mat>) -> Result<Masks> {
+/// The masks of `bgr` inside `roi`, keeping only pixels where `region` (ROI-sized, if given) is set; with `map`,
+/// each pixel is first brought to the reference's light (three table look-ups in the same pass).
+pub fn masks(
+    bgr: &Mat,
+    classifier: &Classifier,
+    roi: Rect,
+    region: Option<&Mat>,
+    map: Option<&ChannelMap>,
+) -> Result<Masks> {
     let mut labels = Mat::zeros(roi.height, roi.width, core::CV_8U)?.to_mat()?;
     let mut union = Mat::zeros(roi.height, roi.width, core::CV_8U)?.to_mat()?;
-    let (x0, w) = (roi.x as usize, roi.width as usize);
-    for y in 0..roi.height {
-        let src = &bgr.at_row::<core::Vec3b>(roi.y + y)?[x0..x0 + w];
-        let keep = match region {
-            Some(m) => Some(m.at_row::<u8>(y)?),
-            None => None,
-        };
-        let out = labels.at_row_mut::<u8>(y)?;
-        let set = union.at_row_mut::<u8>(y)?;
-        for (x, px) in src.iter().enumerate() {
-            if keep.is_none_or(|k| k[x] != 0) {
-                out[x] = classifier.classify(px.0);
-                set[x] = if out[x] != 0 { 255 } else { 0 };
-            }
-        }
+    match map {
+        None => label(bgr, classifier, roi, region, &mut labels, &mut union, |px| px)?,
+        Some(m) => label(bgr, classifier, roi, region, &mut labels, &mut union, |px| m.apply(px))?,
     }
     let kernel =
         imgproc::get_structuring_element(imgproc::MORPH_ELLIPSE, core::Size::new(3, 3), core::Point::new(-1, -1))?;
@@ -142,6 +138,36 @@ pub fn masks(bgr: &Mat, classifier: &Classifier, roi: Rect, region: Option<&Mat>
     let mut any = Mat::default();
     imgproc::morphology_ex(&opened, &mut any, imgproc::MORPH_CLOSE, &kernel, anchor, 1, core::BORDER_CONSTANT, border)?;
     Ok(Masks { roi, labels, any })
+}
+
+/// Classifies the pixels of `roi` (where `region` is set) after `light` into `labels`, and marks `union` where any
+/// colour holds. Generic over `light` so that the uncorrected pass stays as fast as it was.
+fn label(
+    bgr: &Mat,
+    classifier: &Classifier,
+    roi: Rect,
+    region: Option<&Mat>,
+    labels: &mut Mat,
+    union: &mut Mat,
+    light: impl Fn([u8; 3]) -> [u8; 3],
+) -> Result<()> {
+    let (x0, w) = (roi.x as usize, roi.width as usize);
+    for y in 0..roi.height {
+        let src = &bgr.at_row::<core::Vec3b>(roi.y + y)?[x0..x0 + w];
+        let keep = match region {
+            Some(m) => Some(m.at_row::<u8>(y)?),
+            None => None,
+        };
+        let out = labels.at_row_mut::<u8>(y)?;
+        let set = union.at_row_mut::<u8>(y)?;
+        for (x, px) in src.iter().enumerate() {
+            if keep.is_none_or(|k| k[x] != 0) {
+                out[x] = classifier.classify(light(px.0));
+                set[x] = if out[x] != 0 { 255 } else { 0 };
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The full-photo mask (255 where set) of colour `index`, for writing out while tuning ranges.
@@ -180,8 +206,8 @@ impl HsvSpread {
     }
 }
 
-/// The HSV spread of `rect` in `bgr`.
-pub fn hsv_spread(bgr: &Mat, rect: Rect) -> Result<HsvSpread> {
+/// The HSV spread of `rect` in `bgr`, brought to the reference's light by `map` if given.
+pub fn hsv_spread(bgr: &Mat, rect: Rect, map: Option<&ChannelMap>) -> Result<HsvSpread> {
     let size = bgr.size()?;
     let inside = rect.x >= 0 && rect.y >= 0 && rect.width > 0 && rect.height > 0;
     let (right, bottom) = (i64::from(rect.x) + i64::from(rect.width), i64::from(rect.y) + i64::from(rect.height));
@@ -196,7 +222,7 @@ pub fn hsv_spread(bgr: &Mat, rect: Rect) -> Result<HsvSpread> {
     let (mut hs, mut ss, mut vs) = (Vec::new(), Vec::new(), Vec::new());
     for y in rect.y..rect.y + rect.height {
         for px in &bgr.at_row::<core::Vec3b>(y)?[rect.x as usize..(rect.x + rect.width) as usize] {
-            let px = px.0;
+            let px = map.map_or(px.0, |m| m.apply(px.0));
             let (s, v) = table.sv(px);
             hs.push(table.h(px));
             ss.push(s);

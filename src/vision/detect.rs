@@ -5,6 +5,7 @@
 use super::board::{Pattern, PRINTED_BORDER_SQUARES};
 use super::color::{self, Classifier, Masks};
 use super::localize::Localizer;
+use super::white_balance::{BoardLight, BoardSampler, WhiteBalance};
 use crate::config::{ColorConfig, Config};
 use anyhow::Result;
 use nalgebra::{Point2, Point3, Vector2};
@@ -81,6 +82,16 @@ pub struct Frame {
     pub rejected: Vec<Rejected>,
     /// The part of the photo searched (the board with a margin), px; empty when the whole photo was searched.
     pub region_px: Vec<Point2<f64>>,
+    /// How the photo's colours were brought to the registration's light (None: the board was not measured, for
+    /// want of a registered camera or of the board in view).
+    pub white_balance: Option<WhiteBalance>,
+}
+
+/// What a photo is searched in: the board's region, the colour masks, and the white balance they were made with.
+pub struct Search {
+    pub region_px: Vec<Point2<f64>>,
+    pub masks: Masks,
+    pub white_balance: Option<WhiteBalance>,
 }
 
 /// The detector of a cell: its colours, its ball size, and the camera if calibrated and registered.
@@ -95,6 +106,10 @@ pub struct Detector {
     board_mm: Option<(Point2<f64>, Point2<f64>)>,
     /// Per colour (config order) the height of its objects that are not balls (mm).
     object_heights_mm: Vec<f64>,
+    /// Where the board's squares are in the photo, to measure its light (with a localizer).
+    board_sampler: Option<BoardSampler>,
+    /// The board's light in the registration photo; None: photos are used as they are.
+    reference: Option<BoardLight>,
 }
 
 /// Circles this much smaller or larger than a ball of the configured radius looks at the region's centroid are
@@ -138,7 +153,34 @@ impl Detector {
             fallback_radius_px: (f64::from(config.objects.min_radius_px), f64::from(config.objects.max_radius_px)),
             board_mm,
             object_heights_mm: config.colors.iter().map(|c| config.object_height_mm(&c.name)).collect(),
+            board_sampler: localizer.map(|l| {
+                let [cols, rows] = config.board.inner_corners;
+                let pattern = Pattern { cols, rows, square_mm: config.board.square_mm };
+                let camera_from_board = l.camera.camera_from_world * config.robot_from_board();
+                BoardSampler::new(&l.camera.intrinsics, &camera_from_board, &pattern)
+            }),
+            reference: None,
         }
+    }
+
+    /// The same detector, bringing every photo to the board's light in the registration photo (`reference`, as
+    /// stored with the registration; None: photos are used as they are).
+    pub fn with_reference(self, reference: Option<BoardLight>) -> Detector {
+        Detector { reference, ..self }
+    }
+
+    /// How a photo's colours are brought to the registration's light: the board measured in it against the
+    /// reference; None without a registered camera or with too little of the board in view.
+    pub fn white_balance(&self, bgr: &Mat) -> Result<Option<WhiteBalance>> {
+        let Some(sampler) = &self.board_sampler else { return Ok(None) };
+        Ok(sampler.measure(bgr)?.map(|m| WhiteBalance::new(&m, self.reference.as_ref())))
+    }
+
+    /// The board's light in a photo (a reference, when the photo is the registration's); None as for
+    /// [`Detector::white_balance`].
+    pub fn board_light(&self, bgr: &Mat) -> Result<Option<BoardLight>> {
+        let Some(sampler) = &self.board_sampler else { return Ok(None) };
+        Ok(sampler.measure(bgr)?.map(|m| m.light))
     }
 
     /// An object's width (mm) across the horizontal unit `direction` (the gripper's closing direction), from its
@@ -160,8 +202,8 @@ impl Detector {
         &self.colors
     }
 
-    /// The search region and the masks of a photo.
-    pub fn masks(&self, bgr: &Mat) -> Result<(Vec<Point2<f64>>, Masks)> {
+    /// The search region, the white balance and the masks of a photo.
+    pub fn masks(&self, bgr: &Mat) -> Result<Search> {
         let size = bgr.size()?;
         if bgr.typ() != core::CV_8UC3 {
             return Err(crate::InputError("the photo is not an 8-bit colour image".into()).into());
@@ -177,8 +219,11 @@ impl Detector {
                 .into());
             }
         }
+        let white_balance = self.white_balance(bgr)?;
+        let map = white_balance.as_ref().and_then(WhiteBalance::map);
         let (Some(loc), Some((lo, hi))) = (self.localizer, self.board_mm) else {
-            return Ok((Vec::new(), color::masks(bgr, &self.classifier, full, None)?));
+            let masks = color::masks(bgr, &self.classifier, full, None, map.as_ref())?;
+            return Ok(Search { region_px: Vec::new(), masks, white_balance });
         };
         let tallest = self.object_heights_mm.iter().copied().fold(2.0 * loc.ball_radius_mm, f64::max);
         let region = loc.region_px(lo, hi, &[0.0, tallest]);
@@ -196,12 +241,13 @@ impl Detector {
         let poly: Vector<Point> =
             region.iter().map(|p| Point::new((p.x - f64::from(x0)) as i32, (p.y - f64::from(y0)) as i32)).collect();
         imgproc::fill_convex_poly(&mut mask, &poly, Scalar::all(255.0), imgproc::LINE_8, 0)?;
-        Ok((region, color::masks(bgr, &self.classifier, roi, Some(&mask))?))
+        let masks = color::masks(bgr, &self.classifier, roi, Some(&mask), map.as_ref())?;
+        Ok(Search { region_px: region, masks, white_balance })
     }
 
     /// Every object of a configured colour in a BGR photo.
     pub fn detect(&self, bgr: &Mat) -> Result<Frame> {
-        let (region_px, masks) = self.masks(bgr)?;
+        let Search { region_px, masks, white_balance } = self.masks(bgr)?;
         let mut contours = Vector::<Vector<Point>>::new();
         imgproc::find_contours(
             &masks.any,
@@ -211,7 +257,7 @@ impl Detector {
             Point::new(0, 0),
         )?;
         let offset = Vector2::new(f64::from(masks.roi.x), f64::from(masks.roi.y));
-        let mut frame = Frame { region_px, ..Frame::default() };
+        let mut frame = Frame { region_px, white_balance, ..Frame::default() };
         for contour in &contours {
             self.region(&masks, &contour, offset, &mut frame)?;
         }

@@ -1,5 +1,5 @@
 //! Perception: the checkerboard in photos, camera calibration, camera-to-board registration, and the calibration
-//! files; colour masks, object detection and localization in the robot frame.
+//! files; colour masks, object detection and localization in the robot frame; the board as the white reference.
 
 pub mod annotate;
 pub mod board;
@@ -9,3 +9,4 @@ pub mod detect;
 pub mod localize;
 pub mod registration;
 pub mod storage;
+pub mod white_balance;

@@ -2,6 +2,7 @@
 //! frame only the screen tiles that moving things (objects, their contact shadows, the arm) can touch.
 
 use super::geometry::{cup_wall, Hit, Solid};
+use super::illuminant::{Illuminant, ToneTables};
 use super::raster::{par_bands, par_rows, sample_rays, Dir, Image, Noise, SAMPLES};
 use super::scene::{arm_solids, illumination, table_albedo, ArmState, Bin, Board, Light, Object, BIN_ALBEDO};
 use super::NOISE_SIGMA;
@@ -121,6 +122,8 @@ pub struct CellRenderer {
     background: Vec<[f32; 3]>,
     /// Threads a frame is rendered on.
     threads: usize,
+    /// The light's colour and the exposure, when not neutral.
+    tone: Option<ToneTables>,
 }
 
 impl CellRenderer {
@@ -147,6 +150,7 @@ impl CellRenderer {
             rays,
             scene,
             threads: 2,
+            tone: None,
         };
         let mut samples: Vec<(f32, [f32; 3])> = vec![(0.0, [0.0; 3]); renderer.rays.len()];
         par_rows(&mut samples, w * SAMPLES, |y, row| {
@@ -165,6 +169,17 @@ impl CellRenderer {
     pub fn with_threads(mut self, threads: usize) -> CellRenderer {
         self.threads = threads.max(1);
         self
+    }
+
+    /// Renders frames under `illuminant` (a colour temperature, tint and exposure; neutral changes nothing).
+    pub fn with_illuminant(mut self, illuminant: Illuminant) -> CellRenderer {
+        self.set_illuminant(illuminant);
+        self
+    }
+
+    /// Renders the next frames under `illuminant`.
+    pub fn set_illuminant(&mut self, illuminant: Illuminant) {
+        self.tone = (!illuminant.is_neutral()).then(|| ToneTables::new(&illuminant));
     }
 
     /// The camera this renderer draws for.
@@ -217,6 +232,7 @@ impl CellRenderer {
                 }
                 let rgb =
                     if !members.is_empty() { self.dynamic_pixel(pixel, &members) } else { self.background[pixel] };
+                let rgb = self.tone.as_ref().map_or(rgb, |t| t.apply(rgb));
                 self.noise.write_bgr(&mut rng, rgb, out);
             }
         });

@@ -5,7 +5,8 @@
 //! is what lets calibration and registration tests recover the camera they were rendered with. Scenes are in the
 //! robot frame (mm, z up, table at z = 0). Shading is Lambert plus ambient under one light with a smooth spatial
 //! gradient, soft contact shadows under objects, four rotated-grid subsamples per pixel and Gaussian sensor noise,
-//! deterministic for a seed.
+//! deterministic for a seed. The light's colour temperature, a fluorescent tint and the exposure can be changed
+//! ([`Illuminant`]), in linear light, as a webcam with fixed settings sees a room's light change.
 //!
 //! Speed: [`CellRenderer`] unprojects the rays and renders the static scene (table, board, bins) once; a frame then
 //! re-renders only the 16 x 16 tiles that the screen-space bounding boxes of moving things (objects with their
@@ -14,11 +15,13 @@
 mod board_view;
 mod cell;
 mod geometry;
+mod illuminant;
 mod raster;
 mod scene;
 
 pub use board_view::{calibration_poses, BoardViewRenderer};
 pub use cell::{default_cell_camera, CellRenderer, CellScene, DEFAULT_CAMERA_EYE_BOARD_MM};
+pub use illuminant::Illuminant;
 pub use raster::Image;
 pub use scene::{ArmState, Bin, Board, Light, NamedColor, Object, Rgb, Shape};
 

@@ -1,0 +1,249 @@
+//! Colours under changed light, on rendered photos: the cell registered once in neutral light (its board's light
+//! stored as the reference), then the light's colour temperature, a fluorescent tint or the exposure changed (in
+//! linear light, as a webcam with fixed settings sees a room's light change). Without the board as white reference
+//! balls are lost; with it they are found with the right colour, and neutral light is classified bit for bit as
+//! without it.
+
+use nalgebra::{Point3, Vector3};
+use opencv::core::Rect;
+use opencv::prelude::*;
+use rand::{Rng, SeedableRng};
+use sorter::config::Config;
+use sorter::kinematics::Joints;
+use sorter::projection::Camera;
+use sorter::sim::photos::{self, Lens};
+use sorter::sim::render::{ArmState, CellRenderer, Illuminant, Object, Shape};
+use sorter::vision::color::{self, Classifier};
+use sorter::vision::detect::{Detector, Frame, Kind};
+use sorter::vision::localize::Localizer;
+use sorter::vision::white_balance::{BoardLight, ChannelMap};
+use std::path::Path;
+
+fn config() -> Config {
+    Config::load(Path::new("config/sorter.toml")).unwrap()
+}
+
+/// `n` balls of the configured colours at random board positions, apart, wholly in view.
+fn layout(config: &Config, camera: &Camera, n: usize, seed: u64) -> Vec<(String, Object)> {
+    let colors: Vec<&str> = config.colors.iter().map(|c| c.name.as_str()).collect();
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+    let rb = config.robot_from_board();
+    let localizer = Localizer { camera: *camera, ball_radius_mm: 10.0 };
+    let mut placed: Vec<(String, Object)> = Vec::new();
+    while placed.len() < n {
+        let (x, y) = (rng.gen_range(-22.0..247.0), rng.gen_range(-22.0..97.0));
+        let at = rb * Point3::new(x, y, 0.0);
+        let px = camera.project_world(&(at + Vector3::z() * 10.0)).unwrap();
+        let r = localizer.expected_radius_px(px).unwrap() + 3.0;
+        let i = &camera.intrinsics;
+        let in_view = px.x > r && px.y > r && px.x < f64::from(i.width) - r && px.y < f64::from(i.height) - r;
+        if in_view && placed.iter().all(|p| (p.1.center_mm.xy() - at.xy()).norm() > 24.0) {
+            let color = colors[placed.len() % colors.len()];
+            let rgb = photos::render_color(color).unwrap().rgb();
+            placed.push((color.to_string(), Object::on_table(Shape::Ball { radius_mm: 10.0 }, rgb, at.x, at.y)));
+        }
+    }
+    placed
+}
+
+/// The cell camera, a renderer of it, the arm parked as the cell parks it, and the detector of config/sorter.toml on
+/// the true camera.
+struct Bench {
+    config: Config,
+    camera: Camera,
+    renderer: CellRenderer,
+    park: ArmState,
+    plain: Detector,
+}
+
+fn bench() -> Bench {
+    let config = config();
+    let camera = photos::cell_camera(&config, Lens::Pinhole);
+    let renderer = CellRenderer::new(camera, photos::cell_scene(&config));
+    let park = ArmState { joints: Joints::from_deg(config.motion.park_deg), gripper_opening_mm: 30.0 };
+    let localizer = Localizer { camera, ball_radius_mm: config.objects.ball_radius_mm };
+    let plain = Detector::new(&config, Some(localizer), true);
+    Bench { config, camera, renderer, park, plain }
+}
+
+impl Bench {
+    /// The board's light in a photo of the empty cell under the renderer's present light: what registering stores.
+    fn registration_reference(&self) -> BoardLight {
+        let empty = self.renderer.render(&[], Some(&self.park), 999).to_mat().unwrap();
+        self.plain.board_light(&empty).unwrap().expect("the board is in view")
+    }
+}
+
+/// Per light: balls, found within 1.5 mm (as balls), of those with the right colour, their worst error (mm), and
+/// detections that are none of the balls.
+#[derive(Default, Debug, Clone, Copy, PartialEq)]
+struct Tally {
+    balls: usize,
+    found: usize,
+    right: usize,
+    worst_mm: f64,
+    false_detections: usize,
+}
+
+impl Tally {
+    fn add(&mut self, frame: &Frame, placed: &[(String, Object)]) {
+        self.balls += placed.len();
+        let mut used = vec![false; frame.detections.len()];
+        for (color, o) in placed {
+            let error = |k: usize| {
+                let d = &frame.detections[k];
+                d.robot_mm.map_or(f64::INFINITY, |p| (p.xy() - o.center_mm.xy()).norm())
+            };
+            let nearest = (0..frame.detections.len())
+                .filter(|&k| frame.detections[k].kind == Kind::Ball)
+                .min_by(|&a, &b| error(a).total_cmp(&error(b)));
+            if let Some(k) = nearest.filter(|&k| error(k) <= 1.5) {
+                used[k] = true;
+                self.found += 1;
+                if &frame.detections[k].color == color {
+                    self.right += 1;
+                    self.worst_mm = self.worst_mm.max(error(k));
+                }
+            }
+        }
+        self.false_detections += used.iter().filter(|u| !**u).count();
+    }
+
+    fn share_right(&self) -> f64 {
+        self.right as f64 / self.balls as f64
+    }
+
+    fn row(&self) -> String {
+        format!(
+            "{}/{} | {}/{} | {:.2} mm | {}",
+            self.found, self.balls, self.right, self.balls, self.worst_mm, self.false_detections
+        )
+    }
+}
+
+/// The lights of the goal: 2700..7500 K, a fluorescent tint, -1.5..+0.5 EV, and a few of them together.
+fn lights() -> Vec<(String, Illuminant)> {
+    let mut v = vec![("neutral (6500 K)".to_string(), Illuminant::NEUTRAL)];
+    for k in [2700.0, 3200.0, 4000.0, 5000.0, 7500.0] {
+        v.push((format!("{k} K"), Illuminant::kelvin(k)));
+    }
+    v.push(("fluorescent (4100 K, +15% green)".into(), Illuminant::fluorescent()));
+    for ev in [-1.5, -1.0, -0.5, 0.5] {
+        v.push((format!("{ev:+} EV"), Illuminant::NEUTRAL.with_exposure_ev(ev)));
+    }
+    v.push(("2700 K, -1 EV".into(), Illuminant::kelvin(2700.0).with_exposure_ev(-1.0)));
+    v.push(("fluorescent, -1.5 EV".into(), Illuminant::fluorescent().with_exposure_ev(-1.5)));
+    v.push(("7500 K, +0.5 EV".into(), Illuminant::kelvin(7500.0).with_exposure_ev(0.5)));
+    v
+}
+
+/// Forty balls in four layouts under every light of the goal, registered once in neutral light: today's detector
+/// (photos used as they are) against the one that takes the board as white reference.
+#[test]
+fn balls_keep_their_colours_under_changed_light() {
+    let mut b = bench();
+    let balanced = b.plain.clone().with_reference(Some(b.registration_reference()));
+    let layouts: Vec<_> = (0..4).map(|s| layout(&b.config, &b.camera, 10, 100 + s)).collect();
+    let mut table =
+        vec!["| light | before: found | right colour | worst | false | after: found | right colour | worst | false |"
+            .to_string()];
+    let mut results = Vec::new();
+    let mut worst_gain_error = [0.0f64; 2];
+    for (name, light) in lights() {
+        b.renderer.set_illuminant(light);
+        let (mut before, mut after) = (Tally::default(), Tally::default());
+        for (k, placed) in layouts.iter().enumerate() {
+            let objects: Vec<Object> = placed.iter().map(|p| p.1).collect();
+            let image = b.renderer.render(&objects, Some(&b.park), k as u64).to_mat().unwrap();
+            before.add(&b.plain.detect(&image).unwrap(), placed);
+            let frame = balanced.detect(&image).unwrap();
+            after.add(&frame, placed);
+            let wb = frame.white_balance.expect("the board is measured");
+            // The gains found undo the light's (where the white is not clipped).
+            // The gains found undo the light's: within 3% from the white squares, 6% from the black ones where the
+            // white is clipped (or nearly).
+            let truth = light.gains_rgb();
+            for (c, channel) in ["red", "green", "blue"].into_iter().enumerate() {
+                let clipped = wb.white_rgb[c] > 0.9 || wb.warnings.iter().any(|w| w.contains(channel));
+                let error = wb.gains_rgb[c] * truth[c] - 1.0;
+                worst_gain_error[usize::from(clipped)] = worst_gain_error[usize::from(clipped)].max(error.abs());
+                let tolerance = if clipped { 0.06 } else { 0.03 };
+                assert!(
+                    error.abs() < tolerance,
+                    "{name}: {channel} gain {} for a light of {}",
+                    wb.gains_rgb[c],
+                    truth[c]
+                );
+            }
+        }
+        table.push(format!("| {name} | {} | {} |", before.row(), after.row()));
+        results.push((name, before, after));
+    }
+    eprintln!("{}", table.join("\n"));
+    eprintln!(
+        "gains against the light's: worst {:.1}% from the white squares, {:.1}% where the white is clipped",
+        100.0 * worst_gain_error[0],
+        100.0 * worst_gain_error[1]
+    );
+    for (name, before, after) in &results {
+        assert!(after.share_right() >= 0.97, "{name}: {after:?}");
+        assert!(after.false_detections <= before.false_detections, "{name}: {after:?} against {before:?}");
+        assert!(after.worst_mm <= 1.5, "{name}: {after:?}");
+    }
+    // The problem is visible without the reference: a warm lamp and a darker room lose balls.
+    for lost in ["2700 K", "-1.5 EV"] {
+        let (_, before, _) = results.iter().find(|r| r.0 == lost).unwrap();
+        assert!(before.share_right() < 0.9, "{lost} should lose balls without the board's reference: {before:?}");
+    }
+}
+
+/// In neutral light the correction is within the noise of the identity and nothing changes, bit for bit: the same
+/// detections, the same rejections. And the identity tables give the same labels as no tables at all.
+#[test]
+fn neutral_light_is_classified_exactly_as_before() {
+    let b = bench();
+    let balanced = b.plain.clone().with_reference(Some(b.registration_reference()));
+    for seed in 0..3 {
+        let placed = layout(&b.config, &b.camera, 10, 200 + seed);
+        let objects: Vec<Object> = placed.iter().map(|p| p.1).collect();
+        let image = b.renderer.render(&objects, Some(&b.park), seed).to_mat().unwrap();
+        let (plain, corrected) = (b.plain.detect(&image).unwrap(), balanced.detect(&image).unwrap());
+        let wb = corrected.white_balance.as_ref().unwrap();
+        assert!(!wb.applied && wb.warnings.is_empty(), "{wb:?}");
+        assert!(wb.gains_rgb.iter().all(|g| (g - 1.0).abs() < 0.02) && wb.exposure_ev.abs() < 0.03, "{wb:?}");
+        assert_eq!(plain.detections, corrected.detections);
+        assert_eq!(plain.rejected, corrected.rejected);
+        let classifier = Classifier::new(&b.config.colors);
+        let whole = Rect::new(0, 0, image.cols(), image.rows());
+        let without = color::masks(&image, &classifier, whole, None, None).unwrap();
+        let identity = color::masks(&image, &classifier, whole, None, Some(&ChannelMap::identity())).unwrap();
+        assert_eq!(without.labels.data_bytes().unwrap(), identity.labels.data_bytes().unwrap());
+        assert_eq!(without.any.data_bytes().unwrap(), identity.any.data_bytes().unwrap());
+    }
+}
+
+/// Light that has moved too far is said so: a white clipped by overexposure, a board too dark to trust; neutral
+/// and the goal's lights in range without clipping say nothing.
+#[test]
+fn light_too_far_gone_is_warned_about() {
+    let mut b = bench();
+    let balanced = b.plain.clone().with_reference(Some(b.registration_reference()));
+    let placed = layout(&b.config, &b.camera, 6, 300);
+    let objects: Vec<Object> = placed.iter().map(|p| p.1).collect();
+    for (light, says) in [
+        (Illuminant::NEUTRAL, None),
+        (Illuminant::kelvin(5000.0).with_exposure_ev(-1.0), None),
+        (Illuminant::NEUTRAL.with_exposure_ev(1.5), Some("clipped in green")),
+        (Illuminant::kelvin(2700.0), Some("clipped in red")),
+        (Illuminant::NEUTRAL.with_exposure_ev(-3.5), Some("too dark in green")),
+        (Illuminant::kelvin(2700.0).with_exposure_ev(-2.0), Some("too dark in blue")),
+    ] {
+        b.renderer.set_illuminant(light);
+        let image = b.renderer.render(&objects, Some(&b.park), 1).to_mat().unwrap();
+        let wb = balanced.white_balance(&image).unwrap().unwrap();
+        match says {
+            None => assert!(wb.warnings.is_empty(), "{light:?}: {:?}", wb.warnings),
+            Some(s) => assert!(wb.warnings.iter().any(|w| w.contains(s)), "{light:?}: {:?}", wb.warnings),
+        }
+    }
+}
