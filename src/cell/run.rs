@@ -15,6 +15,7 @@ use crate::kinematics::Joints;
 use crate::vision::annotate::annotate;
 use crate::vision::detect::{Detection, Detector, Kind};
 use crate::vision::storage::write_png;
+use crate::vision::white_balance::WhiteBalance;
 use anyhow::Result;
 use nalgebra::{Point3, Vector3};
 use serde::Serialize;
@@ -97,6 +98,8 @@ pub struct PassRecord {
     pub color: Option<String>,
     /// The objects tried in this pass (sorted, missed or skipped: see each object).
     pub attempted: Vec<usize>,
+    /// How the photo's colours were brought to the registration's light (None: the board was not measured).
+    pub white_balance: Option<WhiteBalance>,
 }
 
 /// How the run ended.
@@ -274,7 +277,11 @@ impl<T: Transport> Cell<'_, T> {
                 detected: frame.detections.len(),
                 color: None,
                 attempted: Vec::new(),
+                white_balance: frame.white_balance.clone(),
             };
+            for w in frame.white_balance.iter().flat_map(|wb| &wb.warnings) {
+                (self.log)(&format!("pass {pass}: warning: {w}"));
+            }
             // The next colour in the config's order that has something to pick.
             let colors = &self.config.colors;
             let pickable = |o: &ObjectRecord| o.outcome == Outcome::OnBoard && seen.contains(&o.id);

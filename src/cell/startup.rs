@@ -5,6 +5,7 @@ use crate::config::Config;
 use crate::vision::board::Pattern;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
+use crate::vision::white_balance::{board_light_of, reference_warnings};
 use crate::InputError;
 use anyhow::Result;
 use opencv::core::Mat;
@@ -33,9 +34,21 @@ pub fn check_registration(
     let path = &config.camera.extrinsics;
     match (fresh, register) {
         (Ok(reg), true) => {
-            let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px };
+            let board_light = board_light_of(photo, &calib.intrinsics, &reg.camera_from_board, &pattern)?;
+            for w in board_light.iter().flat_map(reference_warnings) {
+                log(&format!("warning: {w}"));
+            }
+            let file = ExtrinsicsFile {
+                camera_from_board: reg.camera_from_board,
+                reprojection_error: reg.rms_px,
+                board_light,
+            };
             storage::save_extrinsics(path, &file)?;
-            log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
+            log(&format!(
+                "registered the camera again ({:.2} px) with the board's light as the white reference; wrote {}",
+                reg.rms_px,
+                path.display()
+            ));
             Ok(())
         }
         (Err(e), true) => Err(e.context("--register: the first photo must show the whole, empty board")),

@@ -7,16 +7,16 @@ use anyhow::{Context, Result};
 use serde_json::json;
 use sorter::config::Config;
 use sorter::vision::board;
-use sorter::vision::detect::{Detection, Detector};
+use sorter::vision::detect::Detection;
 use sorter::vision::storage;
+use sorter::vision::white_balance::{Reference, WhiteBalance};
 use sorter::vision::{annotate, color};
 
 /// Detects the objects in `image` and prints them, with the drawings and HSV figures asked for.
 pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
     let DetectArgs { image, files, no_board, annotate, masks, hsv, json } = a;
-    let localizer = open::localizer(config, files)?;
+    let detector = open::detector(config, files, !no_board)?;
     let bgr = board::load_color(&image)?;
-    let detector = Detector::new(config, localizer, !no_board);
     let frame = detector.detect(&bgr).with_context(|| format!("detecting in {}", image.display()))?;
     if let Some(out) = &annotate {
         storage::write_png(out, &annotate::annotate(&bgr, &frame, detector.colors())?)?;
@@ -41,6 +41,7 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
             "image": image,
             "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
             "rejected": frame.rejected.iter().map(|r| json!({"pixel": [r.pixel.x, r.pixel.y], "reason": r.reason})).collect::<Vec<_>>(),
+            "white_balance": frame.white_balance,
         });
         if let Some(s) = &spread {
             doc["hsv"] = json!({"pixels": s.pixels, "h": s.h, "s": s.s, "v": s.v, "suggested": s.suggested_ranges()});
@@ -57,6 +58,9 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
     for r in &frame.rejected {
         eprintln!("  ignored at pixel ({:.0}, {:.0}): {}", r.pixel.x, r.pixel.y, r.reason);
     }
+    if let Some(wb) = &frame.white_balance {
+        print_white_balance(wb);
+    }
     println!("{} object(s) in {}", frame.detections.len(), image.display());
     if let Some(s) = &spread {
         println!(
@@ -72,4 +76,21 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
         println!("wrote the masks into {}", dir.display());
     }
     Ok(())
+}
+
+/// The white balance of a photo in words: the light against the registration's, and why colours may not be trusted.
+pub fn print_white_balance(wb: &WhiteBalance) {
+    let [r, g, b] = wb.gains_rgb;
+    let against = match wb.reference {
+        Reference::Stored => "the registration photo's",
+        Reference::Neutral => "no reference: used as it is",
+    };
+    let applied = if wb.applied { "" } else { ", within the noise: not corrected" };
+    println!(
+        "light: exposure {:+.2} EV, gains R {r:.2} G {g:.2} B {b:.2} (against {against}{applied})",
+        wb.exposure_ev
+    );
+    for w in &wb.warnings {
+        eprintln!("warning: {w}");
+    }
 }

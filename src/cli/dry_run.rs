@@ -9,13 +9,12 @@ use sorter::cell::plan::Planner;
 use sorter::cell::{dry_run, perception};
 use sorter::config::Config;
 use sorter::vision::board;
-use sorter::vision::detect::{Detection, Detector, Frame};
+use sorter::vision::detect::{Detection, Frame};
 
 /// Perceives and plans every frame in `--images` and prints each frame's picks or why they would be skipped.
 pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRunArgs) -> Result<()> {
-    let localizer = open::localizer(config, files)?;
+    let detector = open::detector(config, files, true)?;
     let files = board::image_files(&images)?;
-    let detector = Detector::new(config, localizer, true);
     let planner = Planner::new(config);
     let n = files.len();
     let show = |k: usize| progress("perceiving and planning", k - 1, n, &images);
@@ -28,6 +27,7 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
                 Ok((frame, passes)) => json!({
                     "file": f.file,
                     "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
+                    "white_balance": frame.white_balance,
                     "passes": passes,
                 }),
                 Err(e) => json!({"file": f.file, "error": e}),

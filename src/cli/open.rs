@@ -1,10 +1,10 @@
-//! What several commands open from their flags: the arm on a serial port, the camera's localizer from its files.
+//! What several commands open from their flags: the arm on a serial port, the camera's detector from its files.
 
 use super::args::LocalizerArgs;
 use anyhow::{Context, Result};
 use sorter::arm::{self, Arm, ArmSpec};
 use sorter::config::Config;
-use sorter::vision::localize::Localizer;
+use sorter::vision::detect::Detector;
 use sorter::vision::storage;
 
 /// Connects to the arm on `port`, warning about a slow FTDI latency timer.
@@ -17,8 +17,10 @@ pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> 
     Arm::connect(link, spec).with_context(|| format!("connecting to the arm on {port}"))
 }
 
-/// The localizer from the given calibration files, or the config's if both exist; None (pixels only) otherwise.
-pub fn localizer(config: &Config, files: LocalizerArgs) -> Result<Option<Localizer>> {
+/// The detector of the given calibration files, or the config's if both exist: robot-frame positions, and photos
+/// brought to the registration's light (said when the registration has no white reference). Without the files,
+/// positions are in pixels only. `board` limits the search to the board.
+pub fn detector(config: &Config, files: LocalizerArgs, board: bool) -> Result<Detector> {
     let given = files.calib.is_some() || files.extrinsics.is_some();
     let calib = files.calib.unwrap_or_else(|| config.camera.calibration.clone());
     let extrinsics = files.extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
@@ -29,7 +31,11 @@ pub fn localizer(config: &Config, files: LocalizerArgs) -> Result<Option<Localiz
             calib.display(),
             extrinsics.display()
         );
-        return Ok(None);
+        return Ok(Detector::new(config, None, board));
     }
-    Ok(Some(storage::load_localizer(config, &calib, &extrinsics)?))
+    let (localizer, reference) = storage::load_registration(config, &calib, &extrinsics)?;
+    if reference.is_none() {
+        eprintln!("{}", storage::no_reference_note(&extrinsics));
+    }
+    Ok(Detector::new(config, Some(localizer), board).with_reference(reference))
 }

@@ -1,12 +1,16 @@
-//! `sorter register`: the camera's pose from one photo of the board on the table.
+//! `sorter register`: the camera's pose from one photo of the board on the table, and the board's light in it (the
+//! white reference later photos are brought back to).
 
 use super::args::{self, RegisterArgs};
 use super::output::{fmt3, print_json};
 use anyhow::{Context, Result};
+use opencv::core::Mat;
+use opencv::imgproc;
 use serde_json::json;
 use sorter::config::Config;
 use sorter::kinematics::rows;
 use sorter::vision::storage::{self, ExtrinsicsFile};
+use sorter::vision::white_balance::{board_light_of, reference_warnings};
 use sorter::vision::{board, registration};
 
 /// Registers the camera from `image` and writes the registration.
@@ -14,15 +18,25 @@ pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterAr
     let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
     let out = out.unwrap_or_else(|| config.camera.extrinsics.clone());
     let camera = storage::load_camera(&calib)?;
-    let gray = board::load_gray(&image)?;
+    let bgr = board::load_color(&image)?;
+    let mut gray = Mat::default();
+    imgproc::cvt_color(&bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0)?;
     let pattern = args::pattern(config, None, None)?;
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
     let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .with_context(|| format!("registering {}", image.display()))?;
-    storage::save_extrinsics(
-        &out,
-        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
-    )?;
+    let board_light = board_light_of(&bgr, &camera.intrinsics, &reg.camera_from_board, &pattern)?;
+    let warnings = board_light.as_ref().map(reference_warnings).unwrap_or_default();
+    let reference = board_light.as_ref().map(|l| {
+        json!({
+            "white_rgb": l.median_rgb(true),
+            "black_rgb": l.median_rgb(false),
+            "squares": l.squares.len(),
+            "warnings": warnings,
+        })
+    });
+    let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px, board_light };
+    storage::save_extrinsics(&out, &file)?;
     let p = reg.camera_in_robot_mm;
     if json {
         return print_json(json!({
@@ -31,8 +45,24 @@ pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterAr
             "camera_position_robot_mm": [p.x, p.y, p.z],
             "reordered": reg.reordered,
             "hint_distance_mm": reg.hint_distance_mm,
+            "white_reference": reference,
             "output": out,
         }));
+    }
+    match &file.board_light {
+        Some(l) => {
+            let (w, k) = (l.median_rgb(true), l.median_rgb(false));
+            println!(
+                "white reference: {} squares, white ({}) and black ({}) in linear light",
+                l.squares.len(),
+                fmt3(&w),
+                fmt3(&k)
+            );
+        }
+        None => eprintln!("warning: too little of the board is in view to store a white reference"),
+    }
+    for w in &warnings {
+        eprintln!("warning: {w}");
     }
     println!("camera at ({}) mm in the robot frame, reprojection error {:.3} px", fmt3(&[p.x, p.y, p.z]), reg.rms_px);
     if reg.reordered {

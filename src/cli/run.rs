@@ -101,8 +101,12 @@ fn hardware(
     }
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
     cell::startup::check_registration(config, &calib, &first, register, &mut |l| eprintln!("{l}"))?;
-    let localizer = storage::load_localizer(config, &config.camera.calibration, &config.camera.extrinsics)?;
-    let detector = Detector::new(config, Some(localizer), true);
+    let (localizer, reference) =
+        storage::load_registration(config, &config.camera.calibration, &config.camera.extrinsics)?;
+    if reference.is_none() {
+        eprintln!("{}", storage::no_reference_note(&config.camera.extrinsics));
+    }
+    let detector = Detector::new(config, Some(localizer), true).with_reference(reference);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };

@@ -12,12 +12,13 @@ use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::run::{Cell, Options, RunReport};
 use crate::config::Config;
-use crate::vision::board::{image_files, load_gray};
+use crate::vision::board::{image_files, load_color};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
 use crate::vision::localize::Localizer;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
+use crate::vision::white_balance::{board_light_of, BoardLight};
 use anyhow::{Context, Result};
 use opencv::core::Mat;
 use serde::Serialize;
@@ -78,21 +79,24 @@ impl FrameSource for Photos<'_> {
 fn cache_dir(config: &Config) -> PathBuf {
     let mut h = std::collections::hash_map::DefaultHasher::new();
     env!("CARGO_PKG_VERSION").hash(&mut h);
+    // Registrations made before the board's light was stored with them are made again.
+    "with the board's light".hash(&mut h);
     format!("{:?}{:?}", config.camera, config.board).hash(&mut h);
     std::env::temp_dir().join(format!("sorter-sim-calibration-{:016x}", h.finish()))
 }
 
 /// The controller's calibration of the simulated camera, as a user would make it: 18 rendered photos of a hand-held
-/// board through `calibrate`, and one of the empty cell through `register`. Cached per config (it takes seconds).
-pub fn calibration(config: &Config, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, Localizer)> {
+/// board through `calibrate`, and one of the empty cell in neutral light through `register` (which stores the
+/// board's light as the white reference). Cached per config (it takes seconds).
+pub fn calibration(config: &Config, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, Localizer, Option<BoardLight>)> {
     let dir = cache_dir(config);
     let (camera_path, extrinsics_path) = (dir.join("camera.yml"), dir.join("extrinsics.yml"));
     if !(camera_path.exists() && extrinsics_path.exists()) {
         log(&format!("calibrating the simulated camera (once; cached in {})", dir.display()));
         make_calibration(config, &dir.join("photos"), &camera_path, &extrinsics_path)?;
     }
-    let localizer = storage::load_localizer(config, &camera_path, &extrinsics_path)?;
-    Ok((camera_path, localizer))
+    let (localizer, board_light) = storage::load_registration(config, &camera_path, &extrinsics_path)?;
+    Ok((camera_path, localizer, board_light))
 }
 
 fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extrinsics_path: &Path) -> Result<()> {
@@ -106,12 +110,15 @@ fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extr
     let detection = calibration::detect(&views, &pattern, |_, _| {})?;
     let cal = calibration::calibrate(detection, &pattern, Model::Pinhole)?;
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
-    let empty = load_gray(&photos_dir.join("frame_000.png"))?;
-    let reg = registration::register(&empty, &cal.intrinsics, &pattern, &config.robot_from_board(), &hint)
+    let empty = load_color(&photos_dir.join("frame_000.png"))?;
+    let mut gray = Mat::default();
+    opencv::imgproc::cvt_color(&empty, &mut gray, opencv::imgproc::COLOR_BGR2GRAY, 0)?;
+    let reg = registration::register(&gray, &cal.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .context("registering the simulated camera")?;
+    let board_light = board_light_of(&empty, &cal.intrinsics, &reg.camera_from_board, &pattern)?;
     storage::save_extrinsics(
         extrinsics_path,
-        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px },
+        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px, board_light },
     )?;
     // camera.yml last: its presence says the cache is complete.
     storage::save_camera(
@@ -129,8 +136,8 @@ pub fn run(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
-    let (calibration, localizer) = calibration(config, log)?;
-    let detector = Detector::new(config, Some(localizer), true);
+    let (calibration, localizer, board_light) = calibration(config, log)?;
+    let detector = Detector::new(config, Some(localizer), true).with_reference(board_light);
     let sim = SimCell::start(config, scenario, faults)?;
     let spec = ArmSpec::from_config(config);
     let port = arm::open_port(sim.path(), spec.baud)?;

@@ -2,6 +2,7 @@
 //! file is written beside its destination and renamed over it, so a crash never leaves half a calibration.
 
 use super::localize::Localizer;
+use super::white_balance::{BoardLight, SquareLight};
 use crate::projection::{Distortion, Intrinsics};
 use crate::InputError;
 use anyhow::{Context, Result};
@@ -25,6 +26,9 @@ pub struct CameraFile {
 pub struct ExtrinsicsFile {
     pub camera_from_board: Isometry3<f64>,
     pub reprojection_error: f64,
+    /// The board's light in the registration photo: the white reference later photos are brought back to. None in
+    /// files written before it was stored (photos are then used as they are).
+    pub board_light: Option<BoardLight>,
 }
 
 fn mat_from_rows<const R: usize, const C: usize>(rows: [[f64; C]; R]) -> Result<Mat> {
@@ -188,8 +192,53 @@ pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
     write_atomically(path, |fs| {
         core::write_mat(fs, "camera_from_board", &mat_from_rows(rows)?)?;
         core::write_f64(fs, "reprojection_error", e.reprojection_error)?;
+        if let Some(light) = &e.board_light {
+            core::write_mat(fs, "board_white_rgb", &mat_from_rows([light.median_rgb(true)])?)?;
+            core::write_mat(fs, "board_black_rgb", &mat_from_rows([light.median_rgb(false)])?)?;
+            let squares: Vec<[f64; 6]> = light
+                .squares
+                .iter()
+                .map(|q| {
+                    let [r, g, b] = q.rgb;
+                    [f64::from(q.square[0]), f64::from(q.square[1]), f64::from(u8::from(q.white)), r, g, b]
+                })
+                .collect();
+            core::write_mat(fs, "board_squares", &Mat::from_slice_2d(&squares)?)?;
+        }
         Ok(())
     })
+}
+
+/// The board's light of `extrinsics.yml` (`board_squares`), if it has one.
+fn load_board_light(fs: &FileStorage, path: &Path) -> Result<Option<BoardLight>> {
+    let node = fs.get("board_squares")?;
+    if node.empty()? || node.is_none()? {
+        return Ok(None);
+    }
+    let bad = |why: &str| -> anyhow::Error { InputError(format!("{}: `board_squares` {why}", path.display())).into() };
+    let m = node.mat()?;
+    if m.cols() != 6 {
+        return Err(bad("must have 6 columns: a, b, white, r, g, b"));
+    }
+    let v = mat_to_vec(&m)?;
+    let squares = v
+        .chunks_exact(6)
+        .map(|row| {
+            let whole = |x: f64| x.is_finite() && x.fract() == 0.0 && x.abs() < 1e4;
+            if !(whole(row[0]) && whole(row[1]) && (row[2] == 0.0 || row[2] == 1.0)) {
+                return Err(bad(&format!("row {row:?}: a and b must be whole numbers, white 0 or 1")));
+            }
+            if !row[3..].iter().all(|x| (0.0..=1.0).contains(x)) {
+                return Err(bad(&format!("row {row:?}: levels must be within 0..1")));
+            }
+            Ok(SquareLight {
+                square: [row[0] as i32, row[1] as i32],
+                white: row[2] == 1.0,
+                rgb: [row[3], row[4], row[5]],
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Some(BoardLight { squares }))
 }
 
 /// Reads `extrinsics.yml`; the rotation must be proper.
@@ -212,17 +261,33 @@ pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile> {
     Ok(ExtrinsicsFile {
         camera_from_board: Isometry3::from_parts(t, rotation),
         reprojection_error: required(&fs, path, "reprojection_error")?.real()?,
+        board_light: load_board_light(&fs, path)?,
     })
 }
 
-/// The localizer of a cell from its calibration and registration files.
-pub fn load_localizer(config: &crate::config::Config, calib: &Path, extrinsics: &Path) -> Result<Localizer> {
+/// The localizer of a cell from its calibration and registration files, and the board's light the registration
+/// stored (None in files written before it was).
+pub fn load_registration(
+    config: &crate::config::Config,
+    calib: &Path,
+    extrinsics: &Path,
+) -> Result<(Localizer, Option<BoardLight>)> {
     let camera = load_camera(calib)?;
     let e = load_extrinsics(extrinsics)?;
-    Ok(Localizer::new(
+    let localizer = Localizer::new(
         camera.intrinsics,
         &e.camera_from_board,
         &config.robot_from_board(),
         config.objects.ball_radius_mm,
-    ))
+    );
+    Ok((localizer, e.board_light))
+}
+
+/// What to say when a registration has no board light: photos are used as they are.
+pub fn no_reference_note(extrinsics: &Path) -> String {
+    format!(
+        "note: {} has no white reference (registered by an older sorter): photos are used as they are, not corrected \
+         for changed light; register again to store one",
+        extrinsics.display()
+    )
 }

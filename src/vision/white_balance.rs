@@ -199,6 +199,32 @@ fn is_even([a, b]: [i32; 2]) -> bool {
     (a + b).rem_euclid(2) == 0
 }
 
+/// The board's light in a photo of a camera registered at `camera_from_board` (as registering stores it); None if too
+/// little of the board is in view.
+pub fn board_light_of(
+    bgr: &Mat,
+    intrinsics: &Intrinsics,
+    camera_from_board: &Isometry3<f64>,
+    pattern: &Pattern,
+) -> Result<Option<BoardLight>> {
+    Ok(BoardSampler::new(intrinsics, camera_from_board, pattern).measure(bgr)?.map(|m| m.light))
+}
+
+/// What registering should say about the reference it stores: channels whose white is clipped in the registration
+/// photo cannot be corrected from the white later.
+pub fn reference_warnings(light: &BoardLight) -> Vec<String> {
+    (0..3)
+        .filter(|&c| light.white_clipped()[c])
+        .map(|c| {
+            format!(
+                "the board's white is clipped in {} in this photo: later photos are corrected in {0} from the black \
+                 squares only; lower the exposure or the light and register again",
+                CHANNELS[c]
+            )
+        })
+        .collect()
+}
+
 /// The typical ratio among `ratios` (each with its relative uncertainty), at least `at_least`: groups are the ratios
 /// within a window of a few uncertainties (MIN_WINDOW..MAX_WINDOW) of each other; the largest group is taken, or with
 /// `brightest`, the brightest group at least half as large. Shadows and objects move squares away from what the
@@ -274,13 +300,23 @@ pub struct WhiteBalance {
     /// The median white and black squares of this photo (linear light, R, G, B).
     pub white_rgb: [f64; 3],
     pub black_rgb: [f64; 3],
-    /// Whether the correction is to a stored reference; without one (a registration made before references were
-    /// stored) the reference is neutral: the photo is used as it is.
-    pub reference: bool,
+    /// What the photo is brought back to.
+    pub reference: Reference,
     /// Whether the photo is corrected at all (not within the noise of the identity).
     pub applied: bool,
     /// Why the colours of this photo cannot be trusted (clipping, too dark); empty if they can.
     pub warnings: Vec<String>,
+}
+
+/// What a photo is brought back to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reference {
+    /// The board's light stored with the registration.
+    #[serde(rename = "registration")]
+    Stored,
+    /// No stored light (a registration made before it was stored): the photo is used as it is.
+    Neutral,
 }
 
 const CHANNELS: [&str; 3] = ["red", "green", "blue"];
@@ -298,7 +334,7 @@ impl WhiteBalance {
             exposure_ev: 0.0,
             white_rgb,
             black_rgb,
-            reference: reference.is_some(),
+            reference: if reference.is_some() { Reference::Stored } else { Reference::Neutral },
             applied: false,
             warnings: Vec::new(),
         };
@@ -374,20 +410,6 @@ impl WhiteBalance {
     /// The per-channel tables that apply the correction to 8-bit pixels; None when it is not applied.
     pub fn map(&self) -> Option<ChannelMap> {
         self.applied.then(|| ChannelMap::affine(self.gains_rgb, self.offsets_rgb))
-    }
-
-    /// As `detect --json` reports it.
-    pub fn json(&self) -> serde_json::Value {
-        serde_json::json!({
-            "gains_rgb": self.gains_rgb,
-            "offsets_rgb": self.offsets_rgb,
-            "exposure_ev": self.exposure_ev,
-            "white_rgb": self.white_rgb,
-            "black_rgb": self.black_rgb,
-            "reference": if self.reference { "registration" } else { "none" },
-            "applied": self.applied,
-            "warnings": self.warnings,
-        })
     }
 }
 
@@ -475,7 +497,7 @@ mod tests {
         let squares = (0..24)
             .map(|i| {
                 let white = i % 2 == 0;
-                let gradient = 0.85 + 0.3 * f64::from(i) / 24.0;
+                let gradient = 0.85 + 0.3 * i as f64 / 24.0;
                 let shade = if shadowed.contains(&i) { 0.7 } else { 1.0 };
                 let level = if white { 0.7 } else { 0.01 };
                 SquareLight {
