@@ -67,6 +67,11 @@ fn bench() -> Bench {
 }
 
 impl Bench {
+    /// The true camera as a localizer.
+    fn plain_localizer(&self) -> Option<Localizer> {
+        Some(Localizer { camera: self.camera, ball_radius_mm: self.config.objects.ball_radius_mm })
+    }
+
     /// The board's light in a photo of the empty cell under the renderer's present light: what registering stores.
     fn registration_reference(&self) -> BoardLight {
         let empty = self.renderer.render(&[], Some(&self.park), 999).to_mat().unwrap();
@@ -235,7 +240,7 @@ fn light_too_far_gone_is_warned_about() {
         (Illuminant::kelvin(5000.0).with_exposure_ev(-1.0), None),
         (Illuminant::NEUTRAL.with_exposure_ev(1.5), Some("clipped in green")),
         (Illuminant::kelvin(2700.0), Some("clipped in red")),
-        (Illuminant::NEUTRAL.with_exposure_ev(-3.5), Some("too dark in green")),
+        (Illuminant::NEUTRAL.with_exposure_ev(-4.5), Some("too dark in green")),
         (Illuminant::kelvin(2700.0).with_exposure_ev(-2.0), Some("too dark in blue")),
     ] {
         b.renderer.set_illuminant(light);
@@ -246,4 +251,86 @@ fn light_too_far_gone_is_warned_about() {
             Some(s) => assert!(wb.warnings.iter().any(|w| w.contains(s)), "{light:?}: {:?}", wb.warnings),
         }
     }
+}
+
+/// The simulated cell, registered in neutral light, sorts the default scenario's objects under a warm desk lamp a
+/// stop darker (`scenarios/lamp.toml`), by the simulator's account; every photo's report says how it was corrected.
+#[test]
+fn the_cell_sorts_under_a_warm_dim_lamp() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sorter"))
+        .args(["run", "--json", "--scenario", "scenarios/lamp.toml"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("run sorter");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["status"], "done", "{stderr}");
+    assert_eq!(report["violations"], 0);
+    let world = report["world"]["objects"].as_array().unwrap();
+    assert_eq!(world.len(), 8);
+    for o in world {
+        assert_eq!(
+            o["final"].as_str().unwrap(),
+            format!("bin:{}", o["expected_bin"].as_str().unwrap()),
+            "{o}\n{stderr}"
+        );
+    }
+    let light = Illuminant::kelvin(2700.0).with_exposure_ev(-1.0).gains_rgb();
+    let passes = report["passes"].as_array().unwrap();
+    assert!(!passes.is_empty());
+    for p in passes {
+        let wb = &p["white_balance"];
+        assert_eq!(wb["reference"], "registration", "{p}");
+        assert_eq!(wb["applied"], true, "{p}");
+        for (c, truth) in light.iter().enumerate() {
+            let gain = wb["gains_rgb"][c].as_f64().unwrap();
+            assert!(
+                (gain * truth - 1.0).abs() < 0.06,
+                "pass {}: channel {c} gain {gain} for a light of {truth}",
+                p["pass"]
+            );
+        }
+        assert!((wb["exposure_ev"].as_f64().unwrap() + 1.0).abs() < 0.1, "{p}");
+    }
+}
+
+/// The white reference is kept in extrinsics.yml exactly; a file without it (an older registration) loads with
+/// none; a malformed one is refused naming the key.
+#[test]
+fn the_white_reference_is_stored_with_the_registration() {
+    use sorter::vision::storage::{load_extrinsics, save_extrinsics, ExtrinsicsFile};
+    let b = bench();
+    let dir = std::env::temp_dir().join(format!("sorter-light-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("extrinsics.yml");
+    let camera_from_board = b.camera.camera_from_world * b.config.robot_from_board();
+    let light = b.registration_reference();
+    assert_eq!(light.squares.len(), 55, "every square of the 11 x 5 board is in view");
+    let file = ExtrinsicsFile { camera_from_board, reprojection_error: 0.05, board_light: Some(light) };
+    save_extrinsics(&path, &file).unwrap();
+    let back = load_extrinsics(&path).unwrap();
+    assert_eq!(back.board_light, file.board_light);
+    let text = std::fs::read_to_string(&path).unwrap();
+    for key in ["board_white_rgb", "board_black_rgb", "board_squares"] {
+        assert!(text.contains(key), "{key} missing from\n{text}");
+    }
+    // Registered by an older sorter: no reference, photos used as they are.
+    save_extrinsics(&path, &ExtrinsicsFile { board_light: None, ..file.clone() }).unwrap();
+    assert_eq!(load_extrinsics(&path).unwrap().board_light, None);
+    let old = Detector::new(&b.config, b.plain_localizer(), true).with_reference(None);
+    let photo = b.renderer.render(&[], Some(&b.park), 3).to_mat().unwrap();
+    let wb = old.white_balance(&photo).unwrap().unwrap();
+    assert_eq!((wb.gains_rgb, wb.applied), ([1.0; 3], false));
+    // A level outside 0..1 is refused, naming the key.
+    let bad = text.replace(
+        "board_squares: !!opencv-matrix\n   rows: 55\n   cols: 6",
+        "board_squares: !!opencv-matrix\n   rows: 66\n   cols: 5",
+    );
+    std::fs::write(&path, bad).unwrap();
+    let err = load_extrinsics(&path).unwrap_err();
+    assert!(
+        err.downcast_ref::<sorter::InputError>().is_some() && format!("{err}").contains("`board_squares`"),
+        "{err}"
+    );
 }

@@ -53,7 +53,7 @@ fn ball(color: &str, board_mm: [f64; 2]) -> ScenarioObject {
 /// A cell of `objects` and the arm on it, configured, torque on.
 fn cell_and_arm(objects: Vec<ScenarioObject>) -> (SimCell, Arm<Port>) {
     let c = config();
-    let cell = SimCell::start(&c, &Scenario { objects }, Faults::default()).unwrap();
+    let cell = SimCell::start(&c, &Scenario { objects, ..Scenario::default() }, Faults::default()).unwrap();
     // A reply margin for a loaded machine (tests run side by side on two cores).
     let spec = ArmSpec { reply_margin: Duration::from_millis(20), ..ArmSpec::from_config(&c) };
     let mut arm = Arm::connect(open_port(cell.path(), spec.baud).unwrap(), spec).unwrap();
@@ -221,7 +221,7 @@ fn objects_appear_on_time_and_are_pushed_at_their_speed() {
     late.appear_after_s = 0.5;
     let mut pushed = ball("yellow", [150.0, 25.0]);
     (pushed.path_mm, pushed.speed_mm_s, pushed.move_after_s) = (vec![[150.0, 25.0], [150.0, 100.0]], 35.0, 0.3);
-    let scenario = Scenario { objects: vec![late, pushed.clone()] };
+    let scenario = Scenario { objects: vec![late, pushed.clone()], ..Scenario::default() };
 
     // On a manual clock, exactly.
     let mut bus = sorter::sim::arm_bus(&c).with_manual_clock();
@@ -244,7 +244,8 @@ fn objects_appear_on_time_and_are_pushed_at_their_speed() {
     assert!((end - Point3::new(213.0, 67.0, 10.0)).norm() < 1e-9, "stops at the end of its path: {end}");
 
     // In the running cell, on the bus clock.
-    let cell = SimCell::start(&c, &Scenario { objects: vec![pushed] }, Faults::default()).unwrap();
+    let cell =
+        SimCell::start(&c, &Scenario { objects: vec![pushed], ..Scenario::default() }, Faults::default()).unwrap();
     let before = cell.position_mm(0).unwrap();
     assert!((before - Point3::new(138.0, 67.0, 10.0)).norm() < 1e-9, "{before}");
     while cell.now_s() < 1.3 {
@@ -260,7 +261,12 @@ fn objects_appear_on_time_and_are_pushed_at_their_speed() {
 fn a_photograph_shows_the_ball_in_its_colour() {
     let _machine = whole_machine();
     let c = config();
-    let cell = SimCell::start(&c, &Scenario { objects: vec![ball("red", [100.0, 50.0])] }, Faults::default()).unwrap();
+    let cell = SimCell::start(
+        &c,
+        &Scenario { objects: vec![ball("red", [100.0, 50.0])], ..Scenario::default() },
+        Faults::default(),
+    )
+    .unwrap();
     let photo = cell.photograph().unwrap();
     assert_eq!((photo.cols(), photo.rows(), photo.channels(), photo.typ()), (1280, 720, 3, CV_8UC3));
     let renderer = CellRenderer::new(photos::cell_camera(&c, Lens::Pinhole), photos::cell_scene(&c));
@@ -274,10 +280,11 @@ fn a_photograph_shows_the_ball_in_its_colour() {
 #[test]
 fn unknown_colours_are_refused() {
     let c = config();
-    let err = World::new(&c, &Scenario { objects: vec![ball("purple", [0.0, 0.0])] }).unwrap_err();
+    let err =
+        World::new(&c, &Scenario { objects: vec![ball("purple", [0.0, 0.0])], ..Scenario::default() }).unwrap_err();
     assert!(err.0.contains("`purple`"), "{err}");
     // Blue can be drawn but has no bin in the default config.
-    let err = World::new(&c, &Scenario { objects: vec![ball("blue", [0.0, 0.0])] }).unwrap_err();
+    let err = World::new(&c, &Scenario { objects: vec![ball("blue", [0.0, 0.0])], ..Scenario::default() }).unwrap_err();
     assert!(err.0.contains("`blue`") && err.0.contains("bin"), "{err}");
 }
 

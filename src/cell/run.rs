@@ -250,6 +250,8 @@ impl<T: Transport> Cell<'_, T> {
         let planner = Planner::new(self.config);
         let mut empty = 0;
         let mut turn = 0;
+        // What the last photo said about the light, said again only when it changes.
+        let mut light_warnings = Vec::new();
         loop {
             if self.stop.load(Ordering::Relaxed) {
                 return Err(ArmError::Interrupted.into());
@@ -279,8 +281,12 @@ impl<T: Transport> Cell<'_, T> {
                 attempted: Vec::new(),
                 white_balance: frame.white_balance.clone(),
             };
-            for w in frame.white_balance.iter().flat_map(|wb| &wb.warnings) {
-                (self.log)(&format!("pass {pass}: warning: {w}"));
+            let warnings = frame.white_balance.as_ref().map(|wb| wb.warnings.clone()).unwrap_or_default();
+            if warnings != light_warnings {
+                for w in &warnings {
+                    (self.log)(&format!("pass {pass}: warning: {w}"));
+                }
+                light_warnings = warnings;
             }
             // The next colour in the config's order that has something to pick.
             let colors = &self.config.colors;

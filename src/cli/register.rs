@@ -49,6 +49,10 @@ pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterAr
             "output": out,
         }));
     }
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+    println!("camera at ({}) mm in the robot frame, reprojection error {:.3} px", fmt3(&[p.x, p.y, p.z]), reg.rms_px);
     match &file.board_light {
         Some(l) => {
             let (w, k) = (l.median_rgb(true), l.median_rgb(false));
@@ -61,10 +65,6 @@ pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterAr
         }
         None => eprintln!("warning: too little of the board is in view to store a white reference"),
     }
-    for w in &warnings {
-        eprintln!("warning: {w}");
-    }
-    println!("camera at ({}) mm in the robot frame, reprojection error {:.3} px", fmt3(&[p.x, p.y, p.z]), reg.rms_px);
     if reg.reordered {
         println!("note: the detector listed the corners from the board's far end; reordered to match the config");
     }

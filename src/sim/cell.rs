@@ -81,7 +81,7 @@ impl SimCell {
         let world = World::new(config, scenario)?;
         // The renderer first (it takes both cores for a moment), before the servos' clock and thread start.
         let camera = cell_camera(config, Lens::Pinhole);
-        let renderer = CellRenderer::new(camera, cell_scene(config)).with_threads(1);
+        let renderer = CellRenderer::new(camera, cell_scene(config)).with_threads(1).with_illuminant(scenario.light);
         let bus = super::arm_bus(config).with_faults(faults).spawn()?;
         let shared = Arc::new(Shared {
             world: Mutex::new(world),

@@ -113,7 +113,7 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
     let park = ArmState { joints: Joints::from_deg(config.motion.park_deg), gripper_opening_mm: 30.0 };
     let mut frames = Vec::new();
     if req.frames > 0 {
-        let renderer = CellRenderer::new(camera, cell_scene(config));
+        let renderer = CellRenderer::new(camera, cell_scene(config)).with_illuminant(scenario.light);
         for k in 0..req.frames {
             let t = k as f64 / req.fps;
             let mut objects = Vec::new();
@@ -158,6 +158,12 @@ pub fn render_photos(config: &Config, scenario: &Scenario, out: &Path, req: &Pho
             "inner_corners": config.board.inner_corners,
             "square_mm": config.board.square_mm,
             "robot_from_board": matrix_rows(&robot_from_board),
+        },
+        "light": {
+            "kelvin": scenario.light.kelvin,
+            "green_tint": scenario.light.green_tint,
+            "exposure_ev": scenario.light.exposure_ev,
+            "gains_rgb": scenario.light.gains_rgb(),
         },
         "frames": frames,
         "calibration_views": views,

@@ -1,6 +1,7 @@
 //! Scenarios for the simulated cell (TOML, design.md): objects on the board with their colour, kind and board
-//! position, optionally appearing later or pushed along a path.
+//! position, optionally appearing later or pushed along a path; and the light the camera sees them under.
 
+use super::render::Illuminant;
 use crate::config::{Config, ConfigError};
 use serde::Deserialize;
 use std::path::Path;
@@ -11,6 +12,9 @@ use std::path::Path;
 pub struct Scenario {
     #[serde(default)]
     pub objects: Vec<ScenarioObject>,
+    /// The light the camera sees the cell under (default neutral; the cell registers in neutral light).
+    #[serde(default)]
+    pub light: Illuminant,
 }
 
 /// What an object is.
@@ -98,6 +102,9 @@ impl Scenario {
             let key = e.path().to_string();
             err(if key == "." { String::new() } else { key }, e.into_inner().message().to_owned())
         })?;
+        if let Some((key, why)) = scenario.light.problem() {
+            return Err(err(format!("light.{key}"), why));
+        }
         for (i, o) in scenario.objects.iter().enumerate() {
             if !config.colors.iter().any(|c| c.name == o.color) {
                 let known: Vec<&str> = config.colors.iter().map(|c| c.name.as_str()).collect();

@@ -282,9 +282,10 @@ fn decode_table() -> &'static [f64; 256] {
 /// same light twice differs by noise, and neutral light must classify exactly as without any correction.
 const DEAD_BAND_GAIN: f64 = 0.02;
 const DEAD_BAND_OFFSET: f64 = 0.002;
-/// A channel that needs more gain than this (3 stops) is too dark to trust: its noise and quantization are amplified
-/// as much.
-pub const MAX_TRUSTED_GAIN: f64 = 8.0;
+/// A channel that needs more gain than this (4 stops) is too dark to trust: its noise and quantization are amplified
+/// as much. A judgement: a webcam's noise in the dark is worse than the simulator's, which finds every ball up to
+/// 5 stops darker.
+pub const MAX_TRUSTED_GAIN: f64 = 16.0;
 /// Black squares darker than this (linear; about 3 of 255 encoded) are lost in the sensor's floor.
 const MIN_BLACK: f64 = 0.001;
 

@@ -7,8 +7,10 @@
 
 use crate::vision::white_balance::{linear_to_srgb, srgb_to_linear};
 
-/// The light a photo is taken under, against the neutral light the renderer's colours are defined in.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The light a photo is taken under, against the neutral light the renderer's colours are defined in (a
+/// scenario's `[light]`: every key optional).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Illuminant {
     /// Colour temperature of the light (K); 6500 is neutral, lower is warmer (a desk lamp is 2700).
     pub kelvin: f64,
@@ -16,6 +18,12 @@ pub struct Illuminant {
     pub green_tint: f64,
     /// Exposure against the neutral light's (stops; -1 is half the light).
     pub exposure_ev: f64,
+}
+
+impl Default for Illuminant {
+    fn default() -> Illuminant {
+        Illuminant::NEUTRAL
+    }
 }
 
 impl Illuminant {
@@ -35,6 +43,20 @@ impl Illuminant {
     /// The same light, `ev` stops brighter (negative: darker).
     pub fn with_exposure_ev(self, ev: f64) -> Illuminant {
         Illuminant { exposure_ev: ev, ..self }
+    }
+
+    /// What is wrong with it for rendering, if anything: the key and the reason.
+    pub fn problem(&self) -> Option<(&'static str, String)> {
+        if !(self.kelvin.is_finite() && (1667.0..=25000.0).contains(&self.kelvin)) {
+            return Some(("kelvin", format!("{}: must be within 1667..25000 K", self.kelvin)));
+        }
+        if !(self.green_tint.is_finite() && (-0.5..=1.0).contains(&self.green_tint)) {
+            return Some(("green_tint", format!("{}: must be within -0.5..1", self.green_tint)));
+        }
+        if !(self.exposure_ev.is_finite() && (-6.0..=3.0).contains(&self.exposure_ev)) {
+            return Some(("exposure_ev", format!("{}: must be within -6..3 stops", self.exposure_ev)));
+        }
+        None
     }
 
     /// Whether it changes nothing.
