@@ -19,7 +19,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            // Input that cannot be used exits 2; failures while running exit 1.
+            // Input that cannot be used exits 2; failures while running exit 1 (docs/architecture.md).
             let bad_input = e.chain().any(|c| {
                 c.is::<ConfigError>()
                     || c.is::<IkError>()
@@ -44,5 +44,6 @@ fn run(args: Cli) -> Result<()> {
         Command::DryRun(a) => cli::dry_run::run(&config, a),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
+        Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),
     }
 }

@@ -307,7 +307,12 @@ fn the_white_reference_is_stored_with_the_registration() {
     let camera_from_board = b.camera.camera_from_world * b.config.robot_from_board();
     let light = b.registration_reference();
     assert_eq!(light.squares.len(), 55, "every square of the 11 x 5 board is in view");
-    let file = ExtrinsicsFile { camera_from_board, reprojection_error: 0.05, board_light: Some(light) };
+    let file = ExtrinsicsFile {
+        camera_from_board,
+        reprojection_error: 0.05,
+        board_light: Some(light),
+        robot_from_camera: None,
+    };
     save_extrinsics(&path, &file).unwrap();
     let back = load_extrinsics(&path).unwrap();
     assert_eq!(back.board_light, file.board_light);

@@ -35,7 +35,12 @@ pub fn run(config: &Config, RegisterArgs { image, calib, out, json }: RegisterAr
             "warnings": warnings,
         })
     });
-    let file = ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px, board_light };
+    let file = ExtrinsicsFile {
+        camera_from_board: reg.camera_from_board,
+        reprojection_error: reg.rms_px,
+        board_light,
+        robot_from_camera: None,
+    };
     storage::save_extrinsics(&out, &file)?;
     let p = reg.camera_in_robot_mm;
     if json {

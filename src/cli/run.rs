@@ -1,16 +1,19 @@
 //! `sorter run`: the sorting cell, simulated in this process (no `--port`) or on the real arm and camera.
 
 use super::args::{self, RunArgs};
-use super::open::connect;
+use super::open::{connect, open_camera};
 use super::output::{fmt3, print_json};
 use super::STOP;
 use anyhow::{Context, Result};
 use sorter::cell;
-use sorter::cell::run::{Cell, Options as RunOptions, Outcome, RunReport, Status};
+use sorter::cell::report::{Outcome, RunReport, RunStatus};
+use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::config::Config;
+use sorter::handeye;
 use sorter::sim::scenario::Scenario;
-use sorter::sim::session;
+use sorter::sim::session::{self, Measure};
 use sorter::vision::detect::Detector;
+use sorter::vision::localize::Localizer;
 use sorter::vision::storage;
 use sorter::InputError;
 use std::path::PathBuf;
@@ -20,20 +23,21 @@ const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags.
 pub fn run(config: &Config, a: RunArgs) -> Result<()> {
-    let RunArgs { port, camera, register, scenario, faults, watch, annotate, json } = a;
+    let RunArgs { port, camera, register, scenario, faults, watch, handeye, annotate, json } = a;
     let options = RunOptions { watch, annotate };
+    let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
     match port {
         None => {
             if camera.is_some() || register {
                 return Err(InputError("--camera and --register need --port (a real arm)".into()).into());
             }
-            simulated(config, scenario, faults.as_deref(), &options, json)
+            simulated(config, scenario, faults.as_deref(), &options, measure, json)
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
                 return Err(InputError("--scenario and --faults are for the simulated cell (no --port)".into()).into());
             }
-            hardware(config, &port, camera, register, &options, json)
+            hardware(config, &port, camera, register, &options, measure, json)
         }
     }
 }
@@ -44,6 +48,7 @@ fn simulated(
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
+    measure: Option<Measure>,
     json: bool,
 ) -> Result<()> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
@@ -55,7 +60,7 @@ fn simulated(
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    let (report, result) = session::run(config, &scenario, faults, options, &STOP, &mut log)?;
+    let (report, result) = session::run(config, &scenario, faults, options, measure, &STOP, &mut log)?;
     if json {
         print_json(serde_json::to_value(&report)?)?;
     } else {
@@ -74,35 +79,35 @@ fn simulated(
     result
 }
 
-/// The cell on a real arm and camera, after the start-up checks.
+/// The cell on a real arm and camera, after the start-up checks; with `measure`, the board's pose measured first.
 fn hardware(
     config: &Config,
     port: &str,
     camera: Option<String>,
     register: bool,
     options: &RunOptions,
+    measure: Option<Measure>,
     json: bool,
 ) -> Result<()> {
     let mut arm = connect(config, port)?;
-    let source = camera.unwrap_or_else(|| config.camera.source.clone());
-    let mut camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
-    let calib = storage::load_camera(&config.camera.calibration)?;
-    let i = &calib.intrinsics;
-    if (i.width, i.height) != (config.camera.width, config.camera.height) {
-        return Err(InputError(format!(
-            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
-            config.camera.calibration.display(),
-            i.width,
-            i.height,
-            config.camera.width,
-            config.camera.height
-        ))
-        .into());
-    }
+    let (mut camera, calib) = open_camera(config, camera)?;
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
     cell::startup::check_registration(config, &calib, &first, register, &mut |l| eprintln!("{l}"))?;
-    let (localizer, reference) =
-        storage::load_registration(config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut config = config.clone();
+    let (mut localizer, mut reference) =
+        storage::load_registration(&config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let mut measured = None;
+    if let Some(Measure::Marker { poses }) = measure {
+        let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
+        let setup = handeye::Setup { config: &config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
+        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal)?;
+        let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
+        localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
+        reference = e.board_light.clone().or(reference);
+        config.board.robot_from_board = (&m.board).into();
+        measured = Some(m);
+    }
+    let config = &config;
     if reference.is_none() {
         eprintln!("{}", storage::no_reference_note(&config.camera.extrinsics));
     }
@@ -112,7 +117,11 @@ fn hardware(
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
     let (report, result) = cell.run(camera.as_mut(), options);
     if json {
-        print_json(serde_json::to_value(&report)?)?;
+        let mut v = serde_json::to_value(&report)?;
+        if let Some(m) = &measured {
+            v["handeye"] = serde_json::to_value(m)?;
+        }
+        print_json(v)?;
     } else {
         print_summary(&report);
     }
@@ -123,9 +132,9 @@ fn hardware(
 fn print_summary(report: &RunReport) {
     let count = |o: Outcome| report.objects.iter().filter(|x| x.outcome == o).count();
     let status = match &report.status {
-        Status::Done => "done".to_string(),
-        Status::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
-        Status::Failed(e) => format!("stopped: {e}"),
+        RunStatus::Done => "done".to_string(),
+        RunStatus::Interrupted => "interrupted (Ctrl-C; the arm holds where it was)".to_string(),
+        RunStatus::Failed(e) => format!("stopped: {e}"),
     };
     println!(
         "{status}: {} sorted, {} skipped, {} missed, {} left on the board, in {:.1} s over {} photos ({:.1} per minute)",

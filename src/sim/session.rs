@@ -3,23 +3,29 @@
 //! world), and a calibration it made itself by running calibration and registration on rendered photos. The
 //! simulator's truth (where every object ended up, the monitor's violations) is read only afterwards, for the report.
 
-use super::cell::{SimCell, Tracking};
+use super::live::{SimCell, Tracking};
+use super::operator::{SimOperator, MARKER_OFFSET_MM};
 use super::photos::{self, Lens, PhotoRequest};
+use super::render::Illuminant;
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};
 use super::world::WorldObject;
 use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
-use crate::cell::run::{Cell, Options, RunReport};
+use crate::cell::report::RunReport;
+use crate::cell::run::{Cell, Options};
 use crate::config::Config;
+use crate::config::RigidConfig;
+use crate::handeye::{self, HandEye, Setup};
 use crate::vision::board::{image_files, load_color};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
 use crate::vision::localize::Localizer;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
-use crate::vision::white_balance::{board_light_of, BoardLight};
+use crate::vision::white_balance::board_light_of;
 use anyhow::{Context, Result};
+use nalgebra::Point3;
 use opencv::core::Mat;
 use serde::Serialize;
 use std::hash::{Hash, Hasher};
@@ -41,6 +47,46 @@ pub struct SimReport {
     pub tracking: Option<Tracking>,
     /// The calibration the controller used, made from rendered photos.
     pub calibration: PathBuf,
+    /// With `--handeye`: the board's pose as measured first, against the simulator's truth.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub handeye: Option<Measured>,
+}
+
+/// How the board's pose is measured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Measure {
+    /// Hand-eye calibration with the held marker in this many poses.
+    Marker { poses: usize },
+    /// Touch-off: the fingertips guided to the board's corners.
+    Touch,
+}
+
+/// A measurement of the simulated cell and the simulator's truth to judge it by.
+#[derive(Clone, Debug, Serialize)]
+pub struct Measured {
+    #[serde(flatten)]
+    pub handeye: HandEye,
+    pub simulator: Truth,
+}
+
+/// The simulator's truth about what hand-eye calibration or touch-off measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct Truth {
+    /// Where the board truly is.
+    pub robot_from_board: RigidConfig,
+    /// The measured board pose against the true one: the translation (mm) and the angle (deg) between them.
+    pub board_error_mm: f64,
+    pub board_error_deg: f64,
+    /// The largest distance between a corner of the measured board and the same corner of the true one (mm).
+    pub corner_error_mm: f64,
+    /// Where the camera truly is, and how far the measured camera is from it (mm).
+    pub camera_in_robot_mm: [f64; 3],
+    pub camera_error_mm: Option<f64>,
+    /// Where the simulated person put the marker in the tool frame (mm).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub marker_offset_mm: Option<[f64; 3]>,
+    /// Setpoints the monitor saw outside joint, speed or table limits during the measurement.
+    pub violations: usize,
 }
 
 /// The simulator's truth at the end of the run.
@@ -79,28 +125,34 @@ impl FrameSource for Photos<'_> {
 fn cache_dir(config: &Config) -> PathBuf {
     let mut h = std::collections::hash_map::DefaultHasher::new();
     env!("CARGO_PKG_VERSION").hash(&mut h);
-    // Registrations made before the board's light was stored with them are made again.
-    "with the board's light".hash(&mut h);
     format!("{:?}{:?}", config.camera, config.board).hash(&mut h);
     std::env::temp_dir().join(format!("sorter-sim-calibration-{:016x}", h.finish()))
 }
 
 /// The controller's calibration of the simulated camera, as a user would make it: 18 rendered photos of a hand-held
-/// board through `calibrate`, and one of the empty cell in neutral light through `register` (which stores the
-/// board's light as the white reference). Cached per config (it takes seconds).
-pub fn calibration(config: &Config, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, Localizer, Option<BoardLight>)> {
+/// board through `calibrate` (cached per config: it takes seconds), and one photo of the empty cell, its board where
+/// the scenario truly puts it, through `register` (cached per board pose). The camera file and the registration.
+pub fn calibration(config: &Config, scenario: &Scenario, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, PathBuf)> {
     let dir = cache_dir(config);
-    let (camera_path, extrinsics_path) = (dir.join("camera.yml"), dir.join("extrinsics.yml"));
-    if !(camera_path.exists() && extrinsics_path.exists()) {
+    let camera_path = dir.join("camera.yml");
+    if !camera_path.exists() {
         log(&format!("calibrating the simulated camera (once; cached in {})", dir.display()));
-        make_calibration(config, &dir.join("photos"), &camera_path, &extrinsics_path)?;
+        make_calibration(config, &dir.join("photos"), &camera_path)?;
     }
-    let (localizer, board_light) = storage::load_registration(config, &camera_path, &extrinsics_path)?;
-    Ok((camera_path, localizer, board_light))
+    let board = scenario.robot_from_board(config);
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    format!("{:?}", board.to_homogeneous()).hash(&mut h);
+    // "-white": with the board's light as white reference (a registration cached by a sorter that stored none is
+    // not taken for one).
+    let extrinsics_path = dir.join(format!("extrinsics-{:016x}-white.yml", h.finish()));
+    if !extrinsics_path.exists() {
+        register_empty_cell(config, scenario, &dir.join("photos"), &camera_path, &extrinsics_path)?;
+    }
+    Ok((camera_path, extrinsics_path))
 }
 
-fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extrinsics_path: &Path) -> Result<()> {
-    let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
+fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path) -> Result<()> {
+    let req = PhotoRequest { frames: 0, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
     photos::render_photos(config, &Scenario::default(), photos_dir, &req)?;
     let pattern = photos::board(config).pattern();
     let views: Vec<PathBuf> = image_files(photos_dir)?
@@ -109,39 +161,144 @@ fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, extr
         .collect();
     let detection = calibration::detect(&views, &pattern, |_, _| {})?;
     let cal = calibration::calibrate(detection, &pattern, Model::Pinhole)?;
-    let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
-    let empty = load_color(&photos_dir.join("frame_000.png"))?;
-    let mut gray = Mat::default();
-    opencv::imgproc::cvt_color(&empty, &mut gray, opencv::imgproc::COLOR_BGR2GRAY, 0)?;
-    let reg = registration::register(&gray, &cal.intrinsics, &pattern, &config.robot_from_board(), &hint)
-        .context("registering the simulated camera")?;
-    let board_light = board_light_of(&empty, &cal.intrinsics, &reg.camera_from_board, &pattern)?;
-    storage::save_extrinsics(
-        extrinsics_path,
-        &ExtrinsicsFile { camera_from_board: reg.camera_from_board, reprojection_error: reg.rms_px, board_light },
-    )?;
-    // camera.yml last: its presence says the cache is complete.
     storage::save_camera(
         camera_path,
         &CameraFile { intrinsics: cal.intrinsics, avg_reprojection_error: cal.rms_px, per_view_errors: cal.per_view },
     )
 }
 
-/// Runs the simulated cell on `scenario` to the end (or Ctrl-C); the report, and the failure if there was one.
+/// Registers the simulated camera from a rendered photo of the empty cell, the board where `scenario` puts it.
+fn register_empty_cell(
+    config: &Config,
+    scenario: &Scenario,
+    photos_dir: &Path,
+    camera_path: &Path,
+    extrinsics_path: &Path,
+) -> Result<()> {
+    // Registered in neutral light, as a real cell is set up; the scenario's light is what it then works under.
+    let empty = Scenario { objects: Vec::new(), light: Illuminant::NEUTRAL, ..scenario.clone() };
+    let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 0, lens: Lens::Pinhole, seed: 1 };
+    let dir = photos_dir.join(format!("empty-{}", std::process::id()));
+    photos::render_photos(config, &empty, &dir, &req)?;
+    let photo = load_color(&dir.join("frame_000.png"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let photo = photo?;
+    let mut gray = Mat::default();
+    opencv::imgproc::cvt_color(&photo, &mut gray, opencv::imgproc::COLOR_BGR2GRAY, 0)?;
+    let camera = storage::load_camera(camera_path)?;
+    let hint = Point3::from(config.camera.position_hint_mm);
+    let pattern = photos::board(config).pattern();
+    let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
+        .context("registering the simulated camera")?;
+    let board_light = board_light_of(&photo, &camera.intrinsics, &reg.camera_from_board, &pattern)?;
+    storage::save_extrinsics(
+        extrinsics_path,
+        &ExtrinsicsFile {
+            camera_from_board: reg.camera_from_board,
+            reprojection_error: reg.rms_px,
+            board_light,
+            robot_from_camera: None,
+        },
+    )
+}
+
+/// Measures the board's pose on the running simulated cell with the simulator as the person at the cell, and
+/// judges it by the simulator's truth.
+#[allow(
+    clippy::too_many_arguments,
+    reason = "the simulated cell, the arm, what to measure and where it is stored are all separate inputs"
+)]
+fn measure_on<T: crate::dynamixel::Transport>(
+    sim: &SimCell,
+    arm: &mut Arm<T>,
+    config: &Config,
+    scenario: &Scenario,
+    measure: Measure,
+    (camera_path, extrinsics_path): (&Path, &Path),
+    stop: &AtomicBool,
+    log: &mut dyn FnMut(&str),
+) -> Result<Measured> {
+    let intrinsics = storage::load_camera(camera_path)?.intrinsics;
+    let stored = storage::load_extrinsics(extrinsics_path)?;
+    let truth = scenario.robot_from_board(config);
+    let mut operator = SimOperator { cell: sim, config, robot_from_board: truth, log };
+    let measured = match measure {
+        Measure::Marker { poses } => {
+            let setup = Setup { config, intrinsics, stored: Some(stored), poses, stop };
+            handeye::calibrate(arm, &mut Photos(sim), &setup, &mut operator)?
+        }
+        Measure::Touch => handeye::touch_off(arm, config, Some(&stored), &mut operator, stop)?,
+    };
+    let d = truth.inverse() * measured.board;
+    let pattern = photos::board(config).pattern();
+    let corner_error_mm =
+        handeye::corners(&pattern).iter().map(|(_, c)| (measured.board * c - truth * c).norm()).fold(0.0, f64::max);
+    let camera = photos::cell_camera(config, Lens::Pinhole).center();
+    let simulator = Truth {
+        robot_from_board: (&truth).into(),
+        board_error_mm: d.translation.vector.norm(),
+        board_error_deg: d.rotation.angle().to_degrees(),
+        corner_error_mm,
+        camera_in_robot_mm: camera.coords.into(),
+        camera_error_mm: measured.camera_in_robot_mm.map(|c| (Point3::from(c) - camera).norm()),
+        marker_offset_mm: (measure != Measure::Touch).then(|| MARKER_OFFSET_MM.into()),
+        violations: sim.violations().len(),
+    };
+    Ok(Measured { handeye: measured, simulator })
+}
+
+/// The simulated cell of `scenario` started, and the controller's arm connected to it.
+fn start(config: &Config, scenario: &Scenario, faults: Faults) -> Result<(SimCell, Arm<serialport::TTYPort>)> {
+    let sim = SimCell::start(config, scenario, faults)?;
+    let spec = ArmSpec::from_config(config);
+    let port = arm::open_port(sim.path(), spec.baud)?;
+    let arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
+    Ok((sim, arm))
+}
+
+/// `sorter handeye` without hardware: the board's pose measured on the simulated cell of `scenario`, judged by the
+/// simulator's truth.
+pub fn handeye(
+    config: &Config,
+    scenario: &Scenario,
+    measure: Measure,
+    stop: &AtomicBool,
+    log: &mut dyn FnMut(&str),
+) -> Result<Measured> {
+    let (camera, extrinsics) = calibration(config, scenario, log)?;
+    let (sim, mut arm) = start(config, scenario, Faults::default())?;
+    measure_on(&sim, &mut arm, config, scenario, measure, (&camera, &extrinsics), stop, log)
+}
+
+/// Runs the simulated cell on `scenario` to the end (or Ctrl-C); with `handeye`, measures the board's pose first and
+/// sorts with it. The report, and the failure if there was one.
 pub fn run(
     config: &Config,
     scenario: &Scenario,
     faults: Faults,
     options: &Options,
+    handeye: Option<Measure>,
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
-    let (calibration, localizer, board_light) = calibration(config, log)?;
-    let detector = Detector::new(config, Some(localizer), true).with_reference(board_light);
-    let sim = SimCell::start(config, scenario, faults)?;
-    let spec = ArmSpec::from_config(config);
-    let port = arm::open_port(sim.path(), spec.baud)?;
-    let mut arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
+    let (calibration, extrinsics) = calibration(config, scenario, log)?;
+    let (sim, mut arm) = start(config, scenario, faults)?;
+    let (mut localizer, mut reference) = storage::load_registration(config, &calibration, &extrinsics)?;
+    let measured = match handeye {
+        Some(m) => Some(measure_on(&sim, &mut arm, config, scenario, m, (&calibration, &extrinsics), stop, log)?),
+        None => None,
+    };
+    // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
+    let mut config = config.clone();
+    if let Some(m) = &measured {
+        config.board.robot_from_board = (&m.handeye.board).into();
+        let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
+        let intrinsics = storage::load_camera(&calibration)?.intrinsics;
+        localizer = Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm);
+        reference = e.board_light.clone().or(reference);
+    }
+    let config = &config;
+    let detector = Detector::new(config, Some(localizer), true).with_reference(reference);
     let mut camera = Photos(&sim);
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop, log };
     // The run's clock starts now; the report's times are from here.
@@ -159,6 +316,7 @@ pub fn run(
         faults: sim.fault_stats().into(),
         tracking,
         calibration,
+        handeye: measured,
     };
     Ok((report, result))
 }

@@ -52,7 +52,7 @@ pub struct Detection {
 }
 
 impl Detection {
-    /// As design.md's `detect` JSON: colour, kind, pixel, radius, and the robot-frame position when known.
+    /// The `detect` JSON (README): colour, kind, pixel, radius, and the robot-frame position when known.
     pub fn json(&self) -> serde_json::Value {
         let mut v = serde_json::json!({
             "color": self.color,
@@ -94,6 +94,35 @@ pub struct Search {
     pub white_balance: Option<WhiteBalance>,
 }
 
+/// The board's rectangle in the robot frame by the config's pose (its printed border included, and `margin_mm`
+/// beyond it): the min and max corners in x and y.
+pub fn board_rectangle_mm(config: &Config, margin_mm: f64) -> (Point2<f64>, Point2<f64>) {
+    let [cols, rows] = config.board.inner_corners;
+    let pattern = Pattern { cols, rows, square_mm: config.board.square_mm };
+    let (lo, hi) = pattern.outline_mm(PRINTED_BORDER_SQUARES);
+    let m = margin_mm;
+    let rb = config.robot_from_board();
+    let corners = [(lo.x - m, lo.y - m), (hi.x + m, lo.y - m), (hi.x + m, hi.y + m), (lo.x - m, hi.y + m)]
+        .map(|(x, y)| rb * Point3::new(x, y, 0.0));
+    let (xs, ys) = (corners.map(|p| p.x), corners.map(|p| p.y));
+    let min = |v: [f64; 4]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = |v: [f64; 4]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (Point2::new(min(xs), min(ys)), Point2::new(max(xs), max(ys)))
+}
+
+/// A ball found without assuming it rests on the table (one held in the air): its circle and the points of its
+/// silhouette's edge, from which [`super::localize::sphere_sight`] gives the ray to its centre.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sphere {
+    /// The fitted circle (px).
+    pub circle_px: Point2<f64>,
+    pub radius_px: f64,
+    /// Edge points on the circle (px), on the boundary between the ball's pixels and the rest.
+    pub edge_px: Vec<Point2<f64>>,
+    /// The share of the disc's pixels of the ball's colour.
+    pub color_share: f64,
+}
+
 /// The detector of a cell: its colours, its ball size, and the camera if calibrated and registered.
 #[derive(Clone, Debug)]
 pub struct Detector {
@@ -133,19 +162,7 @@ impl Detector {
     /// A detector for a config; `localizer` gives robot-frame positions and expected sizes; `board` limits the search
     /// to the board (only possible with a localizer).
     pub fn new(config: &Config, localizer: Option<Localizer>, board: bool) -> Detector {
-        let board_mm = (board && localizer.is_some()).then(|| {
-            let [cols, rows] = config.board.inner_corners;
-            let pattern = Pattern { cols, rows, square_mm: config.board.square_mm };
-            let (lo, hi) = pattern.outline_mm(PRINTED_BORDER_SQUARES);
-            let m = BOARD_MARGIN_MM;
-            let rb = config.robot_from_board();
-            let corners = [(lo.x - m, lo.y - m), (hi.x + m, lo.y - m), (hi.x + m, hi.y + m), (lo.x - m, hi.y + m)]
-                .map(|(x, y)| rb * Point3::new(x, y, 0.0));
-            let (xs, ys) = (corners.map(|p| p.x), corners.map(|p| p.y));
-            let min = |v: [f64; 4]| v.iter().copied().fold(f64::INFINITY, f64::min);
-            let max = |v: [f64; 4]| v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            (Point2::new(min(xs), min(ys)), Point2::new(max(xs), max(ys)))
-        });
+        let board_mm = (board && localizer.is_some()).then(|| board_rectangle_mm(config, BOARD_MARGIN_MM));
         Detector {
             colors: config.colors.clone(),
             classifier: Classifier::new(&config.colors),
@@ -263,6 +280,73 @@ impl Detector {
         }
         frame.detections = merge_duplicates(std::mem::take(&mut frame.detections));
         Ok(frame)
+    }
+
+    /// The balls of `color` whose circles have radii within `radius_px`, in the part of the photo within `window`
+    /// (centre and radius, px; the whole photo if None), nearest the window's centre first. Nothing is assumed about
+    /// where they are in space: for a ball held in the air, partly hidden by the fingers.
+    pub fn spheres(
+        &self,
+        bgr: &Mat,
+        color: &str,
+        window: Option<(Point2<f64>, f64)>,
+        radius_px: (f64, f64),
+    ) -> Result<Vec<Sphere>> {
+        let size = bgr.size()?;
+        if bgr.typ() != core::CV_8UC3 {
+            return Err(crate::InputError("the photo is not an 8-bit colour image".into()).into());
+        }
+        let roi = match window {
+            None => Rect::new(0, 0, size.width, size.height),
+            Some((c, r)) => {
+                let x0 = ((c.x - r).floor() as i32).clamp(0, size.width);
+                let y0 = ((c.y - r).floor() as i32).clamp(0, size.height);
+                let x1 = ((c.x + r).ceil() as i32).clamp(x0, size.width);
+                let y1 = ((c.y + r).ceil() as i32).clamp(y0, size.height);
+                Rect::new(x0, y0, x1 - x0, y1 - y0)
+            }
+        };
+        if roi.width < 8 || roi.height < 8 {
+            return Ok(Vec::new());
+        }
+        // Brought to the registration's light as the board's photos are (the board is behind the held ball).
+        let map = self.white_balance(bgr)?.as_ref().and_then(WhiteBalance::map);
+        let masks = color::masks(bgr, &self.classifier, roi, None, map.as_ref())?;
+        let mut contours = Vector::<Vector<Point>>::new();
+        imgproc::find_contours(
+            &masks.any,
+            &mut contours,
+            imgproc::RETR_EXTERNAL,
+            imgproc::CHAIN_APPROX_NONE,
+            Point::new(0, 0),
+        )?;
+        let offset = Vector2::new(f64::from(roi.x), f64::from(roi.y));
+        let mut found = Vec::new();
+        for contour in &contours {
+            if contour.len() < 8 {
+                continue;
+            }
+            let points: Vec<Point2<f64>> =
+                contour.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
+            for c in fit_circles(&points, radius_px) {
+                let edge = edge_of(&points, &c);
+                let radius = c.radius + 0.5;
+                if let Some((name, share)) = self.vote(&masks, Shape::Disc(c.center - offset, radius))? {
+                    if name == color {
+                        found.push(Sphere {
+                            circle_px: c.center,
+                            radius_px: radius,
+                            edge_px: edge,
+                            color_share: share,
+                        });
+                    }
+                }
+            }
+        }
+        if let Some((c, _)) = window {
+            found.sort_by(|a, b| (a.circle_px - c).norm().total_cmp(&(b.circle_px - c).norm()));
+        }
+        Ok(found)
     }
 
     /// The radius range (px) of a ball near `pixel`.
@@ -427,16 +511,7 @@ impl Detector {
     /// A fitted circle as a ball: its colour, its size check and its centre in the robot frame; or why it is none.
     fn ball(&self, masks: &Masks, points: &[Point2<f64>], c: FittedCircle) -> Result<Result<Detection, Rejected>> {
         let offset = Vector2::new(f64::from(masks.roi.x), f64::from(masks.roi.y));
-        // The edge lies between pixels: half a pixel out from the boundary pixels' centres.
-        let edge: Vec<Point2<f64>> = c
-            .inliers
-            .iter()
-            .map(|&i| {
-                let p = points[i];
-                let out = (p - c.center).try_normalize(1e-9).unwrap_or_default();
-                p + out * 0.5
-            })
-            .collect();
+        let edge = edge_of(points, &c);
         let radius = c.radius + 0.5;
         let Some((color, share)) = self.vote(masks, Shape::Disc(c.center - offset, radius))? else {
             return Ok(Err(Rejected { pixel: c.center, reason: "no configured colour".into() }));
@@ -480,7 +555,7 @@ impl Detector {
     }
 
     /// The colour most of a shape's pixels have, with its share; None if no pixel has a configured colour.
-    fn vote(&self, masks: &Masks, shape: Shape) -> Result<Option<(String, f64)>> {
+    fn vote(&self, masks: &Masks, shape: Shape<'_>) -> Result<Option<(String, f64)>> {
         let (w, h) = (masks.roi.width, masks.roi.height);
         let (rect, inside): (Rect, Mat) = match shape {
             Shape::Disc(c, r) => {
@@ -552,6 +627,18 @@ fn remainder(
     let mut rest = Vector::<Vector<Point>>::new();
     imgproc::find_contours(&m, &mut rest, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_NONE, rect.tl())?;
     Ok(rest)
+}
+
+/// The edge of a fitted circle's inliers: half a pixel out from the boundary pixels' centres, where it lies.
+fn edge_of(points: &[Point2<f64>], c: &FittedCircle) -> Vec<Point2<f64>> {
+    c.inliers
+        .iter()
+        .map(|&i| {
+            let p = points[i];
+            let out = (p - c.center).try_normalize(1e-9).unwrap_or_default();
+            p + out * 0.5
+        })
+        .collect()
 }
 
 /// Two detections closer than half a radius are one.

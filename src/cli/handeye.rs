@@ -1,0 +1,149 @@
+//! `sorter handeye`: the board's pose measured with the arm, on the simulated cell (no `--port`) or the real one;
+//! printed, and with `--write` stored in the config and the extrinsics file.
+
+use super::args::HandeyeArgs;
+use super::open::{connect, open_camera};
+use super::output::{fmt3, print_json};
+use super::STOP;
+use anyhow::Result;
+use serde_json::json;
+use sorter::config::{Config, MIN_HANDEYE_POSES};
+use sorter::handeye;
+use sorter::sim::scenario::Scenario;
+use sorter::sim::session::{self, Measure};
+use sorter::vision::storage;
+use sorter::InputError;
+use std::path::{Path, PathBuf};
+
+/// The simulated cell's objects when no --scenario is given.
+const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
+
+/// Checks the flags against each other, then measures.
+pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
+    let HandeyeArgs { port, camera, scenario, poses, touch, write, json } = a;
+    let measure = match (touch, poses) {
+        (true, Some(_)) => return Err(InputError("--poses is for marker poses, not --touch".into()).into()),
+        (true, None) => Measure::Touch,
+        (false, poses) => {
+            let poses = poses.unwrap_or(config.handeye.poses);
+            if poses < MIN_HANDEYE_POSES {
+                return Err(InputError(format!("--poses {poses}: at least {MIN_HANDEYE_POSES}")).into());
+            }
+            Measure::Marker { poses }
+        }
+    };
+    let target = match port {
+        None if camera.is_some() => return Err(InputError("--camera needs --port (a real arm)".into()).into()),
+        None => HandeyeCell::Simulated(scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO))),
+        Some(_) if scenario.is_some() => {
+            return Err(InputError("--scenario is for the simulated cell (no --port)".into()).into())
+        }
+        Some(port) => HandeyeCell::Hardware { port, camera },
+    };
+    measure_and_print(config, config_path, target, measure, write, json)
+}
+
+/// Where `sorter handeye` measures.
+enum HandeyeCell {
+    /// The simulated cell of this scenario.
+    Simulated(PathBuf),
+    /// The real arm on `port`, with `camera` (or the config's camera.source).
+    Hardware { port: String, camera: Option<String> },
+}
+
+/// `sorter handeye`: measure the board's pose, print it (with the simulator's truth on the simulated cell), and
+/// with `write` store it.
+fn measure_and_print(
+    config: &Config,
+    config_path: &Path,
+    target: HandeyeCell,
+    measure: Measure,
+    write: bool,
+    json: bool,
+) -> Result<()> {
+    let mut log = |line: &str| eprintln!("{line}");
+    let (measured, truth) = match target {
+        HandeyeCell::Simulated(path) => {
+            let scenario = Scenario::load(&path, config)?;
+            eprintln!(
+                "sorter: measuring the board on the simulated cell ({}): simulated servos on a pseudo-terminal, \
+                 rendered camera",
+                path.display()
+            );
+            let m = session::handeye(config, &scenario, measure, &STOP, &mut log)?;
+            (m.handeye, Some(m.simulator))
+        }
+        HandeyeCell::Hardware { port, camera } => {
+            let mut arm = connect(config, &port)?;
+            let stored = config
+                .camera
+                .extrinsics
+                .exists()
+                .then(|| storage::load_extrinsics(&config.camera.extrinsics))
+                .transpose()?;
+            let mut operator = handeye::Terminal;
+            let measured = match measure {
+                Measure::Touch => handeye::touch_off(&mut arm, config, stored.as_ref(), &mut operator, &STOP)?,
+                Measure::Marker { poses } => {
+                    let (mut camera, calib) = open_camera(config, camera)?;
+                    let setup = handeye::Setup { config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
+                    handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut operator)?
+                }
+            };
+            (measured, None)
+        }
+    };
+    let written = if write { handeye::write(config_path, config, &measured)? } else { Vec::new() };
+    if json {
+        let mut v = serde_json::to_value(&measured)?;
+        if let Some(t) = &truth {
+            v["simulator"] = serde_json::to_value(t)?;
+        }
+        v["written"] = json!(written);
+        return print_json(v);
+    }
+    let b = &measured.robot_from_board;
+    println!("board pose (robot frame): translation ({}) mm", fmt3(&b.translation_mm));
+    for row in &b.rotation {
+        println!("  rotation row [{}]", fmt3(row));
+    }
+    if let Some(c) = measured.camera_in_robot_mm {
+        println!("camera at ({}) mm in the robot frame", fmt3(&c));
+    }
+    let r = &measured.residuals_mm;
+    let used = measured.poses.iter().filter(|p| p.residual_mm.is_some() && p.note.is_none()).count();
+    match &measured.residuals_px {
+        Some(px) => println!(
+            "residuals over {used} of {} poses: mean {:.3} px / {:.3} mm, largest {:.3} px / {:.3} mm",
+            measured.poses.len(),
+            px.mean,
+            r.mean,
+            px.max,
+            r.max
+        ),
+        None => println!("residuals over {used} corners: mean {:.2} mm, largest {:.2} mm", r.mean, r.max),
+    }
+    if let (Some(o), Some(mm), Some(deg)) =
+        (measured.marker_offset_mm, measured.board_sigma_mm, measured.board_sigma_deg)
+    {
+        println!(
+            "marker at ({}) mm in the hand; the board's pose is uncertain by {mm:.3} mm, {deg:.3} deg (one sigma)",
+            fmt3(&o)
+        );
+    }
+    println!("arm time {:.1} s (of {:.1} s)", measured.arm_time_s, measured.elapsed_s);
+    if let Some(t) = &truth {
+        println!(
+            "simulator: the board is within {:.2} mm and {:.3} deg of its true pose (corners within {:.2} mm){}; {} monitor violation(s)",
+            t.board_error_mm,
+            t.board_error_deg,
+            t.corner_error_mm,
+            t.camera_error_mm.map_or(String::new(), |c| format!(", the camera within {c:.2} mm")),
+            t.violations
+        );
+    }
+    for p in written {
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
