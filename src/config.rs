@@ -697,6 +697,37 @@ impl Config {
         Ok(out)
     }
 
+    /// Config text `text` (of `file`) with the `hsv` ranges of the named colours (`[[colors]]` tables) replaced,
+    /// every comment and all the layout kept; the result is checked as a config.
+    pub fn with_color_ranges(
+        text: &str,
+        file: &Path,
+        ranges: &[(String, Vec<[i64; 6]>)],
+    ) -> Result<String, ConfigError> {
+        let err = |key: &str, reason: String| ConfigError { file: file.to_owned(), key: key.into(), reason };
+        let mut doc: toml_edit::DocumentMut = text.parse().map_err(|e| err("colors", format!("cannot parse: {e}")))?;
+        let tables = doc
+            .get_mut("colors")
+            .and_then(|c| c.as_array_of_tables_mut())
+            .ok_or_else(|| err("colors", "no [[colors]] tables to update".into()))?;
+        for (name, hsv) in ranges {
+            let table = tables
+                .iter_mut()
+                .find(|t| t.get("name").and_then(|n| n.as_str()) == Some(name.as_str()))
+                .ok_or_else(|| err("colors", format!("no [[colors]] table named `{name}`")))?;
+            let array: toml_edit::Array = hsv.iter().map(|r| r.iter().copied().collect::<toml_edit::Array>()).collect();
+            let mut value = toml_edit::Value::Array(array);
+            // In place, so that the key keeps the comments above it and the value the one after it.
+            if let Some(old) = table.get("hsv").and_then(|i| i.as_value()) {
+                *value.decor_mut() = old.decor().clone();
+            }
+            table.insert("hsv", toml_edit::Item::Value(value));
+        }
+        let out = doc.to_string();
+        Config::parse(&out, file)?;
+        Ok(out)
+    }
+
     /// The board's pose in the robot frame (validated proper on load).
     pub fn robot_from_board(&self) -> Isometry3<f64> {
         let rb = &self.board.robot_from_board;

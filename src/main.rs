@@ -42,6 +42,7 @@ fn run(args: Cli) -> Result<()> {
         Command::Run(a) => cli::run::run(&config, a),
         Command::Detect(a) => cli::detect::run(&config, a),
         Command::DryRun(a) => cli::dry_run::run(&config, a),
+        Command::Colors(c) => cli::colors::run(&config, &args.config, c),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
         Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),

@@ -339,3 +339,124 @@ fn the_white_reference_is_stored_with_the_registration() {
         "{err}"
     );
 }
+
+/// The photos of `layouts` under the renderer's present light.
+fn photos_of(b: &Bench, layouts: &[Vec<(String, Object)>], seed: u64) -> Vec<Mat> {
+    let render = |(k, placed): (usize, &Vec<(String, Object)>)| {
+        let objects: Vec<Object> = placed.iter().map(|p| p.1).collect();
+        b.renderer.render(&objects, Some(&b.park), seed + k as u64).to_mat().unwrap()
+    };
+    layouts.iter().enumerate().map(render).collect()
+}
+
+/// Which placed ball a learned ball is (by the renderer's truth, within 3 mm), and its true colour.
+fn truth_of<'a>(b: &Bench, placed: &'a [(String, Object)], board_mm: Option<nalgebra::Point2<f64>>) -> Option<&'a str> {
+    let p = b.config.robot_from_board() * Point3::new(board_mm?.x, board_mm?.y, 0.0);
+    placed.iter().find(|o| (o.1.center_mm.xy() - p.xy()).norm() < 3.0).map(|o| o.0.as_str())
+}
+
+/// Ranges learned from two photos of ten balls in neutral light, the colours named in an order of their own: every
+/// ball is put in its true colour, and the learned ranges detect balls on other boards, in neutral and changed light,
+/// as well as the shipped ranges do, with no more false detections.
+#[test]
+fn learned_colours_detect_as_well_as_the_shipped_ones() {
+    use sorter::vision::learn::{self, Naming};
+    let mut b = bench();
+    let reference = b.registration_reference();
+    let localizer = b.plain_localizer().unwrap();
+    let teach: Vec<_> = (0..2).map(|s| layout(&b.config, &b.camera, 10, 400 + s)).collect();
+    let photos = photos_of(&b, &teach, 40);
+    let mut names: Vec<String> = b.config.colors.iter().map(|c| c.name.clone()).collect();
+    names.reverse();
+    let learned =
+        learn::learn(&b.config, localizer, Some(reference.clone()), &photos, &names, Naming::AnyOrder).unwrap();
+    assert_eq!(learned.blobs.len(), 20, "{:?}", learned.blobs);
+    for (k, blob) in learned.blobs.iter().enumerate() {
+        assert_eq!(learned.color_of(k), truth_of(&b, &teach[blob.photo], blob.board_mm), "{blob:?}");
+    }
+    for c in &learned.colors {
+        eprintln!(
+            "{}: hsv = {:?} (shipped {:?})",
+            c.name,
+            c.hsv,
+            b.config.colors.iter().find(|s| s.name == c.name).unwrap().hsv
+        );
+    }
+    let checks = learned.check(&b.config, localizer, Some(reference.clone()), &photos).unwrap();
+    assert!(checks.iter().all(|c| c.right == c.balls && c.other == 0), "{checks:?}");
+    let with_learned = Config { colors: learned.colors(&b.config), ..b.config.clone() };
+    let shipped = b.plain.clone().with_reference(Some(reference.clone()));
+    let taught = Detector::new(&with_learned, b.plain_localizer(), true).with_reference(Some(reference));
+    let boards: Vec<_> = (0..4).map(|s| layout(&b.config, &b.camera, 10, 500 + s)).collect();
+    for (name, light) in [
+        ("neutral", Illuminant::NEUTRAL),
+        ("2700 K", Illuminant::kelvin(2700.0)),
+        ("fluorescent", Illuminant::fluorescent()),
+        ("-1.5 EV", Illuminant::NEUTRAL.with_exposure_ev(-1.5)),
+        ("7500 K, +0.5 EV", Illuminant::kelvin(7500.0).with_exposure_ev(0.5)),
+    ] {
+        b.renderer.set_illuminant(light);
+        let (mut by_shipped, mut by_learned) = (Tally::default(), Tally::default());
+        for (image, placed) in photos_of(&b, &boards, 60).iter().zip(&boards) {
+            by_shipped.add(&shipped.detect(image).unwrap(), placed);
+            by_learned.add(&taught.detect(image).unwrap(), placed);
+        }
+        eprintln!("| {name} | shipped {} | learned {} |", by_shipped.row(), by_learned.row());
+        assert!(by_learned.right >= by_shipped.right, "{name}: {by_learned:?} against {by_shipped:?}");
+        assert!(by_learned.false_detections <= by_shipped.false_detections, "{name}: {by_learned:?}");
+        assert!(by_learned.worst_mm <= 1.5, "{name}: {by_learned:?}");
+    }
+}
+
+/// By position: one ball of each colour per photo, named in their order along the board's x axis; and colours that
+/// cannot be told apart (red balls named red and orange) are refused with the reason.
+#[test]
+fn colours_are_learned_by_position_and_overlaps_refused() {
+    use sorter::vision::learn::{self, Naming};
+    let b = bench();
+    let reference = b.registration_reference();
+    let localizer = b.plain_localizer().unwrap();
+    let rb = b.config.robot_from_board();
+    let names: Vec<String> = ["green", "red", "yellow", "orange"].map(String::from).into();
+    let row = |y: f64| -> Vec<(String, Object)> {
+        names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| {
+                let at = rb * Point3::new(30.0 + 55.0 * i as f64, y, 0.0);
+                let rgb = photos::render_color(n).unwrap().rgb();
+                (n.clone(), Object::on_table(Shape::Ball { radius_mm: 10.0 }, rgb, at.x, at.y))
+            })
+            .collect()
+    };
+    let rows = vec![row(20.0), row(60.0)];
+    let photos = photos_of(&b, &rows, 70);
+    let learned =
+        learn::learn(&b.config, localizer, Some(reference.clone()), &photos, &names, Naming::ByPosition).unwrap();
+    for (k, blob) in learned.blobs.iter().enumerate() {
+        assert_eq!(learned.color_of(k), truth_of(&b, &rows[blob.photo], blob.board_mm), "{blob:?}");
+    }
+    let checks = learned.check(&b.config, localizer, Some(reference.clone()), &photos).unwrap();
+    assert!(checks.iter().all(|c| c.right == 4 && c.other == 0), "{checks:?}");
+    // Three balls named as four colours by position: refused.
+    let short = vec![row(20.0)[..3].to_vec()];
+    let e = learn::learn(
+        &b.config,
+        localizer,
+        Some(reference.clone()),
+        &photos_of(&b, &short, 80),
+        &names,
+        Naming::ByPosition,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("3 ball(s) found but 4 colours named"), "{e}");
+    // Only red balls, named red and orange.
+    let reds: Vec<(String, Object)> = row(40.0)
+        .into_iter()
+        .map(|(_, o)| ("red".to_string(), Object { color: photos::render_color("red").unwrap().rgb(), ..o }))
+        .collect();
+    let two = ["red", "orange"].map(String::from);
+    let e = learn::learn(&b.config, localizer, Some(reference), &photos_of(&b, &[reds], 90), &two, Naming::AnyOrder)
+        .unwrap_err();
+    assert!(e.to_string().contains("`red` and `orange` overlap"), "{e}");
+}

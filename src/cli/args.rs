@@ -42,6 +42,9 @@ pub enum Command {
     Detect(DetectArgs),
     /// The perception pipeline on recorded frames: each frame's detections and robot-frame positions; moves nothing.
     DryRun(DryRunArgs),
+    /// The colours' HSV ranges: learned from photos of balls on the board.
+    #[command(subcommand)]
+    Colors(Colors),
     /// The simulated cell: rendered photos.
     #[command(subcommand)]
     Sim(Sim),
@@ -320,7 +323,45 @@ pub struct DetectArgs {
     #[arg(long, num_args = 4, value_names = ["X", "Y", "W", "H"])]
     pub hsv: Option<Vec<i32>>,
     /// Print one JSON document instead of text: image, detections [{color, kind, pixel, radius_px, color_share,
-    /// robot_mm}], rejected [{pixel, reason}], and hsv with --hsv.
+    /// robot_mm}], rejected [{pixel, reason}], white_balance {gains_rgb, offsets_rgb, exposure_ev, white_rgb,
+    /// black_rgb, reference, applied, warnings} (null without a registration), and hsv with --hsv.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter colors ...`.
+#[derive(Subcommand)]
+pub enum Colors {
+    /// Learn the colours' HSV ranges from photos of balls on the board (the camera calibrated and registered): the
+    /// balls found whatever their colour, brought to the registration's light, grouped by colour and given ranges
+    /// that keep every pair of colours apart. Prints them; --write puts them into the config.
+    Learn(LearnArgs),
+}
+
+/// `sorter colors learn`.
+#[derive(Args)]
+pub struct LearnArgs {
+    /// Photos of the board with balls on it, apart from each other (any format OpenCV reads).
+    #[arg(required = true)]
+    pub photos: Vec<PathBuf>,
+    /// The colours on the board, comma-separated configured names (default: every configured colour). In any order
+    /// and number of balls each; with --by-position, the order of the balls along the board's x axis.
+    #[arg(long, value_delimiter = ',', value_name = "NAME,...")]
+    pub colors: Vec<String>,
+    /// Each photo shows exactly one ball of each named colour, in the order named along the board's x axis
+    /// (nearest the board's origin first), instead of being grouped by hue.
+    #[arg(long)]
+    pub by_position: bool,
+    #[command(flatten)]
+    pub files: LocalizerArgs,
+    /// Write, per photo and colour, the learned range's mask (PHOTO_mask_COLOUR.png) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub masks: Option<PathBuf>,
+    /// Put the learned ranges into the config file (each colour's hsv key; every comment and the layout kept).
+    #[arg(long)]
+    pub write: bool,
+    /// Print one JSON document instead of text: colors [{name, hsv, balls, hue_core}], balls [{photo, pixel,
+    /// radius_px, board_mm, hsv, color}], white_balance per photo, check [{photo, found, right, false}], written.
     #[arg(long)]
     pub json: bool,
 }

@@ -4,6 +4,7 @@
 pub mod args;
 pub mod bus;
 pub mod calibrate;
+pub mod colors;
 pub mod detect;
 pub mod dry_run;
 pub mod handeye;

@@ -6,6 +6,7 @@ pub mod board;
 pub mod calibration;
 pub mod color;
 pub mod detect;
+pub mod learn;
 pub mod localize;
 pub mod registration;
 pub mod storage;
