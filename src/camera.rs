@@ -1,12 +1,15 @@
 //! Frame sources: a V4L2 camera through OpenCV's videoio, a folder of recorded images, and (in `sim`) the simulated
 //! cell's camera. The cell asks a source for a photo and knows nothing else about it.
 
+pub mod settings;
+
 use crate::vision::board::{image_files, load_color};
 use crate::InputError;
 use anyhow::{Context, Result};
 use opencv::core::Mat;
 use opencv::prelude::*;
 use opencv::videoio;
+use settings::CameraSettings;
 use std::path::{Path, PathBuf};
 
 /// Something that takes photos of the cell (8-bit BGR).
@@ -15,6 +18,10 @@ pub trait FrameSource {
     fn grab(&mut self) -> Result<Mat>;
     /// What the source is, for messages.
     fn describe(&self) -> String;
+    /// What was done to a live camera's automatic exposure and white balance (None: not a live camera).
+    fn settings(&self) -> Option<&CameraSettings> {
+        None
+    }
 }
 
 /// Recorded photos, in name order, one per grab; past the last one there are no more.
@@ -50,10 +57,13 @@ impl FrameSource for Folder {
 pub struct Device {
     capture: videoio::VideoCapture,
     name: String,
+    settings: CameraSettings,
 }
 
 impl Device {
     /// Opens `source` ("0", "/dev/video2") at `width` x `height`; a camera that cannot deliver that size is refused.
+    /// Then its auto exposure and white balance settle for [`settings::AUTO_SETTLE_S`] and are turned off at the
+    /// values they settled on (as far as the camera accepts), and photos are thrown away until it is steady.
     pub fn open(source: &str, width: u32, height: u32) -> Result<Device> {
         let mut capture = match source.parse::<i32>() {
             Ok(index) => videoio::VideoCapture::new(index, videoio::CAP_V4L2),
@@ -77,8 +87,37 @@ impl Device {
             ))
             .into());
         }
-        Ok(Device { capture, name: source.to_string() })
+        let settings = settle(&mut capture).with_context(|| format!("camera {source}: settling"))?;
+        Ok(Device { capture, name: source.to_string(), settings })
     }
+}
+
+/// Leaves a fresh camera on auto for [`settings::AUTO_SETTLE_S`] (its photos thrown away), turns auto exposure and
+/// white balance off at what they settled on, and throws photos away until they are steady.
+fn settle(capture: &mut videoio::VideoCapture) -> Result<CameraSettings> {
+    let mut frame = Mat::default();
+    let start = std::time::Instant::now();
+    while start.elapsed().as_secs_f64() < settings::AUTO_SETTLE_S {
+        capture.read(&mut frame)?;
+    }
+    let (controls, exposure_locked, white_balance_locked) = settings::lock(capture);
+    let mut means = Vec::new();
+    while !settings::steady(&means) && means.len() < settings::MAX_STEADY_FRAMES {
+        if capture.read(&mut frame)? && !frame.empty() {
+            let m = opencv::core::mean(&frame, &opencv::core::no_array())?;
+            means.push((m[0] + m[1] + m[2]) / 3.0);
+        } else {
+            means.push(f64::NAN);
+        }
+    }
+    Ok(CameraSettings {
+        settle_s: settings::AUTO_SETTLE_S,
+        controls,
+        exposure_locked,
+        white_balance_locked,
+        discarded_frames: means.len(),
+        steady: settings::steady(&means),
+    })
 }
 
 impl FrameSource for Device {
@@ -94,6 +133,10 @@ impl FrameSource for Device {
 
     fn describe(&self) -> String {
         format!("camera {}", self.name)
+    }
+
+    fn settings(&self) -> Option<&CameraSettings> {
+        Some(&self.settings)
     }
 }
 

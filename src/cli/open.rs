@@ -24,6 +24,9 @@ pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> 
 pub fn open_camera(config: &Config, source: Option<String>) -> Result<(Box<dyn FrameSource + Send>, CameraFile)> {
     let source = source.unwrap_or_else(|| config.camera.source.clone());
     let camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
+    for line in camera.settings().map(|s| s.summary()).unwrap_or_default() {
+        eprintln!("{line}");
+    }
     let calib = storage::load_camera(&config.camera.calibration)?;
     let i = &calib.intrinsics;
     if (i.width, i.height) != (config.camera.width, config.camera.height) {

@@ -121,6 +121,7 @@ fn hardware(
         if let Some(m) = &measured {
             v["handeye"] = serde_json::to_value(m)?;
         }
+        v["camera_settings"] = serde_json::to_value(camera.settings())?;
         print_json(v)?;
     } else {
         print_summary(&report);
