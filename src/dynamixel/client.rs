@@ -15,7 +15,9 @@
 //! Reads (ping, read, sync read, bulk read) that time out, arrive corrupted, come from the
 //! wrong ID or report a CRC error are retried up to `read_retries` times (default 2): reading
 //! twice changes nothing. Writes with a status are not retried unless `retry_writes` is set:
-//! a lost status does not mean a lost write. Sync Write and Bulk Write get no status at all;
+//! a lost status does not mean a lost write. After a retried exchange succeeds, the client waits one more reply
+//! time and throws away what comes: the reply it took may have been the earlier attempt's, late, and the retry's
+//! own would otherwise be taken for the answer to the next request. Sync Write and Bulk Write get no status at all;
 //! a sync write of goal positions is idempotent (the same goal twice is the same goal), so a
 //! streaming loop simply sends the next one. Reg Write, Action, Reboot, Factory Reset and Clear
 //! are never retried.
@@ -308,13 +310,13 @@ impl<T: Transport> Client<T> {
     /// A client over `port` with `config`.
     pub fn new(port: T, config: ClientConfig) -> Self {
         Client {
+            last_deadline: port.now(),
             port,
             config,
             tx: Vec::with_capacity(256),
             rx: [0; 512],
             decoder: Decoder::new(),
             stats: ClientStats::default(),
-            last_deadline: Instant::now(),
             dirty: true,
         }
     }
@@ -337,6 +339,16 @@ impl<T: Transport> Client<T> {
     /// The transport.
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.port
+    }
+
+    /// The time on the transport's clock (see [`Transport::now`]).
+    pub fn now(&self) -> Instant {
+        self.port.now()
+    }
+
+    /// Waits until `t` on the transport's clock.
+    pub fn sleep_until(&mut self, t: Instant) {
+        self.port.sleep_until(t);
     }
 
     /// The wait for `replies` statuses carrying `param_bytes` data bytes in all, after sending
@@ -382,7 +394,7 @@ impl<T: Transport> Client<T> {
         }
         self.send(op)?;
         let timeout = self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes);
-        let deadline = Instant::now() + timeout;
+        let deadline = self.port.now() + timeout;
         self.last_deadline = deadline;
         let mut next = 0;
         let mut missing = Vec::new();
@@ -390,7 +402,7 @@ impl<T: Transport> Client<T> {
         let mut alert = None;
         while next < expect.ids.len() {
             let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
-            if n == 0 && Instant::now() >= deadline {
+            if n == 0 && self.port.now() >= deadline {
                 break;
             }
             self.decoder.push(&self.rx[..n]);
@@ -474,14 +486,27 @@ impl<T: Transport> Client<T> {
                     self.stats.retries += 1;
                     self.drain_until(self.last_deadline);
                 }
-                other => return other,
+                other => {
+                    if attempt > 0 {
+                        self.settle(self.reply_timeout(self.tx.len(), expect.ids.len(), expect.param_bytes));
+                    }
+                    return other;
+                }
             }
         }
     }
 
+    /// After an exchange that was asked again: the late reply to an earlier attempt may have answered the retry,
+    /// and then the retry's own reply is still on its way, indistinguishable from the answer to whatever is asked
+    /// next. Waits one more reply time and throws away what comes, and the next exchange starts by discarding.
+    fn settle(&mut self, timeout: Duration) {
+        self.drain_until(Instant::now() + timeout);
+        self.dirty = true;
+    }
+
     /// Reads and throws away input until `deadline`, so late replies do not pollute a retry.
     fn drain_until(&mut self, deadline: Instant) {
-        while Instant::now() < deadline {
+        while self.port.now() < deadline {
             if self.port.receive(&mut self.rx, deadline).is_err() {
                 break;
             }
@@ -698,7 +723,12 @@ impl<T: Transport> Client<T> {
                     }
                     waiting = kept;
                 }
-                other => return other,
+                other => {
+                    if attempt > 0 {
+                        self.settle(self.reply_timeout(self.tx.len(), ids.len(), n * ids.len()));
+                    }
+                    return other;
+                }
             }
         }
     }
