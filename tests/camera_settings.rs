@@ -52,7 +52,7 @@ impl Controls for ModelCamera {
         }
         if !self.ignores.contains(&c) {
             // Leaving auto, this camera falls back to its default exposure until told otherwise.
-            if c == Control::AutoExposure && v == AUTO_EXPOSURE_MANUAL {
+            if c == Control::AutoExposure && (v - AUTO_EXPOSURE_MANUAL).abs() < 0.5 {
                 self.values.insert("exposure", 250.0);
             }
             self.values.insert(key(c), v);

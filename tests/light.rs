@@ -460,3 +460,71 @@ fn colours_are_learned_by_position_and_overlaps_refused() {
         .unwrap_err();
     assert!(e.to_string().contains("`red` and `orange` overlap"), "{e}");
 }
+
+/// `sorter colors learn --write` on rendered photos: the ranges go into a copy of the config with every comment and
+/// line kept but the colours' `hsv`; colours that overlap are refused with exit status 2 and the file untouched.
+#[test]
+fn colors_learn_writes_the_config_keeping_its_comments() {
+    use sorter::vision::storage::{save_camera, save_extrinsics, write_png, CameraFile, ExtrinsicsFile};
+    let b = bench();
+    let dir = std::env::temp_dir().join(format!("sorter-learn-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (calib, extrinsics, config_path) =
+        (dir.join("camera.yml"), dir.join("extrinsics.yml"), dir.join("sorter.toml"));
+    let intrinsics = b.camera.intrinsics;
+    save_camera(&calib, &CameraFile { intrinsics, avg_reprojection_error: 0.05, per_view_errors: Vec::new() }).unwrap();
+    let file = ExtrinsicsFile {
+        camera_from_board: b.camera.camera_from_world * b.config.robot_from_board(),
+        reprojection_error: 0.05,
+        board_light: Some(b.registration_reference()),
+        robot_from_camera: None,
+    };
+    save_extrinsics(&extrinsics, &file).unwrap();
+    let original = std::fs::read_to_string("config/sorter.toml").unwrap();
+    std::fs::write(&config_path, &original).unwrap();
+    let teach: Vec<_> = (0..2).map(|s| layout(&b.config, &b.camera, 10, 600 + s)).collect();
+    let mut photos = Vec::new();
+    for (k, image) in photos_of(&b, &teach, 20).iter().enumerate() {
+        let path = dir.join(format!("teach_{k}.png"));
+        write_png(&path, image).unwrap();
+        photos.push(path.to_str().unwrap().to_string());
+    }
+    let run = |extra: &[&str]| {
+        let mut args = vec!["--config", config_path.to_str().unwrap(), "colors", "learn"];
+        args.extend(photos.iter().map(String::as_str));
+        args.extend(["--calib", calib.to_str().unwrap(), "--extrinsics", extrinsics.to_str().unwrap()]);
+        args.extend(extra);
+        std::process::Command::new(env!("CARGO_BIN_EXE_sorter")).args(&args).output().unwrap()
+    };
+    let out = run(&["--write", "--masks", dir.join("masks").to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        stdout.contains("10/10 ball(s) detected with the learned ranges, 10 with their colour, 0 other"),
+        "{stdout}"
+    );
+    let written = std::fs::read_to_string(&config_path).unwrap();
+    let (before, after): (Vec<&str>, Vec<&str>) = (original.lines().collect(), written.lines().collect());
+    assert_eq!(before.len(), after.len(), "{written}");
+    let mut changed = 0;
+    for (a, w) in before.iter().zip(&after) {
+        if a != w {
+            assert!(a.starts_with("hsv = ") && w.starts_with("hsv = "), "{a} became {w}");
+            changed += 1;
+        }
+    }
+    assert_eq!(changed, 4, "every colour's ranges learned");
+    let learned = Config::load(&config_path).unwrap();
+    assert!(learned.colors.iter().zip(&b.config.colors).all(|(l, s)| l.name == s.name && l.hsv != s.hsv));
+    for c in &learned.colors {
+        assert!(dir.join("masks").join(format!("teach_0_mask_{}.png", c.name)).exists());
+    }
+    // By position with ten balls in a photo for four colours, and a colour not configured: refused, nothing written.
+    let out = run(&["--colors", "red,green,yellow,orange", "--by-position", "--write"]);
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("10 ball(s) found but 4 colours named"));
+    let out = run(&["--colors", "red,purple"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("`purple` is not a configured colour"));
+    assert_eq!(std::fs::read_to_string(&config_path).unwrap(), written);
+}

@@ -516,9 +516,9 @@ mod tests {
         let reference = board([1.0; 3], &[]).light;
         let light = [1.4, 0.8, 0.25].map(|g| g * 0.5);
         let wb = WhiteBalance::new(&board(light, &[0, 3, 4, 8, 9, 14]), Some(&reference));
-        for c in 0..3 {
-            assert!((wb.gains_rgb[c] - 1.0 / light[c]).abs() < 1e-9, "{wb:?}");
-            assert!(wb.offsets_rgb[c].abs() < 1e-9, "{wb:?}");
+        for ((gain, offset), l) in wb.gains_rgb.iter().zip(wb.offsets_rgb).zip(light) {
+            assert!((gain - 1.0 / l).abs() < 1e-9, "{wb:?}");
+            assert!(offset.abs() < 1e-9, "{wb:?}");
         }
         let y = 0.2126 * 0.7 + 0.7152 * 0.4 + 0.0722 * 0.125f64;
         assert!((wb.exposure_ev - y.log2()).abs() < 1e-3, "{wb:?}");

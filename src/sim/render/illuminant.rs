@@ -66,7 +66,8 @@ impl Illuminant {
 
     /// The per-channel gains (R, G, B) in linear light against the neutral light.
     pub fn gains_rgb(&self) -> [f64; 3] {
-        if self.kelvin == NEUTRAL_K && self.green_tint == 0.0 && self.exposure_ev == 0.0 {
+        // Exactly the neutral light: exactly no change (no rounding through the black body's colour).
+        if *self == Illuminant::NEUTRAL {
             return [1.0; 3];
         }
         let (light, neutral) = (planck_rgb(self.kelvin), planck_rgb(NEUTRAL_K));
