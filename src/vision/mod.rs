@@ -8,6 +8,7 @@ pub mod color;
 pub mod detect;
 pub mod learn;
 pub mod localize;
+pub mod origin;
 pub mod registration;
 pub mod storage;
 pub mod white_balance;
