@@ -294,7 +294,12 @@ fn the_start_up_check_refuses_a_registration_with_the_origin_at_the_other_end() 
     for (pose, ok) in [(turned, false), (truth, true)] {
         storage::save_extrinsics(
             &c.camera.extrinsics,
-            &ExtrinsicsFile { camera_from_board: pose, reprojection_error: 0.1, robot_from_camera: None },
+            &ExtrinsicsFile {
+                camera_from_board: pose,
+                reprojection_error: 0.1,
+                board_light: None,
+                robot_from_camera: None,
+            },
         )
         .unwrap();
         let result = startup::check_registration(&c, &calib, &photo, false, &mut |l| log.push(l.to_string()));
