@@ -31,7 +31,7 @@ fn ping_scan_read_write() {
     let (sim, mut c) = arm();
     let p = c.ping(13).unwrap();
     assert_eq!((p.id, p.model, p.firmware, p.alert), (13, 1020, 48, false));
-    let found = c.scan().unwrap();
+    let found = c.scan().unwrap().servos;
     assert_eq!(found.iter().map(|p| p.id).collect::<Vec<_>>(), ARM);
     assert!(found.iter().all(|p| p.model == 1020));
     assert_eq!(c.read_u16(11, 0).unwrap(), 1020);
@@ -135,6 +135,12 @@ fn a_silent_servo_is_named_within_the_computed_timeout() {
     assert!(err.to_string().starts_with("no status from servo 13 within 6.5 ms"), "{err}");
     // With retries, only the silent servo is asked again; still named; retries counted; three timeouts in all.
     c.config_mut().read_retries = 2;
+    // 13 timed out, so its status may still come: the next operation with another question first makes sure none
+    // can (a barrier, waited out for four margins as 13 stays silent).
+    let t0 = sim.now_s();
+    assert!(c.ping(12).is_ok());
+    let barrier = sim.now_s() - t0;
+    assert!(barrier >= 4.0 * c.config().margin.as_secs_f64(), "{barrier} s");
     let t0 = sim.now_s();
     let err = c.read_u8(13, 65).unwrap_err();
     let one = c.reply_timeout(14, 1, 1).as_secs_f64() + 140e-6;
@@ -237,7 +243,7 @@ fn pty_ping_read_write_and_sync_through_a_real_serial_port() {
     let (sim, mut c) = pty_arm(SimBus::default());
     assert!(sim.path().starts_with("/dev/"), "{}", sim.path());
     assert_eq!(c.ping(13).unwrap().model, 1020);
-    assert_eq!(c.scan().unwrap().iter().map(|p| p.id).collect::<Vec<_>>(), ARM);
+    assert_eq!(c.scan().unwrap().servos.iter().map(|p| p.id).collect::<Vec<_>>(), ARM);
     assert_eq!(c.read_u32(11, ct::PRESENT_POSITION.address).unwrap(), 2048);
     c.write_u16(12, ct::POSITION_P_GAIN.address, 640).unwrap();
     assert_eq!(c.read_u16(12, ct::POSITION_P_GAIN.address).unwrap(), 640);
@@ -258,4 +264,85 @@ fn pty_realtime_a_lost_reply_is_named_after_the_computed_timeout() {
     assert!(matches!(&err, Error::NoStatus { ids, .. } if ids == &[13]), "{err:?}");
     assert!(elapsed >= timeout && elapsed < timeout + Duration::from_secs(1), "{elapsed:?} vs {timeout:?}");
     assert!(c.ping(12).is_ok());
+}
+
+/// A third of the ping replies corrupted (a ping status is 14 bytes: 2.85% of the bytes flipped spoils a third of
+/// them, and a quarter of the broadcast requests too): every scan still finds exactly the five servos and counts the
+/// bad replies, over many seeds.
+#[test]
+fn a_scan_through_a_corrupting_line_finds_every_servo_over_many_seeds() {
+    let (mut replies, mut bad, mut rounds) = (0, 0, 0);
+    let seeds = 200;
+    for seed in 0..seeds {
+        let faults = format!("corrupt=0.0285,seed={seed}").parse().unwrap();
+        let (_sim, mut c) = start(SimBus::default().with_faults(faults), ClientConfig::default());
+        let report = c.scan().expect("scan");
+        let ids: Vec<u8> = report.servos.iter().map(|p| p.id).collect();
+        assert_eq!(ids, ARM, "seed {seed}: {report:?}");
+        assert!(report.servos.iter().all(|p| p.model == 1020 && p.firmware == 48), "seed {seed}: {report:?}");
+        assert!(!report.unsure, "seed {seed}: {report:?}");
+        (replies, bad, rounds) = (replies + report.replies, bad + report.bad_replies, rounds + report.rounds);
+    }
+    eprintln!("{seeds} scans: {rounds} rounds, {bad} of {replies} replies bad");
+    // The line was as bad as stated: about a third of the replies that came were corrupted.
+    assert!((0.2..0.45).contains(&(f64::from(bad) / f64::from(replies))), "{bad} of {replies}");
+}
+
+/// Through 1% dropped and 1% corrupted bytes each way, a five-servo sync read (a control cycle's read) always
+/// succeeds within the patience the arm gives it (its Bus Watchdog window), however many attempts that takes.
+#[test]
+fn sync_reads_through_a_dropping_and_corrupting_line_succeed_within_the_patience() {
+    let bus = SimBus::default().with_faults("drop=0.01,corrupt=0.01,seed=11".parse().unwrap());
+    let config = ClientConfig {
+        return_delay: Duration::ZERO,
+        patience: Duration::from_millis(100),
+        read_retries: 2,
+        ..ClientConfig::default()
+    };
+    let (sim, mut c) = start(bus, config);
+    for id in ARM {
+        sim.lock().servo_mut(id).unwrap().put(&ct::RETURN_DELAY_TIME, 0);
+    }
+    for i in 0..1000 {
+        let read = c.sync_read(126, 10, &ARM);
+        assert_eq!(read.unwrap_or_else(|e| panic!("read {i}: {e}")).len(), 5);
+    }
+    let stats = c.stats();
+    let faults = sim.lock().fault_stats();
+    eprintln!("{stats:?} {faults:?}");
+    assert!(faults.dropped > 300 && faults.corrupted > 300, "{faults:?}");
+    assert!(stats.retries > 100, "{stats:?}");
+}
+
+/// At 5% dropped and 5% corrupted bytes the link is too bad to use, and the error says so: replies came, corrupted,
+/// so the cable is the suspect, not a missing servo.
+#[test]
+fn a_hopeless_line_is_named_as_noise_not_as_a_missing_servo() {
+    let bus = SimBus::default().with_faults("drop=0.05,corrupt=0.05,seed=5".parse().unwrap());
+    let config = ClientConfig { read_retries: 0, patience: Duration::from_millis(100), ..ClientConfig::default() };
+    let (_sim, mut c) = start(bus, config);
+    let mut named = 0;
+    for _ in 0..20 {
+        if let Err(e) = c.sync_read(126, 10, &ARM) {
+            let text = e.to_string();
+            assert!(!text.contains("no status"), "{text}");
+            assert!(text.contains("replies corrupted: check the cable, termination and baud"), "{text}");
+            named += 1;
+        }
+    }
+    assert!(named > 0);
+}
+
+/// The same noise through the real serial stack in real time: a five-servo sync read still always succeeds within
+/// the patience (the simulated servos answer on time, the client asks again).
+#[test]
+fn pty_realtime_sync_reads_through_a_dropping_and_corrupting_line_succeed_within_the_patience() {
+    let (sim, mut c) = pty_arm(SimBus::default().with_faults("drop=0.01,corrupt=0.01,seed=11".parse().unwrap()));
+    c.config_mut().patience = Duration::from_millis(100);
+    c.config_mut().margin = Duration::from_millis(5);
+    for i in 0..500 {
+        let read = c.sync_read(126, 10, &ARM);
+        assert_eq!(read.unwrap_or_else(|e| panic!("read {i}: {e} ({:?})", c.stats())).len(), 5);
+    }
+    eprintln!("{:?} {:?}", c.stats(), sim.lock().fault_stats());
 }

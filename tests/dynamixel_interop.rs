@@ -26,7 +26,7 @@ fn exchanges(peer: &mut Peer) -> Result<(), String> {
     if (p.id, p.model, p.firmware, p.alert) != (13, 1020, 48, false) {
         return Err(format!("ping 13 answered {p:?}"));
     }
-    let found: Vec<(u8, u16)> = c.scan().map_err(|x| e("scan", x))?.iter().map(|p| (p.id, p.model)).collect();
+    let found: Vec<(u8, u16)> = c.scan().map_err(|x| e("scan", x))?.servos.iter().map(|p| (p.id, p.model)).collect();
     if found != ARM.map(|id| (id, 1020)) {
         return Err(format!("scan found {found:?}"));
     }
@@ -109,7 +109,7 @@ fn ping_reads_writes_sync_and_bulk_transfers_agree_with_an_independent_servo() {
 fn the_checks_fail_against_a_servo_with_a_wrong_crc_or_a_wrong_field() {
     for (bug, says) in [
         // Every status rejected: the client reports the servo whose statuses were corrupted.
-        ("crc", "ping 13: corrupted status from servo 13"),
+        ("crc", "ping 13: no valid status from servo 13"),
         // A status with another instruction code is no status: nothing came.
         ("inst", "ping 13: no status from servo 13"),
         // A field in the wrong byte order is read as what it says.
@@ -182,7 +182,9 @@ fn a_corrupted_or_lost_reply_is_asked_again_and_a_persistent_one_is_named() {
     peer.ask("corrupt 100");
     let err = c.read_u16(11, ct::MODEL_NUMBER.address).unwrap_err();
     assert!(matches!(&err, Error::Corrupt { ids, .. } if ids == &[11]), "{err:?}");
-    assert!(err.to_string().starts_with("corrupted status from servo 11"), "{err}");
+    let text = err.to_string();
+    assert!(text.starts_with("no valid status from servo 11 (asked 3 times over "), "{text}");
+    assert!(text.contains("3 of 3 replies corrupted: check the cable, termination and baud"), "{text}");
     assert_eq!(c.stats().retries, 1 + u64::from(c.config().read_retries));
     peer.ask("corrupt 0");
     // In a sync read, a corrupted status (the first, servo 11's) and a lost one (servo 13's): the retry asks
@@ -222,7 +224,10 @@ fn sorter_scans_and_moves_an_independent_arm() {
     // README's example output.
     let want: String = ARM.iter().map(|id| format!("id  {id}  model  1020  firmware 48\n")).collect();
     assert_eq!(text, want);
-    assert_eq!(summary, format!("5 servo(s) at 1000000 baud on {}\n", peer.path));
+    assert_eq!(
+        summary,
+        format!("5 servo(s) at 1000000 baud on {} (2 broadcast rounds, every reply intact)\n", peer.path)
+    );
     // README's move: configured, streamed, and where the peer's servos end up is what the command says.
     let out = sorter(&["move", "--port", &peer.path, "--pose", "200", "0", "50", "90", "--gripper", "closed"]);
     let text = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -244,14 +249,10 @@ fn sorter_scans_and_moves_an_independent_arm() {
         assert_eq!(peer.table(id, ct::OPERATING_MODE.address, 1), [3], "servo {id}");
         assert_eq!(peer.table(id, ct::BUS_WATCHDOG.address, 1), [0], "servo {id}");
     }
-    // While streaming the watchdog was on: 100 ms, 5 units of 20 ms, written to every joint.
-    let watchdog: Vec<u64> = peer
-        .log()
-        .iter()
-        .filter(|e| e["inst"] == 3 && e["params"].as_str().is_some_and(|p| p == "620005"))
-        .map(|e| e["id"].as_u64().unwrap())
-        .collect();
-    assert_eq!(watchdog, [11, 12, 13, 14]);
+    // While streaming the watchdog was on: 100 ms, 5 units of 20 ms, written to every joint in one sync write
+    // (address 98, one byte, then id and value for 11..14).
+    let watchdog = peer.log().iter().filter(|e| e["inst"] == 0x83 && e["params"] == "620001000b050c050d050e05").count();
+    assert_eq!(watchdog, 1);
     assert_eq!(peer.table(15, ct::OPERATING_MODE.address, 1), [5]);
     // q2's limits, -117.4..89.9 deg, in counts.
     assert_eq!(peer.table_i32(12, ct::MIN_POSITION_LIMIT.address), ct::rad_to_counts((-117.4f64).to_radians()));
