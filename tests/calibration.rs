@@ -8,10 +8,11 @@ use sorter::sim::photos::{self, Lens, PhotoRequest};
 use sorter::sim::scenario::Scenario;
 use sorter::vision::board::{self, Pattern};
 use sorter::vision::calibration::{self, Model};
-use sorter::vision::registration;
 use sorter::vision::storage::{self, CameraFile};
+use sorter::vision::{photo, registration};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::AtomicBool;
 
 mod common;
 
@@ -29,7 +30,7 @@ fn temp_dir(name: &str) -> PathBuf {
 fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (PathBuf, Value) {
     let dir = temp_dir(name);
     let req = PhotoRequest { frames, fps: 10.0, calibration_views: views, lens, seed: 7 };
-    let truth = photos::render_photos(&config(), &Scenario::default(), &dir, &req).unwrap();
+    let truth = photos::render_photos(&config(), &Scenario::default(), &dir, &req, &AtomicBool::new(false)).unwrap();
     (dir, truth)
 }
 
@@ -40,10 +41,10 @@ fn matrix(v: &Value) -> Matrix4<f64> {
 fn calibrate_and_compare(lens: Lens, model: Model) {
     let (dir, truth) = render(&format!("{model:?}"), lens, 0, 18);
     let c = config();
-    let files = board::image_files(&dir).unwrap();
-    let detection = calibration::detect(&files, &pattern(&c), |_, _| {}).unwrap();
+    let files = photo::image_files(&dir).unwrap();
+    let detection = calibration::detect(&files, &pattern(&c), |_, _| {}, &AtomicBool::new(false)).unwrap();
     assert_eq!(detection.views.len(), 18, "{:?}", detection.rejected);
-    let cal = calibration::calibrate(detection, &pattern(&c), model).unwrap();
+    let cal = calibration::calibrate(detection, &pattern(&c), model, &AtomicBool::new(false)).unwrap();
     let t = &truth["camera"]["intrinsics"];
     let (fx, fy, cx, cy) =
         (t["fx"].as_f64().unwrap(), t["fy"].as_f64().unwrap(), t["cx"].as_f64().unwrap(), t["cy"].as_f64().unwrap());
@@ -122,7 +123,7 @@ fn registration_recovers_the_camera_pose_and_resolves_the_symmetric_board_from_t
     let c = config();
     let (dir, truth) = render("register", Lens::Pinhole, 1, 0);
     let intrinsics = photos::cell_camera(&c, Lens::Pinhole).intrinsics;
-    let gray = board::load_gray(&dir.join("frame_000.png")).unwrap();
+    let gray = photo::load_gray(&dir.join("frame_000.png")).unwrap();
     let true_pose = {
         let m = matrix(&truth["camera"]["camera_from_board"]);
         let r = Rotation3::from_matrix_unchecked(m.fixed_view::<3, 3>(0, 0).into_owned());
@@ -214,7 +215,7 @@ fn bad_input_is_refused_with_what_and_why() {
         &["calibrate", "--images", d, "--pattern", "9x6"],
         "no 9x6 board found in any of the 6 photos; 10x4 found in 6 of 6 photos",
     );
-    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern nine: expected COLSxROWS");
+    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern: nine: expected COLSxROWS");
     // Too few views.
     for k in 3..6 {
         std::fs::remove_file(dir.join(format!("calib_{k:03}.png"))).unwrap();
@@ -230,8 +231,8 @@ fn bad_input_is_refused_with_what_and_why() {
     // Registering a photo of another size than the calibration.
     let cam = dir.join("cam640.yml");
     let mut i = photos::cell_camera(&config(), Lens::Pinhole).intrinsics;
-    i.width = 640;
-    i.height = 480;
+    // The same lens at half the resolution (a calibration that is whole, for another size of photo).
+    (i.width, i.height, i.fx, i.fy, i.cx, i.cy) = (640, 480, i.fx / 2.0, i.fy / 2.0, i.cx / 2.0, 240.0);
     storage::save_camera(&cam, &CameraFile { intrinsics: i, avg_reprojection_error: 0.1, per_view_errors: vec![] })
         .unwrap();
     fails_with(
@@ -257,7 +258,7 @@ fn both_corner_detectors_find_the_rendered_corners_within_a_fraction_of_a_pixel(
         photos.push((v["file"].as_str().unwrap().to_string(), matrix(&v["camera_from_board"])));
     }
     for (file, pose) in photos {
-        let gray = board::load_gray(&dir.join(&file)).unwrap();
+        let gray = photo::load_gray(&dir.join(&file)).unwrap();
         let expected: Vec<nalgebra::Point2<f64>> = p
             .object_points()
             .iter()

@@ -109,7 +109,9 @@ fn hand_eye_calibration_finds_the_board_the_camera_and_the_marker() {
 #[test]
 fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
     let (report, stderr) = json(&["run", "--scenario", "scenarios/board-error.toml"]);
-    assert_eq!(report["status"], "done", "{stderr}");
+    // The balls are all still there: the board is not cleared, and every one is left on it.
+    assert_eq!(report["status"], "not_cleared", "{stderr}");
+    assert_eq!(report["left"]["objects"].as_array().map(Vec::len), Some(3), "{stderr}");
     let world = report["world"]["objects"].as_array().unwrap();
     let objects = report["objects"].as_array().unwrap();
     // Every pick misses by about the board's error, and the report says so: nothing sorted, all missed.
@@ -186,9 +188,9 @@ fn write_stores_the_pose_and_keeps_the_comments() {
 
 #[test]
 fn bad_input_is_refused_and_nothing_is_written() {
-    assert!(refused(&["handeye", "--poses", "5"]).contains("--poses 5: at least 12"));
-    assert!(refused(&["handeye", "--camera", "0"]).contains("--camera needs --port"));
-    assert!(refused(&["handeye", "--touch", "--poses", "14"]).contains("--poses is for marker poses"));
+    assert!(refused(&["handeye", "--poses", "5"]).contains("'5' for '--poses <POSES>': must be 12..=60"));
+    assert!(refused(&["handeye", "--camera", "0"]).contains("--camera: needs --port"));
+    assert!(refused(&["handeye", "--touch", "--poses", "14"]).contains("--poses: is for marker poses"));
     let dir = temp_dir("bad");
     let wild = dir.join("wild.toml");
     std::fs::write(&wild, "[board_error]\nrotation_deg = [0.0, 0.0, 45.0]\n").unwrap();

@@ -335,7 +335,8 @@ fn the_white_reference_is_stored_with_the_registration() {
     std::fs::write(&path, bad).unwrap();
     let err = load_extrinsics(&path).unwrap_err();
     assert!(
-        err.downcast_ref::<sorter::InputError>().is_some() && format!("{err}").contains("`board_squares`"),
+        matches!(err, sorter::vision::storage::StorageError::BadValue { key: "board_squares", .. })
+            && format!("{err}").contains("`board_squares`"),
         "{err}"
     );
 }
@@ -449,7 +450,10 @@ fn colours_are_learned_by_position_and_overlaps_refused() {
         Naming::ByPosition,
     )
     .unwrap_err();
-    assert!(e.to_string().contains("3 ball(s) found but 4 colours named"), "{e}");
+    assert!(
+        matches!(e, learn::LearnError::Refused(_)) && e.to_string().contains("3 ball(s) found but 4 colours named"),
+        "{e}"
+    );
     // Only red balls, named red and orange.
     let reds: Vec<(String, Object)> = row(40.0)
         .into_iter()
@@ -458,7 +462,7 @@ fn colours_are_learned_by_position_and_overlaps_refused() {
     let two = ["red", "orange"].map(String::from);
     let e = learn::learn(&b.config, localizer, Some(reference), &photos_of(&b, &[reds], 90), &two, Naming::AnyOrder)
         .unwrap_err();
-    assert!(e.to_string().contains("`red` and `orange` overlap"), "{e}");
+    assert!(matches!(e, learn::LearnError::Refused(_)) && e.to_string().contains("`red` and `orange` overlap"), "{e}");
 }
 
 /// `sorter colors learn --write` on rendered photos: the ranges go into a copy of the config with every comment and

@@ -246,7 +246,7 @@ fn the_detect_example_and_its_tuning_aids() {
                    examples/recorded/extrinsics.yml --annotate /tmp/seen.png";
     let out = run_example(command, &[("/tmp/seen.png", seen.to_str().unwrap())]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let annotated = sorter::vision::board::load_color(&seen).unwrap();
+    let annotated = sorter::vision::photo::load_color(&seen).unwrap();
     assert_eq!(annotated.size().unwrap(), opencv::core::Size::new(1280, 720));
 
     let frame = format!("{RECORDED}/frame_015.jpg");

@@ -227,7 +227,8 @@ fn register_annotates_and_warns_but_never_writes_over_its_photo() {
     let dir = temp_dir("registration-cli");
     let (c, config_path) = nine_by_six(&dir, [113.0, -200.0, 180.0]);
     let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 0, lens: Lens::Pinhole, seed: 4 };
-    let truth = photos::render_photos(&c, &Scenario::default(), &dir, &req).unwrap();
+    let truth = photos::render_photos(&c, &Scenario::default(), &dir, &req, &std::sync::atomic::AtomicBool::new(false))
+        .unwrap();
     let intrinsics = photos::cell_camera(&c, Lens::Pinhole).intrinsics;
     let file = CameraFile { intrinsics, avg_reprojection_error: 0.1, per_view_errors: Vec::new() };
     storage::save_camera(&c.camera.calibration, &file).unwrap();
@@ -251,7 +252,7 @@ fn register_annotates_and_warns_but_never_writes_over_its_photo() {
     let true_pose = photos::cell_camera(&c, Lens::Pinhole).camera_from_world * c.robot_from_board();
     let (mm, deg) = origin_error(&stored.camera_from_board, &true_pose);
     assert!(mm < 1.0 && deg < 0.1, "{mm} mm, {deg} deg");
-    let drawn = board::load_color(&picture).unwrap();
+    let drawn = sorter::vision::photo::load_color(&picture).unwrap();
     assert_eq!((drawn.cols(), drawn.rows()), (640, 480));
     // Over the photo itself, by any name: refused, and nothing written.
     let before = std::fs::read(&frame).unwrap();
@@ -267,7 +268,7 @@ fn register_annotates_and_warns_but_never_writes_over_its_photo() {
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
-    assert!(stderr.contains("that is the input photo"), "{stderr}");
+    assert!(stderr.contains("an input of this command"), "{stderr}");
     assert_eq!(std::fs::read(&frame).unwrap(), before);
     assert!(!fresh.exists());
     std::fs::remove_dir_all(&dir).unwrap();
@@ -302,7 +303,9 @@ fn the_start_up_check_refuses_a_registration_with_the_origin_at_the_other_end() 
             },
         )
         .unwrap();
-        let result = startup::check_registration(&c, &calib, &photo, false, &mut |l| log.push(l.to_string()));
+        let result = startup::check_registration(&c, &calib, &photo, startup::Registration::Check, &mut |l| {
+            log.push(l.to_string())
+        });
         match result {
             Ok(()) => assert!(ok, "the turned registration passed: {log:?}"),
             Err(e) => {

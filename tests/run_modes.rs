@@ -174,8 +174,16 @@ fn the_start_up_checks_refuse_before_anything_is_written() {
 
     // Options of the other kind of run, before anything is opened.
     let dir = cell.empty.to_str().unwrap();
-    exits_2_saying(&sorter(&["run", "--register"]), "--camera and --register need --port (a real arm)", "--register");
-    exits_2_saying(&sorter(&["run", "--camera", dir]), "--camera and --register need --port (a real arm)", "--camera");
+    exits_2_saying(
+        &sorter(&["run", "--register"]),
+        "--camera, --register and --skip-registration-check need --port (a real arm)",
+        "--register",
+    );
+    exits_2_saying(
+        &sorter(&["run", "--camera", dir]),
+        "--camera, --register and --skip-registration-check need --port (a real arm)",
+        "--camera",
+    );
     exits_2_saying(
         &sorter(&["run", "--port", &port, "--scenario", "scenarios/three.toml"]),
         "--scenario and --faults are for the simulated cell (no --port)",
@@ -260,10 +268,19 @@ fn the_checks_pass_a_fresh_registration_and_run_the_cell_on_the_simulated_arm() 
     });
     assert!(done["objects"].as_array().unwrap().is_empty(), "{done}");
 
-    // A first photo without the board cannot check anything: it is said, and the stored registration is used.
+    // A first photo without the board cannot check anything: nothing moves (exit 2, saying how to go on), unless
+    // the stored registration is trusted explicitly.
     let out = cell.run(port, &cell.hidden, &["--json"]);
-    assert_eq!(report(&out, "hidden")["status"], "done");
-    let note = format!("note: the board is not fully visible (objects on it?), so {ext} could not be checked");
+    let refusal = format!("{ext} cannot be checked against the first photo");
+    exits_2_saying(&out, &refusal, "hidden");
+    exits_2_saying(
+        &out,
+        "clear the board, or run with --register on the empty board, or pass --skip-registration-check",
+        "hidden",
+    );
+    let out = cell.run(port, &cell.hidden, &["--skip-registration-check", "--json"]);
+    assert_eq!(report(&out, "trusted")["status"], "done");
+    let note = format!("note: {ext} not checked against the camera (--skip-registration-check)");
     assert!(stderr(&out).contains(&note), "{}", stderr(&out));
 
     let out = sim.interrupt();
@@ -298,7 +315,8 @@ fn watch_keeps_looking_after_the_board_is_empty_until_ctrl_c() {
     while empty_after < 2 {
         let Some(line) = lines.next() else { break };
         let line = line.unwrap();
-        sorted |= line.contains("-> bin red: sorted");
+        // Let go over its bin (the photo after confirms it sorted: see the report below).
+        sorted |= line.contains("-> bin red: dropped");
         if sorted && line.contains("nothing to pick; looking again") {
             empty_after += 1;
         }

@@ -7,9 +7,10 @@ use super::output::print_json;
 use anyhow::{Context, Result};
 use serde_json::json;
 use sorter::config::Config;
+use sorter::files;
 use sorter::vision::learn::{self, Naming};
-use sorter::vision::{board, color, storage};
-use std::path::Path;
+use sorter::vision::{color, photo, storage};
+use std::path::{Path, PathBuf};
 
 /// Runs a `sorter colors` command.
 pub fn run(config: &Config, config_path: &Path, command: Colors) -> Result<()> {
@@ -28,27 +29,35 @@ fn learn_colors(config: &Config, config_path: &Path, a: LearnArgs) -> Result<()>
         eprintln!("{}", storage::no_reference_note(&extrinsics));
     }
     let names = if colors.is_empty() { config.colors.iter().map(|c| c.name.clone()).collect() } else { colors };
-    let images = photos.iter().map(|p| board::load_color(p)).collect::<Result<Vec<_>>>()?;
+    // The masks are named before anything is learned: none may overwrite a photo.
+    let mask_file = |photo: &Path, color: &str| {
+        let stem = photo.file_stem().map_or("photo".into(), |s| s.to_string_lossy().into_owned());
+        masks.as_ref().map(|dir| dir.join(format!("{stem}_mask_{color}.png")))
+    };
+    let outputs: Vec<_> = photos.iter().flat_map(|p| names.iter().filter_map(|n| mask_file(p, n))).collect();
+    let inputs: Vec<&Path> = photos.iter().map(PathBuf::as_path).collect();
+    files::refuse_overwrite(&outputs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), &inputs)?;
+    let images = photos.iter().map(|p| photo::load_color(p)).collect::<Result<Vec<_>, _>>()?;
     let naming = if by_position { Naming::ByPosition } else { Naming::AnyOrder };
     let learned = learn::learn(config, localizer, reference.clone(), &images, &names, naming)?;
     let checks = learned.check(config, localizer, reference.clone(), &images)?;
-    if let Some(dir) = &masks {
+    if masks.is_some() {
         let with_learned = Config { colors: learned.colors(config), ..config.clone() };
         let detector = sorter::vision::detect::Detector::new(&with_learned, Some(localizer), true)
             .with_reference(reference.clone());
         for (photo, bgr) in photos.iter().zip(&images) {
             let search = detector.masks(bgr)?;
             let size = opencv::prelude::MatTraitConst::size(bgr)?;
-            let stem = photo.file_stem().map_or("photo".into(), |s| s.to_string_lossy().into_owned());
             for (k, c) in with_learned.colors.iter().enumerate().filter(|(_, c)| names.contains(&c.name)) {
                 let mask = color::full_mask(&search.masks, k, size.width, size.height)?;
-                storage::write_png(&dir.join(format!("{stem}_mask_{}.png", c.name)), &mask)?;
+                if let Some(file) = mask_file(photo, &c.name) {
+                    storage::write_png(&file, &mask)?;
+                }
             }
         }
     }
     let written = if write {
-        let text =
-            std::fs::read_to_string(config_path).with_context(|| format!("reading {}", config_path.display()))?;
+        let text = files::read_text(config_path)?;
         let ranges: Vec<(String, Vec<[i64; 6]>)> =
             learned.colors.iter().map(|c| (c.name.clone(), c.hsv.clone())).collect();
         let out = Config::with_color_ranges(&text, config_path, &ranges)?;

@@ -4,15 +4,14 @@
 use super::args::HandeyeArgs;
 use super::open::{connect, open_camera};
 use super::output::{fmt3, print_json};
-use super::STOP;
+use super::{BadArgument, STOP};
 use anyhow::Result;
 use serde_json::json;
-use sorter::config::{Config, MIN_HANDEYE_POSES};
+use sorter::config::Config;
 use sorter::handeye;
 use sorter::sim::scenario::Scenario;
 use sorter::sim::session::{self, Measure};
 use sorter::vision::storage;
-use sorter::InputError;
 use std::path::{Path, PathBuf};
 
 /// The simulated cell's objects when no --scenario is given.
@@ -22,31 +21,28 @@ const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
     let HandeyeArgs { port, camera, scenario, poses, touch, write, json } = a;
     let measure = match (touch, poses) {
-        (true, Some(_)) => return Err(InputError("--poses is for marker poses, not --touch".into()).into()),
+        (true, Some(_)) => return Err(BadArgument::new("--poses", "is for marker poses, not --touch").into()),
         (true, None) => Measure::Touch,
-        (false, poses) => {
-            let poses = poses.unwrap_or(config.handeye.poses);
-            if poses < MIN_HANDEYE_POSES {
-                return Err(InputError(format!("--poses {poses}: at least {MIN_HANDEYE_POSES}")).into());
-            }
-            Measure::Marker { poses }
-        }
+        (false, poses) => Measure::Marker { poses: poses.unwrap_or(config.handeye.poses) },
     };
     let target = match port {
-        None if camera.is_some() => return Err(InputError("--camera needs --port (a real arm)".into()).into()),
+        None if camera.is_some() => return Err(BadArgument::new("--camera", "needs --port (a real arm)").into()),
         None => HandeyeCell::Simulated(scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO))),
         Some(_) if scenario.is_some() => {
-            return Err(InputError("--scenario is for the simulated cell (no --port)".into()).into())
+            return Err(BadArgument::new("--scenario", "is for the simulated cell (no --port)").into())
         }
         Some(port) => HandeyeCell::Hardware { port, camera },
     };
     if write && matches!(target, HandeyeCell::Simulated(_)) && config.camera.extrinsics.exists() {
         // The simulated camera's pose must not replace a real cell's registration.
-        return Err(InputError(format!(
-            "--write on the simulated cell would replace {} with the simulated camera's pose: point \
-             camera.extrinsics at another file, or measure the real cell with --port",
-            config.camera.extrinsics.display()
-        ))
+        return Err(BadArgument::new(
+            "--write",
+            format!(
+                "on the simulated cell it would replace {} with the simulated camera's pose: point \
+                 camera.extrinsics at another file, or measure the real cell with --port",
+                config.camera.extrinsics.display()
+            ),
+        )
         .into());
     }
     measure_and_print(config, config_path, target, measure, write, json)

@@ -6,9 +6,9 @@ use anyhow::{Context, Result};
 use sorter::arm::{self, Arm, ArmSpec};
 use sorter::camera::FrameSource;
 use sorter::config::Config;
-use sorter::vision::detect::Detector;
-use sorter::vision::storage::{self, CameraFile};
-use sorter::InputError;
+use sorter::vision::localize::Localizer;
+use sorter::vision::storage::{self, CameraFile, StorageError};
+use sorter::vision::white_balance::BoardLight;
 
 /// Connects to the arm on `port`, warning about a slow FTDI latency timer.
 pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> {
@@ -30,26 +30,27 @@ pub fn open_camera(config: &Config, source: Option<String>) -> Result<(Box<dyn F
     let calib = storage::load_camera(&config.camera.calibration)?;
     let i = &calib.intrinsics;
     if (i.width, i.height) != (config.camera.width, config.camera.height) {
-        return Err(InputError(format!(
-            "{} is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
-            config.camera.calibration.display(),
-            i.width,
-            i.height,
-            config.camera.width,
-            config.camera.height
-        ))
+        return Err(StorageError::BadValue {
+            path: config.camera.calibration.clone(),
+            key: "image_width",
+            reason: format!(
+                "is for {}x{} photos but the camera is set to {}x{} (camera.width, camera.height): calibrate again",
+                i.width, i.height, config.camera.width, config.camera.height
+            ),
+        }
         .into());
     }
     Ok((camera, calib))
 }
 
-/// The detector of the given calibration files, or the config's if both exist: robot-frame positions, and photos
-/// brought to the registration's light (said when the registration has no white reference). Without the files,
-/// positions are in pixels only. `board` limits the search to the board.
-pub fn detector(config: &Config, files: LocalizerArgs, board: bool) -> Result<Detector> {
-    let given = files.calib.is_some() || files.extrinsics.is_some();
-    let calib = files.calib.unwrap_or_else(|| config.camera.calibration.clone());
-    let extrinsics = files.extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
+/// The localizer from the given calibration files, or the config's if both exist, with the board's light the
+/// registration stored (photos are brought to it; said when the registration has none). Without the files, None
+/// (positions in pixels only).
+pub fn localizer(config: &Config, given: LocalizerArgs) -> Result<(Option<Localizer>, Option<BoardLight>)> {
+    let LocalizerArgs { calib, extrinsics } = given;
+    let given = calib.is_some() || extrinsics.is_some();
+    let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
+    let extrinsics = extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
     if !(given || calib.exists() && extrinsics.exists()) {
         eprintln!(
             "note: no calibration and registration ({} and {}), so no robot-frame positions; \
@@ -57,11 +58,11 @@ pub fn detector(config: &Config, files: LocalizerArgs, board: bool) -> Result<De
             calib.display(),
             extrinsics.display()
         );
-        return Ok(Detector::new(config, None, board));
+        return Ok((None, None));
     }
     let (localizer, reference) = storage::load_registration(config, &calib, &extrinsics)?;
     if reference.is_none() {
         eprintln!("{}", storage::no_reference_note(&extrinsics));
     }
-    Ok(Detector::new(config, Some(localizer), board).with_reference(reference))
+    Ok((Some(localizer), reference))
 }

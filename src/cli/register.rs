@@ -2,34 +2,40 @@
 //! white reference later photos are brought back to).
 
 use super::args::{self, RegisterArgs};
+use super::check_stop;
 use super::output::{fmt3, print_json};
 use anyhow::{Context, Result};
 use opencv::core::Mat;
 use opencv::imgproc;
 use serde_json::json;
 use sorter::config::Config;
+use sorter::files;
 use sorter::kinematics::rows;
+use sorter::vision::annotate;
 use sorter::vision::registration::{OriginFrom, Registration};
 use sorter::vision::storage::{self, ExtrinsicsFile};
 use sorter::vision::white_balance::{board_light_of, reference_warnings};
-use sorter::vision::{annotate, board, registration};
+use sorter::vision::{photo, registration};
 
 /// Registers the camera from `image` and writes the registration, and with `--annotate` the photo with the board's
 /// frame drawn on it (first: if it cannot be written, the old registration stays as it was).
 pub fn run(config: &Config, RegisterArgs { image, calib, out, annotate, json }: RegisterArgs) -> Result<()> {
     let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
     let out = out.unwrap_or_else(|| config.camera.extrinsics.clone());
+    files::refuse_overwrite(&[&out], &[&image, &calib])?;
     if let Some(picture) = &annotate {
-        storage::refuse_overwriting(&image, picture, "--annotate")?;
+        files::refuse_overwrite(&[picture], &[&image])?;
     }
     let camera = storage::load_camera(&calib)?;
-    let bgr = board::load_color(&image)?;
+    // In colour: the board's light is measured in it too.
+    let bgr = photo::load_color(&image)?;
     let mut gray = Mat::default();
     imgproc::cvt_color(&bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0)?;
     let pattern = args::pattern(config, None, None)?;
     let hint = nalgebra::Point3::from(config.camera.position_hint_mm);
     let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .with_context(|| format!("registering {}", image.display()))?;
+    check_stop()?;
     if let Some(picture) = &annotate {
         storage::write_png(picture, &annotate::registration(&bgr, &reg, &camera.intrinsics, &pattern)?)?;
     }
@@ -102,7 +108,7 @@ pub fn run(config: &Config, RegisterArgs { image, calib, out, annotate, json }: 
 }
 
 /// How the origin was found, in a line.
-fn describe_origin(reg: &Registration, pattern: &board::Pattern) -> String {
+fn describe_origin(reg: &Registration, pattern: &sorter::vision::board::Pattern) -> String {
     match reg.origin_from {
         OriginFrom::Squares => format!(
             "the inner corner diagonal to the black corner square, by the squares' colours{}",

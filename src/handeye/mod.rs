@@ -21,6 +21,7 @@ use crate::cell::plan::Planner;
 use crate::cell::tuning::{AGREE_DEG, AGREE_MM};
 use crate::config::{Config, RigidConfig};
 use crate::dynamixel::Transport;
+use crate::files;
 use crate::kinematics::{Joints, Pose};
 use crate::projection::{Camera, Intrinsics};
 use crate::trajectory::Setpoint;
@@ -29,7 +30,6 @@ use crate::vision::detect::{board_rectangle_mm, Detector};
 use crate::vision::localize::sphere_sight;
 use crate::vision::registration;
 use crate::vision::storage::{self, ExtrinsicsFile};
-use crate::InputError;
 use anyhow::{Context, Result};
 use nalgebra::{Isometry3, Matrix4, Point2, Point3, Vector3};
 use opencv::imgproc;
@@ -39,6 +39,19 @@ use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
+
+/// A measurement that cannot be made or cannot be trusted, with the reason in words: the marker, the cell or the
+/// operator's answer must change, not the program (exit status 2).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Refused(pub String);
+
+impl std::fmt::Display for Refused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Refused {}
 
 /// The person at the cell: told what happens, asked to confirm, and the hands that place the marker or guide the
 /// limp arm.
@@ -65,7 +78,7 @@ impl Terminal {
         let mut line = String::new();
         let read = std::io::stdin().lock().read_line(&mut line).context("reading the answer from the terminal")?;
         if read == 0 {
-            return Err(InputError(format!("no answer to \"{prompt}\": standard input is closed")).into());
+            return Err(Refused(format!("no answer to \"{prompt}\": standard input is closed")).into());
         }
         Ok(line.trim().to_lowercase())
     }
@@ -176,8 +189,7 @@ pub struct HandEye {
 /// if the camera's pose is known, the registration with `robot_from_camera` into `camera.extrinsics`; each file
 /// written atomically, and nothing written unless both are ready. The files written.
 pub fn write(config_path: &Path, config: &Config, measured: &HandEye) -> Result<Vec<PathBuf>> {
-    let text = std::fs::read_to_string(config_path)
-        .map_err(|e| InputError(format!("{}: cannot read: {e}", config_path.display())))?;
+    let text = files::read_text(config_path)?;
     let updated = Config::with_board_pose(&text, config_path, &measured.board)?;
     let mut written = Vec::new();
     if let Some(e) = &measured.extrinsics {
@@ -242,7 +254,7 @@ fn go<T: Transport>(arm: &mut Arm<T>, planner: &Planner, to: Joints, holding: bo
     let legs = if holding {
         clear_path(planner, here, to)?
     } else {
-        vec![planner.joint_move(here, to).map_err(|e| InputError(format!("a planned move is refused: {e}")))?]
+        vec![planner.joint_move(here, to).map_err(|e| Refused(format!("a planned move is refused: {e}")))?]
     };
     let mut t = 0.0;
     for leg in legs {
@@ -280,7 +292,7 @@ fn clear_path(planner: &Planner, from: Joints, to: Joints) -> Result<Vec<Vec<Set
         }
         lowest = lowest.max(low);
     }
-    Err(InputError(format!(
+    Err(Refused(format!(
         "no checked move to the next pose keeps the marker {MARKER_CLEARANCE_MM} mm above the table (the best dips to \
          {lowest:.0} mm)"
     ))
@@ -335,7 +347,7 @@ fn registration(
             log.say(&format!("note: the board is not fully in view ({e:#}): using the stored registration"));
             Ok((stored, "file"))
         }
-        (Err(e), None) => Err(InputError(format!(
+        (Err(e), None) => Err(Refused(format!(
             "the board is not visible to register the camera ({e:#}), and there is no stored registration ({})",
             config.camera.extrinsics.display()
         ))
@@ -345,7 +357,7 @@ fn registration(
 
 /// Hand-eye calibration on `arm` and `camera`, with `operator` placing the marker: park and register, take the
 /// marker, show it in the planned poses (a progress line each), solve, give the marker back, park. A result that
-/// cannot be trusted is an [`InputError`] saying why, and so is a marker never seen or a pose that cannot be
+/// cannot be trusted is [`Refused`] saying why, and so is a marker never seen or a pose that cannot be
 /// reached.
 pub fn calibrate<T: Transport>(
     arm: &mut Arm<T>,
@@ -378,7 +390,7 @@ pub fn calibrate<T: Transport>(
     let park = planner.park();
     let planned = poses::spread(&poses::candidates(&scene, &park), setup.poses, &park);
     if planned.len() < setup.poses {
-        return Err(InputError(format!(
+        return Err(Refused(format!(
             "only {} poses found where the camera can see the marker between the fingers ({} asked for): is the \
              camera where the registration says, and does it see the space above the board?",
             planned.len(),
@@ -392,7 +404,7 @@ pub fn calibrate<T: Transport>(
     if !arm.spec().holds(closed_at, settled, current, config.cell.holding_margin_deg) {
         operator.take_marker()?;
         arm.grip(true, Duration::from_secs_f64(GRIP_S), setup.stop)?;
-        return Err(InputError(format!(
+        return Err(Refused(format!(
             "the gripper closed on nothing (at {closed_at:.1} deg, {current:.0} mA): put the {color} ball between the \
              fingers"
         ))
@@ -423,7 +435,7 @@ pub fn calibrate<T: Transport>(
     };
     let seen: Vec<Sighting> = sightings.iter().map(|(_, s)| *s).collect();
     let solution = solve::solve(&setup.intrinsics, &seen, &registered.camera_from_board, &limits)
-        .map_err(|r| InputError(format!("hand-eye calibration refused: {r}")))?;
+        .map_err(|r| Refused(format!("hand-eye calibration refused: {r}")))?;
     for ((k, _), r) in sightings.iter().zip(&solution.residuals) {
         let record = &mut records[*k];
         (record.residual_px, record.residual_mm) = (Some(r.px), Some(r.mm));
@@ -511,7 +523,7 @@ fn show<T: Transport>(
         records.push(record);
     }
     if sightings.is_empty() {
-        return Err(InputError(format!(
+        return Err(Refused(format!(
             "the {color} marker was not seen in any of the {} photos: check marker_color's HSV range and that the ball \
              is between the fingers",
             planned.len()
@@ -589,7 +601,7 @@ pub fn touch_off<T: Transport>(
     prepare(arm)?;
     arm.grip(false, Duration::from_secs_f64(GRIP_S), stop)?;
     if !operator.confirm("Torque goes off now: the arm will hang limp and may drop. Hold it, then go on?")? {
-        return Err(InputError("touch-off stopped before torque went off".into()).into());
+        return Err(Refused("touch-off stopped before torque went off".into()).into());
     }
     arm.torque(false)?;
     let t0 = Instant::now();
@@ -624,18 +636,17 @@ pub fn touch_off<T: Transport>(
     arm.torque(true)?;
     touched?;
     go(arm, &planner, planner.park(), false, stop)?;
-    let fit =
-        solve::fit_rigid(&board_points, &robot_points).map_err(|e| InputError(format!("touch-off refused: {e}")))?;
+    let fit = solve::fit_rigid(&board_points, &robot_points).map_err(|e| Refused(format!("touch-off refused: {e}")))?;
     // The board's z points into the table: a fit with it pointing up had the corners in the wrong places.
     if (fit.robot_from_board.rotation * Vector3::z()).z > 0.0 {
-        return Err(InputError(
+        return Err(Refused(
             "touch-off refused: the corners give a board face down; were they touched in the order named?".into(),
         )
         .into());
     }
     let worst = fit.residuals_mm.iter().copied().fold(0.0, f64::max);
     if worst > config.handeye.touch_max_residual_mm {
-        return Err(InputError(format!(
+        return Err(Refused(format!(
             "touch-off refused: a corner is {worst:.1} mm from the fitted board (at most {} mm): touch them again",
             config.handeye.touch_max_residual_mm
         ))

@@ -2,10 +2,12 @@
 //! board position, optionally appearing later or pushed along a path; optionally the board lying elsewhere than the
 //! config says; and the light the camera sees them under.
 
-use super::render::Illuminant;
+use super::footprint::Footprint;
+use super::photos::{board, shape};
+use super::render::{Bin, Illuminant, BASE_HALF_MM};
 use crate::config::{Config, ConfigError};
-use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use serde::Deserialize;
+use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use serde::{de, Deserialize, Deserializer};
 use std::path::Path;
 
 /// A scenario: the objects the simulated cell starts with or gets later.
@@ -109,12 +111,13 @@ pub struct ScenarioObject {
     pub color: String,
     #[serde(default)]
     pub kind: Kind,
+    #[serde(deserialize_with = "point")]
     pub board_mm: [f64; 2],
     /// Placed on the board this long after the start (s).
     #[serde(default)]
     pub appear_after_s: f64,
     /// Pushed along this polyline (board frame, mm, starting at `board_mm`)...
-    #[serde(default)]
+    #[serde(default, deserialize_with = "points")]
     pub path_mm: Vec<[f64; 2]>,
     /// ...at this speed (mm/s)...
     #[serde(default)]
@@ -125,6 +128,32 @@ pub struct ScenarioObject {
     /// A cube's edge (mm; default `CUBE_MM`).
     #[serde(default)]
     pub size_mm: Option<f64>,
+}
+
+/// The latest a scenario's object may appear or start moving (s): an hour.
+pub const MAX_TIME_S: f64 = 3600.0;
+
+/// The fastest a scenario's object may be pushed (mm/s): faster than any hand can follow.
+pub const MAX_SPEED_MM_S: f64 = 500.0;
+/// A board position as written in a scenario: exactly two numbers (an array of another length is refused, not cut
+/// short).
+struct Position([f64; 2]);
+
+impl<'de> Deserialize<'de> for Position {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        let p = <[f64; 2]>::try_from(v.as_slice())
+            .map_err(|_| de::Error::invalid_length(v.len(), &"two numbers, [x, y] in mm"))?;
+        Ok(Position(p))
+    }
+}
+
+fn point<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+    Position::deserialize(d).map(|p| p.0)
+}
+
+fn points<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<[f64; 2]>, D::Error> {
+    Ok(Vec::<Position>::deserialize(d)?.into_iter().map(|p| p.0).collect())
 }
 
 /// The scenarios' cube: 20 mm.
@@ -161,10 +190,12 @@ impl Scenario {
     }
 
     /// Reads and checks a scenario against the config: every colour must be configured, numbers finite, times
-    /// and speeds not negative. Errors name the file, the key and the reason.
+    /// 0..=[`MAX_TIME_S`] and speeds 0..=[`MAX_SPEED_MM_S`], and every object where one can lie (see
+    /// [`Scenario::check_places`]). Errors name the file, the key and the reason; a file larger than
+    /// [`crate::files::MAX_TEXT_BYTES`] is refused before it is read.
     pub fn load(path: &Path, config: &Config) -> Result<Scenario, ConfigError> {
         let err = |key: String, reason: String| ConfigError { file: path.to_owned(), key, reason };
-        let text = std::fs::read_to_string(path).map_err(|e| err(String::new(), format!("cannot read: {e}")))?;
+        let text = crate::files::read_text(path).map_err(|e| ConfigError::of_file(path, &e))?;
         let scenario: Scenario = serde_path_to_error::deserialize(toml::Deserializer::new(&text)).map_err(|e| {
             let key = e.path().to_string();
             err(if key == "." { String::new() } else { key }, e.into_inner().message().to_owned())
@@ -190,6 +221,18 @@ impl Scenario {
             if o.appear_after_s < 0.0 || o.speed_mm_s < 0.0 || o.move_after_s < 0.0 {
                 return Err(err(format!("objects[{i}]"), "times and speeds must not be negative".into()));
             }
+            for (key, t) in [("appear_after_s", o.appear_after_s), ("move_after_s", o.move_after_s)] {
+                if t > MAX_TIME_S {
+                    return Err(err(format!("objects[{i}].{key}"), format!("{t} s is more than {MAX_TIME_S} s")));
+                }
+            }
+            if o.speed_mm_s > MAX_SPEED_MM_S {
+                let v = o.speed_mm_s;
+                return Err(err(
+                    format!("objects[{i}].speed_mm_s"),
+                    format!("{v} mm/s is more than {MAX_SPEED_MM_S} mm/s"),
+                ));
+            }
             if o.path_mm.first().is_some_and(|p| (p[0] - o.board_mm[0]).hypot(p[1] - o.board_mm[1]) > 1.0) {
                 return Err(err(format!("objects[{i}].path_mm"), "must start at the object's board_mm".into()));
             }
@@ -207,7 +250,95 @@ impl Scenario {
             if !o.path_mm.is_empty() && o.speed_mm_s == 0.0 {
                 return Err(err(format!("objects[{i}].speed_mm_s"), "a path needs a speed above 0".into()));
             }
+            if o.path_mm.len() == 1 {
+                return Err(err(format!("objects[{i}].path_mm"), "a path needs at least two points".into()));
+            }
         }
+        scenario.check_places(config).map_err(|(key, reason)| err(key, reason))?;
         Ok(scenario)
+    }
+
+    /// Where the objects are, as the simulator could not show it otherwise: each lies wholly on the board (its
+    /// white border included) at its position and along its path, not under the arm's base, not in a bin, and not
+    /// overlapping another object (at their positions, whenever each appears; a pushed one all along its path
+    /// against those that are not pushed). The first object that breaks a rule, as (key, reason).
+    pub fn check_places(&self, config: &Config) -> Result<(), (String, String)> {
+        // The board where it truly lies (moved by `board_error`, if any).
+        let robot_from_board = self.robot_from_board(config);
+        let (lo, hi) = board(config).outline();
+        let on_table = |p: [f64; 2]| (robot_from_board * Point3::new(p[0], p[1], 0.0)).xy();
+        let base = Footprint::Square { center: Point2::origin(), half_mm: BASE_HALF_MM, yaw_rad: 0.0 };
+        let bins: Vec<(&String, Footprint)> = config
+            .bins
+            .iter()
+            .map(|(name, b)| {
+                let bin = Bin::under_drop_point(&Point3::from(b.position_mm));
+                (name, Footprint::Disc { center: bin.center_mm, radius_mm: bin.radius_mm })
+            })
+            .collect();
+        let name = |i: usize| {
+            let o = &self.objects[i];
+            format!("objects[{i}] (a {} {} at [{}, {}] mm)", o.color, o.kind.name(), o.board_mm[0], o.board_mm[1])
+        };
+        let footprints: Vec<Footprint> = (0..self.objects.len())
+            .map(|i| {
+                let o = &self.objects[i];
+                Footprint::of(&shape(o, config.objects.ball_radius_mm, i), on_table(o.board_mm))
+            })
+            .collect();
+        for (i, o) in self.objects.iter().enumerate() {
+            let key = format!("objects[{i}].board_mm");
+            // Every place it takes: where it starts, and every millimetre of its path.
+            let mut places = vec![(false, o.board_mm)];
+            for w in o.path_mm.windows(2) {
+                let steps = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]).ceil().max(1.0) as usize;
+                places.extend((1..=steps).map(|k| {
+                    let f = k as f64 / steps as f64;
+                    (true, [w[0][0] + (w[1][0] - w[0][0]) * f, w[0][1] + (w[1][1] - w[0][1]) * f])
+                }));
+            }
+            for (pushed, p) in places {
+                let here = footprints[i].at(on_table(p));
+                let at = if pushed { format!(" pushed to [{:.1}, {:.1}] mm", p[0], p[1]) } else { String::new() };
+                let beyond = here.outside_mm(&robot_from_board, lo, hi);
+                if beyond > 1e-6 {
+                    return Err((
+                        key,
+                        format!(
+                            "{}{at} lies off the board by {beyond:.1} mm (the board with its white border spans \
+                             x {}..{} and y {}..{} mm)",
+                            name(i),
+                            lo.x,
+                            hi.x,
+                            lo.y,
+                            hi.y
+                        ),
+                    ));
+                }
+                if here.overlaps(&base) {
+                    let r = on_table(p);
+                    return Err((
+                        key,
+                        format!(
+                            "{}{at} lies under the arm's base (at ({:.1}, {:.1}) mm in the robot frame; the base is a \
+                             {:.0} mm square around the origin)",
+                            name(i),
+                            r.x,
+                            r.y,
+                            2.0 * BASE_HALF_MM
+                        ),
+                    ));
+                }
+                if let Some((bin, _)) = bins.iter().find(|(_, b)| here.overlaps(b)) {
+                    return Err((key, format!("{}{at} lies in bin `{bin}`", name(i))));
+                }
+                let others =
+                    (0..self.objects.len()).filter(|&j| j != i && (!pushed || self.objects[j].path_mm.is_empty()));
+                if let Some(j) = others.into_iter().find(|&j| here.overlaps(&footprints[j])) {
+                    return Err((key, format!("{}{at} overlaps {}: objects cannot overlap", name(i), name(j))));
+                }
+            }
+        }
+        Ok(())
     }
 }

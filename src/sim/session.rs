@@ -17,10 +17,10 @@ use crate::cell::run::{Cell, Options};
 use crate::config::Config;
 use crate::config::RigidConfig;
 use crate::handeye::{self, HandEye, Setup};
-use crate::vision::board::{image_files, load_color};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
 use crate::vision::localize::Localizer;
+use crate::vision::photo::{image_files, load_color};
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
 use crate::vision::white_balance::board_light_of;
@@ -132,12 +132,18 @@ fn cache_dir(config: &Config) -> PathBuf {
 /// The controller's calibration of the simulated camera, as a user would make it: 18 rendered photos of a hand-held
 /// board through `calibrate` (cached per config: it takes seconds), and one photo of the empty cell, its board where
 /// the scenario truly puts it, through `register` (cached per board pose). The camera file and the registration.
-pub fn calibration(config: &Config, scenario: &Scenario, log: &mut dyn FnMut(&str)) -> Result<(PathBuf, PathBuf)> {
+/// Setting `stop` (Ctrl-C) ends it between photos, caching nothing.
+pub fn calibration(
+    config: &Config,
+    scenario: &Scenario,
+    log: &mut dyn FnMut(&str),
+    stop: &AtomicBool,
+) -> Result<(PathBuf, PathBuf)> {
     let dir = cache_dir(config);
     let camera_path = dir.join("camera.yml");
     if !camera_path.exists() {
         log(&format!("calibrating the simulated camera (once; cached in {})", dir.display()));
-        make_calibration(config, &dir.join("photos"), &camera_path)?;
+        make_calibration(config, &dir.join("photos"), &camera_path, stop)?;
     }
     let board = scenario.robot_from_board(config);
     let mut h = std::collections::hash_map::DefaultHasher::new();
@@ -146,21 +152,21 @@ pub fn calibration(config: &Config, scenario: &Scenario, log: &mut dyn FnMut(&st
     // not taken for one).
     let extrinsics_path = dir.join(format!("extrinsics-{:016x}-white.yml", h.finish()));
     if !extrinsics_path.exists() {
-        register_empty_cell(config, scenario, &dir.join("photos"), &camera_path, &extrinsics_path)?;
+        register_empty_cell(config, scenario, &dir.join("photos"), &camera_path, &extrinsics_path, stop)?;
     }
     Ok((camera_path, extrinsics_path))
 }
 
-fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path) -> Result<()> {
+fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, stop: &AtomicBool) -> Result<()> {
     let req = PhotoRequest { frames: 0, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
-    photos::render_photos(config, &Scenario::default(), photos_dir, &req)?;
+    photos::render_photos(config, &Scenario::default(), photos_dir, &req, stop)?;
     let pattern = photos::board(config).pattern();
     let views: Vec<PathBuf> = image_files(photos_dir)?
         .into_iter()
         .filter(|f| f.file_name().is_some_and(|n| n.to_string_lossy().starts_with("calib_")))
         .collect();
-    let detection = calibration::detect(&views, &pattern, |_, _| {})?;
-    let cal = calibration::calibrate(detection, &pattern, Model::Pinhole)?;
+    let detection = calibration::detect(&views, &pattern, |_, _| {}, stop)?;
+    let cal = calibration::calibrate(detection, &pattern, Model::Pinhole, stop)?;
     storage::save_camera(
         camera_path,
         &CameraFile { intrinsics: cal.intrinsics, avg_reprojection_error: cal.rms_px, per_view_errors: cal.per_view },
@@ -174,12 +180,13 @@ fn register_empty_cell(
     photos_dir: &Path,
     camera_path: &Path,
     extrinsics_path: &Path,
+    stop: &AtomicBool,
 ) -> Result<()> {
     // Registered in neutral light, as a real cell is set up; the scenario's light is what it then works under.
     let empty = Scenario { objects: Vec::new(), light: Illuminant::NEUTRAL, ..scenario.clone() };
     let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 0, lens: Lens::Pinhole, seed: 1 };
     let dir = photos_dir.join(format!("empty-{}", std::process::id()));
-    photos::render_photos(config, &empty, &dir, &req)?;
+    photos::render_photos(config, &empty, &dir, &req, stop)?;
     let photo = load_color(&dir.join("frame_000.png"));
     let _ = std::fs::remove_dir_all(&dir);
     let photo = photo?;
@@ -247,13 +254,11 @@ fn measure_on<T: crate::dynamixel::Transport>(
     Ok(Measured { handeye: measured, simulator })
 }
 
-/// The simulated cell of `scenario` started, and the controller's arm connected to it.
-fn start(config: &Config, scenario: &Scenario, faults: Faults) -> Result<(SimCell, Arm<serialport::TTYPort>)> {
-    let sim = SimCell::start(config, scenario, faults)?;
+/// The controller's arm connected to the simulated cell.
+fn connect(config: &Config, sim: &SimCell) -> Result<Arm<serialport::TTYPort>> {
     let spec = ArmSpec::from_config(config);
     let port = arm::open_port(sim.path(), spec.baud)?;
-    let arm = Arm::connect(port, spec).context("connecting to the simulated arm")?;
-    Ok((sim, arm))
+    Arm::connect(port, spec).context("connecting to the simulated arm")
 }
 
 /// `sorter handeye` without hardware: the board's pose measured on the simulated cell of `scenario`, judged by the
@@ -265,13 +270,16 @@ pub fn handeye(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<Measured> {
-    let (camera, extrinsics) = calibration(config, scenario, log)?;
-    let (sim, mut arm) = start(config, scenario, Faults::default())?;
+    let (camera, extrinsics) = calibration(config, scenario, log, stop)?;
+    let sim = SimCell::start(config, scenario, Faults::default())?;
+    let mut arm = connect(config, &sim)?;
     measure_on(&sim, &mut arm, config, scenario, measure, (&camera, &extrinsics), stop, log)
 }
 
 /// Runs the simulated cell on `scenario` to the end (or Ctrl-C); with `handeye`, measures the board's pose first and
-/// sorts with it. The report, and the failure if there was one.
+/// sorts with it. The report, and the failure if there was one. Once the simulator has started there is a report
+/// whatever happens (a connection or a measurement that fails included); an error before that (the camera's
+/// calibration) has none.
 pub fn run(
     config: &Config,
     scenario: &Scenario,
@@ -281,29 +289,44 @@ pub fn run(
     stop: &AtomicBool,
     log: &mut dyn FnMut(&str),
 ) -> Result<(SimReport, Result<()>)> {
-    let (calibration, extrinsics) = calibration(config, scenario, log)?;
-    let (sim, mut arm) = start(config, scenario, faults)?;
-    let (mut localizer, mut reference) = storage::load_registration(config, &calibration, &extrinsics)?;
-    let measured = match handeye {
-        Some(m) => Some(measure_on(&sim, &mut arm, config, scenario, m, (&calibration, &extrinsics), stop, log)?),
-        None => None,
+    let (calibration, extrinsics) = calibration(config, scenario, log, stop)?;
+    let sim = SimCell::start(config, scenario, faults)?;
+    let mut measured = None;
+    let mut sort = || -> Result<(f64, (RunReport, Result<()>))> {
+        let mut arm = connect(config, &sim)?;
+        if let Some(m) = handeye {
+            let paths = (calibration.as_path(), extrinsics.as_path());
+            measured = Some(measure_on(&sim, &mut arm, config, scenario, m, paths, stop, log)?);
+        }
+        // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
+        let mut config = config.clone();
+        let (localizer, reference) = match &measured {
+            Some(m) => {
+                config.board.robot_from_board = (&m.handeye.board).into();
+                let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
+                let intrinsics = storage::load_camera(&calibration)?.intrinsics;
+                let localizer =
+                    Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm);
+                // The white reference of the registration measured through, or the stored one's.
+                let reference = match &e.board_light {
+                    Some(light) => Some(light.clone()),
+                    None => storage::load_registration(&config, &calibration, &extrinsics)?.1,
+                };
+                (localizer, reference)
+            }
+            None => storage::load_registration(&config, &calibration, &extrinsics)?,
+        };
+        let detector = Detector::new(&config, Some(localizer), true).with_reference(reference);
+        let mut cell = Cell { arm: &mut arm, detector: &detector, config: &config, stop, log };
+        // The run's clock starts now; the report's times are from here.
+        let t0 = sim.now_s();
+        Ok((t0, cell.run(&mut Photos(&sim), options)))
     };
-    // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
-    let mut config = config.clone();
-    if let Some(m) = &measured {
-        config.board.robot_from_board = (&m.handeye.board).into();
-        let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
-        let intrinsics = storage::load_camera(&calibration)?.intrinsics;
-        localizer = Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm);
-        reference = e.board_light.clone().or(reference);
-    }
-    let config = &config;
-    let detector = Detector::new(config, Some(localizer), true).with_reference(reference);
-    let mut camera = Photos(&sim);
-    let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop, log };
-    // The run's clock starts now; the report's times are from here.
-    let t0 = sim.now_s();
-    let (run, result) = cell.run(&mut camera, options);
+    let (t0, (run, result)) = match sort() {
+        Ok(sorted) => sorted,
+        // Nothing was sorted, but the simulator's account is still the report's.
+        Err(e) => (sim.now_s(), (RunReport::failed(&e), Err(e))),
+    };
     let stretches: Vec<(f64, f64, [f64; 3])> =
         run.follows.iter().filter(|f| f.cycles > 0).map(|f| (t0 + f.started_s, t0 + f.ended_s, f.start_mm)).collect();
     let tracking = sim.tracking(&stretches);

@@ -6,12 +6,48 @@ use super::color::HsvTable;
 use super::detect::{Detector, Kind};
 use super::localize::Localizer;
 use super::white_balance::{BoardLight, WhiteBalance};
+use super::VisionError;
 use crate::config::{ColorConfig, Config};
-use crate::InputError;
-use anyhow::Result;
 use nalgebra::{Point2, Point3};
 use opencv::core::{Mat, Vec3b};
 use opencv::prelude::*;
+use std::fmt;
+
+/// What learning returns: its value, or why the photos and names could not teach the colours.
+pub type Result<T, E = LearnError> = std::result::Result<T, E>;
+
+/// Why colours could not be learned.
+#[derive(Debug)]
+pub enum LearnError {
+    /// The photos and the colours named do not go together (unknown or repeated names, too few or too many balls,
+    /// two colours too alike to tell apart): the reason in words.
+    Refused(String),
+    /// A photo could not be searched.
+    Vision(VisionError),
+}
+
+impl fmt::Display for LearnError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            LearnError::Refused(why) => f.write_str(why),
+            LearnError::Vision(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for LearnError {}
+
+impl From<VisionError> for LearnError {
+    fn from(e: VisionError) -> Self {
+        LearnError::Vision(e)
+    }
+}
+
+impl From<opencv::Error> for LearnError {
+    fn from(e: opencv::Error) -> Self {
+        LearnError::Vision(VisionError::OpenCv(e))
+    }
+}
 
 /// A ball's pixels are at least this saturated and this bright (OpenCV's 0..255): the board's white and black squares
 /// and the shadows on them are not. The learned ranges start no lower.
@@ -136,7 +172,7 @@ pub fn learn(
     names: &[String],
     naming: Naming,
 ) -> Result<Learning> {
-    let bad = |why: String| -> anyhow::Error { InputError(why).into() };
+    let bad = LearnError::Refused;
     let configured: Vec<&ColorConfig> = names
         .iter()
         .map(|n| {
@@ -263,14 +299,13 @@ fn by_position(blobs: &[Blob], photos: usize, names: &[String]) -> Result<Vec<Ve
     for photo in 0..photos {
         let mut here: Vec<usize> = (0..blobs.len()).filter(|&b| blobs[b].photo == photo).collect();
         if here.len() != names.len() {
-            return Err(InputError(format!(
+            return Err(LearnError::Refused(format!(
                 "photo {}: {} ball(s) found but {} colours named; by position, each photo must show exactly one ball of \
                  each named colour",
                 photo + 1,
                 here.len(),
                 names.len()
-            ))
-            .into());
+            )));
         }
         let x = |b: usize| blobs[b].board_mm.map_or(blobs[b].pixel.x, |p| p.x);
         here.sort_by(|&a, &b| x(a).total_cmp(&x(b)));
@@ -379,13 +414,12 @@ fn hue_margins(colors: &[Learned]) -> Result<Vec<(i64, i64)>> {
             let overlap = up + down + core_width(a.core_hue) + core_width(b.core_hue) != 180;
             let gap = up.min(down);
             if overlap || gap < MIN_HUE_GAP {
-                return Err(InputError(format!(
+                return Err(LearnError::Refused(format!(
                     "`{}` and `{}` overlap: their balls' hues are {}..{} and {}..{} (OpenCV's 0..179, the middle 98% \
                      of their pixels in the registration's light), too near to tell apart; check that the balls were \
                      named right, or use balls of more distinct colours",
                     a.name, b.name, a.core_hue[0], a.core_hue[1], b.core_hue[0], b.core_hue[1]
-                ))
-                .into());
+                )));
             }
             let room = (gap - 1) / 2;
             if up <= down {

@@ -13,8 +13,7 @@
 //! corner squares compared with the squares beside them.
 
 use super::board::{Corners, Pattern};
-use crate::InputError;
-use anyhow::Result;
+use super::{Result, VisionError};
 use nalgebra::{Matrix3, Point2, SMatrix, SVector, Vector3};
 use opencv::core::Mat;
 use opencv::prelude::*;
@@ -176,9 +175,12 @@ pub struct Orientation {
 /// be), naming what was seen.
 pub fn orient(gray: &Mat, pattern: &Pattern, found: &Corners) -> Result<Orientation> {
     let detected = &found.points;
-    anyhow::ensure!(detected.len() == pattern.len(), "{} corners for a {pattern} board", detected.len());
-    let handed = handedness(pattern, detected)
-        .ok_or_else(|| InputError(format!("the {pattern} board is seen edge-on: its corners span no area")))?;
+    if detected.len() != pattern.len() {
+        return Err(VisionError::NoOrigin(format!("{} corners for a {pattern} board", detected.len())));
+    }
+    let handed = handedness(pattern, detected).ok_or_else(|| {
+        VisionError::NoOrigin(format!("the {pattern} board is seen edge-on: its corners span no area"))
+    })?;
     let squares = GridCorner::ALL.map(|c| corner_square(gray, pattern, detected, c));
     // The colour of the square at the detected grid's first corner, from every square told.
     let votes: Vec<Colour> = GridCorner::ALL
@@ -192,12 +194,11 @@ pub fn orient(gray: &Mat, pattern: &Pattern, found: &Corners) -> Result<Orientat
         .collect();
     let seen = || squares.iter().map(CornerSquare::describe).collect::<Vec<_>>().join(", ");
     if votes.iter().any(|v| *v != votes[0]) {
-        return Err(InputError(format!(
+        return Err(VisionError::NoOrigin(format!(
             "the {pattern} board's corner squares contradict each other (seen from its first detected corner: {}); \
              is something lying on the board?",
             seen()
-        ))
-        .into());
+        )));
     }
     let first = (votes.len() >= MIN_TOLD).then(|| votes[0]);
     let colour_of = |c: GridCorner| first.map(|f| if c.same_colour_as_first(pattern) { f } else { f.other() });
@@ -209,19 +210,18 @@ pub fn orient(gray: &Mat, pattern: &Pattern, found: &Corners) -> Result<Orientat
     });
     let chosen: Vec<Symmetry> = match first {
         None if by_colour => {
-            return Err(InputError(format!(
+            return Err(VisionError::NoOrigin(format!(
                 "cannot tell which corner of the {pattern} board is its origin: the colours of its corner squares \
                  cannot be told apart (need {MIN_TOLD} of 4; seen: {}). Photograph it without glare or shadow on its \
                  corners, with the whole board and its white border in view",
                 seen()
-            ))
-            .into());
+            )));
         }
         None => right_handed,
         Some(_) => right_handed.into_iter().filter(|s| colour_of(s.origin_corner()) == Some(Colour::Black)).collect(),
     };
     if chosen.is_empty() {
-        return Err(InputError(no_black_origin(pattern, &seen())).into());
+        return Err(VisionError::NoOrigin(no_black_origin(pattern, &seen())));
     }
     let contrast_grey = squares
         .iter()

@@ -2,13 +2,14 @@
 //! physical origin ([`super::origin`]), planar PnP (IPPE), refined by Levenberg-Marquardt. Where the board's own
 //! squares cannot choose its origin (a symmetric board), the reading that puts the camera nearest where the config
 //! says it roughly is wins, if it wins clearly; where they can, the hint only warns.
+//! A pose far from the hint that no reading of the board explains is refused: the calibration, the board's pose in
+//! the config or the hint is wrong, and registering anyway would send the arm to wrong places.
 
 use super::board::{self, Corners, Detector, Pattern};
 use super::calibration::view_error;
 use super::origin::{self, Orientation};
+use super::{Result, VisionError};
 use crate::projection::Intrinsics;
-use crate::InputError;
-use anyhow::Result;
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use opencv::calib3d;
 use opencv::core::{Mat, Point2f, Point3f, TermCriteria, TermCriteria_Type, Vector};
@@ -111,7 +112,7 @@ fn candidates(
             intrinsics
                 .undistort(intrinsics.normalized_of_pixel(*c))
                 .map(|n| Point2f::new(n.x as f32, n.y as f32))
-                .map_err(|e| InputError(format!("corner at ({:.1}, {:.1}) px: {e}", c.x, c.y)).into())
+                .map_err(|e| VisionError::Lens { pixel: (c.x, c.y), reason: e.to_string() })
         })
         .collect::<Result<_>>()?;
     let obj: Vector<Point3f> = object.iter().map(|p| Point3f::new(p.x as f32, p.y as f32, 0.0)).collect();
@@ -160,7 +161,7 @@ pub fn register(
 ) -> Result<Registration> {
     check_size(gray, intrinsics)?;
     let Some(found) = board::find_corners(gray, pattern)? else {
-        return Err(InputError(format!("no {pattern} board found in the photo")).into());
+        return Err(VisionError::NoBoard { pattern: pattern.to_string() });
     };
     register_corners(gray, &found, intrinsics, pattern, robot_from_board, camera_hint_robot_mm)
 }
@@ -168,11 +169,7 @@ pub fn register(
 fn check_size(gray: &Mat, intrinsics: &Intrinsics) -> Result<()> {
     let (w, h) = (gray.cols() as u32, gray.rows() as u32);
     if (w, h) != (intrinsics.width, intrinsics.height) {
-        return Err(InputError(format!(
-            "the photo is {w}x{h} px but the calibration is for {}x{} px: calibrate this camera at this resolution",
-            intrinsics.width, intrinsics.height
-        ))
-        .into());
+        return Err(VisionError::SizeMismatch { photo: (w, h), calibration: (intrinsics.width, intrinsics.height) });
     }
     Ok(())
 }
@@ -233,26 +230,19 @@ pub fn register_corners(
     if solutions.is_empty() {
         refusals.sort();
         refusals.dedup();
-        return Err(InputError(format!("the board's pose puts the {}: refusing it", refusals.join(" or "))).into());
+        return Err(VisionError::PoseRefused { reasons: refusals });
     }
     let distance = |c: &Point3<f64>| (c - camera_hint_robot_mm).norm();
     solutions.sort_by(|a, b| distance(&a.camera_in_robot).total_cmp(&distance(&b.camera_in_robot)));
     if let [first, second, ..] = solutions.as_slice() {
         let (first, second) = (first.camera_in_robot, second.camera_in_robot);
         if distance(&second) - distance(&first) < HINT_MARGIN_MM {
-            let at = |c: &Point3<f64>| format!("({:.0}, {:.0}, {:.0})", c.x, c.y, c.z);
-            return Err(InputError(format!(
-                "the {pattern} board looks the same turned about its centre, and camera.position_hint_mm cannot \
-                 choose its origin: its readings put the camera at {} and {} mm, {:.0} and {:.0} mm from the hint \
-                 (one must be nearer by {HINT_MARGIN_MM:.0} mm). Set the hint nearer where the camera is (with the \
-                 camera off the board's centre line), or use a board with one count odd and the other even, whose \
-                 squares give its origin",
-                at(&first),
-                at(&second),
-                distance(&first),
-                distance(&second)
-            ))
-            .into());
+            return Err(VisionError::AmbiguousOrigin {
+                pattern: pattern.to_string(),
+                cameras_mm: [[first.x, first.y, first.z], [second.x, second.y, second.z]],
+                distances_mm: [distance(&first), distance(&second)],
+                margin_mm: HINT_MARGIN_MM,
+            });
         }
     }
     let Solution { reading, pose, rms_px, camera_in_robot } = solutions.swap_remove(0);
@@ -262,6 +252,18 @@ pub fn register_corners(
     let in_board = pose.inverse() * Point3::origin();
     let turned =
         robot_from_board * Point3::new(far(pattern.cols) - in_board.x, far(pattern.rows) - in_board.y, in_board.z);
+    let hint_distance_mm = distance(&camera_in_robot);
+    let turned_hint_distance_mm = distance(&turned);
+    // A hint may be rough, or name the opposite corner (a warning, below), but a camera far from it either way
+    // means the calibration, the board's pose or the hint is wrong.
+    if hint_distance_mm.min(turned_hint_distance_mm) > MAX_HINT_DISTANCE_MM {
+        let p = camera_in_robot;
+        return Err(VisionError::FarFromHint {
+            distance_mm: hint_distance_mm,
+            camera_mm: [p.x, p.y, p.z],
+            limit_mm: MAX_HINT_DISTANCE_MM,
+        });
+    }
     Ok(Registration {
         camera_from_board: pose,
         rms_px,
@@ -271,7 +273,11 @@ pub fn register_corners(
         reordered: reading.symmetry != origin::Symmetry::AS_DETECTED,
         origin_from: if readings.len() == 1 { OriginFrom::Squares } else { OriginFrom::Hint },
         contrast_grey,
-        hint_distance_mm: distance(&camera_in_robot),
-        turned_hint_distance_mm: distance(&turned),
+        hint_distance_mm,
+        turned_hint_distance_mm,
     })
 }
+
+/// The farthest a registered camera may be from `camera.position_hint_mm` (mm): a hint is rough, but not by more
+/// than the arm's whole reach.
+pub const MAX_HINT_DISTANCE_MM: f64 = 500.0;

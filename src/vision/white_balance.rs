@@ -9,8 +9,8 @@
 //! meant when the camera was registered.
 
 use super::board::Pattern;
+use super::{Result, VisionError};
 use crate::projection::{Camera, Intrinsics};
-use anyhow::Result;
 use nalgebra::{Isometry3, Point3};
 use opencv::core::{self, Mat};
 use opencv::prelude::*;
@@ -143,14 +143,22 @@ impl BoardSampler {
     /// how uncertain that is; a channel whose upper middle sample is clipped is marked clipped.
     pub fn measure(&self, bgr: &Mat) -> Result<Option<BoardMeasurement>> {
         let size = bgr.size()?;
-        if bgr.typ() != core::CV_8UC3 || (size.width, size.height) != (self.width, self.height) || !bgr.is_continuous()
-        {
-            return Err(crate::InputError(format!(
-                "the board's light is measured on {}x{} colour photos, not on a {}x{} one",
-                self.width, self.height, size.width, size.height
-            ))
-            .into());
+        if bgr.typ() != core::CV_8UC3 {
+            return Err(VisionError::NotColour);
         }
+        if (size.width, size.height) != (self.width, self.height) {
+            return Err(VisionError::SizeMismatch {
+                photo: (size.width as u32, size.height as u32),
+                calibration: (self.width as u32, self.height as u32),
+            });
+        }
+        let owned;
+        let bgr = if bgr.is_continuous() {
+            bgr
+        } else {
+            owned = bgr.try_clone()?;
+            &owned
+        };
         let data = bgr.data_bytes()?;
         let decode = decode_table();
         let mut light = BoardLight { squares: Vec::with_capacity(self.squares.len()) };
