@@ -16,6 +16,7 @@ use sorter::handeye;
 use sorter::kinematics::IkError;
 use sorter::sim::servos::FaultSpecError;
 use sorter::sim::SimError;
+use sorter::vision::learn::LearnError;
 use sorter::vision::photo::PhotoError;
 use sorter::vision::storage::StorageError;
 use sorter::vision::VisionError;
@@ -51,10 +52,17 @@ fn bad_input(e: &anyhow::Error) -> bool {
             || c.is::<SimError>()
             || c.is::<RegistrationRefused>()
             || c.is::<handeye::Refused>()
+            || matches!(c.downcast_ref::<LearnError>(), Some(LearnError::Refused(_)))
             || matches!(c.downcast_ref::<ArmError>(), Some(ArmError::Refused { .. }))
-            || matches!(c.downcast_ref::<VisionError>(), Some(v) if !matches!(v, VisionError::OpenCv(_) | VisionError::Interrupted))
+            || matches!(c.downcast_ref::<LearnError>(), Some(LearnError::Vision(v)) if vision_bad_input(v))
+            || c.downcast_ref::<VisionError>().is_some_and(vision_bad_input)
             || matches!(c.downcast_ref::<CameraError>(), Some(v) if !matches!(v, CameraError::NoFrame { .. } | CameraError::OpenCv { .. }))
     })
+}
+
+/// Whether a perception error is about its input (not OpenCV's own failure, nor Ctrl-C).
+fn vision_bad_input(e: &VisionError) -> bool {
+    !matches!(e, VisionError::OpenCv(_) | VisionError::Interrupted)
 }
 
 fn run(args: Cli) -> Result<()> {
@@ -67,6 +75,7 @@ fn run(args: Cli) -> Result<()> {
         Command::Run(a) => cli::run::run(&config, a),
         Command::Detect(a) => cli::detect::run(&config, a),
         Command::DryRun(a) => cli::dry_run::run(&config, a),
+        Command::Colors(c) => cli::colors::run(&config, &args.config, c),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
         Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),

@@ -101,6 +101,13 @@ fn camera_with(from: &str, to: &str) -> Vec<u8> {
     text.replacen(from, to, 1).into_bytes()
 }
 
+/// `examples/recorded/extrinsics.yml` with `from` replaced by `to`.
+fn extrinsics_with(from: &str, to: &str) -> Vec<u8> {
+    let text = String::from_utf8(recorded("extrinsics.yml")).unwrap();
+    assert!(text.contains(from), "extrinsics.yml has no `{from}`");
+    text.replacen(from, to, 1).into_bytes()
+}
+
 /// An extrinsics file with this camera_from_board (rows, cols, numbers).
 fn extrinsics(rows: usize, cols: usize, data: &[f64]) -> Vec<u8> {
     let numbers: Vec<String> = data.iter().map(|v| format!("{v:?}")).collect();
@@ -245,6 +252,10 @@ fn table(empty_board: &[u8]) -> Vec<Row> {
             .with("photo.jpg", photo())
             .with("camera.yml", camera_with("0., 0., 1. ]", "0., 1. ]"))
             .with("extrinsics.yml", ext()),
+        row("a white reference with a level outside 0..1", detect, 2, "extrinsics.yml: `board_squares` row")
+            .with("photo.jpg", photo())
+            .with("camera.yml", calib())
+            .with("extrinsics.yml", extrinsics_with("1.0030936491800448e-02, 1.0039006423077482e-02", "1.5, 1.0039006423077482e-02")),
         row("extrinsics whose sizes disagree", detect, 2, "extrinsics.yml: `camera_from_board` says 4 x 4 but holds 15 numbers")
             .with("photo.jpg", photo())
             .with("camera.yml", calib())

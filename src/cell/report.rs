@@ -3,6 +3,7 @@
 
 use crate::arm::ArmError;
 use crate::vision::detect::Kind;
+use crate::vision::white_balance::WhiteBalance;
 use anyhow::Result;
 use serde::Serialize;
 use std::time::Instant;
@@ -161,6 +162,8 @@ pub struct PassRecord {
     pub attempted: Vec<usize>,
     /// The regions of a configured colour its photo showed that are not objects (specks left out).
     pub rejected: Vec<RegionRecord>,
+    /// How the photo's colours were brought to the registration's light (None: the board was not measured).
+    pub white_balance: Option<WhiteBalance>,
 }
 
 /// How the run ended.

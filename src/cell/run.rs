@@ -179,7 +179,16 @@ impl<T: Transport> Cell<'_, T> {
             color: None,
             attempted: Vec::new(),
             rejected,
+            white_balance: frame.white_balance.clone(),
         };
+        // What the photo says about the light, said again only when it changes from the last photo's.
+        let warnings = |r: Option<&PassRecord>| r.and_then(|r| r.white_balance.as_ref()).map(|wb| wb.warnings.clone());
+        let now = warnings(Some(&record)).unwrap_or_default();
+        if now != warnings(report.passes.last()).unwrap_or_default() {
+            for w in &now {
+                (self.log)(&format!("pass {pass}: warning: {w}"));
+            }
+        }
         Ok((record, seen))
     }
 

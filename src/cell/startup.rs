@@ -7,6 +7,7 @@ use crate::config::Config;
 use crate::vision::board::Pattern;
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
+use crate::vision::white_balance::{board_light_of, reference_warnings};
 use anyhow::Result;
 use opencv::core::Mat;
 use opencv::imgproc;
@@ -83,13 +84,22 @@ pub fn check_registration(
     let fresh = registration::register(&gray, &calib.intrinsics, &pattern, &config.robot_from_board(), &hint);
     match (fresh, register) {
         (Ok(reg), true) => {
+            let board_light = board_light_of(photo, &calib.intrinsics, &reg.camera_from_board, &pattern)?;
+            for w in board_light.iter().flat_map(reference_warnings) {
+                log(&format!("warning: {w}"));
+            }
             let file = ExtrinsicsFile {
                 camera_from_board: reg.camera_from_board,
                 reprojection_error: reg.rms_px,
+                board_light,
                 robot_from_camera: None,
             };
             storage::save_extrinsics(path, &file)?;
-            log(&format!("registered the camera again ({:.2} px); wrote {}", reg.rms_px, path.display()));
+            log(&format!(
+                "registered the camera again ({:.2} px) with the board's light as the white reference; wrote {}",
+                reg.rms_px,
+                path.display()
+            ));
             if let Some(w) = reg.hint_warning() {
                 log(&format!("warning: {w}"));
             }

@@ -9,6 +9,7 @@ use serde_json::json;
 use sorter::config::Config;
 use sorter::files;
 use sorter::vision::detect::{Detection, Detector};
+use sorter::vision::white_balance::{Reference, WhiteBalance};
 use sorter::vision::{annotate, color, photo, storage};
 use std::path::{Path, PathBuf};
 
@@ -23,23 +24,26 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
     let outputs: Vec<&Path> =
         annotate.iter().map(PathBuf::as_path).chain(mask_files.iter().map(PathBuf::as_path)).collect();
     files::refuse_overwrite(&outputs, &[&image])?;
-    let localizer = open::localizer(config, calibration)?;
+    let (localizer, reference) = open::localizer(config, calibration)?;
     let bgr = photo::load_color(&image)?;
-    let detector = Detector::new(config, localizer, !no_board);
+    let detector = Detector::new(config, localizer, !no_board).with_reference(reference);
     let frame = detector.detect(&bgr).with_context(|| format!("detecting in {}", image.display()))?;
     check_stop()?;
     if let Some(out) = &annotate {
         storage::write_png(out, &annotate::annotate(&bgr, &frame, detector.colors())?)?;
     }
     if !mask_files.is_empty() {
-        let (_, masks) = detector.masks(&bgr)?;
+        let masks = detector.masks(&bgr)?.masks;
         let size = opencv::prelude::MatTraitConst::size(&bgr)?;
         for (k, file) in mask_files.iter().enumerate() {
             storage::write_png(file, &color::full_mask(&masks, k, size.width, size.height)?)?;
         }
     }
     let spread = match hsv.as_deref() {
-        Some(&[x, y, w, h]) => Some(color::hsv_spread(&bgr, opencv::core::Rect::new(x, y, w, h))?),
+        Some(&[x, y, w, h]) => {
+            let map = frame.white_balance.as_ref().and_then(|wb| wb.map());
+            Some(color::hsv_spread(&bgr, opencv::core::Rect::new(x, y, w, h), map.as_ref())?)
+        }
         _ => None,
     };
     if json {
@@ -47,6 +51,7 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
             "image": image,
             "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
             "rejected": frame.rejected.iter().map(|r| json!({"pixel": [r.pixel.x, r.pixel.y], "reason": r.reason})).collect::<Vec<_>>(),
+            "white_balance": frame.white_balance,
         });
         if let Some(s) = &spread {
             doc["hsv"] = json!({"pixels": s.pixels, "h": s.h, "s": s.s, "v": s.v, "suggested": s.suggested_ranges()});
@@ -63,6 +68,9 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
     for r in &frame.rejected {
         eprintln!("  ignored at pixel ({:.0}, {:.0}): {}", r.pixel.x, r.pixel.y, r.reason);
     }
+    if let Some(wb) = &frame.white_balance {
+        print_white_balance(wb);
+    }
     println!("{} object(s) in {}", frame.detections.len(), image.display());
     if let Some(s) = &spread {
         println!(
@@ -78,4 +86,21 @@ pub fn run(config: &Config, a: DetectArgs) -> Result<()> {
         println!("wrote the masks into {}", dir.display());
     }
     Ok(())
+}
+
+/// The white balance of a photo in words: the light against the registration's, and why colours may not be trusted.
+pub fn print_white_balance(wb: &WhiteBalance) {
+    let [r, g, b] = wb.gains_rgb;
+    let against = match wb.reference {
+        Reference::Stored => "the registration photo's",
+        Reference::Neutral => "no reference: used as it is",
+    };
+    let applied = if wb.applied { "" } else { ", within the noise: not corrected" };
+    println!(
+        "light: exposure {:+.2} EV, gains R {r:.2} G {g:.2} B {b:.2} (against {against}{applied})",
+        wb.exposure_ev
+    );
+    for w in &wb.warnings {
+        eprintln!("warning: {w}");
+    }
 }

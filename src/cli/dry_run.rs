@@ -14,9 +14,9 @@ use sorter::vision::photo;
 /// Perceives and plans every frame in `--images` and prints each frame's picks or why they would be skipped; a
 /// folder none of whose frames could be used is bad input.
 pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRunArgs) -> Result<()> {
-    let localizer = open::localizer(config, files)?;
+    let (localizer, reference) = open::localizer(config, files)?;
     let files = photo::image_files(&images)?;
-    let detector = Detector::new(config, localizer, true);
+    let detector = Detector::new(config, localizer, true).with_reference(reference);
     let planner = Planner::new(config);
     let n = files.len();
     let show = |k: usize| progress("perceiving and planning", k - 1, n, &images);
@@ -35,6 +35,7 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
                 Ok((frame, passes)) => json!({
                     "file": f.file,
                     "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
+                    "white_balance": frame.white_balance,
                     "passes": passes,
                 }),
                 Err(e) => json!({"file": f.file, "error": e}),

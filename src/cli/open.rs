@@ -8,6 +8,7 @@ use sorter::camera::FrameSource;
 use sorter::config::Config;
 use sorter::vision::localize::Localizer;
 use sorter::vision::storage::{self, CameraFile, StorageError};
+use sorter::vision::white_balance::BoardLight;
 
 /// Connects to the arm on `port`, warning about a slow FTDI latency timer.
 pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> {
@@ -23,6 +24,9 @@ pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> 
 pub fn open_camera(config: &Config, source: Option<String>) -> Result<(Box<dyn FrameSource + Send>, CameraFile)> {
     let source = source.unwrap_or_else(|| config.camera.source.clone());
     let camera = sorter::camera::open(&source, config.camera.width, config.camera.height)?;
+    for line in camera.settings().map(|s| s.summary()).unwrap_or_default() {
+        eprintln!("{line}");
+    }
     let calib = storage::load_camera(&config.camera.calibration)?;
     let i = &calib.intrinsics;
     if (i.width, i.height) != (config.camera.width, config.camera.height) {
@@ -39,8 +43,10 @@ pub fn open_camera(config: &Config, source: Option<String>) -> Result<(Box<dyn F
     Ok((camera, calib))
 }
 
-/// The localizer from the given calibration files, or the config's if both exist; None (pixels only) otherwise.
-pub fn localizer(config: &Config, given: LocalizerArgs) -> Result<Option<Localizer>> {
+/// The localizer from the given calibration files, or the config's if both exist, with the board's light the
+/// registration stored (photos are brought to it; said when the registration has none). Without the files, None
+/// (positions in pixels only).
+pub fn localizer(config: &Config, given: LocalizerArgs) -> Result<(Option<Localizer>, Option<BoardLight>)> {
     let LocalizerArgs { calib, extrinsics } = given;
     let given = calib.is_some() || extrinsics.is_some();
     let calib = calib.unwrap_or_else(|| config.camera.calibration.clone());
@@ -52,7 +58,11 @@ pub fn localizer(config: &Config, given: LocalizerArgs) -> Result<Option<Localiz
             calib.display(),
             extrinsics.display()
         );
-        return Ok(None);
+        return Ok((None, None));
     }
-    Ok(Some(storage::load_localizer(config, &calib, &extrinsics)?))
+    let (localizer, reference) = storage::load_registration(config, &calib, &extrinsics)?;
+    if reference.is_none() {
+        eprintln!("{}", storage::no_reference_note(&extrinsics));
+    }
+    Ok((Some(localizer), reference))
 }

@@ -6,6 +6,7 @@ use super::open::{connect, open_camera};
 use super::output::{fmt3, print_json};
 use super::{BadArgument, STOP};
 use anyhow::{Context, Result};
+use sorter::camera::settings::CameraSettings;
 use sorter::cell;
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
@@ -24,10 +25,18 @@ use std::path::{Path, PathBuf};
 const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
 /// What a run reports: the controller's account, and on the simulated cell the simulator's beside it; on the real
-/// cell the board's pose as measured first (`--handeye`).
+/// cell the board's pose as measured first (`--handeye`) and what was done to the camera's automatic settings.
 enum Report {
     Simulated(Box<SimReport>),
-    Real(Box<RunReport>, Option<Box<HandEye>>),
+    Real(Box<Hardware>),
+}
+
+/// The real cell's report: the controller's account, the board's pose as measured first (`--handeye`), and the
+/// camera's settings (None for a folder of recorded photos).
+struct Hardware {
+    report: RunReport,
+    measured: Option<HandEye>,
+    camera_settings: Option<CameraSettings>,
 }
 
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
@@ -41,16 +50,17 @@ pub fn run(config: &Config, a: RunArgs) -> Result<()> {
     };
     match (report, &result) {
         (Some(Report::Simulated(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
-        (Some(Report::Real(r, measured)), _) if json => {
-            let mut v = serde_json::to_value(&r)?;
-            if let Some(m) = &measured {
+        (Some(Report::Real(h)), _) if json => {
+            let mut v = serde_json::to_value(&h.report)?;
+            if let Some(m) = &h.measured {
                 v["handeye"] = serde_json::to_value(m)?;
             }
+            v["camera_settings"] = serde_json::to_value(&h.camera_settings)?;
             print_json(v)?;
         }
         (None, Err(e)) if json => print_json(serde_json::to_value(RunReport::failed(e))?)?,
         (Some(Report::Simulated(r)), _) => print_simulated(&r),
-        (Some(Report::Real(r, _)), _) => print_summary(&r),
+        (Some(Report::Real(h)), _) => print_summary(&h.report),
         (None, _) => {}
     }
     result
@@ -94,8 +104,8 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 (false, true) => Registration::Trust,
                 (false, false) => Registration::Check,
             };
-            let (report, measured, result) = hardware(config, &port, camera, registration, &options, measure)?;
-            Ok((Report::Real(Box::new(report), measured.map(Box::new)), result))
+            let (hardware, result) = hardware(config, &port, camera, registration, &options, measure)?;
+            Ok((Report::Real(Box::new(hardware)), result))
         }
     }
 }
@@ -148,7 +158,7 @@ fn print_simulated(report: &SimReport) {
 }
 
 /// The cell on a real arm and camera, after the start-up checks (which move nothing); with `measure`, the board's
-/// pose measured first. Its report, the measurement, and how it ended.
+/// pose measured first. Its report (with the measurement and the camera's settings), and how it ended.
 fn hardware(
     config: &Config,
     port: &str,
@@ -156,7 +166,7 @@ fn hardware(
     registration: Registration,
     options: &RunOptions,
     measure: Option<Measure>,
-) -> Result<(RunReport, Option<HandEye>, Result<()>)> {
+) -> Result<(Hardware, Result<()>)> {
     let source = camera.unwrap_or_else(|| config.camera.source.clone());
     check_outputs(options, Some(Path::new(&source)).filter(|p| p.is_dir()))?;
     let mut arm = connect(config, port)?;
@@ -164,7 +174,8 @@ fn hardware(
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
     cell::startup::check_registration(config, &calib, &first, registration, &mut |l| eprintln!("{l}"))?;
     let mut config = config.clone();
-    let mut localizer = storage::load_localizer(&config, &config.camera.calibration, &config.camera.extrinsics)?;
+    let (mut localizer, mut reference) =
+        storage::load_registration(&config, &config.camera.calibration, &config.camera.extrinsics)?;
     let mut measured = None;
     if let Some(Measure::Marker { poses }) = measure {
         let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
@@ -172,16 +183,21 @@ fn hardware(
         let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal)?;
         let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
         localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
+        reference = e.board_light.clone().or(reference);
         config.board.robot_from_board = (&m.board).into();
         measured = Some(m);
     }
     let config = &config;
-    let detector = Detector::new(config, Some(localizer), true);
+    if reference.is_none() {
+        eprintln!("{}", storage::no_reference_note(&config.camera.extrinsics));
+    }
+    let detector = Detector::new(config, Some(localizer), true).with_reference(reference);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
     let (report, result) = cell.run(camera.as_mut(), options);
-    Ok((report, measured, result))
+    let camera_settings = camera.settings().cloned();
+    Ok((Hardware { report, measured, camera_settings }, result))
 }
 
 /// The run report's text summary: how it ended, the counts, where the time went, and each object that was not

@@ -321,9 +321,11 @@ fn registration(
     let stored = setup.stored.as_ref().map(|e| ExtrinsicsFile { robot_from_camera: None, ..e.clone() });
     match (fresh, stored) {
         (Ok(reg), stored) => {
+            // The white reference stays the registration's: it was measured on the empty board.
             let now = ExtrinsicsFile {
                 camera_from_board: reg.camera_from_board,
                 reprojection_error: reg.rms_px,
+                board_light: stored.as_ref().and_then(|e| e.board_light.clone()),
                 robot_from_camera: None,
             };
             if let Some(stored) = stored {

@@ -84,7 +84,7 @@ impl SimCell {
         // The renderer first (it takes both cores for a moment), before the servos' clock and thread start.
         let camera = cell_camera(config, Lens::Pinhole);
         let scene = CellScene { robot_from_board: scenario.robot_from_board(config), ..cell_scene(config) };
-        let renderer = CellRenderer::new(camera, scene).with_threads(1);
+        let renderer = CellRenderer::new(camera, scene).with_threads(1).with_illuminant(scenario.light);
         let bus = super::arm_bus(config).with_faults(faults).spawn()?;
         let shared = Arc::new(Shared {
             world: Mutex::new(world),

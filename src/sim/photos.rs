@@ -167,7 +167,7 @@ fn render_into(
     let mut frames = Vec::new();
     if req.frames > 0 {
         let scene = CellScene { robot_from_board, ..cell_scene(config) };
-        let renderer = unless_stopped(stop, move || CellRenderer::new(camera, scene))?;
+        let renderer = unless_stopped(stop, move || CellRenderer::new(camera, scene))?.with_illuminant(scenario.light);
         for k in 0..req.frames {
             check()?;
             let t = k as f64 / req.fps;
@@ -217,6 +217,12 @@ fn render_into(
             "inner_corners": config.board.inner_corners,
             "square_mm": config.board.square_mm,
             "robot_from_board": matrix_rows(&robot_from_board),
+        },
+        "light": {
+            "kelvin": scenario.light.kelvin,
+            "green_tint": scenario.light.green_tint,
+            "exposure_ev": scenario.light.exposure_ev,
+            "gains_rgb": scenario.light.gains_rgb(),
         },
         "frames": frames,
         "calibration_views": views,

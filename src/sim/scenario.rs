@@ -1,10 +1,10 @@
-//! Scenarios for the simulated cell (TOML, docs/architecture.md): objects on the board with their colour, kind and board
-//! position, optionally appearing later or pushed along a path; and optionally the board lying elsewhere than the
-//! config says.
+//! Scenarios for the simulated cell (TOML, docs/architecture.md): objects on the board with their colour, kind and
+//! board position, optionally appearing later or pushed along a path; optionally the board lying elsewhere than the
+//! config says; and the light the camera sees them under.
 
 use super::footprint::Footprint;
 use super::photos::{board, shape};
-use super::render::{Bin, BASE_HALF_MM};
+use super::render::{Bin, Illuminant, BASE_HALF_MM};
 use crate::config::{Config, ConfigError};
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::{de, Deserialize, Deserializer};
@@ -16,6 +16,9 @@ use std::path::Path;
 pub struct Scenario {
     #[serde(default)]
     pub objects: Vec<ScenarioObject>,
+    /// The light the camera sees the cell under (default neutral; the cell registers in neutral light).
+    #[serde(default)]
+    pub light: Illuminant,
     /// Where the board truly is, against the config's `[board.robot_from_board]`.
     #[serde(default)]
     pub board_error: Option<BoardError>,
@@ -197,6 +200,9 @@ impl Scenario {
             let key = e.path().to_string();
             err(if key == "." { String::new() } else { key }, e.into_inner().message().to_owned())
         })?;
+        if let Some((key, why)) = scenario.light.problem() {
+            return Err(err(format!("light.{key}"), why));
+        }
         if let Some(e) = &scenario.board_error {
             e.check().map_err(|(key, reason)| err(key, reason))?;
         }

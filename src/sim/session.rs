@@ -6,6 +6,7 @@
 use super::live::{SimCell, Tracking};
 use super::operator::{SimOperator, MARKER_OFFSET_MM};
 use super::photos::{self, Lens, PhotoRequest};
+use super::render::Illuminant;
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};
 use super::world::WorldObject;
@@ -19,9 +20,10 @@ use crate::handeye::{self, HandEye, Setup};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
 use crate::vision::localize::Localizer;
-use crate::vision::photo::{image_files, load_gray};
+use crate::vision::photo::{image_files, load_color};
 use crate::vision::registration;
 use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
+use crate::vision::white_balance::board_light_of;
 use anyhow::{Context, Result};
 use nalgebra::Point3;
 use opencv::core::Mat;
@@ -146,7 +148,9 @@ pub fn calibration(
     let board = scenario.robot_from_board(config);
     let mut h = std::collections::hash_map::DefaultHasher::new();
     format!("{:?}", board.to_homogeneous()).hash(&mut h);
-    let extrinsics_path = dir.join(format!("extrinsics-{:016x}.yml", h.finish()));
+    // "-white": with the board's light as white reference (a registration cached by a sorter that stored none is
+    // not taken for one).
+    let extrinsics_path = dir.join(format!("extrinsics-{:016x}-white.yml", h.finish()));
     if !extrinsics_path.exists() {
         register_empty_cell(config, scenario, &dir.join("photos"), &camera_path, &extrinsics_path, stop)?;
     }
@@ -178,22 +182,28 @@ fn register_empty_cell(
     extrinsics_path: &Path,
     stop: &AtomicBool,
 ) -> Result<()> {
-    let empty = Scenario { objects: Vec::new(), ..scenario.clone() };
+    // Registered in neutral light, as a real cell is set up; the scenario's light is what it then works under.
+    let empty = Scenario { objects: Vec::new(), light: Illuminant::NEUTRAL, ..scenario.clone() };
     let req = PhotoRequest { frames: 1, fps: 1.0, calibration_views: 0, lens: Lens::Pinhole, seed: 1 };
     let dir = photos_dir.join(format!("empty-{}", std::process::id()));
     photos::render_photos(config, &empty, &dir, &req, stop)?;
-    let photo = load_gray(&dir.join("frame_000.png"));
+    let photo = load_color(&dir.join("frame_000.png"));
     let _ = std::fs::remove_dir_all(&dir);
+    let photo = photo?;
+    let mut gray = Mat::default();
+    opencv::imgproc::cvt_color(&photo, &mut gray, opencv::imgproc::COLOR_BGR2GRAY, 0)?;
     let camera = storage::load_camera(camera_path)?;
     let hint = Point3::from(config.camera.position_hint_mm);
     let pattern = photos::board(config).pattern();
-    let reg = registration::register(&photo?, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
+    let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .context("registering the simulated camera")?;
+    let board_light = board_light_of(&photo, &camera.intrinsics, &reg.camera_from_board, &pattern)?;
     storage::save_extrinsics(
         extrinsics_path,
         &ExtrinsicsFile {
             camera_from_board: reg.camera_from_board,
             reprojection_error: reg.rms_px,
+            board_light,
             robot_from_camera: None,
         },
     )
@@ -290,16 +300,23 @@ pub fn run(
         }
         // Sorting uses the measured board pose, if there is one, with the registration it was measured through.
         let mut config = config.clone();
-        let localizer = match &measured {
+        let (localizer, reference) = match &measured {
             Some(m) => {
                 config.board.robot_from_board = (&m.handeye.board).into();
                 let e = m.handeye.extrinsics.as_ref().context("the measurement has no registration")?;
                 let intrinsics = storage::load_camera(&calibration)?.intrinsics;
-                Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm)
+                let localizer =
+                    Localizer::new(intrinsics, &e.camera_from_board, &m.handeye.board, config.objects.ball_radius_mm);
+                // The white reference of the registration measured through, or the stored one's.
+                let reference = match &e.board_light {
+                    Some(light) => Some(light.clone()),
+                    None => storage::load_registration(&config, &calibration, &extrinsics)?.1,
+                };
+                (localizer, reference)
             }
-            None => storage::load_localizer(&config, &calibration, &extrinsics)?,
+            None => storage::load_registration(&config, &calibration, &extrinsics)?,
         };
-        let detector = Detector::new(&config, Some(localizer), true);
+        let detector = Detector::new(&config, Some(localizer), true).with_reference(reference);
         let mut cell = Cell { arm: &mut arm, detector: &detector, config: &config, stop, log };
         // The run's clock starts now; the report's times are from here.
         let t0 = sim.now_s();

@@ -4,6 +4,7 @@
 
 use super::localize::Localizer;
 use super::photo;
+use super::white_balance::{BoardLight, SquareLight};
 use crate::files::{self, FileError};
 use crate::projection::{Distortion, Intrinsics};
 use anyhow::{Context, Result};
@@ -28,6 +29,9 @@ pub struct CameraFile {
 pub struct ExtrinsicsFile {
     pub camera_from_board: Isometry3<f64>,
     pub reprojection_error: f64,
+    /// The board's light in the registration photo: the white reference later photos are brought back to. None in
+    /// files written before it was stored (photos are then used as they are).
+    pub board_light: Option<BoardLight>,
     /// The camera's pose in the robot frame as hand-eye calibration measured it (`robot_from_camera`, optional; a
     /// new registration drops it, since the camera may have moved).
     pub robot_from_camera: Option<Isometry3<f64>>,
@@ -351,6 +355,19 @@ pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
     write_atomically(path, |fs| {
         core::write_mat(fs, "camera_from_board", &mat_from_rows(rows4(&e.camera_from_board))?)?;
         core::write_f64(fs, "reprojection_error", e.reprojection_error)?;
+        if let Some(light) = &e.board_light {
+            core::write_mat(fs, "board_white_rgb", &mat_from_rows([light.median_rgb(true)])?)?;
+            core::write_mat(fs, "board_black_rgb", &mat_from_rows([light.median_rgb(false)])?)?;
+            let squares: Vec<[f64; 6]> = light
+                .squares
+                .iter()
+                .map(|q| {
+                    let [r, g, b] = q.rgb;
+                    [f64::from(q.square[0]), f64::from(q.square[1]), f64::from(u8::from(q.white)), r, g, b]
+                })
+                .collect();
+            core::write_mat(fs, "board_squares", &Mat::from_slice_2d(&squares)?)?;
+        }
         if let Some(m) = &e.robot_from_camera {
             core::write_mat(fs, "robot_from_camera", &mat_from_rows(rows4(m))?)?;
         }
@@ -358,8 +375,39 @@ pub fn save_extrinsics(path: &Path, e: &ExtrinsicsFile) -> Result<()> {
     })
 }
 
+/// The board's light of `extrinsics.yml` (`board_squares`, rows of a, b, white, r, g, b), if it has one.
+fn load_board_light(r: &Reader<'_>) -> Result<Option<BoardLight>, StorageError> {
+    const KEY: &str = "board_squares";
+    if r.node(KEY)?.is_none() {
+        return Ok(None);
+    }
+    let (_, cols, v) = r.matrix(KEY)?;
+    if cols != 6 {
+        return Err(r.bad(KEY, "must have 6 columns: a, b, white, r, g, b"));
+    }
+    let squares = v
+        .chunks_exact(6)
+        .map(|row| {
+            let whole = |x: f64| x.is_finite() && x.fract() == 0.0 && x.abs() < 1e4;
+            if !(whole(row[0]) && whole(row[1]) && (row[2] == 0.0 || row[2] == 1.0)) {
+                return Err(r.bad(KEY, format!("row {row:?}: a and b must be whole numbers, white 0 or 1")));
+            }
+            if !row[3..].iter().all(|x| (0.0..=1.0).contains(x)) {
+                return Err(r.bad(KEY, format!("row {row:?}: levels must be within 0..1")));
+            }
+            Ok(SquareLight {
+                square: [row[0] as i32, row[1] as i32],
+                white: row[2] == 1.0,
+                rgb: [row[3], row[4], row[5]],
+            })
+        })
+        .collect::<Result<Vec<_>, StorageError>>()?;
+    Ok(Some(BoardLight { squares }))
+}
+
 /// Reads `extrinsics.yml`: `camera_from_board` and, if present, `robot_from_camera`, each a rigid 4x4 (a proper
-/// rotation, a bottom row of 0 0 0 1), its frames within [`MAX_CAMERA_DISTANCE_MM`] of each other.
+/// rotation, a bottom row of 0 0 0 1), its frames within [`MAX_CAMERA_DISTANCE_MM`] of each other; and the board's
+/// light (`board_squares`) if the registration stored it.
 pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile, StorageError> {
     let r = Reader::open(path)?;
     let camera_from_board = r.rigid("camera_from_board")?;
@@ -367,24 +415,40 @@ pub fn load_extrinsics(path: &Path) -> Result<ExtrinsicsFile, StorageError> {
         Some(_) => Some(r.rigid("robot_from_camera")?),
         None => None,
     };
-    Ok(ExtrinsicsFile { camera_from_board, reprojection_error: r.real("reprojection_error")?, robot_from_camera })
+    Ok(ExtrinsicsFile {
+        camera_from_board,
+        reprojection_error: r.real("reprojection_error")?,
+        board_light: load_board_light(&r)?,
+        robot_from_camera,
+    })
 }
 
 /// The farthest a registered board may be from the camera (mm).
 pub const MAX_CAMERA_DISTANCE_MM: f64 = 5000.0;
 
-/// The localizer of a cell from its calibration and registration files.
-pub fn load_localizer(
+/// The localizer of a cell from its calibration and registration files, and the board's light the registration
+/// stored (None in files written before it was).
+pub fn load_registration(
     config: &crate::config::Config,
     calib: &Path,
     extrinsics: &Path,
-) -> Result<Localizer, StorageError> {
+) -> Result<(Localizer, Option<BoardLight>), StorageError> {
     let camera = load_camera(calib)?;
     let e = load_extrinsics(extrinsics)?;
-    Ok(Localizer::new(
+    let localizer = Localizer::new(
         camera.intrinsics,
         &e.camera_from_board,
         &config.robot_from_board(),
         config.objects.ball_radius_mm,
-    ))
+    );
+    Ok((localizer, e.board_light))
+}
+
+/// What to say when a registration has no board light: photos are used as they are.
+pub fn no_reference_note(extrinsics: &Path) -> String {
+    format!(
+        "note: {} has no white reference (registered by an older sorter): photos are used as they are, not corrected \
+         for changed light; register again to store one",
+        extrinsics.display()
+    )
 }
