@@ -19,7 +19,9 @@
 //! only once it has been unheard for longer than it would itself wait for an instruction. Every
 //! attempt keeps its tight timeout, and ends as soon as nothing more is due (every expected byte
 //! has arrived, or the last servo in line has answered), so a corrupted status is not waited out.
-//! A sync-read retry asks only the servos whose status is missing.
+//! A sync-read retry asks only the servos whose status is missing, except that with a patience every servo of the
+//! operation is asked again at least every quarter of it: a servo's Bus Watchdog counts instructions addressed to
+//! it, and one not asked while another's status is retried would otherwise hear nothing for the whole patience.
 //!
 //! A status that comes after its attempt timed out (a busy machine, a slow adapter) still answers
 //! the same question, so it is taken during a later attempt of the same operation, or by the next
@@ -1079,18 +1081,23 @@ impl<T: Transport> Client<T> {
                 out.len()
             )));
         }
-        // A retry asks again only the servos whose status was lost.
+        // A retry asks again only the servos whose status was lost (and, with a patience, now and then all of them).
+        let count = ids.len().min(253);
         let mut pending = [0u8; 253];
-        let mut waiting = ids.len().min(pending.len());
+        let mut waiting = count;
         pending[..waiting].copy_from_slice(&ids[..waiting]);
+        // Which of `ids` have answered, over the attempts.
+        let mut have = [false; 253];
         let op = Op::SyncRead { addr, len, ids };
         let retry = self.read_retry();
         self.tx.clear();
         packet::sync_read(&mut self.tx, addr, len, ids);
         self.begin(op)?;
+        // While one servo's status is asked for again, the others hear nothing: with a patience (a Bus Watchdog
+        // window) every servo is asked again at least every quarter of it, so none goes unaddressed for as long.
+        let mut all_asked = self.port.now();
         loop {
             let asked = &pending[..waiting];
-            let mut received = [false; 253];
             self.tx.clear();
             packet::sync_read(&mut self.tx, addr, len, asked);
             let expect = Expect {
@@ -1104,26 +1111,37 @@ impl<T: Transport> Client<T> {
             let result = self.attempt(op, &expect, &mut |i, s| {
                 if let Some(slot) = ids.iter().position(|&id| id == asked[i]) {
                     out[slot * n..(slot + 1) * n].copy_from_slice(s.params);
-                    received[i] = true;
+                    have[slot] = true;
                 }
             });
             match result {
                 Err(e) if self.again(&e, retry) => {
-                    let mut kept = 0;
-                    for i in 0..waiting {
-                        if !received[i] {
-                            pending[kept] = pending[i];
-                            kept += 1;
+                    let now = self.port.now();
+                    let keep_alive =
+                        !retry.patience.is_zero() && now.saturating_duration_since(all_asked) >= retry.patience / 4;
+                    if keep_alive {
+                        all_asked = now;
+                    }
+                    waiting = 0;
+                    for (slot, &id) in ids[..count].iter().enumerate() {
+                        if keep_alive || !have[slot] {
+                            pending[waiting] = id;
+                            waiting += 1;
                         }
                     }
-                    waiting = kept;
-                    if waiting == 0 {
+                    if have[..count].iter().all(|&h| h) {
                         // Every status came, over the attempts (an alert or error would not be transient).
                         self.end();
                         return Ok(());
                     }
                 }
-                Err(e) => return Err(self.give_up(e)),
+                Err(mut e) => {
+                    // Name only the servos never heard (a keep-alive attempt also asked ones that had answered).
+                    if let Error::NoStatus { ids: missing, .. } = &mut e {
+                        missing.retain(|id| ids.iter().position(|x| x == id).is_none_or(|slot| !have[slot]));
+                    }
+                    return Err(self.give_up(e));
+                }
                 Ok(()) => {
                     self.end();
                     return Ok(());
