@@ -299,6 +299,19 @@ type GoalSource<'a> = dyn FnMut(usize, f64, &Joints) -> Result<Option<Joints>, A
 const STATE_ADDR: u16 = 126;
 const STATE_LEN: u16 = 10;
 
+/// Each cycle's goals go out in this many sync writes back to back. A sync write gets no status, and one of 34
+/// bytes is lost on a line that garbles 2% of its bytes half the time; a goal lost puts the servo a step behind, and
+/// while the plan moves at the speed limit (the servo's own Velocity Limit) it never makes the step up. Three copies
+/// lose a cycle's goal one time in eight there, for 1 ms of wire time at 1 Mbps.
+const GOAL_COPIES: usize = 3;
+
+/// A stream ends once every joint is within this of its last goal (half a degree, about six encoder counts, a
+/// fraction of one cycle's step at the speed limit): the next move, planned from that goal, starts where the arm is.
+const ARRIVED_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// The longest a stream waits for the arm to arrive at its last goal, sending it again each cycle.
+const ARRIVE_WITHIN: Duration = Duration::from_millis(500);
+
 /// The arm on a bus.
 ///
 /// ```
@@ -608,10 +621,9 @@ impl<T: Transport> Arm<T> {
                 t0 += now - due;
             }
             let Some(goal) = next(k, (period * k as u32).as_secs_f64(), &last_sent)? else { break };
-            self.write_goals(&goal)?;
+            let state = self.send_goals(&goal)?;
             report.setpoints += 1;
             last_sent = goal;
-            let state = self.read_state()?;
             // The goal sent one cycle ago is what the servo has been chasing.
             if let Some(goal) = last_goal {
                 for j in 0..4 {
@@ -636,8 +648,58 @@ impl<T: Transport> Arm<T> {
             }
             last_goal = Some(goal);
         }
+        if let Some(goal) = last_goal {
+            self.arrive(&goal, period, stop)?;
+        }
         report.duration_s = (self.client.now() - t0).as_secs_f64();
         Ok(report)
+    }
+
+    /// Sends the goals ([`GOAL_COPIES`] times) and reads the state.
+    fn send_goals(&mut self, goal: &Joints) -> Result<ArmState, ArmError> {
+        for _ in 0..GOAL_COPIES {
+            self.write_goals(goal)?;
+        }
+        self.read_state()
+    }
+
+    /// After the last setpoint: keeps sending `goal` each cycle until every joint has come within [`ARRIVED_RAD`]
+    /// of it (or [`ARRIVE_WITHIN`] passed), so that a move ends where it was planned to and the next one starts
+    /// where the arm is.
+    fn arrive(&mut self, goal: &Joints, period: Duration, stop: &AtomicBool) -> Result<(), ArmError> {
+        let give_up = self.client.now() + ARRIVE_WITHIN;
+        loop {
+            let state = self.send_goals(goal)?;
+            if state.joints.max_abs_diff(goal) <= ARRIVED_RAD {
+                return Ok(());
+            }
+            if self.client.now() >= give_up {
+                // Short of its goal and no longer getting there: a servo stopped by its Bus Watchdog refuses goals,
+                // any other is blocked. Either way the move did not end where it was planned to.
+                let j = (0..4).max_by(|&a, &b| {
+                    (goal.0[a] - state.joints.0[a]).abs().total_cmp(&(goal.0[b] - state.joints.0[b]).abs())
+                });
+                let j = j.unwrap_or(0);
+                let id = self.spec.joint_ids[j];
+                if self.client.read_register(id, &ct::BUS_WATCHDOG)? == i64::from(ct::BUS_WATCHDOG_ERROR) {
+                    return Err(ArmError::WatchdogFired { id, window: self.spec.watchdog });
+                }
+                self.hold()?;
+                return Err(ArmError::Following {
+                    id,
+                    joint: j,
+                    goal_rad: goal.0[j],
+                    present_rad: state.joints.0[j],
+                    limit_rad: ARRIVED_RAD,
+                });
+            }
+            if stop.load(Ordering::Relaxed) {
+                self.hold()?;
+                return Err(ArmError::Interrupted);
+            }
+            let next = self.client.now() + period;
+            self.client.sleep_until(next);
+        }
     }
 
     /// Plans and streams a quintic from where the arm is to `target` at the motion limits (at least

@@ -282,3 +282,33 @@ fn pty_realtime_a_lost_reply_stops_the_move_naming_the_servo() {
     let sent = sim.lock().goal_log(11).unwrap().len();
     assert!(sent < plan.len(), "{sent} of {} goals sent", plan.len());
 }
+
+/// Moves planned one after another as the cell plans a pick (each from where the last plan ended, not from a fresh
+/// reading) at full speed through a noisy bus (1% of the bytes dropped, 1% corrupted): a sync write of goals gets no
+/// status, so lost goals leave a servo behind; each stream ends only once the arm is where its plan ended, so the
+/// next plan's first setpoint is where the arm is and nothing is refused.
+#[test]
+fn moves_planned_end_to_end_start_where_the_arm_is_through_a_noisy_bus() {
+    let sim = memory_bus("drop=0.01,corrupt=0.01,seed=5");
+    let mut arm = ready(&sim);
+    let c = config();
+    let stop = AtomicBool::new(false);
+    let targets = [[-60.0, 20.0, 10.0, 50.0], [60.0, -20.0, 30.0, 60.0], [-30.0, 30.0, -20.0, 70.0]];
+    let mut planned_end = arm.read_state().unwrap().joints;
+    for round in 0..3 {
+        for (k, t) in targets.iter().enumerate() {
+            let target = Joints::from_deg(*t);
+            let plan =
+                Trajectory::joint(planned_end, target, Profile::Quintic, &c.motion_limits(), 0.0).sample_at_rate(100.0);
+            let report = arm.stream(&plan, &stop).unwrap_or_else(|e| panic!("move {k} of round {round}: {e}"));
+            assert!(report.setpoints >= plan.len());
+            let here = arm.read_state().unwrap().joints;
+            let off_deg = here.max_abs_diff(&target).to_degrees();
+            assert!(off_deg <= 0.5, "move {k} of round {round} ended {off_deg:.2} deg from its plan's end: {report:?}");
+            planned_end = target;
+        }
+    }
+    let faults = sim.lock().fault_stats();
+    assert!(faults.dropped > 100 && faults.corrupted > 100, "{faults:?}");
+    assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
+}
