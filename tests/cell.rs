@@ -132,8 +132,6 @@ fn bus_faults_are_ridden_out() {
 /// The --help example's noise, 1% of the bytes dropped and 1% corrupted each way: the default scenario is still
 /// sorted completely, with no violation, the faults really injected.
 #[test]
-#[ignore = "not met yet: at 1% + 1% a servo still goes unheard for the watchdog window within a few thousand cycles \
-            (1 of 4 seeds sorts everything), though the client and servos alone ride it out (dynamixel_client)"]
 fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
     let (report, stderr) = run(&["--faults", "drop=0.01,corrupt=0.01,seed=3"]);
     check(&report, &stderr, &[]);
