@@ -465,7 +465,10 @@ impl<T: Transport> Arm<T> {
         const ROUNDS: usize = 3;
         let mut pending: Vec<(u8, i64)> = items.to_vec();
         for _ in 0..ROUNDS {
-            let data: Vec<(u8, [u8; 4])> = pending.iter().map(|&(id, v)| (id, reg.encode(v).0)).collect();
+            // Every servo of `items` hears each round (setting a register to its value again is harmless): one
+            // already set and left out would hear nothing while the others are read back, and a Bus Watchdog just
+            // switched on would fire.
+            let data: Vec<(u8, [u8; 4])> = items.iter().map(|&(id, v)| (id, reg.encode(v).0)).collect();
             let data: Vec<(u8, &[u8])> = data.iter().map(|(id, b)| (*id, &b[..usize::from(reg.size)])).collect();
             self.client.sync_write(reg.address, u16::from(reg.size), &data)?;
             let ids: Vec<u8> = pending.iter().map(|p| p.0).collect();
