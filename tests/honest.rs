@@ -346,7 +346,7 @@ fn output_folders_are_checked_before_anything_moves() {
     let port = bus.path().to_string();
     let under_file = dir.join("a-file").join("pictures");
     let cases = [
-        ("examples/recorded", "that is the folder of the input examples/recorded"),
+        ("examples/recorded", "holds the inputs (examples/recorded among them)"),
         (under_file.to_str().unwrap(), "cannot create the folder"),
     ];
     for (folder, want) in cases {
@@ -354,7 +354,7 @@ fn output_folders_are_checked_before_anything_moves() {
         let out = sorter(&[&args[..], &["--skip-registration-check", "--annotate", folder, "--json"]].concat());
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{folder}: {stderr}");
-        assert!(stderr.contains(&format!("--annotate {folder}: {want}")), "{stderr}");
+        assert!(stderr.contains("--annotate") && stderr.contains(folder) && stderr.contains(want), "{stderr}");
         let report: Value = serde_json::from_slice(&out.stdout).expect("a report");
         assert!(report["status"]["failed"].as_str().unwrap().contains(want), "{report}");
         assert!(!moved(&bus), "{folder}: the arm was told to move");

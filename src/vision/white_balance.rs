@@ -413,6 +413,11 @@ impl WhiteBalance {
         wb.exposure_ev = if here > 0.0 && there > 0.0 { (here / there).log2() } else { 0.0 };
         wb.applied = (0..3)
             .any(|c| (wb.gains_rgb[c] - 1.0).abs() > DEAD_BAND_GAIN || wb.offsets_rgb[c].abs() > DEAD_BAND_OFFSET);
+        if wb.gains_rgb.iter().any(|&g| g > MAX_TRUSTED_GAIN) {
+            // Gains that large come from a board mostly covered or in the dark: amplifying by them would invent
+            // colours, so the photo is classified as it is (and the warning says why).
+            wb.applied = false;
+        }
         wb
     }
 
@@ -544,7 +549,8 @@ mod tests {
         let wb = WhiteBalance::new(&board([2.0, 1.0, 1.0], &[]), Some(&reference));
         assert!((wb.gains_rgb[0] - 0.5).abs() < 1e-9, "{wb:?}");
         assert!(wb.warnings.iter().any(|w| w.contains("clipped in red")), "{wb:?}");
-        let dark = WhiteBalance::new(&board([1.0, 1.0, 0.1], &[]), Some(&reference));
+        // Blue at a twentieth of the reference needs over 4 stops of gain.
+        let dark = WhiteBalance::new(&board([1.0, 1.0, 0.05], &[]), Some(&reference));
         assert!(dark.warnings.iter().any(|w| w.contains("too dark in blue")), "{dark:?}");
     }
 }
