@@ -81,16 +81,17 @@ impl Cell {
                     .unwrap_or_else(|e| assert_eq!(e.kind(), std::io::ErrorKind::AlreadyExists));
             }
         }
-        // The first photo of `hidden` shows no board at all: a grey picture of the camera's size.
+        // The first photo of `hidden` shows no board at all: a plain, dull blue-grey picture of the camera's size (a
+        // colour photo, of no configured colour).
         std::fs::remove_file(hidden.join("frame_000.png")).unwrap();
-        let grey = opencv::core::Mat::new_rows_cols_with_default(
+        let plain = opencv::core::Mat::new_rows_cols_with_default(
             720,
             1280,
             opencv::core::CV_8UC3,
-            opencv::core::Scalar::all(128.0),
+            opencv::core::Scalar::new(140.0, 120.0, 110.0, 0.0),
         )
         .unwrap();
-        storage::write_png(&hidden.join("frame_000.png"), &grey).unwrap();
+        storage::write_png(&hidden.join("frame_000.png"), &plain).unwrap();
         Cell { dir, config, camera, extrinsics, empty, hidden, true_camera_mm: Point3::new(p[0], p[1], p[2]) }
     }
 
@@ -156,11 +157,14 @@ fn the_start_up_checks_refuse_before_anything_is_written() {
 
     // A calibration for photos of another size than the camera's.
     let mut small = storage::load_camera(&cell.camera).unwrap();
-    (small.intrinsics.width, small.intrinsics.height) = (640, 480);
+    // A valid one, at half the resolution (a calibration of another camera mode).
+    let i = &mut small.intrinsics;
+    (i.width, i.height, i.fx, i.fy, i.cx, i.cy) = (640, 480, i.fx / 2.0, i.fy / 2.0, i.cx / 2.0, i.cy / 2.0);
     let file = CameraFile { per_view_errors: vec![], ..small };
     storage::save_camera(&cell.camera, &file).unwrap();
     let says = format!(
-        "{} is for 640x480 photos but the camera is set to 1280x720 (camera.width, camera.height): calibrate again",
+        "{}: `image_width` is for 640x480 photos but the camera is set to 1280x720 (camera.width, camera.height): \
+         calibrate again",
         cell.camera.display()
     );
     exits_2_saying(&cell.run(&port, &cell.empty, &[]), &says, "calibration of another size");
@@ -176,17 +180,17 @@ fn the_start_up_checks_refuse_before_anything_is_written() {
     let dir = cell.empty.to_str().unwrap();
     exits_2_saying(
         &sorter(&["run", "--register"]),
-        "--camera, --register and --skip-registration-check need --port (a real arm)",
+        "--camera, --register, --skip-registration-check: need --port (a real arm)",
         "--register",
     );
     exits_2_saying(
         &sorter(&["run", "--camera", dir]),
-        "--camera, --register and --skip-registration-check need --port (a real arm)",
+        "--camera, --register, --skip-registration-check: need --port (a real arm)",
         "--camera",
     );
     exits_2_saying(
         &sorter(&["run", "--port", &port, "--scenario", "scenarios/three.toml"]),
-        "--scenario and --faults are for the simulated cell (no --port)",
+        "--scenario, --faults: are for the simulated cell (no --port)",
         "--scenario with --port",
     );
     assert!(instructions(&peer.log()).is_empty());
