@@ -234,28 +234,9 @@ pub fn register_corners(
     }
     let distance = |c: &Point3<f64>| (c - camera_hint_robot_mm).norm();
     solutions.sort_by(|a, b| distance(&a.camera_in_robot).total_cmp(&distance(&b.camera_in_robot)));
-    if let [first, second, ..] = solutions.as_slice() {
-        let (first, second) = (first.camera_in_robot, second.camera_in_robot);
-        if distance(&first) > MAX_HINT_DISTANCE_MM {
-            // Neither reading is anywhere near the hint: the calibration, the board's pose or the hint is wrong.
-            return Err(VisionError::FarFromHint {
-                distance_mm: distance(&first),
-                camera_mm: [first.x, first.y, first.z],
-                limit_mm: MAX_HINT_DISTANCE_MM,
-            });
-        }
-        if distance(&second) - distance(&first) < HINT_MARGIN_MM {
-            return Err(VisionError::AmbiguousOrigin {
-                pattern: pattern.to_string(),
-                cameras_mm: [[first.x, first.y, first.z], [second.x, second.y, second.z]],
-                distances_mm: [distance(&first), distance(&second)],
-                margin_mm: HINT_MARGIN_MM,
-            });
-        }
-    }
-    let Solution { reading, pose, rms_px, camera_in_robot } = solutions.swap_remove(0);
-    let reading = &readings[reading];
-    // The same camera seen from the board's opposite corner: (x, y) -> (far - x, far - y).
+    let Solution { reading, pose, rms_px, camera_in_robot } = solutions[0].clone();
+    // The same camera seen from the board's opposite corner: (x, y) -> (far - x, far - y). For a symmetric board
+    // that is the other reading's camera.
     let far = |n: u32| f64::from(n - 1) * pattern.square_mm;
     let in_board = pose.inverse() * Point3::origin();
     let turned =
@@ -272,6 +253,18 @@ pub fn register_corners(
             limit_mm: MAX_HINT_DISTANCE_MM,
         });
     }
+    if let [first, second, ..] = solutions.as_slice() {
+        let (first, second) = (first.camera_in_robot, second.camera_in_robot);
+        if distance(&second) - distance(&first) < HINT_MARGIN_MM {
+            return Err(VisionError::AmbiguousOrigin {
+                pattern: pattern.to_string(),
+                cameras_mm: [[first.x, first.y, first.z], [second.x, second.y, second.z]],
+                distances_mm: [distance(&first), distance(&second)],
+                margin_mm: HINT_MARGIN_MM,
+            });
+        }
+    }
+    let reading = &readings[reading];
     Ok(Registration {
         camera_from_board: pose,
         rms_px,
