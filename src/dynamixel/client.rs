@@ -20,8 +20,10 @@
 //! attempt keeps its tight timeout, and ends as soon as nothing more is due (every expected byte
 //! has arrived, or the last servo in line has answered), so a corrupted status is not waited out.
 //! A sync-read retry asks only the servos whose status is missing, except that with a patience every servo of the
-//! operation is asked again at least every quarter of it: a servo's Bus Watchdog counts instructions addressed to
-//! it, and one not asked while another's status is retried would otherwise hear nothing for the whole patience.
+//! operation is asked again once a quarter of it has passed since all were last known to have heard (an attempt
+//! asking all that some servo answered), and on every attempt after that until one is: a servo's Bus Watchdog counts
+//! instructions addressed to it, and one not asked while another's status is retried would otherwise hear nothing
+//! for the whole patience.
 //!
 //! A status that comes after its attempt timed out (a busy machine, a slow adapter) still answers
 //! the same question, so it is taken during a later attempt of the same operation, or by the next
@@ -1094,9 +1096,14 @@ impl<T: Transport> Client<T> {
         packet::sync_read(&mut self.tx, addr, len, ids);
         self.begin(op)?;
         // While one servo's status is asked for again, the others hear nothing: with a patience (a Bus Watchdog
-        // window) every servo is asked again at least every quarter of it, so none goes unaddressed for as long.
-        let mut all_asked = self.port.now();
+        // window) every servo is asked again once a quarter of it has passed since they were last known to have
+        // heard (an attempt asking all of them that some servo answered), and on every attempt after that until one
+        // is known to have been heard, so none goes unaddressed for as long as the window.
+        let mut all_heard = self.port.now();
         loop {
+            let asked_all = waiting == count;
+            let attempt_start = self.port.now();
+            let mut answered = false;
             let asked = &pending[..waiting];
             self.tx.clear();
             packet::sync_read(&mut self.tx, addr, len, asked);
@@ -1113,15 +1120,16 @@ impl<T: Transport> Client<T> {
                     out[slot * n..(slot + 1) * n].copy_from_slice(s.params);
                     have[slot] = true;
                 }
+                answered = true;
             });
+            if asked_all && answered {
+                all_heard = attempt_start;
+            }
             match result {
                 Err(e) if self.again(&e, retry) => {
                     let now = self.port.now();
                     let keep_alive =
-                        !retry.patience.is_zero() && now.saturating_duration_since(all_asked) >= retry.patience / 4;
-                    if keep_alive {
-                        all_asked = now;
-                    }
+                        !retry.patience.is_zero() && now.saturating_duration_since(all_heard) >= retry.patience / 4;
                     waiting = 0;
                     for (slot, &id) in ids[..count].iter().enumerate() {
                         if keep_alive || !have[slot] {
