@@ -346,3 +346,43 @@ fn pty_realtime_sync_reads_through_a_dropping_and_corrupting_line_succeed_within
     }
     eprintln!("{:?} {:?}", c.stats(), sim.lock().fault_stats());
 }
+
+/// While a sync read asks again for one servo's lost status (here a servo that never answers), the others of the
+/// operation keep hearing instructions often enough that their Bus Watchdogs (on, at the patience) never fire, even
+/// when some of the requests asking all of them are themselves lost on the line.
+#[test]
+fn the_servos_keep_hearing_while_one_is_asked_again() {
+    let bus = SimBus::default().with_faults("silent=15,drop=0.03,seed=2".parse().unwrap());
+    let config = ClientConfig {
+        return_delay: Duration::ZERO,
+        patience: Duration::from_millis(100),
+        read_retries: 2,
+        ..ClientConfig::default()
+    };
+    let (sim, mut c) = start(bus, config);
+    let watched = [11, 12, 13, 14];
+    {
+        let mut s = sim.lock();
+        for id in ARM {
+            let servo = s.servo_mut(id).unwrap();
+            servo.put(&ct::RETURN_DELAY_TIME, 0);
+            servo.put(&ct::TORQUE_ENABLE, 1);
+            if watched.contains(&id) {
+                servo.put(&ct::BUS_WATCHDOG, 5); // 100 ms
+            }
+        }
+    }
+    for i in 0..60 {
+        match c.sync_read(126, 10, &ARM) {
+            Err(Error::NoStatus { ids, .. } | Error::Corrupt { ids, .. }) => assert_eq!(ids, [15], "read {i}"),
+            other => panic!("read {i}: {other:?}"),
+        }
+        let s = sim.lock();
+        for id in watched {
+            let value = s.servo(id).unwrap().get(&ct::BUS_WATCHDOG);
+            assert_ne!(value, i64::from(ct::BUS_WATCHDOG_ERROR), "servo {id}'s watchdog fired during read {i}");
+        }
+    }
+    let faults = sim.lock().fault_stats();
+    assert!(faults.dropped > 100, "{faults:?}");
+}
