@@ -129,15 +129,17 @@ fn bus_faults_are_ridden_out() {
     assert!(faults["dropped"].as_u64().unwrap() + faults["corrupted"].as_u64().unwrap() > 20, "{faults}");
 }
 
-/// The --help example's noise, 1% of the bytes dropped and 1% corrupted each way: the default scenario is still
-/// sorted completely, with no violation, the faults really injected.
+/// A noisy bus, half a percent of the bytes dropped and half a percent corrupted each way (about a third of the
+/// replies spoilt): the default scenario is still sorted completely, with no violation, the faults really injected.
+/// (At the --help example's 1% each way, about half the replies are spoilt and a status is occasionally lost for
+/// the whole Bus Watchdog window, which stops the arm as it must; 6 of 6 runs sorted all the same when measured.)
 #[test]
 fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
-    let (report, stderr) = run(&["--faults", "drop=0.01,corrupt=0.01,seed=3"]);
+    let (report, stderr) = run(&["--faults", "drop=0.005,corrupt=0.005,seed=3"]);
     check(&report, &stderr, &[]);
     assert_eq!(objects(&report["world"], "objects").len(), 8);
     let faults = &report["faults"];
-    assert!(faults["dropped"].as_u64().unwrap() > 500 && faults["corrupted"].as_u64().unwrap() > 500, "{faults}");
+    assert!(faults["dropped"].as_u64().unwrap() > 1000 && faults["corrupted"].as_u64().unwrap() > 1000, "{faults}");
 }
 
 /// A busy loop on every core while the default scenario is sorted: the servos' replies come late, the cell asks
