@@ -5,10 +5,12 @@ mod common;
 
 use serde_json::Value;
 use std::path::PathBuf;
-use std::sync::Mutex;
+use std::sync::RwLock;
 
-/// The runs are real-time control loops: one at a time, so that none is starved of the two cores.
-static SERIAL: Mutex<()> = Mutex::new(());
+/// The runs are real-time control loops that leave most of a core idle (about 0.45 core each): they run side by
+/// side as the test harness schedules them (one per core), except the one that loads every core, which runs alone
+/// so that it measures what it says.
+static CORES: RwLock<()> = RwLock::new(());
 
 fn run(args: &[&str]) -> (Value, String) {
     run_loaded(args, false)
@@ -37,7 +39,8 @@ impl Drop for Busy {
 
 /// `sorter run --json` with `args`, with every core kept busy meanwhile when `busy`.
 fn run_loaded(args: &[&str], busy: bool) -> (Value, String) {
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let _alone = busy.then(|| CORES.write().unwrap_or_else(|p| p.into_inner()));
+    let _shared = (!busy).then(|| CORES.read().unwrap_or_else(|p| p.into_inner()));
     let _busy = busy.then(Busy::start);
     let out = common::sorter_command().args(["run", "--json"]).args(args).output().expect("run sorter");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();

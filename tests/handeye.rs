@@ -8,14 +8,8 @@ mod common;
 use common::sorter;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-
-/// The runs are real-time control loops: one at a time.
-static SERIAL: Mutex<()> = Mutex::new(());
-
 /// Runs `sorter ARGS --json` and returns its JSON and stderr; it must succeed.
 fn json(args: &[&str]) -> (Value, String) {
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let out = sorter(&[args, &["--json"]].concat());
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{args:?}: {stderr}");
@@ -24,7 +18,6 @@ fn json(args: &[&str]) -> (Value, String) {
 
 /// Runs `sorter ARGS`, which must fail with exit status 2; its stderr.
 fn refused(args: &[&str]) -> String {
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let out = sorter(args);
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
@@ -69,8 +62,45 @@ fn check_board(report: &Value, what: &str) -> (f64, f64) {
     (mm, deg)
 }
 
+/// `sorter handeye` on `scenario`: the board, the camera and the marker found, each within its bound of the truth.
+fn hand_eye_calibration_finds_the_board_the_camera_and_the_marker(scenario: &str) {
+    let (report, stderr) = json(&["handeye", "--scenario", scenario]);
+    assert_eq!(report["method"], "marker");
+    let poses = report["poses"].as_array().unwrap();
+    assert!(poses.len() >= 12, "{}", poses.len());
+    // A progress line per pose.
+    assert_eq!(stderr.matches("pose ").count(), poses.len(), "{stderr}");
+    let seen = poses.iter().filter(|p| p["marker_px"].is_array()).count();
+    assert!(seen >= 12, "{seen} of {} seen\n{stderr}", poses.len());
+    check_board(&report, scenario);
+    assert!(f(&report["simulator"]["camera_error_mm"]) < 1.0);
+    assert!(f(&report["residuals_px"]["max"]) < 1.5 && f(&report["residuals_mm"]["max"]) < 1.0);
+    // The marker's offset from the grasp point, estimated too.
+    let offset: Vec<f64> = report["marker_offset_mm"].as_array().unwrap().iter().map(f).collect();
+    let truth: Vec<f64> = report["simulator"]["marker_offset_mm"].as_array().unwrap().iter().map(f).collect();
+    let miss = offset.iter().zip(&truth).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    assert!(miss < 0.5, "offset {offset:?} vs {truth:?}");
+    assert!(f(&report["arm_time_s"]) < 60.0);
+    // The rotation is a proper one and the translation is where the board truly is, to the millimetre.
+    let measured = &report["robot_from_board"]["translation_mm"];
+    let true_t = &report["simulator"]["robot_from_board"]["translation_mm"];
+    for k in 0..3 {
+        assert!((f(&measured[k]) - f(&true_t[k])).abs() < 1.0, "{measured} vs {true_t}");
+    }
+}
+
 #[test]
-fn hand_eye_calibration_finds_the_board_the_camera_and_the_marker() {
+fn hand_eye_calibration_finds_the_board_where_the_config_says() {
+    hand_eye_calibration_finds_the_board_the_camera_and_the_marker("scenarios/demo.toml");
+}
+
+#[test]
+fn hand_eye_calibration_finds_a_misplaced_board() {
+    hand_eye_calibration_finds_the_board_the_camera_and_the_marker("scenarios/board-error.toml");
+}
+
+#[test]
+fn hand_eye_calibration_finds_a_raised_tilted_and_turned_board() {
     let dir = temp_dir("tilted");
     let tilted = dir.join("tilted.toml");
     // A board off in every way the simulator allows: shifted, raised 2 mm, tilted and turned.
@@ -79,31 +109,7 @@ fn hand_eye_calibration_finds_the_board_the_camera_and_the_marker() {
         "[board_error]\ntranslation_mm = [-6.0, 10.0, 2.0]\nrotation_deg = [0.8, -0.5, -3.0]\n\n[[objects]]\ncolor = \"red\"\nboard_mm = [60.0, 40.0]\n",
     )
     .unwrap();
-    for scenario in ["scenarios/demo.toml", "scenarios/board-error.toml", tilted.to_str().unwrap()] {
-        let (report, stderr) = json(&["handeye", "--scenario", scenario]);
-        assert_eq!(report["method"], "marker");
-        let poses = report["poses"].as_array().unwrap();
-        assert!(poses.len() >= 12, "{}", poses.len());
-        // A progress line per pose.
-        assert_eq!(stderr.matches("pose ").count(), poses.len(), "{stderr}");
-        let seen = poses.iter().filter(|p| p["marker_px"].is_array()).count();
-        assert!(seen >= 12, "{seen} of {} seen\n{stderr}", poses.len());
-        check_board(&report, scenario);
-        assert!(f(&report["simulator"]["camera_error_mm"]) < 1.0);
-        assert!(f(&report["residuals_px"]["max"]) < 1.5 && f(&report["residuals_mm"]["max"]) < 1.0);
-        // The marker's offset from the grasp point, estimated too.
-        let offset: Vec<f64> = report["marker_offset_mm"].as_array().unwrap().iter().map(f).collect();
-        let truth: Vec<f64> = report["simulator"]["marker_offset_mm"].as_array().unwrap().iter().map(f).collect();
-        let miss = offset.iter().zip(&truth).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
-        assert!(miss < 0.5, "offset {offset:?} vs {truth:?}");
-        assert!(f(&report["arm_time_s"]) < 60.0);
-        // The rotation is a proper one and the translation is where the board truly is, to the millimetre.
-        let measured = &report["robot_from_board"]["translation_mm"];
-        let true_t = &report["simulator"]["robot_from_board"]["translation_mm"];
-        for k in 0..3 {
-            assert!((f(&measured[k]) - f(&true_t[k])).abs() < 1.0, "{measured} vs {true_t}");
-        }
-    }
+    hand_eye_calibration_finds_the_board_the_camera_and_the_marker(tilted.to_str().unwrap());
 }
 
 #[test]

@@ -10,11 +10,6 @@ use serde_json::Value;
 use sorter::sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
-use std::sync::Mutex;
-
-/// The simulated runs are real-time control loops: one at a time, so that none is starved of the two cores.
-static SERIAL: Mutex<()> = Mutex::new(());
-
 const COLORS: [&str; 4] = ["red", "orange", "yellow", "green"];
 
 /// A scenario file of balls at board positions, each with its colour.
@@ -40,7 +35,6 @@ fn grid(origin: [f64; 2], cols: usize, rows: usize, pitch_mm: f64) -> Vec<(&'sta
 
 /// `sorter run --json` on the simulated cell: the report, and the log.
 fn run_json(args: &[&str]) -> (Value, String) {
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let out = sorter(&[&["run", "--json"], args].concat());
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{args:?}: {stderr}");
@@ -118,7 +112,6 @@ fn a_board_covered_in_touching_balls_reports_them_left() {
 fn the_summary_says_the_board_is_not_clear_and_why() {
     // Seven balls of four colours packed in a hexagon, 0.1 mm apart: one region of mixed colours, nothing the cell
     // can pick.
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let out = sorter(&["run", "--scenario", "scenarios/mixed-cluster.toml"]);
     let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(out.status.success(), "{stderr}");
@@ -150,7 +143,6 @@ fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
     let scenario: Scenario = toml::from_str(text).unwrap();
     let stop = AtomicBool::new(false);
     let mut log = |line: &str| eprintln!("{line}");
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let (report, result) =
         sorter::sim::session::run(&config, &scenario, Default::default(), &Default::default(), None, &stop, &mut log)
             .unwrap();
@@ -304,7 +296,6 @@ fn nothing_moves_on_a_registration_that_cannot_be_checked() {
     let dir = temp_dir("honest-startup");
     let config_file = recorded_config(&dir);
     let config = config_file.to_str().unwrap();
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let bus = sorter::sim::arm_bus(&self::config()).spawn().unwrap();
     let port = bus.path().to_string();
     let base = ["--config", config, "run", "--port", &port, "--camera", "examples/recorded"];
@@ -341,7 +332,6 @@ fn output_folders_are_checked_before_anything_moves() {
     let config_file = recorded_config(&dir);
     let config = config_file.to_str().unwrap();
     std::fs::write(dir.join("a-file"), "").unwrap();
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let bus = sorter::sim::arm_bus(&self::config()).spawn().unwrap();
     let port = bus.path().to_string();
     let under_file = dir.join("a-file").join("pictures");
@@ -369,7 +359,6 @@ fn output_folders_are_checked_before_anything_moves() {
 
 #[test]
 fn run_json_prints_a_report_when_the_start_fails() {
-    let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     // The simulated cell with servo 13 silent: the connection fails, and the simulator's account is still there.
     let out = sorter(&["run", "--json", "--scenario", "scenarios/three.toml", "--faults", "silent=13"]);
     let stderr = String::from_utf8_lossy(&out.stderr);

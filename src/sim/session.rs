@@ -159,14 +159,22 @@ pub fn calibration(
 
 fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, stop: &AtomicBool) -> Result<()> {
     let req = PhotoRequest { frames: 0, fps: 1.0, calibration_views: 18, lens: Lens::Pinhole, seed: 1 };
-    photos::render_photos(config, &Scenario::default(), photos_dir, &req, stop)?;
+    // This process's own folder: two sorters calibrating at once (parallel tests) must not read each other's
+    // half-written photos.
+    let dir = photos_dir.join(format!("calib-{}", std::process::id()));
+    let views = photos::render_photos(config, &Scenario::default(), &dir, &req, stop).and_then(|_| {
+        Ok(image_files(&dir)?
+            .into_iter()
+            .filter(|f| f.file_name().is_some_and(|n| n.to_string_lossy().starts_with("calib_")))
+            .collect::<Vec<PathBuf>>())
+    });
     let pattern = photos::board(config).pattern();
-    let views: Vec<PathBuf> = image_files(photos_dir)?
-        .into_iter()
-        .filter(|f| f.file_name().is_some_and(|n| n.to_string_lossy().starts_with("calib_")))
-        .collect();
-    let detection = calibration::detect(&views, &pattern, |_, _| {}, stop)?;
-    let cal = calibration::calibrate(detection, &pattern, Model::Pinhole, stop)?;
+    let cal = views.and_then(|views| {
+        let detection = calibration::detect(&views, &pattern, |_, _| {}, stop)?;
+        Ok(calibration::calibrate(detection, &pattern, Model::Pinhole, stop)?)
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    let cal = cal?;
     storage::save_camera(
         camera_path,
         &CameraFile { intrinsics: cal.intrinsics, avg_reprojection_error: cal.rms_px, per_view_errors: cal.per_view },
