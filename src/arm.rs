@@ -345,6 +345,62 @@ const ARRIVE_WITHIN: Duration = Duration::from_millis(500);
 pub struct Arm<T: Transport> {
     client: Client<T>,
     spec: ArmSpec,
+    /// Told of every control cycle, if set ([`Arm::on_cycle`]).
+    cycle_hook: Option<CycleHook>,
+    timing: CycleTiming,
+}
+
+/// Told of each control cycle: the goal sent (None while the gripper is polled) and the state read back. It runs
+/// inside the control loop, so it must return at once (hand the data on, never wait).
+pub type CycleHook = Box<dyn FnMut(Option<&Joints>, &ArmState) + Send>;
+
+/// How late the streaming cycles started against their schedule: a histogram in 0.1 ms steps up to 100 ms (later
+/// ones in the last bin), so any number of cycles costs the same memory.
+#[derive(Clone, Debug)]
+pub struct CycleTiming {
+    bins: Vec<u64>,
+    max: Duration,
+}
+
+/// The histogram's step and its number of bins.
+const TIMING_STEP: Duration = Duration::from_micros(100);
+const TIMING_BINS: usize = 1000;
+
+impl Default for CycleTiming {
+    fn default() -> Self {
+        CycleTiming { bins: vec![0; TIMING_BINS], max: Duration::ZERO }
+    }
+}
+
+impl CycleTiming {
+    fn add(&mut self, late: Duration) {
+        let k = ((late.as_nanos() / TIMING_STEP.as_nanos()) as usize).min(TIMING_BINS - 1);
+        self.bins[k] += 1;
+        self.max = self.max.max(late);
+    }
+
+    /// Cycles timed.
+    pub fn cycles(&self) -> u64 {
+        self.bins.iter().sum()
+    }
+
+    /// The lateness (ms) that `share` (0..=1) of the cycles stayed within, to the histogram's 0.1 ms step.
+    pub fn quantile_ms(&self, share: f64) -> f64 {
+        let want = (share * self.cycles() as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (k, n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen >= want {
+                return (k + 1) as f64 * TIMING_STEP.as_secs_f64() * 1e3;
+            }
+        }
+        0.0
+    }
+
+    /// The latest a cycle started (ms).
+    pub fn max_ms(&self) -> f64 {
+        self.max.as_secs_f64() * 1e3
+    }
 }
 
 impl<T: Transport> Arm<T> {
@@ -387,7 +443,17 @@ impl<T: Transport> Arm<T> {
         if !missing.is_empty() {
             return Err(ArmError::Silent { missing, found, baud: spec.baud });
         }
-        Ok(Arm { client, spec })
+        Ok(Arm { client, spec, cycle_hook: None, timing: CycleTiming::default() })
+    }
+
+    /// Sets (or with None, removes) the hook told of every control cycle.
+    pub fn on_cycle(&mut self, hook: Option<CycleHook>) {
+        self.cycle_hook = hook;
+    }
+
+    /// How late the streaming cycles have started, over every stream since the arm was connected.
+    pub fn cycle_timing(&self) -> &CycleTiming {
+        &self.timing
     }
 
     /// The spec the arm was connected with.
@@ -617,7 +683,9 @@ impl<T: Transport> Arm<T> {
             let now = self.client.now();
             if now < due {
                 self.client.sleep_until(due);
+                self.timing.add(self.client.now().saturating_duration_since(due));
             } else {
+                self.timing.add(now - due);
                 // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
                 // the backlog at once would step faster than planned).
                 report.max_late = report.max_late.max(now - due);
@@ -663,7 +731,11 @@ impl<T: Transport> Arm<T> {
         for _ in 0..GOAL_COPIES {
             self.write_goals(goal)?;
         }
-        self.read_state()
+        let state = self.read_state()?;
+        if let Some(hook) = &mut self.cycle_hook {
+            hook(Some(goal), &state);
+        }
+        Ok(state)
     }
 
     /// After the last setpoint: keeps sending `goal` each cycle until every joint has come within [`ARRIVED_RAD`]
@@ -740,7 +812,11 @@ impl<T: Transport> Arm<T> {
         loop {
             let next = self.client.now() + GRIPPER_POLL;
             self.client.sleep_until(next);
-            let now = self.read_state()?.gripper_rad.to_degrees();
+            let state = self.read_state()?;
+            if let Some(hook) = &mut self.cycle_hook {
+                hook(None, &state);
+            }
+            let now = state.gripper_rad.to_degrees();
             still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
             last = now;
             if still >= GRIPPER_SETTLED_READS || self.client.now() >= deadline {

@@ -4,7 +4,8 @@
 mod cli;
 
 use anyhow::{Context, Result};
-use clap::Parser;
+use clap::parser::ValueSource;
+use clap::{CommandFactory, FromArgMatches};
 use cli::args::{Cli, Command};
 use cli::BadArgument;
 use sorter::arm::{ArmError, PortError};
@@ -27,8 +28,13 @@ fn main() -> ExitCode {
     // First, so that Ctrl-C at any moment from here on is seen by the command (which stops cleanly), never the
     // default that kills the process halfway through writing a file.
     let handler = ctrlc::set_handler(|| cli::STOP.store(true, Ordering::Relaxed));
-    let args = Cli::parse();
-    match handler.context("installing the Ctrl-C handler").and_then(|()| run(args)) {
+    let matches = Cli::command().get_matches();
+    let config_given = matches.value_source("config") == Some(ValueSource::CommandLine);
+    let args = match Cli::from_arg_matches(&matches) {
+        Ok(args) => args,
+        Err(e) => e.exit(),
+    };
+    match handler.context("installing the Ctrl-C handler").and_then(|()| run(args, config_given)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -65,14 +71,20 @@ fn vision_bad_input(e: &VisionError) -> bool {
     !matches!(e, VisionError::OpenCv(_) | VisionError::Interrupted)
 }
 
-fn run(args: Cli) -> Result<()> {
-    let config = Config::load(&args.config)?;
+/// Runs the command; `config_given` says whether `--config` was on the command line (a replayed recording's own
+/// config is used otherwise).
+fn run(args: Cli, config_given: bool) -> Result<()> {
+    let config_path = match &args.command {
+        Command::DryRun(a) => cli::dry_run::config_of(&a.images, config_given.then_some(&args.config), &args.config),
+        _ => args.config.clone(),
+    };
+    let config = Config::load(&config_path)?;
     match args.command {
         Command::Kin(c) => cli::kin::run(&config, c),
         Command::Bus(c) => cli::bus::run(&config, c),
         Command::Calibrate(a) => cli::calibrate::run(&config, a),
         Command::Register(a) => cli::register::run(&config, a),
-        Command::Run(a) => cli::run::run(&config, a),
+        Command::Run(a) => cli::run::run(&config, &args.config, a),
         Command::Detect(a) => cli::detect::run(&config, a),
         Command::DryRun(a) => cli::dry_run::run(&config, a),
         Command::Colors(c) => cli::colors::run(&config, &args.config, c),

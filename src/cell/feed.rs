@@ -1,6 +1,7 @@
 //! Photos taken continuously by a thread beside the motion, each searched as soon as it is taken: the sorting loop
 //! takes the first one after the arm has parked, and watches the stream for objects that move.
 
+use super::observe::{Event, Observer};
 use super::track::Sighting;
 use super::tuning::HISTORY_S;
 use crate::camera::FrameSource;
@@ -55,7 +56,8 @@ impl Feed {
     }
 
     /// The camera thread's body: photographs and searches until [`Feed::finish`]; a failure is kept for the loop.
-    pub fn run(&self, camera: &mut (dyn FrameSource + Send), detector: &Detector) {
+    /// `observer` is told of every photo.
+    pub fn run(&self, camera: &mut (dyn FrameSource + Send), detector: &Detector, observer: Option<&dyn Observer>) {
         // OpenCV's own worker threads would take the control loop's core.
         let _ = opencv::core::set_num_threads(1);
         let mut index = 0;
@@ -83,8 +85,11 @@ impl Feed {
                 }
             }
             let failed = shot.is_err();
-            *self.latest.lock().unwrap_or_else(|p| p.into_inner()) =
-                shot.map(|s| Some(Arc::new(s))).map_err(|e| format!("{e:#}"));
+            let shot = shot.map(Arc::new);
+            if let (Ok(shot), Some(o)) = (&shot, observer) {
+                o.observe(&Event::Photo(shot));
+            }
+            *self.latest.lock().unwrap_or_else(|p| p.into_inner()) = shot.map(Some).map_err(|e| format!("{e:#}"));
             self.fresh.notify_all();
             if failed {
                 return;

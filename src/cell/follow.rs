@@ -3,6 +3,7 @@
 //! still for `tracking.still_s` (or is lost, or the time is up), and it is then picked.
 
 use super::feed::Feed;
+use super::observe::Step;
 use super::report::{FollowRecord, Outcome, RunReport};
 use super::run::{nearest_within, Cell, Run};
 use super::track::{find_mover, Follower, Mover, Track};
@@ -26,6 +27,8 @@ impl<T: Transport> Cell<'_, T> {
         let still = record.ended == "still";
         let unreachable = record.cycles == 0;
         let reason = format!("followed, then {}", record.ended);
+        let (color, ended, cycles) = (record.color.clone(), record.ended.clone(), record.cycles);
+        run.step(Step::Follow { object: id, color, ended, cycles });
         report.follows.push(record);
         let object = &mut report.objects[id];
         object.robot_mm = [last.x, last.y, last.z];

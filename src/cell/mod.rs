@@ -1,11 +1,13 @@
 //! The sorting cell: planning picks, the sorting loop and its report, the camera feed beside the motion, following
-//! moving objects, the per-frame perception and planning of `dry-run`, and the cell's tuning constants.
+//! moving objects, what the cell tells an observer and a recording of it, the per-frame perception and planning of `dry-run`, and the cell's tuning constants.
 
 pub mod dry_run;
 pub mod feed;
 mod follow;
+pub mod observe;
 pub mod perception;
 pub mod plan;
+pub mod record;
 pub mod report;
 pub mod run;
 pub mod startup;

@@ -1,7 +1,7 @@
 //! The run report: what the cell did as the controller saw it (passes, objects and their outcomes, follows, where
 //! the time went), and how the run ended.
 
-use crate::arm::ArmError;
+use crate::arm::{ArmError, CycleTiming};
 use crate::vision::detect::Kind;
 use crate::vision::white_balance::WhiteBalance;
 use anyhow::Result;
@@ -203,6 +203,29 @@ pub struct RunReport {
     pub drops: Vec<DropRecord>,
     /// What the last photo showed on the board (none if no photo was taken).
     pub left: Option<Left>,
+    /// How late the control cycles started against their schedule.
+    pub control: ControlTiming,
+}
+
+/// How late the control cycles of a run started against their schedule (ms, to 0.1 ms): the jitter of the loop.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ControlTiming {
+    pub cycles: u64,
+    pub late_p50_ms: f64,
+    pub late_p99_ms: f64,
+    pub late_max_ms: f64,
+}
+
+impl ControlTiming {
+    /// The figures of an arm's cycle timing.
+    pub fn of(t: &CycleTiming) -> ControlTiming {
+        ControlTiming {
+            cycles: t.cycles(),
+            late_p50_ms: t.quantile_ms(0.5),
+            late_p99_ms: t.quantile_ms(0.99),
+            late_max_ms: t.max_ms(),
+        }
+    }
 }
 
 /// One stretch of following a moving object, as the controller saw it.

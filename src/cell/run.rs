@@ -5,9 +5,11 @@
 //! report is kept either way. Objects seen moving are followed and picked once still (see `follow`).
 
 use super::feed::Feed;
+use super::observe::{Event, Observer, Step};
 use super::plan::{nearest, PickPlan, Planner, Skip};
 use super::report::{
-    DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, RegionRecord, RunReport, TimeBreakdown, Verdict,
+    ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, RegionRecord, RunReport, TimeBreakdown,
+    Verdict,
 };
 use super::tuning::{AT_GOAL_RAD, IDLE_FPS, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
 use crate::arm::{Arm, ArmError};
@@ -22,22 +24,40 @@ use anyhow::Result;
 use nalgebra::Point3;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// How a run is run.
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Default)]
 pub struct Options {
     /// Keep photographing an empty board instead of stopping.
     pub watch: bool,
     /// Keep every photo with its detections drawn, in this folder.
     pub annotate: Option<PathBuf>,
+    /// Told of every photo, control cycle, planned move and step of the loop (a recording, a live view).
+    pub observer: Option<Arc<dyn Observer>>,
 }
 
-/// What the steps of one run share: the pick planner, the camera feed and when the run began.
+/// What the steps of one run share: the pick planner, the camera feed, when the run began and who observes it.
 pub(super) struct Run<'f> {
     pub planner: Planner,
     pub feed: &'f Feed,
     pub start: Instant,
+    pub observer: Option<&'f dyn Observer>,
+}
+
+impl Run<'_> {
+    /// Tells the observer, if any, of `event`.
+    pub fn tell(&self, event: Event<'_>) {
+        if let Some(o) = self.observer {
+            o.observe(&event);
+        }
+    }
+
+    /// Tells the observer, if any, of a step of the loop.
+    pub fn step(&self, step: Step) {
+        self.tell(Event::Step(&step));
+    }
 }
 
 /// The sorting loop over an arm and a camera.
@@ -58,22 +78,29 @@ impl<T: Transport> Cell<'_, T> {
         let mut report = RunReport::default();
         let feed = Feed::new(IDLE_FPS.min(self.config.tracking.max_fps), start);
         let detector = self.detector;
+        let observer = options.observer.as_deref();
+        if let Some(o) = &options.observer {
+            let o = Arc::clone(o);
+            self.arm.on_cycle(Some(Box::new(move |goal, state| o.observe(&Event::Cycle { goal, state }))));
+        }
         // The servos set up before the camera thread starts taking the cores' time.
         let ready = self.prepare();
         let result = ready.and_then(|()| {
             std::thread::scope(|s| {
                 let camera_thread = std::thread::Builder::new()
                     .name("camera".into())
-                    .spawn_scoped(s, || feed.run(camera, detector))
+                    .spawn_scoped(s, || feed.run(camera, detector, observer))
                     .map_err(anyhow::Error::from);
-                let run = Run { planner: Planner::new(self.config), feed: &feed, start };
+                let run = Run { planner: Planner::new(self.config), feed: &feed, start, observer };
                 let result = camera_thread.and_then(|_| self.sort(&run, options, &mut report));
                 feed.finish();
                 result
             })
         });
+        self.arm.on_cycle(None);
         let bus_retries = self.arm.client_mut().stats().retries;
         report.finish(&result, start, bus_retries);
+        report.control = ControlTiming::of(self.arm.cycle_timing());
         (report, result)
     }
 
@@ -85,7 +112,7 @@ impl<T: Transport> Cell<'_, T> {
         let mut turn = 0;
         loop {
             self.check_stop()?;
-            self.park(&run.planner, &mut report.time_s)?;
+            self.park(run, &mut report.time_s)?;
             let (mut record, seen) = self.photograph(run, options, report)?;
             let pass = record.pass;
             let Some(k) = self.next_color(report, &seen, turn) else {
@@ -127,9 +154,9 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// Moves the arm to park, out of the camera's view (the time counted as parking).
-    fn park(&mut self, planner: &Planner, time: &mut TimeBreakdown) -> Result<()> {
+    fn park(&mut self, run: &Run<'_>, time: &mut TimeBreakdown) -> Result<()> {
         let t = Instant::now();
-        self.go(planner, planner.park())?;
+        self.go(run, run.planner.park())?;
         time.parking += t.elapsed().as_secs_f64();
         Ok(())
     }
@@ -148,6 +175,7 @@ impl<T: Transport> Cell<'_, T> {
         let Some(shot) = run.feed.after(t, self.stop)? else { return Err(ArmError::Interrupted.into()) };
         report.time_s.photos += t.elapsed().as_secs_f64();
         let frame = &shot.frame;
+        run.step(Step::PassStart { pass, photo: shot.index, detected: frame.detections.len() });
         if let Some(dir) = &options.annotate {
             write_png(
                 &dir.join(format!("pass_{pass:03}.png")),
@@ -168,8 +196,18 @@ impl<T: Transport> Cell<'_, T> {
                 }
             })
             .collect();
+        let known = report.objects.len();
         let seen = self.update(report, &frame.detections, pass);
+        for o in &report.objects[known..] {
+            run.step(Step::Seen { object: o.id, color: o.color.clone(), kind: o.kind, robot_mm: o.robot_mm });
+        }
+        let pending: Vec<usize> =
+            (0..report.drops.len()).filter(|&k| report.drops[k].verdict == Verdict::Pending).collect();
         self.judge_drops(report, &seen, &rejected);
+        for d in pending.iter().map(|&k| &report.drops[k]) {
+            let sorted = d.verdict == Verdict::Confirmed;
+            run.step(Step::Judged { object: d.object, sorted, reason: d.reason.clone() });
+        }
         let record = PassRecord {
             pass,
             t_s: run.start.elapsed().as_secs_f64(),
@@ -271,7 +309,7 @@ impl<T: Transport> Cell<'_, T> {
         let tries = report.objects[id].attempts.len();
         let picked_at_mm = report.objects[id].robot_mm;
         let beside = within_fingers(report, id, self.config.cell.open_width_mm / 2.0);
-        let result = self.pick(&run.planner, &mut report.objects[id], neighbours, &mut report.time_s);
+        let result = self.pick(run, &mut report.objects[id], neighbours, &mut report.time_s);
         let object = &report.objects[id];
         if let Some(t) = object.attempts.get(tries).and_then(|a| a.released) {
             report.drops.push(DropRecord {
@@ -427,7 +465,7 @@ impl<T: Transport> Cell<'_, T> {
     /// One attempt at an object: planned in full, then moved; its outcome recorded.
     fn pick(
         &mut self,
-        planner: &Planner,
+        run: &Run<'_>,
         object: &mut ObjectRecord,
         neighbours: &[(Point3<f64>, f64)],
         time: &mut TimeBreakdown,
@@ -435,20 +473,42 @@ impl<T: Transport> Cell<'_, T> {
         let t = Instant::now();
         let here = self.arm.read_state()?.joints;
         let grasp = Point3::from(object.robot_mm);
-        let plan =
-            match planner.plan_object(here, &object.color, object.kind, grasp, object.width_across_mm, neighbours) {
-                Ok(plan) => plan,
-                Err(skip) => {
-                    if let Skip::TooClose { neighbour_mm: n, .. } = skip {
-                        object.blocked_by = Some([n.x, n.y, n.z]);
-                    }
-                    return self.skip(object, skip.to_string());
+        let plan = match run.planner.plan_object(
+            here,
+            &object.color,
+            object.kind,
+            grasp,
+            object.width_across_mm,
+            neighbours,
+        ) {
+            Ok(plan) => plan,
+            Err(skip) => {
+                if let Skip::TooClose { neighbour_mm: n, .. } = skip {
+                    object.blocked_by = Some([n.x, n.y, n.z]);
                 }
-            };
+                run.step(Step::Skip { object: object.id, reason: skip.to_string() });
+                return self.skip(object, skip.to_string());
+            }
+        };
+        let segments = [
+            ("approach", &plan.approach[..]),
+            ("descend", &plan.descend[..]),
+            ("lift", &plan.lift[..]),
+            ("carry", &plan.carry[..]),
+        ];
+        run.tell(Event::Planned { what: "pick", object: Some(object.id), segments: &segments });
+        run.step(Step::Pick {
+            object: object.id,
+            color: object.color.clone(),
+            kind: object.kind,
+            bin: object.bin.clone(),
+            robot_mm: object.robot_mm,
+            attempt: object.attempts.len() + 1,
+        });
         let plan_ms = t.elapsed().as_secs_f64() * 1e3;
         time.planning += plan_ms / 1e3;
         let mut timing = PickTiming { plan_ms, pitch_deg: plan.pitch_deg, ..PickTiming::default() };
-        let moved = self.execute(&plan, &mut timing);
+        let moved = self.execute(run, object, &plan, &mut timing);
         time.motion += timing.motion_s;
         time.gripper += timing.gripper_s;
         timing.total_s = t.elapsed().as_secs_f64();
@@ -497,7 +557,13 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// Moves a planned pick: approach, descend, close, lift, and if held, carry and open.
-    fn execute(&mut self, plan: &PickPlan, timing: &mut PickTiming) -> Result<()> {
+    fn execute(
+        &mut self,
+        run: &Run<'_>,
+        object: &ObjectRecord,
+        plan: &PickPlan,
+        timing: &mut PickTiming,
+    ) -> Result<()> {
         for segment in [&plan.approach, &plan.descend] {
             timing.motion_s += self.arm.stream(segment, self.stop)?.duration_s;
         }
@@ -507,6 +573,8 @@ impl<T: Transport> Cell<'_, T> {
         timing.gripper_ma = self.arm.read_state()?.gripper_current_ma;
         // Held: stopped short of closed, pushing. Still closing when the time was up is not confirmed.
         timing.held = self.arm.spec().holds(closed_at, settled, timing.gripper_ma, self.config.cell.holding_margin_deg);
+        let (held, gripper_ma) = (timing.held, timing.gripper_ma);
+        run.step(Step::Grasp { object: object.id, held, gripper_deg: closed_at, gripper_ma });
         timing.motion_s += self.arm.stream(&plan.lift, self.stop)?.duration_s;
         if !timing.held {
             let t = Instant::now();
@@ -517,6 +585,7 @@ impl<T: Transport> Cell<'_, T> {
         timing.motion_s += self.arm.stream(&plan.carry, self.stop)?.duration_s;
         let t = Instant::now();
         timing.released = Some(t);
+        run.step(Step::Drop { object: object.id, bin: object.bin.clone() });
         self.gripper(true)?;
         timing.gripper_s += t.elapsed().as_secs_f64();
         Ok(())
@@ -529,12 +598,13 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// A checked joint move from where the arm is to `to`.
-    fn go(&mut self, planner: &Planner, to: Joints) -> Result<()> {
+    fn go(&mut self, run: &Run<'_>, to: Joints) -> Result<()> {
         let here = self.arm.read_state()?.joints;
         if here.max_abs_diff(&to) < AT_GOAL_RAD {
             return Ok(());
         }
-        let setpoints = planner.joint_move(here, to).map_err(|e| anyhow::anyhow!("moving to park: {e}"))?;
+        let setpoints = run.planner.joint_move(here, to).map_err(|e| anyhow::anyhow!("moving to park: {e}"))?;
+        run.tell(Event::Planned { what: "park", object: None, segments: &[("park", &setpoints)] });
         self.arm.stream(&setpoints, self.stop)?;
         Ok(())
     }

@@ -412,6 +412,11 @@ pub struct RunArgs {
     /// Keep every photo with its detections drawn in this folder (pass_001.png...).
     #[arg(long, value_name = "DIR")]
     pub annotate: Option<PathBuf>,
+    /// Record the run into this folder: every photo (photos/, lossless PNG named by count and capture time), the
+    /// config, calibration and registration used, the report, and run.mcap (photos, detections, joint states and
+    /// goals, planned moves, events) for Foxglove. `sorter dry-run --images DIR` replays it.
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
     /// Print the run report as one JSON document instead of the text summary (the progress log stays on stderr).
     #[arg(long)]
     pub json: bool,

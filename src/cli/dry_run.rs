@@ -1,19 +1,32 @@
 //! `sorter dry-run`: the cell's perception and planning on recorded frames; moves nothing.
 
-use super::args::DryRunArgs;
+use super::args::{DryRunArgs, LocalizerArgs};
 use super::output::{fmt3, print_json, progress};
 use super::{open, BadArgument, STOP};
 use anyhow::Result;
 use serde_json::json;
 use sorter::cell::plan::Planner;
+use sorter::cell::record::Replay;
 use sorter::cell::{dry_run, perception};
 use sorter::config::Config;
 use sorter::vision::detect::{Detection, Detector, Frame};
 use sorter::vision::photo;
+use std::path::{Path, PathBuf};
 
 /// Perceives and plans every frame in `--images` and prints each frame's picks or why they would be skipped; a
 /// folder none of whose frames could be used is bad input.
+/// A recording (`sorter run --record`) is replayed as it is: its photos, with its calibration and registration
+/// unless the flags name others (its config is picked up by [`config_of`]).
 pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRunArgs) -> Result<()> {
+    let (images, files) = match Replay::find(&images) {
+        Some(r) => {
+            eprintln!("sorter: replaying the recording in {}", images.display());
+            let files =
+                LocalizerArgs { calib: files.calib.or(r.calibration), extrinsics: files.extrinsics.or(r.extrinsics) };
+            (r.photos, files)
+        }
+        None => (images, files),
+    };
     let (localizer, reference) = open::localizer(config, files)?;
     let files = photo::image_files(&images)?;
     let detector = Detector::new(config, localizer, true).with_reference(reference);
@@ -92,4 +105,13 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
         println!("wrote the annotated frames into {}", dir.display());
     }
     Ok(())
+}
+
+/// The config a dry run of `images` goes by: a recording's own, unless `--config` names one (`given`).
+pub fn config_of(images: &Path, given: Option<&Path>, default: &Path) -> PathBuf {
+    match (given, Replay::find(images).and_then(|r| r.config)) {
+        (Some(path), _) => path.to_path_buf(),
+        (None, Some(recorded)) => recorded,
+        (None, None) => default.to_path_buf(),
+    }
 }

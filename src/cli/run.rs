@@ -8,6 +8,8 @@ use super::{BadArgument, STOP};
 use anyhow::{Context, Result};
 use sorter::camera::settings::CameraSettings;
 use sorter::cell;
+use sorter::cell::observe::Observer;
+use sorter::cell::record::{self, Recorder};
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::cell::startup::Registration;
@@ -20,6 +22,7 @@ use sorter::vision::detect::Detector;
 use sorter::vision::localize::Localizer;
 use sorter::vision::storage;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The simulated cell's objects when no --scenario is given.
 const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
@@ -42,33 +45,70 @@ struct Hardware {
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
 /// report is printed as JSON or as a summary; with `--json`, a run that failed before it began prints a report of
 /// the failure. The exit status is the run's.
-pub fn run(config: &Config, a: RunArgs) -> Result<()> {
+/// With `--record`, the recording's files are written once the run has ended: the inputs it used, the report.
+pub fn run(config: &Config, config_path: &Path, a: RunArgs) -> Result<()> {
     let json = a.json;
-    let (report, result) = match start(config, a) {
-        Ok((report, result)) => (Some(report), result),
-        Err(e) => (None, Err(e)),
+    let record = a.record.clone();
+    let (report, result, recorder) = match start(config, a) {
+        Ok((report, result, recorder)) => (Some(report), result, recorder),
+        Err(e) => (None, Err(e), None),
     };
-    match (report, &result) {
-        (Some(Report::Simulated(r)), _) if json => print_json(serde_json::to_value(&r)?)?,
-        (Some(Report::Real(h)), _) if json => {
+    let doc = match &report {
+        Some(Report::Simulated(r)) => Some(serde_json::to_value(r)?),
+        Some(Report::Real(h)) => {
             let mut v = serde_json::to_value(&h.report)?;
             if let Some(m) = &h.measured {
                 v["handeye"] = serde_json::to_value(m)?;
             }
             v["camera_settings"] = serde_json::to_value(&h.camera_settings)?;
-            print_json(v)?;
+            Some(v)
         }
-        (None, Err(e)) if json => print_json(serde_json::to_value(RunReport::failed(e))?)?,
-        (Some(Report::Simulated(r)), _) => print_simulated(&r),
-        (Some(Report::Real(h)), _) => print_summary(&h.report),
-        (None, _) => {}
+        None => None,
+    };
+    if let (Some(recorder), Some(dir), Some(report)) = (recorder, &record, &report) {
+        let (calibration, extrinsics) = match report {
+            Report::Simulated(r) => (r.calibration.clone(), r.extrinsics.clone()),
+            Report::Real(_) => (config.camera.calibration.clone(), config.camera.extrinsics.clone()),
+        };
+        let stats = recorder.finish();
+        let dropped = match (stats.dropped_photos, stats.dropped_messages) {
+            (0, 0) => String::new(),
+            (p, m) => format!("; fell behind and dropped {p} photo(s) and {m} message(s)"),
+        };
+        eprintln!(
+            "sorter: recorded {} photo(s) and {} message(s) into {}{dropped}",
+            stats.photos,
+            stats.messages,
+            dir.display()
+        );
+        if let Some(e) = &stats.error {
+            eprintln!("warning: the recording stopped early: {e}");
+        }
+        record::save_inputs(dir, config_path, &calibration, &extrinsics)?;
+        record::save_report(dir, doc.clone().unwrap_or_default(), &stats)?;
+    }
+    match (doc, &report, &result) {
+        (Some(v), _, _) if json => print_json(v)?,
+        (None, _, Err(e)) if json => print_json(serde_json::to_value(RunReport::failed(e))?)?,
+        (_, Some(Report::Simulated(r)), _) => print_simulated(r),
+        (_, Some(Report::Real(h)), _) => print_summary(&h.report),
+        _ => {}
     }
     result
 }
 
+/// A run's options with a recorder observing it, started into `dir` (checked already), if one is asked for.
+fn recording(options: &RunOptions, dir: Option<&Path>) -> Result<(RunOptions, Option<Arc<Recorder>>)> {
+    let Some(dir) = dir else { return Ok((options.clone(), None)) };
+    let recorder = Recorder::start(dir)?;
+    let shared = Arc::clone(&recorder);
+    let observer: Arc<dyn Observer> = shared;
+    Ok((RunOptions { observer: Some(observer), ..options.clone() }, Some(recorder)))
+}
+
 /// Checks the arguments and runs the cell they ask for: its report and how it ended, or an error before there was
 /// anything to report.
-fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
+fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>, Option<Arc<Recorder>>)> {
     let RunArgs {
         port,
         camera,
@@ -79,9 +119,11 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
         watch,
         handeye,
         annotate,
+        record,
         json: _,
     } = a;
-    let options = RunOptions { watch, annotate };
+    let options = RunOptions { watch, annotate, observer: None };
+    let record = record.as_deref();
     let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
     match port {
         None => {
@@ -92,8 +134,8 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 )
                 .into());
             }
-            let (report, result) = simulated(config, scenario, faults.as_deref(), &options, measure)?;
-            Ok((Report::Simulated(Box::new(report)), result))
+            let (report, result, recorder) = simulated(config, scenario, faults.as_deref(), &options, record, measure)?;
+            Ok((Report::Simulated(Box::new(report)), result, recorder))
         }
         Some(port) => {
             if scenario.is_some() || faults.is_some() {
@@ -104,17 +146,23 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>)> {
                 (false, true) => Registration::Trust,
                 (false, false) => Registration::Check,
             };
-            let (hardware, result) = hardware(config, &port, camera, registration, &options, measure)?;
-            Ok((Report::Real(Box::new(hardware)), result))
+            let (hardware, result, recorder) =
+                hardware(config, &port, camera, registration, &options, record, measure)?;
+            Ok((Report::Real(Box::new(hardware)), result, recorder))
         }
     }
 }
 
-/// Every folder the run writes into, checked before anything moves; `input` is where its photos come from.
-fn check_outputs(options: &RunOptions, input: Option<&Path>) -> Result<()> {
+/// Every folder the run writes into, checked before anything moves; `input` is where its photos come from. A
+/// recording's folder must not hold one already.
+fn check_outputs(options: &RunOptions, record: Option<&Path>, input: Option<&Path>) -> Result<()> {
+    let inputs = input.into_iter().collect::<Vec<_>>();
     if let Some(dir) = &options.annotate {
-        files::prepare_output_dir(dir, &input.into_iter().collect::<Vec<_>>())
-            .map_err(|e| BadArgument::new("--annotate", e.to_string()))?;
+        files::prepare_output_dir(dir, &inputs).map_err(|e| BadArgument::new("--annotate", e.to_string()))?;
+    }
+    if let Some(dir) = record {
+        record::check_dir(dir).map_err(|e| BadArgument::new("--record", e))?;
+        files::prepare_output_dir(dir, &inputs).map_err(|e| BadArgument::new("--record", e.to_string()))?;
     }
     Ok(())
 }
@@ -126,19 +174,22 @@ fn simulated(
     scenario: Option<PathBuf>,
     faults: Option<&str>,
     options: &RunOptions,
+    record: Option<&Path>,
     measure: Option<Measure>,
-) -> Result<(SimReport, Result<()>)> {
+) -> Result<(SimReport, Result<()>, Option<Arc<Recorder>>)> {
     let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
     let scenario = Scenario::load(&path, config)?;
     let faults = args::faults(config, faults)?;
-    check_outputs(options, None)?;
+    check_outputs(options, record, None)?;
     eprintln!(
         "sorter: running the simulated cell ({} objects from {}): simulated servos on a pseudo-terminal, rendered camera",
         scenario.objects.len(),
         path.display()
     );
     let mut log = |line: &str| eprintln!("{line}");
-    session::run(config, &scenario, faults, options, measure, &STOP, &mut log)
+    let (options, recorder) = recording(options, record)?;
+    let (report, result) = session::run(config, &scenario, faults, &options, measure, &STOP, &mut log)?;
+    Ok((report, result, recorder))
 }
 
 /// The simulated cell's summary: the controller's, then the simulator's truth.
@@ -165,10 +216,11 @@ fn hardware(
     camera: Option<String>,
     registration: Registration,
     options: &RunOptions,
+    record: Option<&Path>,
     measure: Option<Measure>,
-) -> Result<(Hardware, Result<()>)> {
+) -> Result<(Hardware, Result<()>, Option<Arc<Recorder>>)> {
     let source = camera.unwrap_or_else(|| config.camera.source.clone());
-    check_outputs(options, Some(Path::new(&source)).filter(|p| p.is_dir()))?;
+    check_outputs(options, record, Some(Path::new(&source)).filter(|p| p.is_dir()))?;
     let mut arm = connect(config, port)?;
     let (mut camera, calib) = open_camera(config, Some(source))?;
     let first = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
@@ -194,10 +246,11 @@ fn hardware(
     let detector = Detector::new(config, Some(localizer), true).with_reference(reference);
     eprintln!("sorter: running the cell on {port} with {}", camera.describe());
     let mut log = |line: &str| eprintln!("{line}");
+    let (options, recorder) = recording(options, record)?;
     let mut cell = Cell { arm: &mut arm, detector: &detector, config, stop: &STOP, log: &mut log };
-    let (report, result) = cell.run(camera.as_mut(), options);
+    let (report, result) = cell.run(camera.as_mut(), &options);
     let camera_settings = camera.settings().cloned();
-    Ok((Hardware { report, measured, camera_settings }, result))
+    Ok((Hardware { report, measured, camera_settings }, result, recorder))
 }
 
 /// The run report's text summary: how it ended, the counts, where the time went, and each object that was not

@@ -47,6 +47,8 @@ pub struct SimReport {
     pub tracking: Option<Tracking>,
     /// The calibration the controller used, made from rendered photos.
     pub calibration: PathBuf,
+    /// The registration the controller used, made from a rendered photo of the empty cell.
+    pub extrinsics: PathBuf,
     /// With `--handeye`: the board's pose as measured first, against the simulator's truth.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub handeye: Option<Measured>,
@@ -339,6 +341,7 @@ pub fn run(
         faults: sim.fault_stats().into(),
         tracking,
         calibration,
+        extrinsics,
         handeye: measured,
     };
     Ok((report, result))

@@ -1,0 +1,413 @@
+//! A run recorded as it goes (`sorter run --record DIR`): every photo the controller saw, as a lossless PNG named by
+//! its count and capture time, and one MCAP file with the photos, their detections, the control cycles (joint
+//! states and goals), the planned moves and the loop's steps, each on its own topic, JSON-encoded with a JSON
+//! schema. Observing only queues (bounded: a photo or a message that finds the queue full is dropped and counted,
+//! never waited for); a writer thread encodes and writes, so memory stays bounded however long the run.
+
+use super::feed::Shot;
+use super::observe::{Event, Observer};
+use crate::arm::ArmState;
+use crate::kinematics::Joints;
+use crate::vision::detect::Detection;
+use anyhow::{Context, Result};
+use base64::Engine;
+use opencv::core::Vector;
+use serde::Serialize;
+use serde_json::{json, Value};
+use std::collections::{BTreeMap, VecDeque};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+/// The MCAP file's name in a recording's folder.
+pub const MCAP_FILE: &str = "run.mcap";
+/// The folder of photos in a recording's folder.
+pub const PHOTOS_DIR: &str = "photos";
+/// Photos waiting to be written at most (each a full-size BGR image: 2.8 MB at 1280x720).
+const MAX_QUEUED_PHOTOS: usize = 12;
+/// Other messages waiting to be written at most (a few hundred bytes each; a minute of control cycles).
+const MAX_QUEUED_MESSAGES: usize = 6000;
+/// PNG compression level for the photos: OpenCV's fastest that still compresses (lossless at every level).
+const PNG_LEVEL: i32 = 1;
+/// JPEG quality of the photos in the MCAP file, for viewing (the lossless photos are the PNG files): a tenth of
+/// the PNG's size.
+const JPEG_QUALITY: i32 = 90;
+
+/// The topics of the MCAP file: name, schema name, JSON schema.
+const TOPICS: [(&str, &str, &str); 6] = [
+    ("/camera/image", "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA),
+    ("/detections", "sorter.Detections", DETECTIONS_SCHEMA),
+    ("/arm/joint_states", "sorter.JointStates", JOINT_STATES_SCHEMA),
+    ("/arm/joint_goals", "sorter.JointGoals", JOINT_GOALS_SCHEMA),
+    ("/plan", "sorter.PlannedMove", PLANNED_SCHEMA),
+    ("/events", "sorter.Event", EVENT_SCHEMA),
+];
+const IMAGE: usize = 0;
+const DETECTIONS: usize = 1;
+const STATES: usize = 2;
+const GOALS: usize = 3;
+const PLAN: usize = 4;
+const EVENTS: usize = 5;
+
+const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{
+"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},
+"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
+const DETECTIONS_SCHEMA: &str = r#"{"title":"sorter.Detections","type":"object","properties":{
+"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},
+"photo":{"type":"integer"},"capture_ms":{"type":"number"},"detect_ms":{"type":"number"},
+"detections":{"type":"array","items":{"type":"object","properties":{"color":{"type":"string"},"kind":{"type":"string"},
+"pixel":{"type":"array","items":{"type":"number"}},"radius_px":{"type":"number"},"color_share":{"type":"number"},
+"robot_mm":{"type":"array","items":{"type":"number"}}}}},
+"rejected":{"type":"array","items":{"type":"object","properties":{"pixel":{"type":"array","items":{"type":"number"}},"reason":{"type":"string"}}}}}}"#;
+const JOINT_STATES_SCHEMA: &str = r#"{"title":"sorter.JointStates","type":"object","properties":{
+"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},
+"position_rad":{"type":"array","items":{"type":"number"}},"velocity_rad_s":{"type":"array","items":{"type":"number"}},
+"current_ma":{"type":"array","items":{"type":"number"}},"gripper_rad":{"type":"number"},"gripper_current_ma":{"type":"number"}}}"#;
+const JOINT_GOALS_SCHEMA: &str = r#"{"title":"sorter.JointGoals","type":"object","properties":{
+"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},
+"position_rad":{"type":"array","items":{"type":"number"}}}}"#;
+const PLANNED_SCHEMA: &str = r#"{"title":"sorter.PlannedMove","type":"object","properties":{
+"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},
+"what":{"type":"string"},"object":{"type":["integer","null"]},
+"segments":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},
+"t_s":{"type":"array","items":{"type":"number"}},"position_rad":{"type":"array","items":{"type":"array","items":{"type":"number"}}}}}}}}"#;
+const EVENT_SCHEMA: &str = r#"{"title":"sorter.Event","type":"object","properties":{
+"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},
+"event":{"type":"string","enum":["pass_start","seen","pick","grasp","drop","judged","skip","follow"]}}}"#;
+
+/// What a recording wrote, and what it could not keep up with.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct RecordStats {
+    pub photos: u64,
+    /// Messages written to the MCAP file, photos included.
+    pub messages: u64,
+    /// Photos and other messages dropped because the writer had fallen behind (the queue was full).
+    pub dropped_photos: u64,
+    pub dropped_messages: u64,
+    /// Why writing stopped early, if it did (the run went on unrecorded).
+    pub error: Option<String>,
+}
+
+/// A message waiting for the writer, stamped (ns on the recording's clock) as it was queued.
+enum Queued {
+    Photo(Arc<Shot>),
+    State(ArmState),
+    Goal(Joints),
+    Json(usize, Value),
+}
+
+/// The queue between the observed threads and the writer.
+#[derive(Default)]
+struct Queue {
+    items: VecDeque<(u64, Queued)>,
+    photos: usize,
+    closed: bool,
+    dropped_photos: u64,
+    dropped_messages: u64,
+}
+
+/// A recording in progress: an [`Observer`] that queues, and the thread that writes.
+pub struct Recorder {
+    dir: PathBuf,
+    /// The recording's clock: monotonic, from its start; `unix_ns` is the wall-clock time then, added to every
+    /// stamp so that tools show the time of day (the offset is one constant: order and intervals are the monotonic
+    /// clock's).
+    start: Instant,
+    unix_ns: u64,
+    queue: Mutex<Queue>,
+    ready: Condvar,
+    writer: Mutex<Option<JoinHandle<RecordStats>>>,
+}
+
+impl Recorder {
+    /// Starts recording into `dir` (which must exist): creates its photo folder and the MCAP file, and starts the
+    /// writer thread.
+    pub fn start(dir: &Path) -> Result<Arc<Recorder>> {
+        let photos = dir.join(PHOTOS_DIR);
+        std::fs::create_dir_all(&photos).with_context(|| format!("creating {}", photos.display()))?;
+        let path = dir.join(MCAP_FILE);
+        let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut mcap =
+            mcap::Writer::new(BufWriter::new(file)).with_context(|| format!("starting {}", path.display()))?;
+        let mut channels = [0u16; TOPICS.len()];
+        for (k, (topic, schema, text)) in TOPICS.iter().enumerate() {
+            let schema_id = mcap.add_schema(schema, "jsonschema", text.as_bytes())?;
+            channels[k] = mcap.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
+        }
+        let unix_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        let recorder = Arc::new(Recorder {
+            dir: dir.to_path_buf(),
+            start: Instant::now(),
+            unix_ns,
+            queue: Mutex::new(Queue::default()),
+            ready: Condvar::new(),
+            writer: Mutex::new(None),
+        });
+        let writing = Arc::clone(&recorder);
+        let handle = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || writing.write_all(mcap, channels, path))
+            .context("starting the recording's writer thread")?;
+        *recorder.writer.lock().unwrap_or_else(|p| p.into_inner()) = Some(handle);
+        Ok(recorder)
+    }
+
+    /// Stops recording: what is queued is written, the MCAP file finished. What was written and dropped.
+    pub fn finish(&self) -> RecordStats {
+        self.lock().closed = true;
+        self.ready.notify_all();
+        let handle = self.writer.lock().unwrap_or_else(|p| p.into_inner()).take();
+        let mut stats = match handle.map(JoinHandle::join) {
+            Some(Ok(stats)) => stats,
+            Some(Err(_)) => RecordStats { error: Some("the writer thread panicked".into()), ..RecordStats::default() },
+            None => RecordStats { error: Some("already finished".into()), ..RecordStats::default() },
+        };
+        let q = self.lock();
+        (stats.dropped_photos, stats.dropped_messages) = (q.dropped_photos, q.dropped_messages);
+        stats
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Queue> {
+        self.queue.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Nanoseconds on the recording's clock at `t`.
+    fn stamp(&self, t: Instant) -> u64 {
+        self.unix_ns + t.saturating_duration_since(self.start).as_nanos() as u64
+    }
+
+    /// Queues `item`, stamped now (under the queue's lock, so stamps are in queue order), or drops and counts it.
+    fn push(&self, item: Queued) {
+        let mut q = self.lock();
+        if q.closed {
+            return;
+        }
+        let photo = matches!(item, Queued::Photo(_));
+        if photo && q.photos >= MAX_QUEUED_PHOTOS {
+            q.dropped_photos += 1;
+            return;
+        }
+        if !photo && q.items.len() - q.photos >= MAX_QUEUED_MESSAGES {
+            q.dropped_messages += 1;
+            return;
+        }
+        q.photos += usize::from(photo);
+        let t = self.stamp(Instant::now());
+        q.items.push_back((t, item));
+        drop(q);
+        self.ready.notify_one();
+    }
+
+    /// The writer thread: takes what is queued and writes it, until finished. A failure to write ends the
+    /// recording (said in its stats); what is queued after is dropped uncounted, the run goes on.
+    fn write_all(
+        &self,
+        mut mcap: mcap::Writer<BufWriter<File>>,
+        channels: [u16; TOPICS.len()],
+        path: PathBuf,
+    ) -> RecordStats {
+        let mut stats = RecordStats::default();
+        let mut sequence = [0u32; TOPICS.len()];
+        let mut failed = None;
+        loop {
+            let batch: Vec<(u64, Queued)> = {
+                let mut q = self.lock();
+                while q.items.is_empty() && !q.closed {
+                    q = self.ready.wait(q).unwrap_or_else(|p| p.into_inner());
+                }
+                if q.items.is_empty() {
+                    break;
+                }
+                q.photos = 0;
+                q.items.drain(..).collect()
+            };
+            if failed.is_some() {
+                continue;
+            }
+            for (t, item) in batch {
+                let written = self.encode(t, item, &mut stats).and_then(|messages| {
+                    for (topic, data) in messages {
+                        sequence[topic] += 1;
+                        let header = mcap::records::MessageHeader {
+                            channel_id: channels[topic],
+                            sequence: sequence[topic],
+                            log_time: t,
+                            publish_time: t,
+                        };
+                        mcap.write_to_known_channel(&header, &data)?;
+                        stats.messages += 1;
+                    }
+                    Ok(())
+                });
+                if let Err(e) = written {
+                    failed = Some(format!("{e:#}"));
+                    break;
+                }
+            }
+        }
+        if let Err(e) = mcap.finish() {
+            failed.get_or_insert(format!("finishing {}: {e}", path.display()));
+        }
+        stats.error = failed;
+        stats
+    }
+
+    /// The MCAP messages (topic, JSON) of one queued item; a photo is also written to the photo folder.
+    fn encode(&self, t: u64, item: Queued, stats: &mut RecordStats) -> Result<Vec<(usize, Vec<u8>)>> {
+        let stamp = json!({"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000});
+        let messages = match item {
+            Queued::Photo(shot) => {
+                let taken = self.stamp(shot.taken);
+                let png = encode(&shot.photo, ".png", opencv::imgcodecs::IMWRITE_PNG_COMPRESSION, PNG_LEVEL)?;
+                let jpeg = encode(&shot.photo, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?;
+                let name = photo_name(shot.index, shot.taken.saturating_duration_since(self.start).as_millis());
+                let file = self.dir.join(PHOTOS_DIR).join(&name);
+                std::fs::write(&file, &png).with_context(|| format!("writing {}", file.display()))?;
+                stats.photos += 1;
+                let taken = json!({"sec": taken / 1_000_000_000, "nsec": taken % 1_000_000_000});
+                let image = json!({
+                    "timestamp": taken,
+                    "frame_id": "camera",
+                    "format": "jpeg",
+                    "data": base64::engine::general_purpose::STANDARD.encode(&jpeg),
+                });
+                let frame = &shot.frame;
+                let detections = json!({
+                    "timestamp": taken,
+                    "photo": shot.index,
+                    "file": format!("{PHOTOS_DIR}/{name}"),
+                    "capture_ms": shot.capture_ms,
+                    "detect_ms": shot.detect_ms,
+                    "detections": frame.detections.iter().map(Detection::json).collect::<Vec<_>>(),
+                    "rejected": frame.rejected.iter().filter(|r| !r.speck)
+                        .map(|r| json!({"pixel": [r.pixel.x, r.pixel.y], "reason": r.reason})).collect::<Vec<_>>(),
+                });
+                vec![(IMAGE, image), (DETECTIONS, detections)]
+            }
+            Queued::State(s) => vec![(
+                STATES,
+                json!({
+                    "timestamp": stamp,
+                    "position_rad": s.joints.0,
+                    "velocity_rad_s": s.velocity.0,
+                    "current_ma": s.current_ma,
+                    "gripper_rad": s.gripper_rad,
+                    "gripper_current_ma": s.gripper_current_ma,
+                }),
+            )],
+            Queued::Goal(g) => vec![(GOALS, json!({"timestamp": stamp, "position_rad": g.0}))],
+            Queued::Json(topic, mut v) => {
+                v["timestamp"] = stamp;
+                vec![(topic, v)]
+            }
+        };
+        messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect()
+    }
+}
+
+impl Observer for Recorder {
+    fn observe(&self, event: &Event<'_>) {
+        match event {
+            Event::Photo(shot) => self.push(Queued::Photo(Arc::clone(shot))),
+            Event::Cycle { goal, state } => {
+                if let Some(g) = goal {
+                    self.push(Queued::Goal(**g));
+                }
+                self.push(Queued::State(**state));
+            }
+            Event::Planned { what, object, segments } => {
+                let segments: Vec<Value> = segments
+                    .iter()
+                    .map(|(name, s)| {
+                        json!({
+                            "name": name,
+                            "t_s": s.iter().map(|p| p.t_s).collect::<Vec<_>>(),
+                            "position_rad": s.iter().map(|p| p.joints.0).collect::<Vec<_>>(),
+                        })
+                    })
+                    .collect();
+                self.push(Queued::Json(PLAN, json!({"what": what, "object": object, "segments": segments})));
+            }
+            Event::Step(step) => {
+                let v =
+                    serde_json::to_value(step).unwrap_or_else(|e| json!({"event": "error", "reason": e.to_string()}));
+                self.push(Queued::Json(EVENTS, v));
+            }
+        }
+    }
+}
+
+/// A photo's file name: its count in the feed and its capture time (ms from the recording's start), so that the
+/// names sort in capture order.
+fn photo_name(index: u64, t_ms: u128) -> String {
+    format!("{index:06}_{t_ms:08}ms.png")
+}
+
+/// The photo encoded as `ext` (".png", ".jpg") with one OpenCV parameter.
+fn encode(photo: &opencv::core::Mat, ext: &str, param: i32, value: i32) -> Result<Vec<u8>> {
+    let mut buf = Vector::<u8>::new();
+    let params = Vector::from_slice(&[param, value]);
+    let encoded = opencv::imgcodecs::imencode(ext, photo, &mut buf, &params)
+        .with_context(|| format!("encoding a photo as {ext}"))?;
+    anyhow::ensure!(encoded, "OpenCV could not encode a photo as {ext}");
+    Ok(buf.as_slice().to_vec())
+}
+
+/// The config file's name in a recording's folder.
+pub const CONFIG_FILE: &str = "config.toml";
+/// The camera calibration's and the registration's names in a recording's folder.
+pub const CALIBRATION_FILE: &str = "camera.yml";
+pub const EXTRINSICS_FILE: &str = "extrinsics.yml";
+/// The run report's name in a recording's folder.
+pub const REPORT_FILE: &str = "report.json";
+
+/// Refuses a folder that already holds a recording (it would be mixed with this one's).
+pub fn check_dir(dir: &Path) -> Result<(), String> {
+    match [MCAP_FILE, PHOTOS_DIR, REPORT_FILE].iter().find(|f| dir.join(f).exists()) {
+        Some(f) => Err(format!("{} already holds a recording ({f}): choose another folder", dir.display())),
+        None => Ok(()),
+    }
+}
+
+/// Copies what the run used into the recording: the config file, the calibration and the registration.
+pub fn save_inputs(dir: &Path, config: &Path, calibration: &Path, extrinsics: &Path) -> Result<()> {
+    for (from, name) in [(config, CONFIG_FILE), (calibration, CALIBRATION_FILE), (extrinsics, EXTRINSICS_FILE)] {
+        let to = dir.join(name);
+        std::fs::copy(from, &to).with_context(|| format!("copying {} into {}", from.display(), to.display()))?;
+    }
+    Ok(())
+}
+
+/// Writes the run report (and what the recording wrote and dropped, as its `recording` key) into the recording.
+pub fn save_report(dir: &Path, mut report: Value, stats: &RecordStats) -> Result<()> {
+    report["recording"] = serde_json::to_value(stats)?;
+    let path = dir.join(REPORT_FILE);
+    let text = serde_json::to_string_pretty(&report)? + "\n";
+    crate::vision::storage::write_file_atomically(&path, text.as_bytes())
+}
+
+/// What a recording's folder holds for a replay: its photos, and the config, calibration and registration it was
+/// made with (None where the file is not there).
+pub struct Replay {
+    pub photos: PathBuf,
+    pub config: Option<PathBuf>,
+    pub calibration: Option<PathBuf>,
+    pub extrinsics: Option<PathBuf>,
+}
+
+impl Replay {
+    /// The recording in `dir`, if it is one (it has a photo folder).
+    pub fn find(dir: &Path) -> Option<Replay> {
+        let photos = dir.join(PHOTOS_DIR);
+        let file = |name: &str| Some(dir.join(name)).filter(|p| p.is_file());
+        photos.is_dir().then(|| Replay {
+            photos,
+            config: file(CONFIG_FILE),
+            calibration: file(CALIBRATION_FILE),
+            extrinsics: file(EXTRINSICS_FILE),
+        })
+    }
+}

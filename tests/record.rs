@@ -1,0 +1,155 @@
+//! `sorter run --record` on the simulated cell, read back by independent means: the MCAP file by the MCAP
+//! project's Python reader (installed from PyPI into a venv under target/ on first use), the photos as files, and
+//! the recording replayed by `sorter dry-run --images DIR` from a folder with no config of its own.
+
+mod common;
+
+use common::{sorter, sorter_command, temp_dir};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const MCAP: &str = "mcap==1.6.0";
+
+/// A Python with the `mcap` package: target/mcap-venv, made on first use.
+fn mcap_python() -> PathBuf {
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/mcap-venv");
+    let python = venv.join("bin/python");
+    let has = |p: &Path| Command::new(p).args(["-c", "import mcap.reader"]).status().is_ok_and(|s| s.success());
+    if !has(&python) {
+        let ok = Command::new("python3").arg("-m").arg("venv").arg(&venv).status().expect("python3 -m venv");
+        assert!(ok.success(), "creating {}", venv.display());
+        let ok = Command::new(&python).args(["-m", "pip", "install", "-q", MCAP]).status().expect("pip");
+        assert!(ok.success(), "pip install {MCAP}");
+    }
+    assert!(has(&python), "{} cannot import mcap", python.display());
+    python
+}
+
+/// Two balls of two colours: a short run (a few seconds once the simulated camera's calibration is cached).
+const SCENARIO: &str = "[[objects]]\ncolor = \"red\"\nboard_mm = [60.0, 30.0]\n\n\
+                        [[objects]]\ncolor = \"green\"\nboard_mm = [170.0, 40.0]\n";
+
+#[test]
+fn a_recorded_run_reads_back_and_replays() {
+    let dir = temp_dir("record");
+    let scenario = dir.join("two.toml");
+    std::fs::write(&scenario, SCENARIO).unwrap();
+    let rec = dir.join("rec");
+    let out = sorter(&["run", "--json", "--scenario", scenario.to_str().unwrap(), "--record", rec.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(printed["status"], "done", "{stderr}");
+
+    // The folder: photos, inputs, report (the printed one, with what the recording wrote).
+    for f in ["run.mcap", "config.toml", "camera.yml", "extrinsics.yml", "report.json"] {
+        assert!(rec.join(f).is_file(), "{f} missing from the recording");
+    }
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(rec.join("report.json")).unwrap()).unwrap();
+    let mut without = report.clone();
+    let stats = without.as_object_mut().unwrap().remove("recording").unwrap();
+    assert_eq!(without, printed);
+    let mut photos: Vec<String> = std::fs::read_dir(rec.join("photos"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    photos.sort();
+    assert_eq!(photos.len() as u64, stats["photos"].as_u64().unwrap(), "{stats}");
+    assert!(photos.len() >= 3, "{photos:?}");
+    // Named by count and capture time (ms), both rising; each a PNG.
+    let times: Vec<u64> = photos.iter().map(|n| n[7..15].parse().unwrap()).collect();
+    assert!(times.windows(2).all(|w| w[0] < w[1]), "{photos:?}");
+    let head = std::fs::read(rec.join("photos").join(&photos[0])).unwrap();
+    assert_eq!(&head[..8], b"\x89PNG\r\n\x1a\n");
+
+    // The MCAP file by the independent reader.
+    let out = Command::new(mcap_python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/record/read_mcap.py"))
+        .arg(rec.join("run.mcap"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let topics = &m["topics"];
+    for (topic, schema) in [
+        ("/camera/image", "foxglove.CompressedImage"),
+        ("/detections", "sorter.Detections"),
+        ("/arm/joint_states", "sorter.JointStates"),
+        ("/arm/joint_goals", "sorter.JointGoals"),
+        ("/plan", "sorter.PlannedMove"),
+        ("/events", "sorter.Event"),
+    ] {
+        let t = &topics[topic];
+        assert_eq!(t["schema"], schema, "{topic}: {t}");
+        assert_eq!(t["schema_encoding"], "jsonschema", "{topic}");
+        assert_eq!(t["message_encoding"], "json", "{topic}");
+    }
+    let count = |topic: &str| topics[topic]["count"].as_u64().unwrap();
+    assert!(m["in_order"].as_bool().unwrap(), "log times go back");
+    // Every photo written is in the file with its detections; the statistics agree with what was read.
+    assert_eq!(count("/camera/image"), photos.len() as u64);
+    assert_eq!(count("/detections"), photos.len() as u64);
+    let total: u64 = topics.as_object().unwrap().values().map(|t| t["count"].as_u64().unwrap()).sum();
+    assert_eq!(m["statistics_messages"].as_u64(), Some(total));
+    assert_eq!(stats["messages"].as_u64(), Some(total));
+    // A joint state per control cycle (streamed and gripper polls), a goal per streamed cycle.
+    let cycles = printed["control"]["cycles"].as_u64().unwrap();
+    assert!(count("/arm/joint_goals") >= cycles, "{} goals for {cycles} cycles", count("/arm/joint_goals"));
+    assert!(count("/arm/joint_states") >= count("/arm/joint_goals"));
+    assert_eq!(stats["dropped_messages"], 0, "{stats}");
+    let keys = |k: &str| m[k].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect::<Vec<_>>();
+    assert_eq!(
+        keys("state_keys"),
+        ["current_ma", "gripper_current_ma", "gripper_rad", "position_rad", "timestamp", "velocity_rad_s"]
+    );
+    assert_eq!(keys("goal_keys"), ["position_rad", "timestamp"]);
+    let image = &m["first_image"];
+    assert_eq!(image["format"], "jpeg");
+    assert_eq!(image["head"], "ffd8ff", "{image}");
+    // The events: two picks, each grasped, dropped and judged sorted, after a pass start; in that order.
+    let events = keys("events");
+    let n = |e: &str| events.iter().filter(|x| *x == e).count();
+    assert_eq!((n("seen"), n("pick"), n("drop"), n("judged")), (2, 2, 2, 2), "{events:?}");
+    assert_eq!(n("grasp"), 2, "{events:?}");
+    assert!(n("pass_start") >= 3, "{events:?}");
+    let at = |e: &str| events.iter().position(|x| x == e).unwrap();
+    assert!(at("pass_start") < at("pick") && at("pick") < at("grasp") && at("grasp") < at("drop"));
+    assert!(at("drop") < at("judged"), "{events:?}");
+    // Planned moves: a pick per object (and parking).
+    assert!(count("/plan") >= 2);
+
+    // Replayed from a folder with no config: the recording's own config, calibration and registration are used,
+    // and each photo's detections come out as the run saw them.
+    let elsewhere = temp_dir("record-replay");
+    let out =
+        sorter_command().current_dir(&elsewhere).args(["dry-run", "--json", "--images"]).arg(&rec).output().unwrap();
+    let replay_err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{replay_err}");
+    assert!(replay_err.contains("replaying the recording"), "{replay_err}");
+    let replay: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let frames = replay["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), photos.len());
+    let recorded = m["detections"].as_array().unwrap();
+    let mut compared = 0;
+    for (frame, seen) in frames.iter().zip(recorded) {
+        let file = frame["file"].as_str().unwrap();
+        assert!(file.ends_with(seen["file"].as_str().unwrap()), "{file} vs {}", seen["file"]);
+        let (a, b) = (frame["detections"].as_array().unwrap(), seen["detections"].as_array().unwrap());
+        assert_eq!(a.len(), b.len(), "{file}");
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!(x["color"], y["color"]);
+            for k in 0..3 {
+                let (p, q) = (x["robot_mm"][k].as_f64().unwrap(), y["robot_mm"][k].as_f64().unwrap());
+                assert!((p - q).abs() < 0.01, "{file}: replayed {p} vs recorded {q} mm");
+            }
+            compared += 1;
+        }
+    }
+    assert!(compared >= 2, "only {compared} detections compared");
+
+    // A folder that holds a recording already is refused before anything runs.
+    let again = sorter(&["run", "--scenario", scenario.to_str().unwrap(), "--record", rec.to_str().unwrap()]);
+    assert_eq!(again.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a recording"));
+}
