@@ -14,11 +14,13 @@ use base64::Engine;
 use opencv::core::Vector;
 use serde::Serialize;
 use serde_json::{json, Value};
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -97,16 +99,8 @@ enum Queued {
     State(ArmState),
     Goal(Joints),
     Json(usize, Value),
-}
-
-/// The queue between the observed threads and the writer.
-#[derive(Default)]
-struct Queue {
-    items: VecDeque<(u64, Queued)>,
-    photos: usize,
-    closed: bool,
-    dropped_photos: u64,
-    dropped_messages: u64,
+    /// The recording is finished: what was queued before is written, then the file closed.
+    End,
 }
 
 /// A recording in progress: an [`Observer`] that queues, and the thread that writes.
@@ -117,8 +111,12 @@ pub struct Recorder {
     /// clock's).
     start: Instant,
     unix_ns: u64,
-    queue: Mutex<Queue>,
-    ready: Condvar,
+    /// The queue to the writer: a bounded channel whose sender never waits (`try_send`), so an observed thread
+    /// never blocks on the writer, whatever its priority.
+    queue: SyncSender<(u64, Queued)>,
+    photos_queued: AtomicUsize,
+    dropped_photos: AtomicU64,
+    dropped_messages: AtomicU64,
     writer: Mutex<Option<JoinHandle<RecordStats>>>,
 }
 
@@ -138,18 +136,24 @@ impl Recorder {
             channels[k] = mcap.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
         }
         let unix_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        let (queue, queued) = std::sync::mpsc::sync_channel(MAX_QUEUED_MESSAGES + MAX_QUEUED_PHOTOS);
         let recorder = Arc::new(Recorder {
             dir: dir.to_path_buf(),
             start: Instant::now(),
             unix_ns,
-            queue: Mutex::new(Queue::default()),
-            ready: Condvar::new(),
+            queue,
+            photos_queued: AtomicUsize::new(0),
+            dropped_photos: AtomicU64::new(0),
+            dropped_messages: AtomicU64::new(0),
             writer: Mutex::new(None),
         });
         let writing = Arc::clone(&recorder);
         let handle = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || writing.write_all(mcap, channels, path))
+            .spawn(move || {
+                lower_priority();
+                writing.write_all(&queued, mcap, channels, path)
+            })
             .context("starting the recording's writer thread")?;
         *recorder.writer.lock().unwrap_or_else(|p| p.into_inner()) = Some(handle);
         Ok(recorder)
@@ -157,21 +161,19 @@ impl Recorder {
 
     /// Stops recording: what is queued is written, the MCAP file finished. What was written and dropped.
     pub fn finish(&self) -> RecordStats {
-        self.lock().closed = true;
-        self.ready.notify_all();
         let handle = self.writer.lock().unwrap_or_else(|p| p.into_inner()).take();
-        let mut stats = match handle.map(JoinHandle::join) {
-            Some(Ok(stats)) => stats,
-            Some(Err(_)) => RecordStats { error: Some("the writer thread panicked".into()), ..RecordStats::default() },
-            None => RecordStats { error: Some("already finished".into()), ..RecordStats::default() },
+        let Some(handle) = handle else {
+            return RecordStats { error: Some("already finished".into()), ..RecordStats::default() };
         };
-        let q = self.lock();
-        (stats.dropped_photos, stats.dropped_messages) = (q.dropped_photos, q.dropped_messages);
+        // Waits for room if the queue is full: the run is over, nothing else waits on it.
+        let _ = self.queue.send((0, Queued::End));
+        let mut stats = handle.join().unwrap_or_else(|_| RecordStats {
+            error: Some("the writer thread panicked".into()),
+            ..RecordStats::default()
+        });
+        stats.dropped_photos = self.dropped_photos.load(Ordering::Relaxed);
+        stats.dropped_messages = self.dropped_messages.load(Ordering::Relaxed);
         stats
-    }
-
-    fn lock(&self) -> MutexGuard<'_, Queue> {
-        self.queue.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Nanoseconds on the recording's clock at `t`.
@@ -179,32 +181,35 @@ impl Recorder {
         self.unix_ns + t.saturating_duration_since(self.start).as_nanos() as u64
     }
 
-    /// Queues `item`, stamped now (under the queue's lock, so stamps are in queue order), or drops and counts it.
+    /// Queues `item`, stamped now, or drops and counts it if the queue is full (for a photo: if
+    /// `MAX_QUEUED_PHOTOS` are waiting already). Never waits.
     fn push(&self, item: Queued) {
-        let mut q = self.lock();
-        if q.closed {
-            return;
-        }
         let photo = matches!(item, Queued::Photo(_));
-        if photo && q.photos >= MAX_QUEUED_PHOTOS {
-            q.dropped_photos += 1;
+        if photo && self.photos_queued.fetch_add(1, Ordering::Relaxed) >= MAX_QUEUED_PHOTOS {
+            self.photos_queued.fetch_sub(1, Ordering::Relaxed);
+            self.dropped_photos.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        if !photo && q.items.len() - q.photos >= MAX_QUEUED_MESSAGES {
-            q.dropped_messages += 1;
-            return;
+        match self.queue.try_send((self.stamp(Instant::now()), item)) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) if photo => {
+                self.photos_queued.fetch_sub(1, Ordering::Relaxed);
+                self.dropped_photos.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(TrySendError::Full(_)) => {
+                self.dropped_messages.fetch_add(1, Ordering::Relaxed);
+            }
+            // Finished: nothing more is recorded.
+            Err(TrySendError::Disconnected(_)) => {}
         }
-        q.photos += usize::from(photo);
-        let t = self.stamp(Instant::now());
-        q.items.push_back((t, item));
-        drop(q);
-        self.ready.notify_one();
     }
 
-    /// The writer thread: takes what is queued and writes it, until finished. A failure to write ends the
-    /// recording (said in its stats); what is queued after is dropped uncounted, the run goes on.
+    /// The writer thread: writes what is queued, in order, until the end. A message's log time is its stamp, or
+    /// the one before it if later (two threads can stamp, then queue, in the other order): the file is in log-time
+    /// order. A failure to write ends the recording (said in its stats); the run goes on.
     fn write_all(
         &self,
+        queued: &Receiver<(u64, Queued)>,
         mut mcap: mcap::Writer<BufWriter<File>>,
         channels: [u16; TOPICS.len()],
         path: PathBuf,
@@ -212,40 +217,35 @@ impl Recorder {
         let mut stats = RecordStats::default();
         let mut sequence = [0u32; TOPICS.len()];
         let mut failed = None;
-        loop {
-            let batch: Vec<(u64, Queued)> = {
-                let mut q = self.lock();
-                while q.items.is_empty() && !q.closed {
-                    q = self.ready.wait(q).unwrap_or_else(|p| p.into_inner());
-                }
-                if q.items.is_empty() {
-                    break;
-                }
-                q.photos = 0;
-                q.items.drain(..).collect()
-            };
+        let mut last = 0;
+        for (t, item) in queued.iter() {
+            if matches!(item, Queued::End) {
+                break;
+            }
+            if matches!(item, Queued::Photo(_)) {
+                self.photos_queued.fetch_sub(1, Ordering::Relaxed);
+            }
             if failed.is_some() {
                 continue;
             }
-            for (t, item) in batch {
-                let written = self.encode(t, item, &mut stats).and_then(|messages| {
-                    for (topic, data) in messages {
-                        sequence[topic] += 1;
-                        let header = mcap::records::MessageHeader {
-                            channel_id: channels[topic],
-                            sequence: sequence[topic],
-                            log_time: t,
-                            publish_time: t,
-                        };
-                        mcap.write_to_known_channel(&header, &data)?;
-                        stats.messages += 1;
-                    }
-                    Ok(())
-                });
-                if let Err(e) = written {
-                    failed = Some(format!("{e:#}"));
-                    break;
+            let t = t.max(last);
+            last = t;
+            let written = self.encode(t, item, &mut stats).and_then(|messages| {
+                for (topic, data) in messages {
+                    sequence[topic] += 1;
+                    let header = mcap::records::MessageHeader {
+                        channel_id: channels[topic],
+                        sequence: sequence[topic],
+                        log_time: t,
+                        publish_time: t,
+                    };
+                    mcap.write_to_known_channel(&header, &data)?;
+                    stats.messages += 1;
                 }
+                Ok(())
+            });
+            if let Err(e) = written {
+                failed = Some(format!("{e:#}"));
             }
         }
         if let Err(e) = mcap.finish() {
@@ -303,6 +303,7 @@ impl Recorder {
                 v["timestamp"] = stamp;
                 vec![(topic, v)]
             }
+            Queued::End => Vec::new(),
         };
         messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect()
     }
@@ -340,6 +341,21 @@ impl Observer for Recorder {
     }
 }
 
+/// Puts the calling thread below ordinary work (Linux's idle class, else the lowest priority allowed): the writer
+/// takes only time nothing else wants, so the control loop never waits for it (if it falls behind, the queue's
+/// bound drops and counts what does not fit).
+fn lower_priority() {
+    use thread_priority::{
+        set_current_thread_priority, set_thread_priority_and_policy, thread_native_id, NormalThreadSchedulePolicy,
+        ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+    };
+    let idle = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle);
+    let zero = ThreadPriorityValue::try_from(0u8).expect("0 is a valid priority");
+    if set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Crossplatform(zero), idle).is_err() {
+        let _ = set_current_thread_priority(ThreadPriority::Min);
+    }
+}
+
 /// A photo's file name: its count in the feed and its capture time (ms from the recording's start), so that the
 /// names sort in capture order.
 fn photo_name(index: u64, t_ms: u128) -> String {
@@ -370,6 +386,13 @@ pub fn check_dir(dir: &Path) -> Result<(), String> {
         Some(f) => Err(format!("{} already holds a recording ({f}): choose another folder", dir.display())),
         None => Ok(()),
     }
+}
+
+/// Removes what a finished recorder wrote into `dir` (for a run that failed before the cell started), as far as
+/// it can: the folder itself stays.
+pub fn discard(dir: &Path) {
+    let _ = std::fs::remove_file(dir.join(MCAP_FILE));
+    let _ = std::fs::remove_dir_all(dir.join(PHOTOS_DIR));
 }
 
 /// Copies what the run used into the recording: the config file, the calibration and the registration.
@@ -409,5 +432,39 @@ impl Replay {
             calibration: file(CALIBRATION_FILE),
             extrinsics: file(EXTRINSICS_FILE),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Messages pushed faster than they are written are either written or counted as dropped, never lost
+    /// silently, and the file is finished either way.
+    #[test]
+    fn every_message_is_written_or_counted_dropped() {
+        let dir = std::env::temp_dir().join(format!("sorter-recorder-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let recorder = Recorder::start(&dir).unwrap();
+        let state = ArmState {
+            joints: Joints([0.1, 0.2, 0.3, 0.4]),
+            velocity: Joints::default(),
+            current_ma: [1.0; 4],
+            gripper_rad: 0.5,
+            gripper_current_ma: 2.0,
+        };
+        let pushed = 3 * MAX_QUEUED_MESSAGES as u64;
+        for _ in 0..pushed {
+            recorder.observe(&Event::Cycle { goal: None, state: &state });
+        }
+        let stats = recorder.finish();
+        assert_eq!(stats.error, None);
+        assert_eq!(stats.messages + stats.dropped_messages, pushed, "{stats:?}");
+        assert!(stats.messages > 0);
+        let bytes = std::fs::read(dir.join(MCAP_FILE)).unwrap();
+        // A finished MCAP file ends with its magic.
+        assert_eq!(&bytes[bytes.len() - 8..], b"\x89MCAP0\r\n");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -188,8 +188,17 @@ fn simulated(
     );
     let mut log = |line: &str| eprintln!("{line}");
     let (options, recorder) = recording(options, record)?;
-    let (report, result) = session::run(config, &scenario, faults, &options, measure, &STOP, &mut log)?;
-    Ok((report, result, recorder))
+    match session::run(config, &scenario, faults, &options, measure, &STOP, &mut log) {
+        Ok((report, result)) => Ok((report, result, recorder)),
+        Err(e) => {
+            // Failed before the cell started (its calibration): nothing worth keeping was recorded.
+            if let (Some(recorder), Some(dir)) = (recorder, record) {
+                recorder.finish();
+                record::discard(dir);
+            }
+            Err(e)
+        }
+    }
 }
 
 /// The simulated cell's summary: the controller's, then the simulator's truth.
