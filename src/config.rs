@@ -327,15 +327,124 @@ pub const MAX_CAMERA_SIDE_PX: u32 = 8192;
 /// The highest angle a servo position can encode (4095 counts).
 const SERVO_MAX_DEG: f64 = 4095.0 * 360.0 / 4096.0 - 180.0;
 
-/// The default config file, relative to the working directory.
+/// The config file looked for in the working directory when neither `--config` nor `$SORTER_CONFIG` names one.
 pub const DEFAULT_PATH: &str = "config/sorter.toml";
 
+/// The environment variable that names the config file when `--config` does not.
+pub const ENV_VAR: &str = "SORTER_CONFIG";
+
+/// The default config, built into the binary (the commented `config/sorter.toml`): used when no config file is
+/// found, and what `sorter init` writes. Its relative paths are read as if it were `./config/sorter.toml`, so
+/// `../calib/camera.yml` is `calib/camera.yml` in the working directory.
+pub const BUILT_IN: &str = include_str!("../config/sorter.toml");
+
+/// Where the config comes from, in the order they are tried.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ConfigSource {
+    /// The file named by `--config`.
+    Flag(PathBuf),
+    /// The file named by `$SORTER_CONFIG`.
+    Env(PathBuf),
+    /// `./config/sorter.toml` in the working directory.
+    WorkingDir(PathBuf),
+    /// [`BUILT_IN`]: no file.
+    BuiltIn,
+}
+
+impl ConfigSource {
+    /// The config to use: `flag` (`--config`), else `env` (`$SORTER_CONFIG`, when set and not empty), else
+    /// [`DEFAULT_PATH`] if it exists in `cwd`, else the built-in default. A file named by the flag or the variable
+    /// must then load (a missing one is an error, never a silent fall back to the default).
+    pub fn find(flag: Option<&Path>, env: Option<&std::ffi::OsStr>, cwd: &Path) -> ConfigSource {
+        if let Some(path) = flag {
+            return ConfigSource::Flag(path.to_owned());
+        }
+        if let Some(path) = env.filter(|v| !v.is_empty()) {
+            return ConfigSource::Env(PathBuf::from(path));
+        }
+        let local = Path::new(DEFAULT_PATH);
+        match cwd.join(local).exists() {
+            true => ConfigSource::WorkingDir(local.to_owned()),
+            false => ConfigSource::BuiltIn,
+        }
+    }
+
+    /// The config file, None for the built-in default.
+    pub fn file(&self) -> Option<&Path> {
+        match self {
+            ConfigSource::Flag(p) | ConfigSource::Env(p) | ConfigSource::WorkingDir(p) => Some(p),
+            ConfigSource::BuiltIn => None,
+        }
+    }
+
+    /// Read, validate and anchor the config: its relative paths made relative to the file's folder (to
+    /// `./config/` for the built-in default).
+    pub fn load(&self) -> Result<Config, ConfigError> {
+        match self {
+            ConfigSource::Env(path) => Config::load(path).map_err(|mut e| {
+                e.reason = format!("{} (named by ${ENV_VAR})", e.reason);
+                e
+            }),
+            ConfigSource::Flag(path) | ConfigSource::WorkingDir(path) => Config::load(path),
+            ConfigSource::BuiltIn => {
+                let mut config = Config::parse(BUILT_IN, Path::new("(built-in default config)"))?;
+                config.anchor(Path::new("config"));
+                Ok(config)
+            }
+        }
+    }
+
+    /// Which config this is and why, for the first line a command prints.
+    pub fn describe(&self) -> String {
+        match self {
+            ConfigSource::Flag(p) => format!("config {} (--config)", p.display()),
+            ConfigSource::Env(p) => format!("config {} (${ENV_VAR})", p.display()),
+            ConfigSource::WorkingDir(p) => format!("config {} (in the working directory)", p.display()),
+            ConfigSource::BuiltIn => format!(
+                "the built-in default config (no --config, ${ENV_VAR} or ./{DEFAULT_PATH}; its calibration files are \
+                 in ./calib/; `sorter init DIR` writes a cell folder to edit)"
+            ),
+        }
+    }
+}
+
+/// `rel` joined to `base`, with each `..` taking back a named folder of `base` (so `config` and `../calib/x.yml` is
+/// `calib/x.yml`); an absolute `rel` is itself.
+fn join_lexically(base: &Path, rel: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = base.to_path_buf();
+    for c in rel.components() {
+        match c {
+            Component::ParentDir if matches!(out.components().next_back(), Some(Component::Normal(_))) => {
+                out.pop();
+            }
+            Component::CurDir => {}
+            other => out.push(other.as_os_str()),
+        }
+    }
+    out
+}
+
 impl Config {
-    /// Read and validate a config file.
+    /// Read and validate a config file, its relative paths (`camera.calibration`, `camera.extrinsics`, and
+    /// `camera.source` when it is a path, not a device index) made relative to the file's folder.
     /// A file larger than [`crate::files::MAX_TEXT_BYTES`] is refused before it is read.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let text = crate::files::read_text(path).map_err(|e| ConfigError::of_file(path, &e))?;
-        Config::parse(&text, path)
+        let mut config = Config::parse(&text, path)?;
+        config.anchor(path.parent().unwrap_or(Path::new("")));
+        Ok(config)
+    }
+
+    /// Makes the relative paths in the config relative to `folder` instead of the working directory.
+    fn anchor(&mut self, folder: &Path) {
+        let c = &mut self.camera;
+        c.calibration = join_lexically(folder, &c.calibration);
+        c.extrinsics = join_lexically(folder, &c.extrinsics);
+        // An empty source or a V4L2 index ("0") is not a path.
+        if !c.source.bytes().all(|b| b.is_ascii_digit()) {
+            c.source = join_lexically(folder, Path::new(&c.source)).to_string_lossy().into_owned();
+        }
     }
 
     /// Parse and validate config text; `file` only names it in errors.

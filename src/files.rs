@@ -28,6 +28,8 @@ pub enum FileError {
     FolderOfInputs { output: PathBuf, input: PathBuf },
     /// An output folder that cannot be created or written to.
     NotWritable { path: PathBuf, reason: String },
+    /// Something is already there, and the command never overwrites.
+    Exists { path: PathBuf },
 }
 
 impl FileError {
@@ -40,7 +42,7 @@ impl FileError {
             | FileError::Unreadable { path, .. }
             | FileError::NotText { path } => path,
             FileError::Overwrite { output, .. } | FileError::FolderOfInputs { output, .. } => output,
-            FileError::NotWritable { path, .. } => path,
+            FileError::NotWritable { path, .. } | FileError::Exists { path } => path,
         }
     }
 
@@ -58,6 +60,7 @@ impl FileError {
                 format!("is {}, an input of this command: writing there would overwrite it", input.display())
             }
             FileError::NotWritable { reason, .. } => reason.clone(),
+            FileError::Exists { .. } => "already exists: nothing was written (move it away, or choose another folder)".into(),
             FileError::FolderOfInputs { input, .. } => format!(
                 "holds the inputs ({} among them): writing there would overwrite or mix with them; choose another folder",
                 input.display()

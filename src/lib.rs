@@ -10,6 +10,7 @@
 pub mod arm;
 pub mod camera;
 pub mod cell;
+pub mod cell_folder;
 pub mod config;
 pub mod dynamixel;
 pub mod files;

@@ -10,7 +10,7 @@ use cli::BadArgument;
 use sorter::arm::{ArmError, PortError};
 use sorter::camera::CameraError;
 use sorter::cell::startup::RegistrationRefused;
-use sorter::config::{Config, ConfigError};
+use sorter::config::{ConfigError, ConfigSource, ENV_VAR};
 use sorter::files::FileError;
 use sorter::handeye;
 use sorter::kinematics::IkError;
@@ -66,18 +66,25 @@ fn vision_bad_input(e: &VisionError) -> bool {
 }
 
 fn run(args: Cli) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    if let Command::Init(a) = &args.command {
+        return cli::init::run(a);
+    }
+    let cwd = std::env::current_dir().context("reading the working directory")?;
+    let source = ConfigSource::find(args.config.as_deref(), std::env::var_os(ENV_VAR).as_deref(), &cwd);
+    let config = source.load()?;
+    let config_file = source.file();
     match args.command {
         Command::Kin(c) => cli::kin::run(&config, c),
         Command::Bus(c) => cli::bus::run(&config, c),
         Command::Calibrate(a) => cli::calibrate::run(&config, a),
         Command::Register(a) => cli::register::run(&config, a),
-        Command::Run(a) => cli::run::run(&config, a),
+        Command::Run(a) => cli::run::run(&config, &source, a),
         Command::Detect(a) => cli::detect::run(&config, a),
         Command::DryRun(a) => cli::dry_run::run(&config, a),
-        Command::Colors(c) => cli::colors::run(&config, &args.config, c),
+        Command::Colors(c) => cli::colors::run(&config, config_file, c),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
-        Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),
+        Command::Handeye(a) => cli::handeye::run(&config, config_file, a),
+        Command::Init(_) => unreachable!("handled before the config is loaded"),
     }
 }

@@ -41,7 +41,7 @@ fn temp_dir(name: &str) -> PathBuf {
 fn config_in(dir: &Path, edit: impl Fn(String) -> String) -> PathBuf {
     let text = std::fs::read_to_string("config/sorter.toml").unwrap();
     let moved = text.replace(
-        "extrinsics = \"calib/extrinsics.yml\"",
+        "extrinsics = \"../calib/extrinsics.yml\"",
         &format!("extrinsics = \"{}\"", dir.join("extrinsics.yml").display()),
     );
     assert_ne!(moved, text);

@@ -285,8 +285,8 @@ fn recorded_config(dir: &Path) -> PathBuf {
     }
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml")).unwrap();
     let text = text
-        .replace("calibration = \"calib/camera.yml\"", &format!("calibration = {:?}", dir.join("camera.yml")))
-        .replace("extrinsics = \"calib/extrinsics.yml\"", &format!("extrinsics = {:?}", dir.join("extrinsics.yml")));
+        .replace("calibration = \"../calib/camera.yml\"", &format!("calibration = {:?}", dir.join("camera.yml")))
+        .replace("extrinsics = \"../calib/extrinsics.yml\"", &format!("extrinsics = {:?}", dir.join("extrinsics.yml")));
     let path = dir.join("sorter.toml");
     std::fs::write(&path, text).unwrap();
     path

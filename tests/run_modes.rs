@@ -55,8 +55,8 @@ impl Cell {
         let text = std::fs::read_to_string(manifest("config/sorter.toml")).unwrap();
         let mut edited = text.clone();
         for (from, to) in [
-            ("calibration = \"calib/camera.yml\"", format!("calibration = {:?}", camera.to_str().unwrap())),
-            ("extrinsics = \"calib/extrinsics.yml\"", format!("extrinsics = {:?}", extrinsics.to_str().unwrap())),
+            ("calibration = \"../calib/camera.yml\"", format!("calibration = {:?}", camera.to_str().unwrap())),
+            ("extrinsics = \"../calib/extrinsics.yml\"", format!("extrinsics = {:?}", extrinsics.to_str().unwrap())),
             ("empty_photos = 2 ", "empty_photos = 1 ".into()),
             ("empty_wait_s = 1.0 ", "empty_wait_s = 0.2 ".into()),
         ] {

@@ -7,7 +7,7 @@ use super::BadArgument;
 use anyhow::Result;
 use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
 use sorter::arm::ArmSpec;
-use sorter::config::{Config, BAUD_RATES, DEFAULT_PATH, MAX_HANDEYE_POSES, MAX_POSITION_MM, MIN_HANDEYE_POSES};
+use sorter::config::{Config, BAUD_RATES, MAX_HANDEYE_POSES, MAX_POSITION_MM, MIN_HANDEYE_POSES};
 use sorter::kinematics::Joints;
 use sorter::sim::photos::Lens;
 use sorter::sim::servos::Faults;
@@ -99,9 +99,10 @@ fn poses(text: &str) -> Result<usize, String> {
 #[derive(Parser)]
 #[command(name = "sorter", version, about)]
 pub struct Cli {
-    /// The cell's configuration file: arm, servos, camera, board, colours and bins.
-    #[arg(long, global = true, default_value = DEFAULT_PATH)]
-    pub config: PathBuf,
+    /// The cell's configuration file: arm, servos, camera, board, colours and bins. Without it: $SORTER_CONFIG,
+    /// else ./config/sorter.toml if there is one, else the built-in default.
+    #[arg(long, global = true)]
+    pub config: Option<PathBuf>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -136,6 +137,16 @@ pub enum Command {
     /// The board's pose measured with the arm: hand-eye calibration (the arm shows a marker ball to the camera) or,
     /// with --touch, touch-off (the fingertips guided to the board's corners). Without --port, the simulated cell.
     Handeye(HandeyeArgs),
+    /// A new cell folder ready to edit: config/sorter.toml (the commented default), calib/ (with a README of what
+    /// goes there and how it is made) and scenarios/demo.toml. Never overwrites: exit 2 naming what is there.
+    Init(InitArgs),
+}
+
+/// `sorter init`.
+#[derive(Args)]
+pub struct InitArgs {
+    /// The cell's folder (made if missing; may already hold other files).
+    pub dir: PathBuf,
 }
 
 /// `sorter handeye`.

@@ -13,14 +13,15 @@ use sorter::vision::{color, photo, storage};
 use std::path::{Path, PathBuf};
 
 /// Runs a `sorter colors` command.
-pub fn run(config: &Config, config_path: &Path, command: Colors) -> Result<()> {
+pub fn run(config: &Config, config_path: Option<&Path>, command: Colors) -> Result<()> {
     match command {
         Colors::Learn(a) => learn_colors(config, config_path, a),
     }
 }
 
-fn learn_colors(config: &Config, config_path: &Path, a: LearnArgs) -> Result<()> {
+fn learn_colors(config: &Config, config_path: Option<&Path>, a: LearnArgs) -> Result<()> {
     let LearnArgs { photos, colors, by_position, files, masks, write, json } = a;
+    let write_to = write.then(|| super::config_to_write(config_path)).transpose()?;
     let calib = files.calib.unwrap_or_else(|| config.camera.calibration.clone());
     let extrinsics = files.extrinsics.unwrap_or_else(|| config.camera.extrinsics.clone());
     let (localizer, reference) = storage::load_registration(config, &calib, &extrinsics)
@@ -56,7 +57,7 @@ fn learn_colors(config: &Config, config_path: &Path, a: LearnArgs) -> Result<()>
             }
         }
     }
-    let written = if write {
+    let written = if let Some(config_path) = write_to {
         let text = files::read_text(config_path)?;
         let ranges: Vec<(String, Vec<[i64; 6]>)> =
             learned.colors.iter().map(|c| (c.name.clone(), c.hsv.clone())).collect();
@@ -106,7 +107,10 @@ fn learn_colors(config: &Config, config_path: &Path, a: LearnArgs) -> Result<()>
     }
     match written {
         Some(path) => println!("wrote the ranges into {} (comments and layout kept)", path.display()),
-        None => println!("(not written: --write puts them into {})", config_path.display()),
+        None => match config_path {
+            Some(path) => println!("(not written: --write puts them into {})", path.display()),
+            None => println!("(not written: the built-in default config has no file; `sorter init DIR` writes one)"),
+        },
     }
     Ok(())
 }

@@ -9,17 +9,14 @@ use anyhow::Result;
 use serde_json::json;
 use sorter::config::Config;
 use sorter::handeye;
-use sorter::sim::scenario::Scenario;
 use sorter::sim::session::{self, Measure};
 use sorter::vision::storage;
 use std::path::{Path, PathBuf};
 
-/// The simulated cell's objects when no --scenario is given.
-const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
-
 /// Checks the flags against each other, then measures.
-pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
+pub fn run(config: &Config, config_path: Option<&Path>, a: HandeyeArgs) -> Result<()> {
     let HandeyeArgs { port, camera, scenario, poses, touch, write, json } = a;
+    let write_to = write.then(|| super::config_to_write(config_path)).transpose()?;
     let measure = match (touch, poses) {
         (true, Some(_)) => return Err(BadArgument::new("--poses", "is for marker poses, not --touch").into()),
         (true, None) => Measure::Touch,
@@ -27,7 +24,7 @@ pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
     };
     let target = match port {
         None if camera.is_some() => return Err(BadArgument::new("--camera", "needs --port (a real arm)").into()),
-        None => HandeyeCell::Simulated(scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO))),
+        None => HandeyeCell::Simulated(scenario),
         Some(_) if scenario.is_some() => {
             return Err(BadArgument::new("--scenario", "is for the simulated cell (no --port)").into())
         }
@@ -45,13 +42,13 @@ pub fn run(config: &Config, config_path: &Path, a: HandeyeArgs) -> Result<()> {
         )
         .into());
     }
-    measure_and_print(config, config_path, target, measure, write, json)
+    measure_and_print(config, write_to, target, measure, json)
 }
 
 /// Where `sorter handeye` measures.
 enum HandeyeCell {
-    /// The simulated cell of this scenario.
-    Simulated(PathBuf),
+    /// The simulated cell of this scenario (the built-in demo without one).
+    Simulated(Option<PathBuf>),
     /// The real arm on `port`, with `camera` (or the config's camera.source).
     Hardware { port: String, camera: Option<String> },
 }
@@ -60,20 +57,18 @@ enum HandeyeCell {
 /// with `write` store it.
 fn measure_and_print(
     config: &Config,
-    config_path: &Path,
+    write_to: Option<&Path>,
     target: HandeyeCell,
     measure: Measure,
-    write: bool,
     json: bool,
 ) -> Result<()> {
     let mut log = |line: &str| eprintln!("{line}");
     let (measured, truth) = match target {
         HandeyeCell::Simulated(path) => {
-            let scenario = Scenario::load(&path, config)?;
+            let (scenario, name) = super::open::scenario(config, path.as_deref())?;
             eprintln!(
-                "sorter: measuring the board on the simulated cell ({}): simulated servos on a pseudo-terminal, \
-                 rendered camera",
-                path.display()
+                "sorter: measuring the board on the simulated cell ({name}): simulated servos on a pseudo-terminal, \
+                 rendered camera"
             );
             let m = session::handeye(config, &scenario, measure, &STOP, &mut log)?;
             (m.handeye, Some(m.simulator))
@@ -98,7 +93,10 @@ fn measure_and_print(
             (measured, None)
         }
     };
-    let written = if write { handeye::write(config_path, config, &measured)? } else { Vec::new() };
+    let written = match write_to {
+        Some(config_path) => handeye::write(config_path, config, &measured)?,
+        None => Vec::new(),
+    };
     if json {
         let mut v = serde_json::to_value(&measured)?;
         if let Some(t) = &truth {

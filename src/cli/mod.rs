@@ -8,6 +8,7 @@ pub mod colors;
 pub mod detect;
 pub mod dry_run;
 pub mod handeye;
+pub mod init;
 pub mod kin;
 pub mod move_arm;
 mod open;
@@ -50,3 +51,15 @@ impl std::fmt::Display for BadArgument {
 }
 
 impl std::error::Error for BadArgument {}
+
+/// The config file `--write` puts results into: refused (before anything is measured) when the config is the
+/// built-in default, which has no file.
+pub fn config_to_write(file: Option<&std::path::Path>) -> Result<&std::path::Path, BadArgument> {
+    file.ok_or_else(|| {
+        BadArgument::new(
+            "--write",
+            "the config is the built-in default, which has no file to write into: `sorter init DIR` writes one to \
+             edit (then run from DIR, or pass --config DIR/config/sorter.toml)",
+        )
+    })
+}

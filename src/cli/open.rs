@@ -6,9 +6,18 @@ use anyhow::{Context, Result};
 use sorter::arm::{self, Arm, ArmSpec};
 use sorter::camera::FrameSource;
 use sorter::config::Config;
+use sorter::sim::scenario::{Scenario, DEMO_NAME};
 use sorter::vision::localize::Localizer;
 use sorter::vision::storage::{self, CameraFile, StorageError};
 use sorter::vision::white_balance::BoardLight;
+
+/// The simulated cell's objects: the scenario file `path`, or the built-in demo without one; with how to name it.
+pub fn scenario(config: &Config, path: Option<&std::path::Path>) -> Result<(Scenario, String)> {
+    Ok(match path {
+        Some(p) => (Scenario::load(p, config)?, p.display().to_string()),
+        None => (Scenario::demo(config)?, DEMO_NAME.to_string()),
+    })
+}
 
 /// Connects to the arm on `port`, warning about a slow FTDI latency timer.
 pub fn connect(config: &Config, port: &str) -> Result<Arm<serialport::TTYPort>> {

@@ -11,18 +11,14 @@ use sorter::cell;
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::cell::startup::Registration;
-use sorter::config::Config;
+use sorter::config::{Config, ConfigSource};
 use sorter::files;
 use sorter::handeye::{self, HandEye};
-use sorter::sim::scenario::Scenario;
 use sorter::sim::session::{self, Measure, SimReport};
 use sorter::vision::detect::Detector;
 use sorter::vision::localize::Localizer;
 use sorter::vision::storage;
 use std::path::{Path, PathBuf};
-
-/// The simulated cell's objects when no --scenario is given.
-const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
 /// What a run reports: the controller's account, and on the simulated cell the simulator's beside it; on the real
 /// cell the board's pose as measured first (`--handeye`) and what was done to the camera's automatic settings.
@@ -42,7 +38,8 @@ struct Hardware {
 /// Runs the cell: the simulated one without `--port`, the real one with it; each refuses the other's flags. Its
 /// report is printed as JSON or as a summary; with `--json`, a run that failed before it began prints a report of
 /// the failure. The exit status is the run's.
-pub fn run(config: &Config, a: RunArgs) -> Result<()> {
+pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
+    eprintln!("sorter: {}", source.describe());
     let json = a.json;
     let (report, result) = match start(config, a) {
         Ok((report, result)) => (Some(report), result),
@@ -128,14 +125,13 @@ fn simulated(
     options: &RunOptions,
     measure: Option<Measure>,
 ) -> Result<(SimReport, Result<()>)> {
-    let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
-    let scenario = Scenario::load(&path, config)?;
+    let (scenario, name) = super::open::scenario(config, scenario.as_deref())?;
     let faults = args::faults(config, faults)?;
     check_outputs(options, None)?;
     eprintln!(
         "sorter: running the simulated cell ({} objects from {}): simulated servos on a pseudo-terminal, rendered camera",
         scenario.objects.len(),
-        path.display()
+        name
     );
     let mut log = |line: &str| eprintln!("{line}");
     session::run(config, &scenario, faults, options, measure, &STOP, &mut log)

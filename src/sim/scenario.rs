@@ -182,6 +182,13 @@ impl ScenarioObject {
     }
 }
 
+/// The demo scenario, built into the binary (`scenarios/demo.toml`): the simulated cell's objects when no scenario
+/// is named, and what `sorter init` writes.
+pub const DEMO: &str = include_str!("../../scenarios/demo.toml");
+
+/// How the built-in demo scenario is named in messages.
+pub const DEMO_NAME: &str = "the built-in demo scenario";
+
 impl Scenario {
     /// Where the board truly is in the simulated cell: the config's pose, moved by `board_error` if any.
     pub fn robot_from_board(&self, config: &Config) -> Isometry3<f64> {
@@ -194,9 +201,19 @@ impl Scenario {
     /// [`Scenario::check_places`]). Errors name the file, the key and the reason; a file larger than
     /// [`crate::files::MAX_TEXT_BYTES`] is refused before it is read.
     pub fn load(path: &Path, config: &Config) -> Result<Scenario, ConfigError> {
-        let err = |key: String, reason: String| ConfigError { file: path.to_owned(), key, reason };
         let text = crate::files::read_text(path).map_err(|e| ConfigError::of_file(path, &e))?;
-        let scenario: Scenario = serde_path_to_error::deserialize(toml::Deserializer::new(&text)).map_err(|e| {
+        Scenario::parse(&text, path, config)
+    }
+
+    /// The demo scenario built into the binary ([`DEMO`]), checked against the config as [`Scenario::load`] does.
+    pub fn demo(config: &Config) -> Result<Scenario, ConfigError> {
+        Scenario::parse(DEMO, Path::new(DEMO_NAME), config)
+    }
+
+    /// Parses and checks scenario text as [`Scenario::load`] does; `path` only names it in errors.
+    pub fn parse(text: &str, path: &Path, config: &Config) -> Result<Scenario, ConfigError> {
+        let err = |key: String, reason: String| ConfigError { file: path.to_owned(), key, reason };
+        let scenario: Scenario = serde_path_to_error::deserialize(toml::Deserializer::new(text)).map_err(|e| {
             let key = e.path().to_string();
             err(if key == "." { String::new() } else { key }, e.into_inner().message().to_owned())
         })?;

@@ -22,7 +22,7 @@ pub fn config() -> Config {
 /// The `sorter` binary, to run in the crate's folder (where config/ and scenarios/ are).
 pub fn sorter_command() -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_sorter"));
-    command.current_dir(env!("CARGO_MANIFEST_DIR"));
+    command.current_dir(env!("CARGO_MANIFEST_DIR")).env_remove("SORTER_CONFIG");
     command
 }
 
