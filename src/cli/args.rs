@@ -326,6 +326,22 @@ pub struct BusSimArgs {
     /// (default 0).
     #[arg(long)]
     pub faults: Option<String>,
+    /// The servos' IDs instead of the config's: five, joints q1..q4 then the gripper (each 0..=252), e.g. `1,1,2,3,4`
+    /// for servos not yet set up (repeated IDs answer together, as on a real bus).
+    #[arg(long, value_delimiter = ',', num_args = 1, value_parser = clap::value_parser!(u8).range(0..=252))]
+    pub ids: Vec<u8>,
+    /// The servos' baud rate instead of the config's (an XM430 rate, e.g. the factory's 57600): a controller at
+    /// another rate hears nothing from them.
+    #[arg(long, value_parser = xm430_baud)]
+    pub baud: Option<u32>,
+}
+
+/// An XM430 baud rate.
+fn xm430_baud(text: &str) -> Result<u32, String> {
+    match text.parse::<u32>() {
+        Ok(rate) if BAUD_RATES.contains(&rate) => Ok(rate),
+        _ => Err(format!("`{text}` is not an XM430 baud rate (one of {BAUD_RATES:?})")),
+    }
 }
 
 /// `sorter bus bench`.

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use serde_json::json;
 use sorter::arm::{self, ArmError, ArmSpec};
 use sorter::config::Config;
-use sorter::dynamixel::control_table::BAUD_RATES;
+use sorter::dynamixel::control_table::{self as ct, BAUD_RATES};
 use sorter::dynamixel::{Client, ClientConfig, ScanReport};
 use std::path::Path;
 use std::sync::atomic::Ordering;
@@ -114,12 +114,28 @@ fn scan_summary(port: &str, baud: u32, r: &ScanReport) -> String {
 }
 
 /// Serves the simulated arm until Ctrl-C, then says what its safety monitor saw.
-fn serve(config: &Config, BusSimArgs { link, faults }: BusSimArgs) -> Result<()> {
+fn serve(config: &Config, BusSimArgs { link, faults, ids: new_ids, baud }: BusSimArgs) -> Result<()> {
     let faults = args::faults(config, faults.as_deref())?;
     if let Some(l) = &link {
         refuse_link_in_use(l)?;
     }
-    let handle = sorter::sim::arm_bus(config).with_faults(faults).spawn().context("starting the simulated bus")?;
+    let config_ids = ArmSpec::from_config(config).ids();
+    if !new_ids.is_empty() && new_ids.len() != config_ids.len() {
+        let n = new_ids.len();
+        return Err(BadArgument::new("--ids", format!("{n} ids: give five, joints q1..q4 then the gripper")).into());
+    }
+    let mut bus = sorter::sim::arm_bus(config).with_faults(faults);
+    // The rate first, while each servo still has its own configured ID.
+    for (i, old) in config_ids.iter().enumerate() {
+        let servo = bus.servo_mut(*old).context("the simulated arm has every configured servo")?;
+        if let Some(value) = baud.and_then(|b| BAUD_RATES.iter().position(|&r| r == b)) {
+            servo.put(&ct::BAUD_RATE, value as i64);
+        }
+        if let Some(new) = new_ids.get(i) {
+            servo.put(&ct::ID, i64::from(*new));
+        }
+    }
+    let handle = bus.spawn().context("starting the simulated bus")?;
     let path = match &link {
         Some(l) => {
             // Only a stale link is left there now (checked above); symlink() itself refuses anything made since.
@@ -132,9 +148,10 @@ fn serve(config: &Config, BusSimArgs { link, faults }: BusSimArgs) -> Result<()>
         }
         None => handle.path().to_owned(),
     };
-    let ids = ArmSpec::from_config(config).ids();
+    let ids = if new_ids.is_empty() { config_ids.to_vec() } else { new_ids };
+    let baud = baud.unwrap_or(config.servos.baud);
     println!("{path}");
-    eprintln!("simulated arm: XM430-W350 ids {ids:?} on {path}; Ctrl-C to stop");
+    eprintln!("simulated arm: XM430-W350 ids {ids:?} at {baud} baud on {path}; Ctrl-C to stop");
     while !STOP.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(50));
     }

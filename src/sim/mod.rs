@@ -60,7 +60,13 @@ pub fn arm_bus(config: &Config) -> SimBus {
     let gripper = config.servos.gripper_id;
     let mut servos: Vec<Xm430> = ids.iter().map(|&id| Xm430::new(id)).collect();
     servos.push(Xm430::new(gripper).with_position(ct::rad_to_counts(config.gripper.open_deg.to_radians())));
-    let mut bus = SimBus::new(servos, monitor).with_gripper(gripper);
+    // At the configured rate (validated to be an XM430 rate), as the arm's servos were set up.
+    if let Some(value) = ct::BAUD_RATES.iter().position(|&b| b == config.servos.baud) {
+        for s in &mut servos {
+            s.put(&ct::BAUD_RATE, value as i64);
+        }
+    }
+    let mut bus = SimBus::new(servos, monitor).with_gripper(gripper).with_baud_model();
     bus.add_check(Box::new(move |goals: &[(u8, i32)]| {
         let q = Joints(std::array::from_fn(|j| ct::counts_to_rad(goals[j].1)));
         let (part, low) = kin.lowest_point(&q);

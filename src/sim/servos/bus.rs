@@ -59,6 +59,11 @@ pub struct SimBus {
     goal_log: Vec<(u8, VecDeque<GoalSample>)>,
     gripper: Option<u8>,
     faults: Injector,
+    /// The rate the controller's end of the line is set to (None: not known, or the rates are not modelled: every
+    /// servo hears). A servo at another rate hears only garbage, which it ignores, as a real one does.
+    line_baud: Option<u32>,
+    /// Whether servos hear only a line at their own Baud Rate ([`SimBus::with_baud_model`]).
+    models_baud: bool,
 }
 
 impl Default for SimBus {
@@ -78,7 +83,28 @@ impl SimBus {
             goal_log: Vec::new(),
             gripper: None,
             faults: Injector::default(),
+            line_baud: None,
+            models_baud: false,
         }
+    }
+
+    /// Servos hear only a line at the rate of their Baud Rate register (set it to the rate the controller uses);
+    /// without this every servo hears whatever rate the line is set to.
+    pub fn with_baud_model(mut self) -> Self {
+        self.models_baud = true;
+        self
+    }
+
+    /// Sets the rate the controller's end of the line is at (the pseudo-terminal server reads it from the
+    /// terminal's settings, which a pseudo-terminal keeps but does not act on).
+    pub fn set_line_baud(&mut self, baud: Option<u32>) {
+        self.line_baud = baud;
+    }
+
+    /// Whether servo `i` hears the line: its Baud Rate register matches the line's rate (or that is not known).
+    fn hears(&self, i: usize) -> bool {
+        let own = u8::try_from(self.servos[i].get(&ct::BAUD_RATE)).ok().and_then(ct::baud_from_register);
+        !self.models_baud || self.line_baud.is_none_or(|line| own == Some(line))
     }
 
     /// Marks servo `id` as the gripper (see [`gripper`](Self::gripper)).
@@ -237,6 +263,7 @@ impl SimBus {
             }
             _ => position(&self.servos, packet.id).into_iter().collect(),
         };
+        let targets: Vec<usize> = targets.into_iter().filter(|&i| self.hears(i)).collect();
         let mut replies = Vec::new();
         let mut joint_goal_changed = false;
         for i in targets {

@@ -73,7 +73,14 @@ fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
         }
         inbound.clear();
         inbound.extend_from_slice(&buf[..n]);
-        let replies = lock(bus).receive(&mut decoder, &mut inbound);
+        // The rate the controller set on its end: the terminal's settings are shared by both ends.
+        let line_baud = if n > 0 { master.baud_rate().ok() } else { None };
+        let mut bus = lock(bus);
+        if line_baud.is_some() {
+            bus.set_line_baud(line_baud);
+        }
+        let replies = bus.receive(&mut decoder, &mut inbound);
+        drop(bus);
         // Replies due at once go out in one write, as they would follow each other on a real bus.
         let mut outbound = Vec::new();
         for r in replies {
