@@ -12,6 +12,7 @@ pub mod camera;
 pub mod cell;
 pub mod cell_folder;
 pub mod config;
+pub mod doctor;
 pub mod dynamixel;
 pub mod files;
 pub mod handeye;

@@ -85,6 +85,7 @@ fn run(args: Cli) -> Result<()> {
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
         Command::Handeye(a) => cli::handeye::run(&config, config_file, a),
+        Command::Doctor(a) => cli::doctor::run(&config, a),
         Command::Init(_) => unreachable!("handled before the config is loaded"),
     }
 }

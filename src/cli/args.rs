@@ -140,6 +140,27 @@ pub enum Command {
     /// A new cell folder ready to edit: config/sorter.toml (the commented default), calib/ (with a README of what
     /// goes there and how it is made) and scenarios/demo.toml. Never overwrites: exit 2 naming what is there.
     Init(InitArgs),
+    /// Checks the cell in order: the serial port (there, a terminal, may be opened, not held by another process), a
+    /// USB adapter's latency timer, the servos (IDs and baud against the config, every XM430 rate tried), the
+    /// calibration files and the camera. Each check: ok, warning or problem, with the fix and the command.
+    Doctor(DoctorArgs),
+}
+
+/// `sorter doctor`.
+#[derive(Args)]
+pub struct DoctorArgs {
+    /// The arm's serial port (e.g. /dev/ttyUSB0); without it the port and servo checks are left out.
+    #[arg(long)]
+    pub port: Option<String>,
+    /// The camera: a V4L2 index or path, or a folder of images (default: the config's camera.source).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Leave the camera out (no camera plugged in yet).
+    #[arg(long)]
+    pub no_camera: bool,
+    /// Print the checks as one JSON document: checks [{section, status, what, fix}], problems, warnings.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `sorter init`.

@@ -6,6 +6,7 @@ pub mod bus;
 pub mod calibrate;
 pub mod colors;
 pub mod detect;
+pub mod doctor;
 pub mod dry_run;
 pub mod handeye;
 pub mod init;
