@@ -211,11 +211,29 @@ pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
         if !elsewhere.is_empty() {
             what += &format!("; found instead: ids {}", elsewhere.join("; ids "));
         }
+        let mut steps: Vec<String> = found
+            .iter()
+            .filter(|f| f.baud != configured)
+            .flat_map(|f| f.servos.iter().map(move |s| (f.baud, s.0)))
+            .map(|(baud, id)| format!("`sorter bus set-baud --port {port} --baud {baud} --id {id} {configured}`"))
+            .collect();
+        let strangers: Vec<u8> =
+            found.iter().flat_map(|f| f.servos.iter().map(|s| s.0)).filter(|id| !want.contains(id)).collect();
+        let nowhere: Vec<u8> =
+            want.iter().copied().filter(|id| !found.iter().any(|f| f.servos.iter().any(|s| s.0 == *id))).collect();
+        if !strangers.is_empty() {
+            steps.push(format!(
+                "then give ids {strangers:?} the missing ids {nowhere:?}, one servo connected at a time: \
+                 `sorter bus set-id --port {port} --id OLD NEW`"
+            ));
+        }
         checks.push(Check::problem(
             what,
-            "set the servos to the config's IDs and baud one at a time with ROBOTIS' Dynamixel Wizard (Baud Rate is \
-             register 8, ID register 7, both written with torque off), or change [servos] in the config to what was \
-             found; then `sorter doctor` again",
+            format!(
+                "set the servos to the config's rate and IDs ({}), or change [servos] in the config to what was \
+                 found; then `sorter doctor` again",
+                steps.join("; ")
+            ),
         ));
     }
     (checks, found)

@@ -89,6 +89,40 @@ fn a_configured_arm_passes_and_one_at_the_factory_rate_and_other_ids_is_found_an
 }
 
 #[test]
+fn set_id_and_set_baud_fix_what_doctor_found() {
+    let dir = temp_dir("doctor-fix");
+    let link = dir.join("arm");
+    let port = link.to_str().unwrap();
+    let sim = start_sim(&link, &["--ids", "1,12,13,14,15", "--baud", "57600"]);
+    let run = |args: &[&str]| {
+        let mut all = vec!["bus"];
+        all.extend(args);
+        all.extend(["--port", port]);
+        sorter(&all)
+    };
+    // Five servos answer: without --id nothing is changed, and an ID another servo has is refused.
+    let out = run(&["set-id", "--baud", "57600", "11"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("5 servos answer"));
+    let out = run(&["set-id", "--baud", "57600", "--id", "1", "12"]);
+    assert_eq!(out.status.code(), Some(2));
+    let out = run(&["set-id", "--baud", "57600", "--id", "1", "11"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for id in ["11", "12", "13", "14", "15"] {
+        let out = run(&["set-baud", "--baud", "57600", "--id", id, "1000000"]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8_lossy(&out.stdout).contains("now at 1000000 baud"));
+    }
+    let (code, checks) = doctor(&["--port", port]);
+    stop_sim(sim);
+    assert_eq!(code, Some(1), "the calibration files are still missing");
+    let servos = section(&checks, "servos");
+    assert!(servos.iter().all(|c| c.1 == "ok"), "{servos:?}");
+    assert!(servos.last().unwrap().2.contains("every configured servo [11, 12, 13, 14, 15]"), "{servos:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn a_missing_port_a_file_and_a_port_held_by_another_process_are_problems() {
     let dir = temp_dir("doctor-port");
     let (code, checks) = doctor(&["--port", "/dev/no-such-port"]);

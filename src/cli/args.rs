@@ -292,6 +292,46 @@ pub enum Bus {
     Sim(BusSimArgs),
     /// Control-cycle timing: sync write of goals (the present positions: nothing moves) + sync read of positions.
     Bench(BenchArgs),
+    /// Give one servo a new ID (torque off, EEPROM write, read back at the new ID); refused on a bus with more than
+    /// one servo unless --id names it.
+    SetId(SetIdArgs),
+    /// Give one servo a new baud rate (torque off, EEPROM write, read back at the new rate); refused on a bus with
+    /// more than one servo unless --id names it.
+    SetBaud(SetBaudArgs),
+}
+
+/// Which servo `bus set-id` and `bus set-baud` change, and where it is.
+#[derive(Args)]
+pub struct ServoAt {
+    /// Serial port of the bus (e.g. /dev/ttyUSB0).
+    #[arg(long)]
+    pub port: String,
+    /// The rate the servo is at now (default: the config's servos.baud; new servos ship at 57600).
+    #[arg(long, value_parser = xm430_baud)]
+    pub baud: Option<u32>,
+    /// The servo to change (needed when more than one answers).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=252))]
+    pub id: Option<u8>,
+}
+
+/// `sorter bus set-id`.
+#[derive(Args)]
+pub struct SetIdArgs {
+    #[command(flatten)]
+    pub at: ServoAt,
+    /// The new ID (0..=252).
+    #[arg(value_parser = clap::value_parser!(u8).range(0..=252))]
+    pub new_id: u8,
+}
+
+/// `sorter bus set-baud`.
+#[derive(Args)]
+pub struct SetBaudArgs {
+    #[command(flatten)]
+    pub at: ServoAt,
+    /// The new rate (an XM430 rate).
+    #[arg(value_parser = xm430_baud)]
+    pub new_baud: u32,
 }
 
 /// `sorter bus scan`.

@@ -1,6 +1,6 @@
 //! `sorter bus`: scan a bus for servos, serve a simulated arm on a pseudo-terminal, time the control cycle.
 
-use super::args::{self, BenchArgs, Bus, BusSimArgs, ScanArgs, ScanBaud};
+use super::args::{self, BenchArgs, Bus, BusSimArgs, ScanArgs, ScanBaud, ServoAt, SetBaudArgs, SetIdArgs};
 use super::open::connect;
 use super::output::print_json;
 use super::{BadArgument, STOP};
@@ -9,7 +9,7 @@ use serde_json::json;
 use sorter::arm::{self, ArmError, ArmSpec};
 use sorter::config::Config;
 use sorter::dynamixel::control_table::{self as ct, BAUD_RATES};
-use sorter::dynamixel::{Client, ClientConfig, ScanReport};
+use sorter::dynamixel::{setup, Client, ClientConfig, ScanReport};
 use std::path::Path;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -20,7 +20,47 @@ pub fn run(config: &Config, command: Bus) -> Result<()> {
         Bus::Scan(a) => scan(config, a),
         Bus::Sim(a) => serve(config, a),
         Bus::Bench(a) => bench(config, a),
+        Bus::SetId(a) => set_id(config, a),
+        Bus::SetBaud(a) => set_baud(config, a),
     }
+}
+
+/// A client on `port` at `baud`, with the config's reply margin.
+fn client_at(config: &Config, port: &str, baud: u32) -> Result<Client<serialport::TTYPort>> {
+    let margin = Duration::from_secs_f64(config.servos.reply_margin_ms / 1e3);
+    Ok(Client::new(arm::open_port(port, baud)?, ClientConfig { baud, margin, ..ClientConfig::default() }))
+}
+
+/// The servo `at` names, on a client at its rate, and the IDs a scan found there.
+fn servo_at(config: &Config, at: &ServoAt) -> Result<(Client<serialport::TTYPort>, u8, Vec<u8>, u32)> {
+    let baud = at.baud.unwrap_or(config.servos.baud);
+    let mut client = client_at(config, &at.port, baud)?;
+    let report = client.scan().with_context(|| format!("scanning {} at {baud} baud", at.port))?;
+    let found: Vec<u8> = report.servos.iter().map(|s| s.id).collect();
+    let id = setup::which(&found, at.id)
+        .map_err(|e| BadArgument::new("--id", format!("{e} (on {} at {baud} baud)", at.port)))?;
+    Ok((client, id, found, baud))
+}
+
+fn set_id(config: &Config, SetIdArgs { at, new_id }: SetIdArgs) -> Result<()> {
+    let (mut client, id, found, baud) = servo_at(config, &at)?;
+    match setup::set_id(&mut client, &found, id, new_id) {
+        Err(e @ setup::SetupError::Taken(_)) => Err(BadArgument::new("NEW_ID", e.to_string()).into()),
+        r => r.with_context(|| format!("setting servo {id}'s ID to {new_id}")),
+    }?;
+    println!("servo {id} is now id {new_id} (at {baud} baud on {}; read back)", at.port);
+    Ok(())
+}
+
+fn set_baud(config: &Config, SetBaudArgs { at, new_baud }: SetBaudArgs) -> Result<()> {
+    let (mut client, id, _, baud) = servo_at(config, &at)?;
+    let value = setup::baud_value(new_baud)?;
+    setup::write_baud(&mut client, id, value).with_context(|| format!("setting servo {id}'s baud to {new_baud}"))?;
+    drop(client);
+    let mut client = client_at(config, &at.port, new_baud)?;
+    setup::verify_baud(&mut client, id, value).with_context(|| format!("setting servo {id}'s baud to {new_baud}"))?;
+    println!("servo {id} is now at {new_baud} baud (was {baud}, on {}; read back)", at.port);
+    Ok(())
 }
 
 fn scan(config: &Config, ScanArgs { port, baud, json }: ScanArgs) -> Result<()> {

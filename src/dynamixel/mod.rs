@@ -5,6 +5,7 @@ pub mod client;
 pub mod control_table;
 pub mod device;
 pub mod packet;
+pub mod setup;
 pub mod transport;
 
 pub use client::{Client, ClientConfig, ClientStats, Error, PingInfo, ScanReport};
