@@ -811,6 +811,17 @@ pub fn cycle_wire_us(servos: usize, baud: u32) -> f64 {
 
 /// On Linux, for an FTDI port (`/dev/ttyUSB*`), a warning with the fix when its latency timer is above 1 ms.
 pub fn latency_warning(port: &str) -> Option<String> {
+    let (file, ms) = latency_timer(port)?;
+    (ms > 1).then(|| {
+        format!(
+            "warning: {port}'s FTDI latency timer is {ms} ms, so every reply waits up to {ms} ms; set it to 1: \
+             `echo 1 | sudo tee {file}`, or for good with the udev rule in README (Real hardware)"
+        )
+    })
+}
+
+/// A USB serial adapter's (ttyUSB*) latency timer: its sysfs file and its value in ms; None on other ports.
+pub fn latency_timer(port: &str) -> Option<(String, u32)> {
     let real = std::fs::canonicalize(port).ok()?;
     let name = real.file_name()?.to_str()?.to_owned();
     if !name.starts_with("ttyUSB") {
@@ -818,12 +829,7 @@ pub fn latency_warning(port: &str) -> Option<String> {
     }
     let file = format!("/sys/bus/usb-serial/devices/{name}/latency_timer");
     let ms: u32 = std::fs::read_to_string(&file).ok()?.trim().parse().ok()?;
-    (ms > 1).then(|| {
-        format!(
-            "warning: {port}'s FTDI latency timer is {ms} ms, so every reply waits up to {ms} ms; set it to 1: \
-             `echo 1 | sudo tee {file}`, or for good with the udev rule in README (Real hardware)"
-        )
-    })
+    Some((file, ms))
 }
 
 /// A serial port that cannot be opened: its path and the reason.

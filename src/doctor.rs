@@ -113,17 +113,11 @@ fn holders(port: &Path) -> Vec<String> {
 
 /// On an FTDI USB adapter (ttyUSB*), its latency timer: above 1 ms every reply waits for it. None on other ports.
 pub fn latency(port: &str) -> Option<Check> {
-    let real = std::fs::canonicalize(port).ok()?;
-    let name = real.file_name()?.to_str()?.to_owned();
-    if !name.starts_with("ttyUSB") {
-        return None;
-    }
-    let file = format!("/sys/bus/usb-serial/devices/{name}/latency_timer");
-    let ms: u32 = std::fs::read_to_string(&file).ok()?.trim().parse().ok()?;
+    let (file, ms) = crate::arm::latency_timer(port)?;
     Some(match ms {
-        0 | 1 => Check::ok(format!("{name}: latency timer {ms} ms")),
+        0 | 1 => Check::ok(format!("{port}: latency timer {ms} ms")),
         _ => Check::warning(
-            format!("{name}: latency timer {ms} ms, so every reply waits up to {ms} ms"),
+            format!("{port}: latency timer {ms} ms, so every reply waits up to {ms} ms"),
             format!(
                 "set it to 1 now: `echo 1 | sudo tee {file}`; and for good, a udev rule: `echo 'ACTION==\"add\", \
                  SUBSYSTEM==\"usb-serial\", DRIVER==\"ftdi_sio\", ATTR{{latency_timer}}=\"1\"' | sudo tee \
