@@ -4,14 +4,13 @@
 mod cli;
 
 use anyhow::{Context, Result};
-use clap::parser::ValueSource;
-use clap::{CommandFactory, FromArgMatches};
+use clap::Parser;
 use cli::args::{Cli, Command};
 use cli::BadArgument;
 use sorter::arm::{ArmError, PortError};
 use sorter::camera::CameraError;
 use sorter::cell::startup::RegistrationRefused;
-use sorter::config::{Config, ConfigError};
+use sorter::config::{ConfigError, ConfigSource, ENV_VAR};
 use sorter::files::FileError;
 use sorter::handeye;
 use sorter::kinematics::IkError;
@@ -28,13 +27,8 @@ fn main() -> ExitCode {
     // First, so that Ctrl-C at any moment from here on is seen by the command (which stops cleanly), never the
     // default that kills the process halfway through writing a file.
     let handler = ctrlc::set_handler(|| cli::STOP.store(true, Ordering::Relaxed));
-    let matches = Cli::command().get_matches();
-    let config_given = matches.value_source("config") == Some(ValueSource::CommandLine);
-    let args = match Cli::from_arg_matches(&matches) {
-        Ok(args) => args,
-        Err(e) => e.exit(),
-    };
-    match handler.context("installing the Ctrl-C handler").and_then(|()| run(args, config_given)) {
+    let args = Cli::parse();
+    match handler.context("installing the Ctrl-C handler").and_then(|()| run(args)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -71,25 +65,33 @@ fn vision_bad_input(e: &VisionError) -> bool {
     !matches!(e, VisionError::OpenCv(_) | VisionError::Interrupted)
 }
 
-/// Runs the command; `config_given` says whether `--config` was on the command line (a replayed recording's own
-/// config is used otherwise).
-fn run(args: Cli, config_given: bool) -> Result<()> {
-    let config_path = match &args.command {
-        Command::DryRun(a) => cli::dry_run::config_of(&a.images, config_given.then_some(&args.config), &args.config),
-        _ => args.config.clone(),
+/// Runs the command with the config it names (a replayed recording's own config for `dry-run` without `--config`).
+fn run(args: Cli) -> Result<()> {
+    if let Command::Init(a) = &args.command {
+        return cli::init::run(a);
+    }
+    let cwd = std::env::current_dir().context("reading the working directory")?;
+    let recorded = match (&args.command, &args.config) {
+        (Command::DryRun(a), None) => cli::dry_run::recorded_config(&a.images),
+        _ => None,
     };
-    let config = Config::load(&config_path)?;
+    let flag = args.config.as_deref().or(recorded.as_deref());
+    let source = ConfigSource::find(flag, std::env::var_os(ENV_VAR).as_deref(), &cwd);
+    let config = source.load()?;
+    let config_file = source.file();
     match args.command {
         Command::Kin(c) => cli::kin::run(&config, c),
         Command::Bus(c) => cli::bus::run(&config, c),
         Command::Calibrate(a) => cli::calibrate::run(&config, a),
         Command::Register(a) => cli::register::run(&config, a),
-        Command::Run(a) => cli::run::run(&config, &args.config, a),
+        Command::Run(a) => cli::run::run(&config, &source, a),
         Command::Detect(a) => cli::detect::run(&config, a),
         Command::DryRun(a) => cli::dry_run::run(&config, a),
-        Command::Colors(c) => cli::colors::run(&config, &args.config, c),
+        Command::Colors(c) => cli::colors::run(&config, config_file, c),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
-        Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),
+        Command::Handeye(a) => cli::handeye::run(&config, config_file, a),
+        Command::Doctor(a) => cli::doctor::run(&config, a),
+        Command::Init(_) => unreachable!("handled before the config is loaded"),
     }
 }

@@ -396,8 +396,17 @@ pub fn discard(dir: &Path) {
 }
 
 /// Copies what the run used into the recording: the config file, the calibration and the registration.
-pub fn save_inputs(dir: &Path, config: &Path, calibration: &Path, extrinsics: &Path) -> Result<()> {
-    for (from, name) in [(config, CONFIG_FILE), (calibration, CALIBRATION_FILE), (extrinsics, EXTRINSICS_FILE)] {
+pub fn save_inputs(dir: &Path, config: Option<&Path>, calibration: &Path, extrinsics: &Path) -> Result<()> {
+    let config_to = dir.join(CONFIG_FILE);
+    match config {
+        Some(from) => std::fs::copy(from, &config_to)
+            .map(drop)
+            .with_context(|| format!("copying {} into {}", from.display(), config_to.display()))?,
+        // The built-in default: its text.
+        None => std::fs::write(&config_to, crate::config::BUILT_IN)
+            .with_context(|| format!("writing {}", config_to.display()))?,
+    }
+    for (from, name) in [(calibration, CALIBRATION_FILE), (extrinsics, EXTRINSICS_FILE)] {
         let to = dir.join(name);
         std::fs::copy(from, &to).with_context(|| format!("copying {} into {}", from.display(), to.display()))?;
     }

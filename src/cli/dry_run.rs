@@ -107,11 +107,7 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
     Ok(())
 }
 
-/// The config a dry run of `images` goes by: a recording's own, unless `--config` names one (`given`).
-pub fn config_of(images: &Path, given: Option<&Path>, default: &Path) -> PathBuf {
-    match (given, Replay::find(images).and_then(|r| r.config)) {
-        (Some(path), _) => path.to_path_buf(),
-        (None, Some(recorded)) => recorded,
-        (None, None) => default.to_path_buf(),
-    }
+/// The config a recording in `images` was made with, if `images` is one and it kept its config.
+pub fn recorded_config(images: &Path) -> Option<PathBuf> {
+    Replay::find(images).and_then(|r| r.config)
 }

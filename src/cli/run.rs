@@ -13,19 +13,15 @@ use sorter::cell::record::{self, Recorder};
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::cell::startup::Registration;
-use sorter::config::Config;
+use sorter::config::{Config, ConfigSource};
 use sorter::files;
 use sorter::handeye::{self, HandEye};
-use sorter::sim::scenario::Scenario;
 use sorter::sim::session::{self, Measure, SimReport};
 use sorter::vision::detect::Detector;
 use sorter::vision::localize::Localizer;
 use sorter::vision::storage;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-
-/// The simulated cell's objects when no --scenario is given.
-const DEFAULT_SCENARIO: &str = "scenarios/demo.toml";
 
 /// What a run reports: the controller's account, and on the simulated cell the simulator's beside it; on the real
 /// cell the board's pose as measured first (`--handeye`) and what was done to the camera's automatic settings.
@@ -46,7 +42,8 @@ struct Hardware {
 /// report is printed as JSON or as a summary; with `--json`, a run that failed before it began prints a report of
 /// the failure. The exit status is the run's.
 /// With `--record`, the recording's files are written once the run has ended: the inputs it used, the report.
-pub fn run(config: &Config, config_path: &Path, a: RunArgs) -> Result<()> {
+pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
+    eprintln!("sorter: {}", source.describe());
     let json = a.json;
     let record = a.record.clone();
     let (report, result, recorder) = match start(config, a) {
@@ -84,7 +81,7 @@ pub fn run(config: &Config, config_path: &Path, a: RunArgs) -> Result<()> {
         if let Some(e) = &stats.error {
             eprintln!("warning: the recording stopped early: {e}");
         }
-        record::save_inputs(dir, config_path, &calibration, &extrinsics)?;
+        record::save_inputs(dir, source.file(), &calibration, &extrinsics)?;
         record::save_report(dir, doc.clone().unwrap_or_default(), &stats)?;
     }
     match (doc, &report, &result) {
@@ -177,14 +174,13 @@ fn simulated(
     record: Option<&Path>,
     measure: Option<Measure>,
 ) -> Result<(SimReport, Result<()>, Option<Arc<Recorder>>)> {
-    let path = scenario.unwrap_or_else(|| PathBuf::from(DEFAULT_SCENARIO));
-    let scenario = Scenario::load(&path, config)?;
+    let (scenario, name) = super::open::scenario(config, scenario.as_deref())?;
     let faults = args::faults(config, faults)?;
     check_outputs(options, record, None)?;
     eprintln!(
         "sorter: running the simulated cell ({} objects from {}): simulated servos on a pseudo-terminal, rendered camera",
         scenario.objects.len(),
-        path.display()
+        name
     );
     let mut log = |line: &str| eprintln!("{line}");
     let (options, recorder) = recording(options, record)?;
