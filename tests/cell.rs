@@ -79,7 +79,10 @@ fn check(report: &Value, stderr: &str, not_binned: &[usize]) {
 #[test]
 fn the_default_scenario_is_sorted() {
     let (report, stderr) = run(&[]);
-    assert!(stderr.starts_with("sorter: running the simulated cell"), "{stderr}");
+    // The first line names the config (the repository's own, found in the working directory), the next the cell.
+    let mut lines = stderr.lines();
+    assert_eq!(lines.next(), Some("sorter: config config/sorter.toml (in the working directory)"), "{stderr}");
+    assert!(lines.next().is_some_and(|l| l.starts_with("sorter: running the simulated cell")), "{stderr}");
     check(&report, &stderr, &[]);
     assert_eq!(objects(&report["world"], "objects").len(), 8);
     // Passes go colour by colour, and the cell stops after the configured empty photos.

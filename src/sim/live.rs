@@ -137,7 +137,10 @@ impl SimCell {
     /// BGR Mat, with fresh sensor noise each time.
     pub fn photograph(&self) -> anyhow::Result<opencv::core::Mat> {
         let (objects, arm) = {
-            let world = self.shared.world_now();
+            // The world as of its last step (every 2 ms, by the stepper at the servos' priority). Stepping it here
+            // would hold the servos' lock from the controller's camera thread, which a busy machine can preempt
+            // right there, silencing the servos for as long.
+            let world = self.shared.world.lock().unwrap_or_else(|p| p.into_inner());
             (world.visible(), world.arm())
         };
         let renderer = &self.renderer;
