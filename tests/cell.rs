@@ -8,12 +8,24 @@ use std::path::PathBuf;
 use std::sync::RwLock;
 
 /// The runs are real-time control loops that leave most of a core idle (about 0.45 core each): they run side by
-/// side as the test harness schedules them (one per core), except the one that loads every core, which runs alone
-/// so that it measures what it says.
+/// side as the test harness schedules them (one per core), except those whose figures depend on the machine (the
+/// one that loads every core, and following a moving ball from photos), which run alone so that they measure what
+/// they say.
 static CORES: RwLock<()> = RwLock::new(());
 
+/// How a run shares the machine.
+#[derive(Clone, Copy, PartialEq)]
+enum Load {
+    /// Beside another run.
+    Shared,
+    /// Alone.
+    Alone,
+    /// Alone, with a busy loop on every core.
+    Busy,
+}
+
 fn run(args: &[&str]) -> (Value, String) {
-    run_loaded(args, false)
+    run_loaded(args, Load::Shared)
 }
 
 /// A busy loop on every core (as many as the machine has), running until dropped.
@@ -37,11 +49,11 @@ impl Drop for Busy {
     }
 }
 
-/// `sorter run --json` with `args`, with every core kept busy meanwhile when `busy`.
-fn run_loaded(args: &[&str], busy: bool) -> (Value, String) {
-    let _alone = busy.then(|| CORES.write().unwrap_or_else(|p| p.into_inner()));
-    let _shared = (!busy).then(|| CORES.read().unwrap_or_else(|p| p.into_inner()));
-    let _busy = busy.then(Busy::start);
+/// `sorter run --json` with `args`, sharing the machine as `load` says.
+fn run_loaded(args: &[&str], load: Load) -> (Value, String) {
+    let _alone = (load != Load::Shared).then(|| CORES.write().unwrap_or_else(|p| p.into_inner()));
+    let _shared = (load == Load::Shared).then(|| CORES.read().unwrap_or_else(|p| p.into_inner()));
+    let _busy = (load == Load::Busy).then(Busy::start);
     let out = common::sorter_command().args(["run", "--json"]).args(args).output().expect("run sorter");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{args:?}: {stderr}");
@@ -152,14 +164,14 @@ fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
 /// again, and it still sorts everything with no violation.
 #[test]
 fn realtime_the_default_scenario_is_sorted_while_every_core_is_busy() {
-    let (report, stderr) = run_loaded(&[], true);
+    let (report, stderr) = run_loaded(&[], Load::Busy);
     check(&report, &stderr, &[]);
     assert_eq!(objects(&report["world"], "objects").len(), 8);
 }
 
 #[test]
 fn a_pushed_ball_is_followed_closely_then_sorted() {
-    let (report, stderr) = run(&["--scenario", "scenarios/pushed.toml"]);
+    let (report, stderr) = run_loaded(&["--scenario", "scenarios/pushed.toml"], Load::Alone);
     check(&report, &stderr, &[]);
     // The simulator's own account of the hand against the ball while the cell followed it (35 mm/s).
     let t = &report["tracking"];

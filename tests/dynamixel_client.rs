@@ -288,21 +288,28 @@ fn a_scan_through_a_corrupting_line_finds_every_servo_over_many_seeds() {
     assert!((0.2..0.45).contains(&(f64::from(bad) / f64::from(replies))), "{bad} of {replies}");
 }
 
-/// Through 1% dropped and 1% corrupted bytes each way, a five-servo sync read (a control cycle's read) always
-/// succeeds within the patience the arm gives it (its Bus Watchdog window), however many attempts that takes.
-#[test]
-fn sync_reads_through_a_dropping_and_corrupting_line_succeed_within_the_patience() {
-    let bus = SimBus::default().with_faults("drop=0.01,corrupt=0.01,seed=11".parse().unwrap());
+/// The arm on an in-memory line with `faults`, as a control loop talks to it: no return delay, and the patience of
+/// the arm's Bus Watchdog window (100 ms).
+fn patient(faults: &str) -> (MemoryBus, Client<MemoryLink>) {
+    let bus = SimBus::default().with_faults(faults.parse().unwrap());
     let config = ClientConfig {
         return_delay: Duration::ZERO,
         patience: Duration::from_millis(100),
         read_retries: 2,
         ..ClientConfig::default()
     };
-    let (sim, mut c) = start(bus, config);
+    let (sim, c) = start(bus, config);
     for id in ARM {
         sim.lock().servo_mut(id).unwrap().put(&ct::RETURN_DELAY_TIME, 0);
     }
+    (sim, c)
+}
+
+/// Through 1% dropped and 1% corrupted bytes each way, a five-servo sync read (a control cycle's read) always
+/// succeeds within the patience the arm gives it (its Bus Watchdog window), however many attempts that takes.
+#[test]
+fn sync_reads_through_a_dropping_and_corrupting_line_succeed_within_the_patience() {
+    let (sim, mut c) = patient("drop=0.01,corrupt=0.01,seed=11");
     for i in 0..1000 {
         let read = c.sync_read(126, 10, &ARM);
         assert_eq!(read.unwrap_or_else(|e| panic!("read {i}: {e}")).len(), 5);
@@ -352,20 +359,12 @@ fn pty_realtime_sync_reads_through_a_dropping_and_corrupting_line_succeed_within
 /// when some of the requests asking all of them are themselves lost on the line.
 #[test]
 fn the_servos_keep_hearing_while_one_is_asked_again() {
-    let bus = SimBus::default().with_faults("silent=15,drop=0.03,seed=2".parse().unwrap());
-    let config = ClientConfig {
-        return_delay: Duration::ZERO,
-        patience: Duration::from_millis(100),
-        read_retries: 2,
-        ..ClientConfig::default()
-    };
-    let (sim, mut c) = start(bus, config);
+    let (sim, mut c) = patient("silent=15,drop=0.03,seed=2");
     let watched = [11, 12, 13, 14];
     {
         let mut s = sim.lock();
         for id in ARM {
             let servo = s.servo_mut(id).unwrap();
-            servo.put(&ct::RETURN_DELAY_TIME, 0);
             servo.put(&ct::TORQUE_ENABLE, 1);
             if watched.contains(&id) {
                 servo.put(&ct::BUS_WATCHDOG, 5); // 100 ms
