@@ -150,7 +150,7 @@ fn bus_faults_are_ridden_out() {
 /// A noisy bus, half a percent of the bytes dropped and half a percent corrupted each way (about a third of the
 /// replies spoilt): the default scenario is still sorted completely, with no violation, the faults really injected.
 /// (At the --help example's 1% each way, about half the replies are spoilt and a status is occasionally lost for
-/// the whole Bus Watchdog window, which stops the arm as it must; 6 of 6 runs sorted all the same when measured.)
+/// the whole Bus Watchdog window, which stops the arm as it must; 10 of 10 runs sorted all the same when measured.)
 #[test]
 fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
     let (report, stderr) = run(&["--faults", "drop=0.005,corrupt=0.005,seed=3"]);
