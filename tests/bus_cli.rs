@@ -11,19 +11,9 @@ use std::time::Duration;
 
 const SDK: &str = "dynamixel-sdk==4.1.0";
 
-/// A Python with the SDK: target/sdk-venv, made on first use.
+/// A Python with the package: target/sdk-venv, made on first use.
 fn sdk_python() -> PathBuf {
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/sdk-venv");
-    let python = venv.join("bin/python");
-    let has_sdk = |p: &Path| Command::new(p).args(["-c", "import dynamixel_sdk"]).status().is_ok_and(|s| s.success());
-    if !has_sdk(&python) {
-        let ok = Command::new("python3").arg("-m").arg("venv").arg(&venv).status().expect("python3 -m venv");
-        assert!(ok.success(), "creating {}", venv.display());
-        let ok = Command::new(&python).args(["-m", "pip", "install", "-q", SDK]).status().expect("pip");
-        assert!(ok.success(), "pip install {SDK}");
-    }
-    assert!(has_sdk(&python), "{} cannot import dynamixel_sdk", python.display());
-    python
+    common::python_with("sdk-venv", SDK, "dynamixel_sdk")
 }
 
 /// `sorter bus sim --link PATH [extra]`, waited for until the link exists.

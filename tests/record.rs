@@ -11,19 +11,9 @@ use std::process::Command;
 
 const MCAP: &str = "mcap==1.6.0";
 
-/// A Python with the `mcap` package: target/mcap-venv, made on first use.
+/// A Python with the package: target/mcap-venv, made on first use.
 fn mcap_python() -> PathBuf {
-    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/mcap-venv");
-    let python = venv.join("bin/python");
-    let has = |p: &Path| Command::new(p).args(["-c", "import mcap.reader"]).status().is_ok_and(|s| s.success());
-    if !has(&python) {
-        let ok = Command::new("python3").arg("-m").arg("venv").arg(&venv).status().expect("python3 -m venv");
-        assert!(ok.success(), "creating {}", venv.display());
-        let ok = Command::new(&python).args(["-m", "pip", "install", "-q", MCAP]).status().expect("pip");
-        assert!(ok.success(), "pip install {MCAP}");
-    }
-    assert!(has(&python), "{} cannot import mcap", python.display());
-    python
+    common::python_with("mcap-venv", MCAP, "mcap.reader")
 }
 
 /// Two balls of two colours: a short run (a few seconds once the simulated camera's calibration is cached).

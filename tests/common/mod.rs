@@ -105,3 +105,19 @@ impl SimWorld {
         world
     }
 }
+
+/// A Python with `package` (a pinned PyPI requirement) importable as `module`: the venv target/`venv`, made on first
+/// use.
+pub fn python_with(venv: &str, package: &str, module: &str) -> PathBuf {
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target").join(venv);
+    let python = venv.join("bin/python");
+    let has = |p: &Path| Command::new(p).args(["-c", &format!("import {module}")]).status().is_ok_and(|s| s.success());
+    if !has(&python) {
+        let ok = Command::new("python3").arg("-m").arg("venv").arg(&venv).status().expect("python3 -m venv");
+        assert!(ok.success(), "creating {}", venv.display());
+        let ok = Command::new(&python).args(["-m", "pip", "install", "-q", package]).status().expect("pip");
+        assert!(ok.success(), "pip install {package}");
+    }
+    assert!(has(&python), "{} cannot import {module}", python.display());
+    python
+}
