@@ -3,13 +3,16 @@
 //! (IDs and baud against the config), the calibration files and the camera. Each check says ok, warning or
 //! problem, what it found, and the fix in words with the command to run.
 
-use crate::config::{CameraConfig, ServoConfig};
+use crate::camera::FrameSource;
+use crate::cell::startup::{check_registration, Registration, RegistrationRefused};
+use crate::config::{CameraConfig, Config, ServoConfig};
 use crate::dynamixel::control_table::BAUD_RATES;
 use crate::dynamixel::{Client, ClientConfig, PingInfo};
+use crate::vision::storage;
 use serde::Serialize;
 use std::os::unix::fs::FileTypeExt;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// How a check came out.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -138,8 +141,9 @@ pub struct Found {
 }
 
 /// Scans at the configured rate and, unless every configured servo answered there, at every XM430 rate
-/// (Protocol 2.0); the checks: what answered where, and what differs from the config.
-pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
+/// (Protocol 2.0), then pings the servos still missing (and ID 1) in Protocol 1.0 at every rate; the checks: what
+/// answered where, and what differs from the config.
+pub fn servos(port: &str, servos: &ServoConfig, progress: &dyn Fn(&str)) -> (Vec<Check>, Vec<Found>) {
     let want: Vec<u8> = servos.joint_ids.iter().copied().chain([servos.gripper_id]).collect();
     let margin = Duration::from_secs_f64(servos.reply_margin_ms / 1e3);
     let scan = |baud: u32| -> Result<Vec<PingInfo>, String> {
@@ -157,7 +161,8 @@ pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
         rates.push(FACTORY_BAUD);
     }
     rates.extend(BAUD_RATES.iter().rev().copied().filter(|&b| b != configured && b != FACTORY_BAUD));
-    for baud in rates {
+    for &baud in &rates {
+        progress(&format!("scanning {port} at {baud} baud (Protocol 2.0)"));
         match scan(baud) {
             Ok(s) if !s.is_empty() => {
                 found.push(Found { baud, servos: s.iter().map(|p| (p.id, p.model, p.firmware)).collect() })
@@ -173,6 +178,19 @@ pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
             break;
         }
     }
+    let nowhere: Vec<u8> =
+        want.iter().copied().filter(|id| !found.iter().any(|f| f.servos.iter().any(|s| s.0 == *id))).collect();
+    let mut in_protocol1 = Vec::new();
+    if !nowhere.is_empty() {
+        progress(&format!("pinging {port} in Protocol 1.0 at every rate"));
+        match protocol1(port, &rates, &nowhere, margin) {
+            Ok(old) => in_protocol1 = old,
+            Err(e) => {
+                checks.push(Check::problem(format!("pinging {port} in Protocol 1.0: {e}"), "check the port above"));
+                return (checks, found);
+            }
+        }
+    }
     for f in &found {
         let list: Vec<String> =
             f.servos.iter().map(|(id, model, fw)| format!("id {id} (model {model}, firmware {fw})")).collect();
@@ -181,12 +199,18 @@ pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
     let at_config = found.iter().find(|f| f.baud == configured);
     let missing: Vec<u8> =
         want.iter().copied().filter(|id| !at_config.is_some_and(|f| f.servos.iter().any(|s| s.0 == *id))).collect();
+    if !in_protocol1.is_empty() {
+        checks.push(protocol1_check(port, &in_protocol1));
+    }
     if found.is_empty() {
-        checks.push(Check::problem(
-            format!("no servo answered on {port} at any XM430 baud rate (Protocol 2.0)"),
-            "check the arm's 12 V power (the servos' LEDs blink once at power-on), the cable from the adapter to the \
-             first servo, and that the servos speak Protocol 2.0 (Dynamixel Wizard can switch a servo's protocol)",
-        ));
+        // Nothing in 2.0 anywhere: unless servos answered in 1.0 (said above), the wiring or power.
+        if in_protocol1.is_empty() {
+            checks.push(Check::problem(
+                format!("no servo answered on {port} at any XM430 baud rate (Protocol 2.0)"),
+                "check the arm's 12 V power (the servos' LEDs blink once at power-on), the cable from the adapter to the \
+                 first servo, and that the servos speak Protocol 2.0 (Dynamixel Wizard can switch a servo's protocol)",
+            ));
+        }
     } else if missing.is_empty() {
         checks.push(Check::ok(format!("every configured servo {want:?} answers at the configured {configured} baud")));
     } else {
@@ -213,8 +237,6 @@ pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
             .collect();
         let strangers: Vec<u8> =
             found.iter().flat_map(|f| f.servos.iter().map(|s| s.0)).filter(|id| !want.contains(id)).collect();
-        let nowhere: Vec<u8> =
-            want.iter().copied().filter(|id| !found.iter().any(|f| f.servos.iter().any(|s| s.0 == *id))).collect();
         if !strangers.is_empty() {
             steps.push(format!(
                 "then give ids {strangers:?} the missing ids {nowhere:?}, one servo connected at a time: \
@@ -233,12 +255,40 @@ pub fn servos(port: &str, servos: &ServoConfig) -> (Vec<Check>, Vec<Found>) {
     (checks, found)
 }
 
+/// The servos among `ids` (and the factory's ID 1) that answer a Protocol 1.0 ping, at each of `rates`: (baud, id).
+fn protocol1(port: &str, rates: &[u32], ids: &[u8], margin: Duration) -> Result<Vec<(u32, u8)>, String> {
+    let mut ask: Vec<u8> = ids.iter().copied().chain([1]).collect();
+    ask.sort_unstable();
+    ask.dedup();
+    let mut answered = Vec::new();
+    for &baud in rates {
+        let link = crate::arm::open_port(port, baud).map_err(|e| e.to_string())?;
+        let mut client = Client::new(link, ClientConfig { baud, margin, ..ClientConfig::default() });
+        for &id in &ask {
+            if client.ping_protocol1(id).map_err(|e| e.to_string())?.is_some() {
+                answered.push((baud, id));
+            }
+        }
+    }
+    Ok(answered)
+}
+
+/// Servos that answer only in Protocol 1.0: what to switch.
+fn protocol1_check(port: &str, old: &[(u32, u8)]) -> Check {
+    let list: Vec<String> = old.iter().map(|(baud, id)| format!("id {id} at {baud} baud")).collect();
+    Check::problem(
+        format!("{port}: {} answer(s) in Protocol 1.0 only ({}); sorter speaks 2.0", old.len(), list.join(", ")),
+        "switch each to Protocol 2.0: in DYNAMIXEL Wizard 2.0 (Protocol 1.0 selected in its scan options), select \
+         the servo, set Protocol Type (address 13) to 2 (torque off; an EEPROM setting), then `sorter doctor` again",
+    )
+}
+
 /// The calibration files the config names: present, readable and sane, for the configured resolution, and how
 /// old the registration is.
 pub fn calibration(camera: &CameraConfig) -> Vec<Check> {
     let mut checks = Vec::new();
     let calib = &camera.calibration;
-    match crate::vision::storage::load_camera(calib) {
+    match storage::load_camera(calib) {
         Ok(c) => {
             let i = &c.intrinsics;
             let size_ok = (i.width, i.height) == (camera.width, camera.height);
@@ -271,7 +321,7 @@ pub fn calibration(camera: &CameraConfig) -> Vec<Check> {
         )),
     }
     let ext = &camera.extrinsics;
-    match crate::vision::storage::load_extrinsics(ext) {
+    match storage::load_extrinsics(ext) {
         Ok(e) => {
             let age_days = std::fs::metadata(ext)
                 .and_then(|m| m.modified())
@@ -280,7 +330,7 @@ pub fn calibration(camera: &CameraConfig) -> Vec<Check> {
                 .map(|d| d.as_secs_f64() / 86_400.0);
             let age = age_days.map_or(String::new(), |d| format!(", registered {d:.1} days ago"));
             checks.push(Check::ok(format!(
-                "{}: reprojection error {:.2} px{age} (`sorter run --port` checks it against its first photo)",
+                "{}: reprojection error {:.2} px{age} (the camera check compares it with a fresh photo)",
                 ext.display(),
                 e.reprojection_error
             )));
@@ -293,8 +343,16 @@ pub fn calibration(camera: &CameraConfig) -> Vec<Check> {
     checks
 }
 
-/// The camera `source`: it opens and delivers a photo of the configured size.
-pub fn camera(source: &str, camera: &CameraConfig) -> Vec<Check> {
+/// A live camera's frame rate is timed over this many photos.
+const RATE_PHOTOS: u32 = 10;
+/// Below this rate a live camera is a warning: following a moving object needs a few fresh photos a second.
+const MIN_FPS: f64 = 5.0;
+
+/// The camera `source`: it opens and delivers a photo of the configured size and of the calibration's, a live one
+/// at a usable frame rate; and the stored registration agrees with a fresh photo (of the whole board), as `sorter
+/// run --port` checks before it moves anything.
+pub fn camera(source: &str, config: &Config) -> Vec<Check> {
+    let camera = &config.camera;
     let mut cam = match crate::camera::open(source, camera.width, camera.height) {
         Ok(c) => c,
         Err(e) => {
@@ -304,22 +362,82 @@ pub fn camera(source: &str, camera: &CameraConfig) -> Vec<Check> {
             )]
         }
     };
-    match cam.grab() {
-        Ok(photo) => {
-            use opencv::prelude::MatTraitConst;
-            let (w, h) = (photo.cols(), photo.rows());
-            let what = format!("camera {}: a {w}x{h} photo", cam.describe());
-            match (w as u32, h as u32) == (camera.width, camera.height) {
-                true => vec![Check::ok(what)],
-                false => vec![Check::problem(
-                    format!("{what}, the config says {}x{}", camera.width, camera.height),
-                    "set [camera] width and height to what the camera delivers (and calibrate at it)",
-                )],
-            }
+    let photo = match cam.grab() {
+        Ok(photo) => photo,
+        Err(e) => {
+            return vec![Check::problem(
+                format!("camera {}: no photo ({e:#})", cam.describe()),
+                "another program may hold it: close it",
+            )]
         }
-        Err(e) => vec![Check::problem(
-            format!("camera {}: no photo ({e:#})", cam.describe()),
-            "another program may hold it: close it",
-        )],
+    };
+    use opencv::prelude::MatTraitConst;
+    let (w, h) = (photo.cols() as u32, photo.rows() as u32);
+    let what = format!("camera {}: a {w}x{h} photo", cam.describe());
+    let mut checks = vec![match (w, h) == (camera.width, camera.height) {
+        true => Check::ok(what),
+        false => Check::problem(
+            format!("{what}, the config says {}x{}", camera.width, camera.height),
+            "set [camera] width and height to what the camera delivers (and calibrate at it)",
+        ),
+    }];
+    if cam.settings().is_some() {
+        checks.push(frame_rate(cam.as_mut()));
+    }
+    // The calibration's own problems are the calibration section's; here only what the photo can tell.
+    let Ok(calib) = storage::load_camera(&camera.calibration) else { return checks };
+    let i = &calib.intrinsics;
+    if (i.width, i.height) != (w, h) {
+        checks.push(Check::problem(
+            format!("{}: for {}x{} photos, the camera's are {w}x{h}", camera.calibration.display(), i.width, i.height),
+            "calibrate again at the camera's resolution: `sorter calibrate --images PHOTOS/`",
+        ));
+        return checks;
+    }
+    if !camera.extrinsics.exists() {
+        return checks;
+    }
+    let mut said = Vec::new();
+    checks.push(
+        match check_registration(config, &calib, &photo, Registration::Check, &mut |l| said.push(l.to_owned())) {
+            Ok(()) => Check::ok(format!("a fresh photo: {}", said.join("; "))),
+            Err(e) => match e.downcast_ref::<RegistrationRefused>() {
+                Some(RegistrationRefused::Moved { .. }) => Check::problem(
+                    format!("{e}"),
+                    "register again on the empty board: `sorter register PHOTO.png` (a photo of it in its place), or \
+                 `sorter run --port DEV --register`; if the board may have moved on the table, `sorter handeye`",
+                ),
+                Some(RegistrationRefused::Unchecked { .. }) => Check::warning(
+                    format!("{e}"),
+                    "clear the board (the whole board in view, nothing on it), then `sorter doctor` again",
+                ),
+                None => {
+                    Check::problem(format!("checking the registration: {e:#}"), "see the calibration section above")
+                }
+            },
+        },
+    );
+    checks
+}
+
+/// A live camera's frame rate over [`RATE_PHOTOS`] photos.
+fn frame_rate(cam: &mut dyn FrameSource) -> Check {
+    let t = Instant::now();
+    for _ in 0..RATE_PHOTOS {
+        if let Err(e) = cam.grab() {
+            return Check::problem(format!("camera {}: stopped delivering ({e:#})", cam.describe()), "plug it again");
+        }
+    }
+    let fps = f64::from(RATE_PHOTOS) / t.elapsed().as_secs_f64();
+    let what = format!("camera {}: {fps:.1} photos/s", cam.describe());
+    match fps >= MIN_FPS {
+        true => Check::ok(what),
+        false => Check::warning(
+            what,
+            format!(
+                "below {MIN_FPS} photos/s: a lower resolution, more light (long exposures slow a webcam down), or \
+                 a USB port of its own; `v4l2-ctl --list-formats-ext` lists what the camera offers"
+            ),
+        ),
     }
 }

@@ -17,6 +17,7 @@ pub mod dynamixel;
 pub mod files;
 pub mod handeye;
 pub mod kinematics;
+pub mod progress;
 pub mod projection;
 pub mod sim;
 pub mod trajectory;

@@ -1,11 +1,13 @@
 //! `sorter doctor` against the simulated arm on a pseudo-terminal (`sorter bus sim`, its servos at the config's or
-//! other IDs and baud rates: a servo at another rate than the line hears nothing), and against ports that cannot be
-//! used.
+//! other IDs and baud rates, or in Protocol 1.0: a servo at another rate than the line hears nothing), and against
+//! ports that cannot be used.
 
 mod common;
 
 use common::{sorter, sorter_command, temp_dir};
 use serde_json::Value;
+use sorter::projection::{Distortion, Intrinsics};
+use sorter::vision::storage::{self, CameraFile};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -85,6 +87,26 @@ fn a_configured_arm_passes_and_one_at_the_factory_rate_and_other_ids_is_found_an
         "{servos:?}"
     );
     assert!(!checks.iter().any(|c| c.2.contains("at 1000000 baud:")), "nothing answers at the configured rate");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn servos_left_in_protocol_1_are_found_and_named() {
+    // All five switched to Protocol 1.0, at the factory rate, one still at ID 1: nothing answers in 2.0 at any rate;
+    // the 1.0 pings of the missing IDs and of ID 1 find them. (Servos in 2.0 ignore those pings: the factory-rate
+    // case above pings 11 and 1 in 1.0 too and finds nothing more.)
+    let dir = temp_dir("doctor-protocol1");
+    let link = dir.join("arm");
+    let sim = start_sim(&link, &["--ids", "1,12,13,14,15", "--baud", "57600", "--protocol", "1"]);
+    let (code, checks) = doctor(&["--port", link.to_str().unwrap()]);
+    stop_sim(sim);
+    assert_eq!(code, Some(1));
+    let servos = section(&checks, "servos");
+    assert_eq!(servos.len(), 1, "{servos:?}");
+    assert_eq!(servos[0].1, "problem");
+    let found = "5 answer(s) in Protocol 1.0 only (id 1 at 57600 baud, id 12 at 57600 baud, id 13 at 57600 baud, \
+                 id 14 at 57600 baud, id 15 at 57600 baud)";
+    assert!(servos[0].2.contains(found), "{servos:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -171,4 +193,69 @@ fn missing_calibration_files_are_named() {
     assert_eq!(v["problems"], 2, "{v}");
     assert!(whats.contains(&"calib/camera.yml: no such file") && whats.contains(&"calib/extrinsics.yml: no such file"));
     assert_eq!(out.status.code(), Some(1));
+}
+
+#[test]
+fn the_camera_is_checked_against_its_calibration_and_a_fresh_photo_against_the_registration() {
+    // A cell folder: the repository's config, the renderer's own lens as the calibration, the registration made by
+    // `sorter register` from a rendered photo of the empty board. The camera is a folder of rendered photos.
+    let dir = temp_dir("doctor-camera");
+    let d = |p: &str| dir.join(p).to_str().unwrap().to_string();
+    std::fs::create_dir_all(dir.join("config")).unwrap();
+    std::fs::create_dir_all(dir.join("calib")).unwrap();
+    std::fs::copy("config/sorter.toml", dir.join("config/sorter.toml")).unwrap();
+    let config = d("config/sorter.toml");
+    let ok = |args: &[&str]| {
+        let out = sorter(args);
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    ok(&["sim", "render", "--out", &d("empty"), "--frames", "1"]);
+    let truth: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("empty/truth.json")).unwrap()).unwrap();
+    let t = &truth["camera"]["intrinsics"];
+    let (f, k) = (|key: &str| t[key].as_f64().unwrap(), |i: usize| t["distortion"][i].as_f64().unwrap());
+    let intrinsics = Intrinsics {
+        fx: f("fx"),
+        fy: f("fy"),
+        cx: f("cx"),
+        cy: f("cy"),
+        width: 1280,
+        height: 720,
+        distortion: Distortion::Pinhole { k1: k(0), k2: k(1), p1: k(2), p2: k(3), k3: k(4) },
+    };
+    let file = CameraFile { intrinsics, avg_reprojection_error: 0.1, per_view_errors: Vec::new() };
+    storage::save_camera(&dir.join("calib/camera.yml"), &file).unwrap();
+    ok(&["--config", &config, "register", &d("empty/frame_000.png")]);
+    let camera = |photos: &str| {
+        let out = sorter(&["--config", &config, "doctor", "--camera", photos, "--json"]);
+        let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON document");
+        let checks: Vec<(String, String)> = v["checks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|c| c["section"] == "camera")
+            .map(|c| (c["status"].as_str().unwrap().to_string(), c["what"].as_str().unwrap().to_string()))
+            .collect();
+        (out.status.code(), checks)
+    };
+
+    // The same place: every check ok, the fresh photo within a fraction of a millimetre.
+    let (code, checks) = camera(&d("empty"));
+    assert_eq!(code, Some(0), "{checks:?}");
+    assert_eq!(checks.len(), 2, "{checks:?}");
+    assert!(checks.iter().all(|c| c.0 == "ok"), "{checks:?}");
+    assert!(checks[0].1.ends_with("a 1280x720 photo"), "{checks:?}");
+    assert!(checks[1].1.starts_with("a fresh photo: registration checked: within 0."), "{checks:?}");
+
+    // The board 12 mm and 2.5 degrees from where it was registered: the fresh photo disagrees.
+    std::fs::write(
+        dir.join("moved.toml"),
+        "[board_error]\ntranslation_mm = [8.0, -9.0, 0.0]\nrotation_deg = [0.0, 0.0, 2.5]\n",
+    )
+    .unwrap();
+    ok(&["sim", "render", "--out", &d("moved"), "--frames", "1", "--scenario", &d("moved.toml")]);
+    let (code, checks) = camera(&d("moved"));
+    assert_eq!(code, Some(1), "{checks:?}");
+    let last = checks.last().unwrap();
+    assert!(last.0 == "problem" && last.1.contains("has moved since it was registered"), "{checks:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

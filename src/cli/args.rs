@@ -395,6 +395,10 @@ pub struct BusSimArgs {
     /// another rate hears nothing from them.
     #[arg(long, value_parser = xm430_baud)]
     pub baud: Option<u32>,
+    /// The protocol the servos speak: 2 (what sorter speaks), or 1 for servos switched to Protocol 1.0, which hear
+    /// nothing of 2.0 and answer only 1.0 pings here (what `sorter doctor` looks for).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub protocol: u8,
 }
 
 /// An XM430 baud rate.

@@ -154,7 +154,7 @@ fn scan_summary(port: &str, baud: u32, r: &ScanReport) -> String {
 }
 
 /// Serves the simulated arm until Ctrl-C, then says what its safety monitor saw.
-fn serve(config: &Config, BusSimArgs { link, faults, ids: new_ids, baud }: BusSimArgs) -> Result<()> {
+fn serve(config: &Config, BusSimArgs { link, faults, ids: new_ids, baud, protocol }: BusSimArgs) -> Result<()> {
     let faults = args::faults(config, faults.as_deref())?;
     if let Some(l) = &link {
         refuse_link_in_use(l)?;
@@ -174,6 +174,7 @@ fn serve(config: &Config, BusSimArgs { link, faults, ids: new_ids, baud }: BusSi
         if let Some(new) = new_ids.get(i) {
             servo.put(&ct::ID, i64::from(*new));
         }
+        servo.put(&ct::PROTOCOL_TYPE, i64::from(protocol));
     }
     let handle = bus.spawn().context("starting the simulated bus")?;
     let path = match &link {
@@ -191,7 +192,7 @@ fn serve(config: &Config, BusSimArgs { link, faults, ids: new_ids, baud }: BusSi
     let ids = if new_ids.is_empty() { config_ids.to_vec() } else { new_ids };
     let baud = baud.unwrap_or(config.servos.baud);
     println!("{path}");
-    eprintln!("simulated arm: XM430-W350 ids {ids:?} at {baud} baud on {path}; Ctrl-C to stop");
+    eprintln!("simulated arm: XM430-W350 ids {ids:?} at {baud} baud, Protocol {protocol}.0, on {path}; Ctrl-C to stop");
     while !STOP.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(50));
     }

@@ -1,12 +1,13 @@
 //! `sorter calibrate`: the camera's intrinsics from photos of the checkerboard, with a coverage picture.
 
 use super::args::{self, CalibrateArgs};
-use super::output::{fmt3, print_json, progress};
+use super::output::{file_name, fmt3, print_json};
 use super::{check_stop, STOP};
 use anyhow::Result;
 use serde_json::json;
 use sorter::config::Config;
 use sorter::files;
+use sorter::progress::bar;
 use sorter::vision::calibration::{self, Model};
 use sorter::vision::photo;
 use sorter::vision::storage::{self, CameraFile};
@@ -23,7 +24,18 @@ pub fn run(config: &Config, a: CalibrateArgs) -> Result<()> {
     let inputs: Vec<&Path> = photos.iter().map(PathBuf::as_path).collect();
     files::refuse_overwrite(&[&out, &coverage], &inputs)?;
     let n = photos.len();
-    let detection = calibration::detect(&photos, &pattern, |i, f| progress("finding corners", i, n, f), &STOP)?;
+    let corners = bar("finding corners", n);
+    let detection = calibration::detect(
+        &photos,
+        &pattern,
+        |done, f| {
+            corners.set_position(done as u64);
+            corners.set_message(file_name(f));
+        },
+        &STOP,
+    );
+    corners.finish_and_clear();
+    let detection = detection?;
     let (width, height) = (detection.width, detection.height);
     let cal = calibration::calibrate(detection, &pattern, model, &STOP)?;
     let file = CameraFile {

@@ -3,9 +3,11 @@
 use super::args::DoctorArgs;
 use super::output::print_json;
 use anyhow::{bail, Result};
+use indicatif::ProgressBar;
 use serde_json::json;
 use sorter::config::Config;
 use sorter::doctor::{self, Check, Status};
+use std::time::Duration;
 
 /// Runs the checks the flags ask for, prints them, and fails if any found a problem.
 pub fn run(config: &Config, a: DoctorArgs) -> Result<()> {
@@ -16,13 +18,17 @@ pub fn run(config: &Config, a: DoctorArgs) -> Result<()> {
         sections.push(("port", port_checks));
         if usable {
             sections.push(("latency", doctor::latency(port).into_iter().collect()));
-            sections.push(("servos", doctor::servos(port, &config.servos).0));
+            let spinner = ProgressBar::new_spinner();
+            spinner.enable_steady_tick(Duration::from_millis(100));
+            sections
+                .push(("servos", doctor::servos(port, &config.servos, &|step| spinner.set_message(step.to_owned())).0));
+            spinner.finish_and_clear();
         }
     }
     sections.push(("calibration", doctor::calibration(&config.camera)));
     if !a.no_camera {
         let source = a.camera.clone().unwrap_or_else(|| config.camera.source.clone());
-        sections.push(("camera", doctor::camera(&source, &config.camera)));
+        sections.push(("camera", doctor::camera(&source, config)));
     }
     let all = || sections.iter().flat_map(|(s, checks)| checks.iter().map(move |c| (*s, c)));
     let count = |status| all().filter(|(_, c)| c.status == status).count();

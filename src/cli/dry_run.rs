@@ -1,7 +1,7 @@
 //! `sorter dry-run`: the cell's perception and planning on recorded frames; moves nothing.
 
 use super::args::{DryRunArgs, LocalizerArgs};
-use super::output::{fmt3, print_json, progress};
+use super::output::{fmt3, print_json};
 use super::{open, BadArgument, STOP};
 use anyhow::Result;
 use serde_json::json;
@@ -9,6 +9,7 @@ use sorter::cell::plan::Planner;
 use sorter::cell::record::Replay;
 use sorter::cell::{dry_run, perception};
 use sorter::config::Config;
+use sorter::progress::bar;
 use sorter::vision::detect::{Detection, Detector, Frame};
 use sorter::vision::photo;
 use std::path::{Path, PathBuf};
@@ -32,9 +33,12 @@ pub fn run(config: &Config, DryRunArgs { images, annotate, files, json }: DryRun
     let detector = Detector::new(config, localizer, true).with_reference(reference);
     let planner = Planner::new(config);
     let n = files.len();
-    let show = |k: usize| progress("perceiving and planning", k - 1, n, &images);
+    let frames_done = bar("perceiving and planning", n);
+    let show = |_done: usize| frames_done.inc(1);
     let plan = |frame: &Frame| dry_run::plan_passes(&planner, &detector, config, &frame.detections);
-    let frames = perception::perceive(&files, &detector, annotate.as_deref(), &show, &plan, &STOP)?;
+    let frames = perception::perceive(&files, &detector, annotate.as_deref(), &show, &plan, &STOP);
+    frames_done.finish_and_clear();
+    let frames = frames?;
     let unusable = || {
         let used = frames.iter().any(|f| f.result.is_ok());
         (!used).then(|| {

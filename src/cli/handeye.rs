@@ -81,7 +81,7 @@ fn measure_and_print(
                 .exists()
                 .then(|| storage::load_extrinsics(&config.camera.extrinsics))
                 .transpose()?;
-            let mut operator = handeye::Terminal;
+            let mut operator = handeye::Terminal::default();
             let measured = match measure {
                 Measure::Touch => handeye::touch_off(&mut arm, config, stored.as_ref(), &mut operator, &STOP)?,
                 Measure::Marker { poses } => {

@@ -1,4 +1,4 @@
-//! How the commands print: numbers for people, matrix rows, JSON on stdout, a progress bar on stderr.
+//! How the commands print: numbers for people, matrix rows, JSON on stdout (progress bars: `sorter::progress`).
 
 use anyhow::{Context, Result};
 use std::path::Path;
@@ -34,19 +34,7 @@ pub fn print_json(value: serde_json::Value) -> Result<()> {
     }
 }
 
-/// A one-line progress bar on stderr, when stderr is a terminal.
-pub fn progress(label: &str, i: usize, n: usize, item: &Path) {
-    use std::io::{IsTerminal, Write};
-    let mut err = std::io::stderr();
-    if !err.is_terminal() {
-        return;
-    }
-    let width = 30;
-    let done = (i + 1) * width / n.max(1);
-    let name = item.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
-    let _ = write!(err, "\r{label} [{}{}] {}/{n} {name:<30}", "#".repeat(done), ".".repeat(width - done), i + 1);
-    if i + 1 == n {
-        let _ = writeln!(err);
-    }
-    let _ = err.flush();
+/// A file's name, for a bar's message.
+pub fn file_name(path: &Path) -> String {
+    path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default()
 }

@@ -237,7 +237,7 @@ fn hardware(
     if let Some(Measure::Marker { poses }) = measure {
         let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
         let setup = handeye::Setup { config: &config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
-        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal)?;
+        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal::default())?;
         let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
         localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
         reference = e.board_light.clone().or(reference);

@@ -57,6 +57,7 @@ use std::time::{Duration, Instant};
 
 use super::control_table::{HardwareErrors, Register, HARDWARE_ERROR_STATUS};
 use super::packet::{self, Decoder, ErrorCode, FactoryReset, FrameError, StatusPacket, BROADCAST_ID, HEADER, MAX_ID};
+use super::protocol1;
 use super::transport::Transport;
 
 /// Bytes of a status packet besides its data: header 4, ID, LEN 2, INST, ERR, CRC 2.
@@ -859,6 +860,31 @@ impl<T: Transport> Client<T> {
             info = Some(ping_info(s));
         })?;
         Ok(info.expect("exchange succeeded without the reply"))
+    }
+
+    /// Pings `id` in Protocol 1.0 (a servo switched to 1.0 hears nothing of 2.0): its error byte if it answered.
+    /// Only to find such a servo; everything else this client says is 2.0.
+    pub fn ping_protocol1(&mut self, id: u8) -> Result<Option<u8>, Error> {
+        let io_err = |source| Error::Io { context: format!("Protocol 1.0 ping of servo {id}"), source };
+        self.port.discard_input().map_err(io_err)?;
+        self.decoder.clear();
+        // Whatever comes after this is not 2.0 the decoder could use.
+        self.line = Line::Unknown;
+        self.stats.transactions += 1;
+        let request = protocol1::ping(id);
+        self.port.send(&request).map_err(io_err)?;
+        let deadline = self.port.now() + self.reply_timeout(request.len(), 1, 0);
+        let mut raw = Vec::new();
+        loop {
+            let n = self.port.receive(&mut self.rx, deadline).map_err(io_err)?;
+            raw.extend_from_slice(&self.rx[..n]);
+            if let Some(&(_, error)) = protocol1::short_packets(&raw).iter().find(|(from, _)| *from == id) {
+                return Ok(Some(error));
+            }
+            if n == 0 && self.port.now() >= deadline {
+                return Ok(None);
+            }
+        }
     }
 
     /// One broadcast ping: every reply that arrives before the computed timeout (all 253 possible IDs, each

@@ -31,6 +31,7 @@ use crate::vision::localize::sphere_sight;
 use crate::vision::registration;
 use crate::vision::storage::{self, ExtrinsicsFile};
 use anyhow::{Context, Result};
+use indicatif::ProgressBar;
 use nalgebra::{Isometry3, Matrix4, Point2, Point3, Vector3};
 use opencv::imgproc;
 use serde::Serialize;
@@ -58,6 +59,8 @@ impl std::error::Error for Refused {}
 pub trait Operator {
     /// One line for the person (progress, instructions).
     fn say(&mut self, line: &str);
+    /// How far a long unattended stretch has come: `done` of `of` steps (the marker's poses). Nothing by default.
+    fn progress(&mut self, _done: usize, _of: usize) {}
     /// Asks to go on; false stops.
     fn confirm(&mut self, question: &str) -> Result<bool>;
     /// Puts the marker between the open fingers and says when it is there.
@@ -69,8 +72,12 @@ pub trait Operator {
     fn touch(&mut self, name: &str, board_mm: Point3<f64>) -> Result<bool>;
 }
 
-/// The operator at a terminal: lines on stderr, answers on stdin.
-pub struct Terminal;
+/// The operator at a terminal: lines on stderr, answers on stdin, and a progress bar with the time left while the
+/// arm shows the marker (drawn only when stderr is a terminal).
+#[derive(Default)]
+pub struct Terminal {
+    bar: Option<ProgressBar>,
+}
 
 impl Terminal {
     fn answer(&mut self, prompt: &str) -> Result<String> {
@@ -86,7 +93,19 @@ impl Terminal {
 
 impl Operator for Terminal {
     fn say(&mut self, line: &str) {
-        eprintln!("{line}");
+        match &self.bar {
+            Some(bar) => bar.println(line),
+            None => eprintln!("{line}"),
+        }
+    }
+
+    fn progress(&mut self, done: usize, of: usize) {
+        let bar = self.bar.get_or_insert_with(|| crate::progress::bar("marker poses", of));
+        bar.set_position(done as u64);
+        if done >= of {
+            bar.finish_and_clear();
+            self.bar = None;
+        }
     }
 
     fn confirm(&mut self, question: &str) -> Result<bool> {
@@ -484,6 +503,7 @@ fn show<T: Transport>(
     let t0 = Instant::now();
     let (mut records, mut sightings) = (Vec::new(), Vec::new());
     for (k, pose) in planned.iter().enumerate() {
+        operator.progress(k, planned.len());
         go(arm, planner, pose.joints, true, setup.stop)
             .with_context(|| format!("pose {} of {}", k + 1, planned.len()))?;
         arm.settle(&pose.joints, SETTLE_RAD, Duration::from_secs_f64(SETTLE_S))?;
@@ -522,6 +542,7 @@ fn show<T: Transport>(
         }
         records.push(record);
     }
+    operator.progress(planned.len(), planned.len());
     if sightings.is_empty() {
         return Err(Refused(format!(
             "the {color} marker was not seen in any of the {} photos: check marker_color's HSV range and that the ball \

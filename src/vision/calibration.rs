@@ -11,7 +11,7 @@ use opencv::core::{Mat, Point3f, Scalar, Size, TermCriteria, TermCriteria_Type, 
 use opencv::prelude::*;
 use opencv::{calib3d, imgproc};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 /// The lens model to fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -77,14 +77,14 @@ fn check(stop: &AtomicBool) -> Result<()> {
     }
 }
 
-/// Finds the board in every photo. `progress(i, file)` is called before each. The photos must share one size: the
-/// most common one wins, and a photo of another size is rejected, as is one without the board, with the reason. If
-/// the board is found in none, the error says which common pattern size was found instead, if any. Setting `stop`
-/// ends it between photos with [`VisionError::Interrupted`].
+/// Finds the board in every photo, on every core. `progress(done, file)` is called as each photo is searched. The
+/// photos must share one size: the most common one wins, and a photo of another size is rejected, as is one without
+/// the board, with the reason. If the board is found in none, the error says which common pattern size was found
+/// instead, if any. Setting `stop` ends it between photos with [`VisionError::Interrupted`].
 pub fn detect(
     files: &[PathBuf],
     pattern: &Pattern,
-    mut progress: impl FnMut(usize, &Path),
+    progress: impl Fn(usize, &Path) + Sync,
     stop: &AtomicBool,
 ) -> Result<Detection> {
     let grays: Vec<Mat> =
@@ -98,21 +98,48 @@ pub fn detect(
         }
     }
     let (width, height) = sizes.iter().max_by_key(|(_, n)| *n).map(|(s, _)| *s).expect("at least one file");
-    let mut views = Vec::new();
-    let mut rejected = Vec::new();
-    for (i, (file, gray)) in files.iter().zip(&grays).enumerate() {
-        check(stop)?;
-        progress(i, file);
+    let search = |file: &Path, gray: &Mat| -> Result<std::result::Result<View, Rejected>> {
         let name = file_name(file);
         let (w, h) = size_of(gray);
         if (w, h) != (width, height) {
-            let reason = format!("is {w}x{h} px, the other photos {width}x{height}");
-            rejected.push(Rejected { file: name, reason });
-            continue;
+            return Ok(Err(Rejected {
+                file: name,
+                reason: format!("is {w}x{h} px, the other photos {width}x{height}"),
+            }));
         }
-        match board::find_corners(gray, pattern)? {
-            Some(corners) => views.push(View { file: name, corners: board_order(gray, pattern, corners) }),
-            None => rejected.push(Rejected { file: name, reason: format!("no {pattern} board found") }),
+        Ok(match board::find_corners(gray, pattern)? {
+            Some(corners) => Ok(View { file: name, corners: board_order(gray, pattern, corners) }),
+            None => Err(Rejected { file: name, reason: format!("no {pattern} board found") }),
+        })
+    };
+    // The photos are independent: each worker takes the next one not yet taken.
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get()).min(files.len());
+    let found: Vec<Vec<(usize, std::result::Result<View, Rejected>)>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..workers)
+            .map(|_| {
+                s.spawn(|| -> Result<Vec<_>> {
+                    let mut mine = Vec::new();
+                    loop {
+                        check(stop)?;
+                        let k = next.fetch_add(1, Ordering::Relaxed);
+                        let (Some(file), Some(gray)) = (files.get(k), grays.get(k)) else { return Ok(mine) };
+                        mine.push((k, search(file, gray)?));
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1, file);
+                    }
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect::<Result<_>>()
+    })?;
+    let mut found: Vec<_> = found.into_iter().flatten().collect();
+    found.sort_by_key(|(k, _)| *k);
+    let (mut views, mut rejected) = (Vec::new(), Vec::new());
+    for (_, f) in found {
+        match f {
+            Ok(view) => views.push(view),
+            Err(r) => rejected.push(r),
         }
     }
     if views.is_empty() {

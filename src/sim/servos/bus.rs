@@ -10,6 +10,7 @@ use super::xm430::Xm430;
 use crate::dynamixel::control_table::{self as ct, Register};
 use crate::dynamixel::device::{self, Request};
 use crate::dynamixel::packet::{self, Decoder, ErrorCode, Packet, BROADCAST_ID};
+use crate::dynamixel::protocol1;
 
 /// A servo drops the bytes of an unfinished packet once the line has been quiet this long (e.g. a corrupted LEN
 /// promised more bytes than were sent).
@@ -105,6 +106,29 @@ impl SimBus {
     fn hears(&self, i: usize) -> bool {
         let own = u8::try_from(self.servos[i].get(&ct::BAUD_RATE)).ok().and_then(ct::baud_from_register);
         !self.models_baud || self.line_baud.is_none_or(|line| own == Some(line))
+    }
+
+    /// Whether servo `i` speaks Protocol 1.0 (its Protocol Type register says 1): it then hears nothing of 2.0.
+    fn speaks_protocol1(&self, i: usize) -> bool {
+        self.servos[i].get(&ct::PROTOCOL_TYPE) == 1
+    }
+
+    /// The Protocol 1.0 pings in `bytes`, answered by the servos in 1.0 that hear the line (the only 1.0 the
+    /// simulated servos understand: enough for a scan to recognise them).
+    fn protocol1_pings(&mut self, bytes: &[u8]) -> Vec<Reply> {
+        let mut replies = Vec::new();
+        for (id, instruction) in protocol1::short_packets(bytes) {
+            let answering: Vec<usize> = (0..self.servos.len())
+                .filter(|&i| self.servos[i].id() == id && self.speaks_protocol1(i) && self.hears(i))
+                .collect();
+            for i in answering.into_iter().filter(|_| instruction == protocol1::PING) {
+                if !self.faults.silences(id) {
+                    let bytes = protocol1::ping_status(id, 0).to_vec();
+                    replies.push(Reply { id, delay: self.servos[i].return_delay(), bytes });
+                }
+            }
+        }
+        replies
     }
 
     /// Marks servo `id` as the gripper (see [`gripper`](Self::gripper)).
@@ -231,9 +255,10 @@ impl SimBus {
     pub fn receive(&mut self, decoder: &mut Decoder, bytes: &mut Vec<u8>) -> Vec<Reply> {
         self.advance();
         self.faults.mangle(bytes);
+        let mut replies = self.protocol1_pings(bytes);
         decoder.push(bytes);
         let packets: Vec<Packet> = decoder.by_ref().filter_map(Result::ok).collect();
-        let mut replies: Vec<Reply> = packets.iter().flat_map(|p| self.handle_packet(p)).collect();
+        replies.extend(packets.iter().flat_map(|p| self.handle_packet(p)));
         for reply in &mut replies {
             self.faults.mangle(&mut reply.bytes);
         }
@@ -263,7 +288,7 @@ impl SimBus {
             }
             _ => position(&self.servos, packet.id).into_iter().collect(),
         };
-        let targets: Vec<usize> = targets.into_iter().filter(|&i| self.hears(i)).collect();
+        let targets: Vec<usize> = targets.into_iter().filter(|&i| self.hears(i) && !self.speaks_protocol1(i)).collect();
         let mut replies = Vec::new();
         let mut joint_goal_changed = false;
         for i in targets {
