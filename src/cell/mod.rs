@@ -1,8 +1,10 @@
 //! The sorting cell: planning picks, the sorting loop and its report, the camera feed beside the motion, following
-//! moving objects, the per-frame perception and planning of `dry-run`, and the cell's tuning constants.
+//! moving objects, the per-frame perception and planning of `dry-run`, the pick order, whether the arm is in the
+//! camera's way, and the cell's tuning constants.
 
 pub mod dry_run;
 pub mod feed;
+pub mod order;
 mod follow;
 pub mod perception;
 pub mod plan;
@@ -11,3 +13,4 @@ pub mod run;
 pub mod startup;
 pub mod track;
 pub mod tuning;
+pub mod view;

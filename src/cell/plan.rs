@@ -137,13 +137,18 @@ impl Planner {
         width_across_mm: Option<f64>,
         neighbours: &[(Point3<f64>, f64)],
     ) -> Result<PickPlan, Skip> {
-        let (_, drop_mm) = self.drops.iter().find(|(c, _)| c == color).ok_or_else(|| Skip::NoBin(color.into()))?;
+        let drop_mm = self.drop_point(color).ok_or_else(|| Skip::NoBin(color.into()))?;
         let half_width_mm = width_across_mm.map_or_else(|| self.half_width_mm(kind), |w| w / 2.0);
-        let target = Target { grasp_mm, drop_mm: *drop_mm, half_width_mm };
+        let target = Target { grasp_mm, drop_mm, half_width_mm };
         if let Some(skip) = self.crowding(&target, neighbours) {
             return Err(skip);
         }
         self.pick(from, &target)
+    }
+
+    /// The drop point of `color`'s bin (robot frame, mm), if it has one.
+    pub fn drop_point(&self, color: &str) -> Option<Point3<f64>> {
+        self.drops.iter().find(|(c, _)| c == color).map(|(_, p)| *p)
     }
 
     /// The arm's kinematic model the planner checks with.

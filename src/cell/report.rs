@@ -197,6 +197,8 @@ pub struct RunReport {
     pub bus_retries: u64,
     /// Where the time of the run went (s).
     pub time_s: TimeBreakdown,
+    /// Where the arm was for the photos that began the passes.
+    pub pass_photos: PhotoPlaces,
     /// Every time the cell followed a moving object.
     pub follows: Vec<FollowRecord>,
     /// Every time the gripper let go of something held over a bin, and what the photo after made of it.
@@ -228,6 +230,14 @@ pub struct FollowRecord {
     pub latency_ms_max: f64,
     /// Photos used while following, per second.
     pub photo_rate_hz: f64,
+}
+
+/// Where the arm was for the photos that began the passes: parked first (some part of it was in the camera's view of
+/// the board), or left where it was (out of the view, over a bin for instance).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct PhotoPlaces {
+    pub parked: u32,
+    pub in_place: u32,
 }
 
 /// Where a run's time went (s).
