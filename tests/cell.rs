@@ -79,11 +79,28 @@ fn the_default_scenario_is_sorted() {
     assert!(stderr.starts_with("sorter: running the simulated cell"), "{stderr}");
     check(&report, &stderr, &[]);
     assert_eq!(objects(&report["world"], "objects").len(), 8);
-    // Passes go colour by colour, and the cell stops after the configured empty photos.
+    // The first pass picks all seven objects its photo shows, whatever their colours (least travel first); the one
+    // put down later is picked after the next photo, and the cell stops after the configured empty photos.
     let passes = objects(&report, "passes");
-    assert!(passes.iter().filter(|p| p["color"].is_null()).count() >= 2);
+    let attempted = |p: &Value| p["attempted"].as_array().unwrap().len();
+    assert_eq!((attempted(&passes[0]), attempted(&passes[1])), (7, 1), "{stderr}");
+    assert!(passes.iter().all(|p| p["color"].is_null()));
+    assert!(passes.iter().filter(|p| attempted(p) == 0).count() >= 2);
+    // The photos after the drops are taken over a bin, out of the board's view; only where the arm starts parks.
+    let photos = &report["pass_photos"];
+    assert_eq!(photos["parked"].as_u64().unwrap() + photos["in_place"].as_u64().unwrap(), passes.len() as u64);
+    assert!(photos["in_place"].as_u64().unwrap() >= 2, "{photos}");
     let rate = report["sorted_per_min"].as_f64().unwrap();
-    eprintln!("default scenario: {rate:.1} objects/min, time {}", report["time_s"]);
+    eprintln!("default scenario: {rate:.1} objects/min, time {}, photos {photos}", report["time_s"]);
+}
+
+#[test]
+fn ten_balls_spread_over_the_board_are_sorted() {
+    let (report, stderr) = run(&["--scenario", "scenarios/spread.toml"]);
+    check(&report, &stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 10);
+    let rate = report["sorted_per_min"].as_f64().unwrap();
+    eprintln!("spread: {rate:.1} objects/min, time {}, photos {}", report["time_s"], report["pass_photos"]);
 }
 
 #[test]
@@ -121,10 +138,21 @@ fn an_unreachable_ball_is_skipped_with_the_reason() {
     assert!(tilted < 90.0, "{tilted}");
 }
 
+/// Also the per-colour order (`cell.order = "color"`), on the same short run: one pass per colour, in the config's
+/// order.
 #[test]
 fn bus_faults_are_ridden_out() {
-    let (report, stderr) = run(&["--scenario", "scenarios/three.toml", "--faults", "drop=0.001,corrupt=0.001,seed=7"]);
+    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
+    let by_color = text.replace("order = \"travel\"", "order = \"color\"");
+    assert_ne!(by_color, text);
+    let config: PathBuf = common::temp_dir("cell-color").join("color.toml");
+    std::fs::write(&config, by_color).unwrap();
+    let faults = "drop=0.001,corrupt=0.001,seed=7";
+    let (report, stderr) =
+        run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/three.toml", "--faults", faults]);
     check(&report, &stderr, &[]);
+    let colors: Vec<&str> = report["passes"].as_array().unwrap().iter().filter_map(|p| p["color"].as_str()).collect();
+    assert_eq!(colors, ["red", "orange", "green"], "{stderr}");
     let faults = &report["faults"];
     assert!(faults["dropped"].as_u64().unwrap() + faults["corrupted"].as_u64().unwrap() > 20, "{faults}");
 }

@@ -4,8 +4,8 @@
 
 pub mod dry_run;
 pub mod feed;
-pub mod order;
 mod follow;
+pub mod order;
 pub mod perception;
 pub mod plan;
 pub mod report;

@@ -86,9 +86,9 @@ fn nearest_next(hand_mm: &Point3<f64>, stops: &[Stop]) -> Vec<usize> {
     let mut left: Vec<usize> = (0..stops.len()).collect();
     let mut at = *hand_mm;
     let mut order = Vec::with_capacity(stops.len());
-    while let Some(k) = (0..left.len()).min_by(|&a, &b| {
-        (stops[left[a]].grasp_mm - at).norm().total_cmp(&(stops[left[b]].grasp_mm - at).norm())
-    }) {
+    while let Some(k) = (0..left.len())
+        .min_by(|&a, &b| (stops[left[a]].grasp_mm - at).norm().total_cmp(&(stops[left[b]].grasp_mm - at).norm()))
+    {
         let i = left.swap_remove(k);
         at = stops[i].drop_mm;
         order.push(i);
@@ -130,7 +130,9 @@ mod tests {
             s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (s >> 33) as f64 / (1u64 << 31) as f64
         };
-        (0..n).map(|_| stop([88.0 + 125.0 * next(), -108.0 + 275.0 * next(), 10.0], bins[(next() * 4.0) as usize])).collect()
+        (0..n)
+            .map(|_| stop([88.0 + 125.0 * next(), -108.0 + 275.0 * next(), 10.0], bins[(next() * 4.0) as usize]))
+            .collect()
     }
 
     #[test]
