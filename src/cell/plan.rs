@@ -2,7 +2,7 @@
 //! and lift, the carry over the bin; every segment solved by IK and time-scaled to the motion limits, and every
 //! setpoint checked against the joint limits, the table and the speed limits. Pure: no I/O.
 
-use super::tuning::{FINGER_MM, FINGER_ROOM_MM, PITCH_STEP_DEG};
+use super::tuning::{FINGER_MM, FINGER_ROOM_MM, PITCH_STEP_DEG, RELEASE_WITHIN_MM};
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::Config;
 use crate::kinematics::{Joints, Kinematics, Pose};
@@ -36,6 +36,9 @@ pub struct PickPlan {
     pub lift: Vec<Setpoint>,
     /// Over the bin's drop point.
     pub carry: Vec<Setpoint>,
+    /// The setpoint of the carry from which on the grasp point stays over the bin's opening: the gripper is told to
+    /// open there.
+    pub release_at: usize,
 }
 
 impl PickPlan {
@@ -238,7 +241,19 @@ impl Planner {
         let over_bin =
             self.kin.ik(&Pose::new(d.x, d.y, d.z, 90.0), &above).map_err(|e| Skip::BinUnreachable(e.to_string()))?;
         let carry = self.joint_move(above, over_bin).map_err(Skip::BinUnreachable)?;
-        Ok(PickPlan { pitch_deg, above, grasp, over_bin, approach, descend, lift, carry })
+        let release_at = self.release_at(&carry, &d);
+        Ok(PickPlan { pitch_deg, above, grasp, over_bin, approach, descend, lift, carry, release_at })
+    }
+
+    /// The first setpoint of `carry` from which on to its end the grasp point stays within `RELEASE_WITHIN_MM` of
+    /// the drop point `drop_mm` horizontally and no lower than that below it (the last setpoint if none before).
+    fn release_at(&self, carry: &[Setpoint], drop_mm: &Point3<f64>) -> usize {
+        let over = |s: &&Setpoint| {
+            let p = self.grasp_point(&s.joints);
+            (p - drop_mm).xy().norm() <= RELEASE_WITHIN_MM && p.z >= drop_mm.z - RELEASE_WITHIN_MM
+        };
+        let within = carry.iter().rev().take_while(over).count().max(1);
+        carry.len().saturating_sub(within)
     }
 
     /// The height of the grasp point above the table at a configuration (for checks and reports).

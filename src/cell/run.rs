@@ -541,7 +541,9 @@ impl<T: Transport> Cell<'_, T> {
         Ok(())
     }
 
-    /// Moves a planned pick: approach, descend, close, lift, and if held, carry and open.
+    /// Moves a planned pick: approach, descend, close, lift, and if held, carry, the gripper told to open once over
+    /// the bin's opening; it ends once the fingers are half open (the object let go), and the next move starts while
+    /// they finish opening.
     fn execute(&mut self, plan: &PickPlan, timing: &mut PickTiming) -> Result<()> {
         for segment in [&plan.approach, &plan.descend] {
             timing.motion_s += self.arm.stream(segment, self.stop)?.duration_s;
@@ -559,10 +561,18 @@ impl<T: Transport> Cell<'_, T> {
             timing.gripper_s += t.elapsed().as_secs_f64();
             return Ok(());
         }
-        timing.motion_s += self.arm.stream(&plan.carry, self.stop)?.duration_s;
+        let before = Instant::now();
+        let carried = self.arm.stream_opening(&plan.carry, plan.release_at, self.stop);
+        timing.released = self.arm.opened_at().filter(|t| *t >= before);
+        timing.motion_s += carried?.duration_s;
         let t = Instant::now();
-        timing.released = Some(t);
-        self.gripper(true)?;
+        let g = &self.config.gripper;
+        let half_open = ((closed_at + g.open_deg) / 2.0).to_radians();
+        let within = Duration::from_secs_f64(self.config.cell.gripper_s);
+        if !self.arm.wait_gripper_open(half_open, within, self.stop)? {
+            // Not half open in time: wait for it to stop, as when it opens standing still.
+            self.gripper(true)?;
+        }
         timing.gripper_s += t.elapsed().as_secs_f64();
         Ok(())
     }

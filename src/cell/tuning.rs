@@ -84,6 +84,12 @@ pub const PITCH_STEP_DEG: f64 = 5.0;
 
 // Moving and waiting.
 
+/// The gripper is told to open during the carry from the setpoint on which the grasp point is within this (mm,
+/// horizontally and below) of the bin's drop point to the carry's end, so the fingers let go while the hand closes
+/// in. A bin's opening must be wider than this plus an object's radius: the simulated cups' 40 mm radius leaves a
+/// 20 mm ball 30 mm of room, twice this.
+pub const RELEASE_WITHIN_MM: f64 = 15.0;
+
 /// A joint within this (rad) of its goal is there, and no move is planned: under one encoder count (0.0015 rad).
 pub const AT_GOAL_RAD: f64 = 1e-3;
 
