@@ -45,6 +45,21 @@ fn run_loaded(args: &[&str], busy: bool) -> (Value, String) {
     (serde_json::from_slice(&out.stdout).expect("one JSON document"), stderr)
 }
 
+/// config/sorter.toml with `from` replaced by `to`, written to a file of its own (its path).
+fn config_with(name: &str, from: &str, to: &str) -> PathBuf {
+    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
+    let changed = text.replace(from, to);
+    assert_ne!(changed, text, "{from}");
+    let path = common::temp_dir(name).join("sorter.toml");
+    std::fs::write(&path, changed).unwrap();
+    path
+}
+
+/// The config with one colour per photo (`cell.order = "color"`), in a folder `name` of its own.
+fn by_color(name: &str) -> PathBuf {
+    config_with(name, "order = \"travel\"", "order = \"color\"")
+}
+
 fn objects(report: &Value, key: &str) -> Vec<Value> {
     report[key].as_array().unwrap_or_else(|| panic!("no {key} in {report}")).clone()
 }
@@ -114,12 +129,7 @@ fn balls_added_while_it_works_are_found_and_sorted() {
 #[test]
 fn an_unreachable_ball_is_skipped_with_the_reason() {
     // With the hand held straight down, the far corner is out of reach.
-    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
-    let strict = text.replace("min_grasp_pitch_deg = 45.0", "min_grasp_pitch_deg = 90.0");
-    assert_ne!(strict, text);
-    let dir = common::temp_dir("cell");
-    let config: PathBuf = dir.join("strict.toml");
-    std::fs::write(&config, strict).unwrap();
+    let config = config_with("cell-strict", "min_grasp_pitch_deg = 45.0", "min_grasp_pitch_deg = 90.0");
     let (report, stderr) = run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/far-corner.toml"]);
     check(&report, &stderr, &[0]);
     let skipped: Vec<Value> = objects(&report, "objects").into_iter().filter(|o| o["outcome"] == "skipped").collect();
@@ -142,11 +152,7 @@ fn an_unreachable_ball_is_skipped_with_the_reason() {
 /// order.
 #[test]
 fn bus_faults_are_ridden_out() {
-    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
-    let by_color = text.replace("order = \"travel\"", "order = \"color\"");
-    assert_ne!(by_color, text);
-    let config: PathBuf = common::temp_dir("cell-color").join("color.toml");
-    std::fs::write(&config, by_color).unwrap();
+    let config = by_color("cell-faults");
     let faults = "drop=0.001,corrupt=0.001,seed=7";
     let (report, stderr) =
         run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/three.toml", "--faults", faults]);
@@ -179,7 +185,10 @@ fn realtime_the_default_scenario_is_sorted_while_every_core_is_busy() {
 
 #[test]
 fn a_pushed_ball_is_followed_closely_then_sorted() {
-    let (report, stderr) = run(&["--scenario", "scenarios/pushed.toml"]);
+    // One colour per photo: the red balls first, while the green one is pushed (the least-travel order would pick
+    // the green one first, before it moves).
+    let config = by_color("cell-pushed");
+    let (report, stderr) = run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/pushed.toml"]);
     check(&report, &stderr, &[]);
     // The simulator's own account of the hand against the ball while the cell followed it (35 mm/s).
     let t = &report["tracking"];
