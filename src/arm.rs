@@ -560,10 +560,7 @@ impl<T: Transport> Arm<T> {
     /// per cycle a sync write of the goals and a sync read of the state, watching the following error, with the
     /// Bus Watchdog on. `stop` (set by Ctrl-C) ends the stream and holds position.
     pub fn stream(&mut self, setpoints: &[Setpoint], stop: &AtomicBool) -> Result<StreamReport, ArmError> {
-        let rate = self.spec.control_rate_hz;
-        let start_state = self.read_state()?;
-        check_setpoints(&self.spec, &start_state.joints, setpoints, rate)?;
-        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), None, stop)
+        self.stream_planned(setpoints, None, stop)
     }
 
     /// [`Arm::stream`], telling the gripper to open in the same control cycle as setpoint `open_at` is sent (the
@@ -574,10 +571,20 @@ impl<T: Transport> Arm<T> {
         open_at: usize,
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
+        self.stream_planned(setpoints, Some(open_at), stop)
+    }
+
+    /// Checks `setpoints` from where the arm is, then streams them, the gripper told to open with `open_at`.
+    fn stream_planned(
+        &mut self,
+        setpoints: &[Setpoint],
+        open_at: Option<usize>,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
         let rate = self.spec.control_rate_hz;
         let start_state = self.read_state()?;
         check_setpoints(&self.spec, &start_state.joints, setpoints, rate)?;
-        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), Some(open_at), stop)
+        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), open_at, stop)
     }
 
     /// When the gripper was last told to open, if it was.
