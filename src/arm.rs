@@ -347,6 +347,62 @@ pub struct Arm<T: Transport> {
     spec: ArmSpec,
     /// When the gripper was last told to open (on the client's clock).
     opened_at: Option<Instant>,
+    /// Told of every control cycle, if set ([`Arm::on_cycle`]).
+    cycle_hook: Option<CycleHook>,
+    timing: CycleTiming,
+}
+
+/// Told of each control cycle: the goal sent (None while the gripper is polled) and the state read back. It runs
+/// inside the control loop, so it must return at once (hand the data on, never wait).
+pub type CycleHook = Box<dyn FnMut(Option<&Joints>, &ArmState) + Send>;
+
+/// How late the streaming cycles started against their schedule: a histogram in 0.1 ms steps up to 100 ms (later
+/// ones in the last bin), so any number of cycles costs the same memory.
+#[derive(Clone, Debug)]
+pub struct CycleTiming {
+    bins: Vec<u64>,
+    max: Duration,
+}
+
+/// The histogram's step and its number of bins.
+const TIMING_STEP: Duration = Duration::from_micros(100);
+const TIMING_BINS: usize = 1000;
+
+impl Default for CycleTiming {
+    fn default() -> Self {
+        CycleTiming { bins: vec![0; TIMING_BINS], max: Duration::ZERO }
+    }
+}
+
+impl CycleTiming {
+    fn add(&mut self, late: Duration) {
+        let k = ((late.as_nanos() / TIMING_STEP.as_nanos()) as usize).min(TIMING_BINS - 1);
+        self.bins[k] += 1;
+        self.max = self.max.max(late);
+    }
+
+    /// Cycles timed.
+    pub fn cycles(&self) -> u64 {
+        self.bins.iter().sum()
+    }
+
+    /// The lateness (ms) that `share` (0..=1) of the cycles stayed within, to the histogram's 0.1 ms step.
+    pub fn quantile_ms(&self, share: f64) -> f64 {
+        let want = (share * self.cycles() as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (k, n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen >= want {
+                return (k + 1) as f64 * TIMING_STEP.as_secs_f64() * 1e3;
+            }
+        }
+        0.0
+    }
+
+    /// The latest a cycle started (ms).
+    pub fn max_ms(&self) -> f64 {
+        self.max.as_secs_f64() * 1e3
+    }
 }
 
 impl<T: Transport> Arm<T> {
@@ -389,7 +445,17 @@ impl<T: Transport> Arm<T> {
         if !missing.is_empty() {
             return Err(ArmError::Silent { missing, found, baud: spec.baud });
         }
-        Ok(Arm { client, spec, opened_at: None })
+        Ok(Arm { client, spec, opened_at: None, cycle_hook: None, timing: CycleTiming::default() })
+    }
+
+    /// Sets (or with None, removes) the hook told of every control cycle.
+    pub fn on_cycle(&mut self, hook: Option<CycleHook>) {
+        self.cycle_hook = hook;
+    }
+
+    /// How late the streaming cycles have started, over every stream since the arm was connected.
+    pub fn cycle_timing(&self) -> &CycleTiming {
+        &self.timing
     }
 
     /// The spec the arm was connected with.
@@ -656,7 +722,9 @@ impl<T: Transport> Arm<T> {
             let now = self.client.now();
             if now < due {
                 self.client.sleep_until(due);
+                self.timing.add(self.client.now().saturating_duration_since(due));
             } else {
+                self.timing.add(now - due);
                 // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
                 // the backlog at once would step faster than planned).
                 report.max_late = report.max_late.max(now - due);
@@ -705,7 +773,11 @@ impl<T: Transport> Arm<T> {
         for _ in 0..GOAL_COPIES {
             self.write_goals(goal)?;
         }
-        self.read_state()
+        let state = self.read_state()?;
+        if let Some(hook) = &mut self.cycle_hook {
+            hook(Some(goal), &state);
+        }
+        Ok(state)
     }
 
     /// After the last setpoint: keeps sending `goal` each cycle until every joint has come within [`ARRIVED_RAD`]
@@ -785,7 +857,11 @@ impl<T: Transport> Arm<T> {
         loop {
             let next = self.client.now() + GRIPPER_POLL;
             self.client.sleep_until(next);
-            let now = self.read_state()?.gripper_rad.to_degrees();
+            let state = self.read_state()?;
+            if let Some(hook) = &mut self.cycle_hook {
+                hook(None, &state);
+            }
+            let now = state.gripper_rad.to_degrees();
             still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };
             last = now;
             if still >= GRIPPER_SETTLED_READS || self.client.now() >= deadline {
@@ -876,6 +952,17 @@ pub fn cycle_wire_us(servos: usize, baud: u32) -> f64 {
 
 /// On Linux, for an FTDI port (`/dev/ttyUSB*`), a warning with the fix when its latency timer is above 1 ms.
 pub fn latency_warning(port: &str) -> Option<String> {
+    let (file, ms) = latency_timer(port)?;
+    (ms > 1).then(|| {
+        format!(
+            "warning: {port}'s FTDI latency timer is {ms} ms, so every reply waits up to {ms} ms; set it to 1: \
+             `echo 1 | sudo tee {file}`, or for good with the udev rule in README (Real hardware)"
+        )
+    })
+}
+
+/// A USB serial adapter's (ttyUSB*) latency timer: its sysfs file and its value in ms; None on other ports.
+pub fn latency_timer(port: &str) -> Option<(String, u32)> {
     let real = std::fs::canonicalize(port).ok()?;
     let name = real.file_name()?.to_str()?.to_owned();
     if !name.starts_with("ttyUSB") {
@@ -883,12 +970,7 @@ pub fn latency_warning(port: &str) -> Option<String> {
     }
     let file = format!("/sys/bus/usb-serial/devices/{name}/latency_timer");
     let ms: u32 = std::fs::read_to_string(&file).ok()?.trim().parse().ok()?;
-    (ms > 1).then(|| {
-        format!(
-            "warning: {port}'s FTDI latency timer is {ms} ms, so every reply waits up to {ms} ms; set it to 1: \
-             `echo 1 | sudo tee {file}`, or for good with the udev rule in README (Real hardware)"
-        )
-    })
+    Some((file, ms))
 }
 
 /// A serial port that cannot be opened: its path and the reason.

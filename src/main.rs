@@ -10,7 +10,7 @@ use cli::BadArgument;
 use sorter::arm::{ArmError, PortError};
 use sorter::camera::CameraError;
 use sorter::cell::startup::RegistrationRefused;
-use sorter::config::{Config, ConfigError};
+use sorter::config::{ConfigError, ConfigSource, ENV_VAR};
 use sorter::files::FileError;
 use sorter::handeye;
 use sorter::kinematics::IkError;
@@ -65,19 +65,33 @@ fn vision_bad_input(e: &VisionError) -> bool {
     !matches!(e, VisionError::OpenCv(_) | VisionError::Interrupted)
 }
 
+/// Runs the command with the config it names (a replayed recording's own config for `dry-run` without `--config`).
 fn run(args: Cli) -> Result<()> {
-    let config = Config::load(&args.config)?;
+    if let Command::Init(a) = &args.command {
+        return cli::init::run(a);
+    }
+    let cwd = std::env::current_dir().context("reading the working directory")?;
+    let recorded = match (&args.command, &args.config) {
+        (Command::DryRun(a), None) => cli::dry_run::recorded_config(&a.images),
+        _ => None,
+    };
+    let flag = args.config.as_deref().or(recorded.as_deref());
+    let source = ConfigSource::find(flag, std::env::var_os(ENV_VAR).as_deref(), &cwd);
+    let config = source.load()?;
+    let config_file = source.file();
     match args.command {
         Command::Kin(c) => cli::kin::run(&config, c),
         Command::Bus(c) => cli::bus::run(&config, c),
         Command::Calibrate(a) => cli::calibrate::run(&config, a),
         Command::Register(a) => cli::register::run(&config, a),
-        Command::Run(a) => cli::run::run(&config, a),
+        Command::Run(a) => cli::run::run(&config, &source, a),
         Command::Detect(a) => cli::detect::run(&config, a),
         Command::DryRun(a) => cli::dry_run::run(&config, a),
-        Command::Colors(c) => cli::colors::run(&config, &args.config, c),
+        Command::Colors(c) => cli::colors::run(&config, config_file, c),
         Command::Sim(c) => cli::sim::run(&config, c),
         Command::Move(a) => cli::move_arm::run(&config, a),
-        Command::Handeye(a) => cli::handeye::run(&config, &args.config, a),
+        Command::Handeye(a) => cli::handeye::run(&config, config_file, a),
+        Command::Doctor(a) => cli::doctor::run(&config, a),
+        Command::Init(_) => unreachable!("handled before the config is loaded"),
     }
 }

@@ -7,7 +7,7 @@ use super::BadArgument;
 use anyhow::Result;
 use clap::{ArgGroup, Args, Parser, Subcommand, ValueEnum};
 use sorter::arm::ArmSpec;
-use sorter::config::{Config, BAUD_RATES, DEFAULT_PATH, MAX_HANDEYE_POSES, MAX_POSITION_MM, MIN_HANDEYE_POSES};
+use sorter::config::{Config, BAUD_RATES, MAX_HANDEYE_POSES, MAX_POSITION_MM, MIN_HANDEYE_POSES};
 use sorter::kinematics::Joints;
 use sorter::sim::photos::Lens;
 use sorter::sim::servos::Faults;
@@ -99,9 +99,10 @@ fn poses(text: &str) -> Result<usize, String> {
 #[derive(Parser)]
 #[command(name = "sorter", version, about)]
 pub struct Cli {
-    /// The cell's configuration file: arm, servos, camera, board, colours and bins.
-    #[arg(long, global = true, default_value = DEFAULT_PATH)]
-    pub config: PathBuf,
+    /// The cell's configuration file: arm, servos, camera, board, colours and bins. Without it: $SORTER_CONFIG,
+    /// else ./config/sorter.toml if there is one, else the built-in default.
+    #[arg(long, global = true)]
+    pub config: Option<PathBuf>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -136,6 +137,37 @@ pub enum Command {
     /// The board's pose measured with the arm: hand-eye calibration (the arm shows a marker ball to the camera) or,
     /// with --touch, touch-off (the fingertips guided to the board's corners). Without --port, the simulated cell.
     Handeye(HandeyeArgs),
+    /// A new cell folder ready to edit: config/sorter.toml (the commented default), calib/ (with a README of what
+    /// goes there and how it is made) and scenarios/demo.toml. Never overwrites: exit 2 naming what is there.
+    Init(InitArgs),
+    /// Checks the cell in order: the serial port (there, a terminal, may be opened, not held by another process), a
+    /// USB adapter's latency timer, the servos (IDs and baud against the config, every XM430 rate tried), the
+    /// calibration files and the camera. Each check: ok, warning or problem, with the fix and the command.
+    Doctor(DoctorArgs),
+}
+
+/// `sorter doctor`.
+#[derive(Args)]
+pub struct DoctorArgs {
+    /// The arm's serial port (e.g. /dev/ttyUSB0); without it the port and servo checks are left out.
+    #[arg(long)]
+    pub port: Option<String>,
+    /// The camera: a V4L2 index or path, or a folder of images (default: the config's camera.source).
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Leave the camera out (no camera plugged in yet).
+    #[arg(long)]
+    pub no_camera: bool,
+    /// Print the checks as one JSON document: checks [{section, status, what, fix}], problems, warnings.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `sorter init`.
+#[derive(Args)]
+pub struct InitArgs {
+    /// The cell's folder (made if missing; may already hold other files).
+    pub dir: PathBuf,
 }
 
 /// `sorter handeye`.
@@ -260,6 +292,46 @@ pub enum Bus {
     Sim(BusSimArgs),
     /// Control-cycle timing: sync write of goals (the present positions: nothing moves) + sync read of positions.
     Bench(BenchArgs),
+    /// Give one servo a new ID (torque off, EEPROM write, read back at the new ID); refused on a bus with more than
+    /// one servo unless --id names it.
+    SetId(SetIdArgs),
+    /// Give one servo a new baud rate (torque off, EEPROM write, read back at the new rate); refused on a bus with
+    /// more than one servo unless --id names it.
+    SetBaud(SetBaudArgs),
+}
+
+/// Which servo `bus set-id` and `bus set-baud` change, and where it is.
+#[derive(Args)]
+pub struct ServoAt {
+    /// Serial port of the bus (e.g. /dev/ttyUSB0).
+    #[arg(long)]
+    pub port: String,
+    /// The rate the servo is at now (default: the config's servos.baud; new servos ship at 57600).
+    #[arg(long, value_parser = xm430_baud)]
+    pub baud: Option<u32>,
+    /// The servo to change (needed when more than one answers).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=252))]
+    pub id: Option<u8>,
+}
+
+/// `sorter bus set-id`.
+#[derive(Args)]
+pub struct SetIdArgs {
+    #[command(flatten)]
+    pub at: ServoAt,
+    /// The new ID (0..=252).
+    #[arg(value_parser = clap::value_parser!(u8).range(0..=252))]
+    pub new_id: u8,
+}
+
+/// `sorter bus set-baud`.
+#[derive(Args)]
+pub struct SetBaudArgs {
+    #[command(flatten)]
+    pub at: ServoAt,
+    /// The new rate (an XM430 rate).
+    #[arg(value_parser = xm430_baud)]
+    pub new_baud: u32,
 }
 
 /// `sorter bus scan`.
@@ -315,6 +387,22 @@ pub struct BusSimArgs {
     /// (default 0).
     #[arg(long)]
     pub faults: Option<String>,
+    /// The servos' IDs instead of the config's: five, joints q1..q4 then the gripper (each 0..=252), e.g. `1,1,2,3,4`
+    /// for servos not yet set up (repeated IDs answer together, as on a real bus).
+    #[arg(long, value_delimiter = ',', num_args = 1, value_parser = clap::value_parser!(u8).range(0..=252))]
+    pub ids: Vec<u8>,
+    /// The servos' baud rate instead of the config's (an XM430 rate, e.g. the factory's 57600): a controller at
+    /// another rate hears nothing from them.
+    #[arg(long, value_parser = xm430_baud)]
+    pub baud: Option<u32>,
+}
+
+/// An XM430 baud rate.
+fn xm430_baud(text: &str) -> Result<u32, String> {
+    match text.parse::<u32>() {
+        Ok(rate) if BAUD_RATES.contains(&rate) => Ok(rate),
+        _ => Err(format!("`{text}` is not an XM430 baud rate (one of {BAUD_RATES:?})")),
+    }
 }
 
 /// `sorter bus bench`.
@@ -412,6 +500,11 @@ pub struct RunArgs {
     /// Keep every photo with its detections drawn in this folder (pass_001.png...).
     #[arg(long, value_name = "DIR")]
     pub annotate: Option<PathBuf>,
+    /// Record the run into this folder: every photo (photos/, lossless PNG named by count and capture time), the
+    /// config, calibration and registration used, the report, and run.mcap (photos, detections, joint states and
+    /// goals, planned moves, events) for Foxglove. `sorter dry-run --images DIR` replays it.
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
     /// Print the run report as one JSON document instead of the text summary (the progress log stays on stderr).
     #[arg(long)]
     pub json: bool,

@@ -22,7 +22,7 @@ pub fn config() -> Config {
 /// The `sorter` binary, to run in the crate's folder (where config/ and scenarios/ are).
 pub fn sorter_command() -> Command {
     let mut command = Command::new(env!("CARGO_BIN_EXE_sorter"));
-    command.current_dir(env!("CARGO_MANIFEST_DIR"));
+    command.current_dir(env!("CARGO_MANIFEST_DIR")).env_remove("SORTER_CONFIG");
     command
 }
 
@@ -104,4 +104,20 @@ impl SimWorld {
         world.step(t_s, &mut bus);
         world
     }
+}
+
+/// A Python with `package` (a pinned PyPI requirement) importable as `module`: the venv target/`venv`, made on first
+/// use.
+pub fn python_with(venv: &str, package: &str, module: &str) -> PathBuf {
+    let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join("target").join(venv);
+    let python = venv.join("bin/python");
+    let has = |p: &Path| Command::new(p).args(["-c", &format!("import {module}")]).status().is_ok_and(|s| s.success());
+    if !has(&python) {
+        let ok = Command::new("python3").arg("-m").arg("venv").arg(&venv).status().expect("python3 -m venv");
+        assert!(ok.success(), "creating {}", venv.display());
+        let ok = Command::new(&python).args(["-m", "pip", "install", "-q", package]).status().expect("pip");
+        assert!(ok.success(), "pip install {package}");
+    }
+    assert!(has(&python), "{} cannot import {module}", python.display());
+    python
 }
