@@ -213,6 +213,7 @@ fn a_pushed_ball_is_followed_closely_then_sorted() {
     check(&report, &stderr, &[]);
     // The simulator's own account of the hand against the ball while the cell followed it (35 mm/s).
     let t = &report["tracking"];
+    assert!(t.is_object(), "the cell never followed the ball\n{stderr}");
     let (mean, max, samples) =
         (t["mean_error_mm"].as_f64().unwrap(), t["max_error_mm"].as_f64().unwrap(), t["samples"].as_u64().unwrap());
     // README's figures, measured on the quiet development machine: mean 1.6 mm, max 11.3 mm (at the path's corner);
@@ -224,6 +225,10 @@ fn a_pushed_ball_is_followed_closely_then_sorted() {
     assert_eq!(follows.len(), 1, "{stderr}");
     let f = &follows[0];
     assert_eq!(f["ended"], "still");
+    // The cell's own account (the hand when each photo was taken against where it showed the ball) agrees with the
+    // simulator's.
+    let told = f["mean_error_mm"].as_f64().unwrap();
+    assert!((told - mean).abs() <= 2.0, "the cell says {told:.1} mm, the simulator {mean:.1} mm\n{stderr}");
     // It followed from photos (how many per second depends on the machine's load: printed, not asserted).
     assert!(f["photo_rate_hz"].as_f64().unwrap() > 0.0, "{f}");
     eprintln!(

@@ -243,8 +243,8 @@ pub struct FollowRecord {
     pub ended: String,
     /// Where the controller believed the object to be when following began (robot frame, mm).
     pub start_mm: [f64; 3],
-    /// Control cycles, and the horizontal distance (mm) between the hand and where the controller believed the
-    /// object to be (the simulator's report has the true one).
+    /// Control cycles, and the horizontal distance (mm) between the hand (its goal) when each photo was taken and
+    /// where that photo showed the object (the simulator's report has the true one).
     pub cycles: usize,
     pub mean_error_mm: f64,
     pub max_error_mm: f64,

@@ -30,9 +30,11 @@ pub const MOVER_KNOWN_MM: f64 = 150.0;
 /// loop.
 pub const IDLE_FPS: f64 = 6.0;
 
-/// How much of the past the feed keeps (s): more than the oldest photo a mover's chain reaches back to
-/// (`2 * CHAIN_S + 0.3` s).
+/// How much of the past the feed keeps (s): as far as a mover's chain reaches back (`CHAIN_REACH_S`).
 pub const HISTORY_S: f64 = 2.0;
+/// The farthest back a mover's chain reaches (s): `2 * CHAIN_S + 0.3` s normally, farther (up to this) until it has
+/// four sightings when photos come slowly.
+pub const CHAIN_REACH_S: f64 = 1.6;
 
 /// While following: a sighting farther than this (mm, horizontal) from where the followed object was expected is
 /// another object. A ball at the hand's top speed (150 mm/s) moves 10 mm between photos at 15 per second: this
