@@ -2,11 +2,13 @@
 //! and lift, the carry over the bin; every segment solved by IK and time-scaled to the motion limits, and every
 //! setpoint checked against the joint limits, the table and the speed limits. Pure: no I/O.
 
-use super::tuning::{FINGER_MM, FINGER_ROOM_MM, PITCH_STEP_DEG, RELEASE_WITHIN_MM};
+use super::tuning::{
+    FINGER_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, RELEASE_WITHIN_MM, TIMING_MARGIN,
+};
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::Config;
 use crate::kinematics::{Joints, Kinematics, Pose};
-use crate::trajectory::{MotionLimits, Profile, Setpoint, Trajectory};
+use crate::trajectory::{line_path, time_optimal, MotionLimits, Setpoint};
 use crate::vision::detect::Kind;
 use nalgebra::{Point3, Vector2};
 use std::fmt;
@@ -164,18 +166,28 @@ impl Planner {
         self.park
     }
 
-    /// A checked joint-space move from `from` to `to`.
+    /// A checked joint-space move from `from` to `to`, straight in joint space, in the shortest time the limits
+    /// allow.
     pub fn joint_move(&self, from: Joints, to: Joints) -> Result<Vec<Setpoint>, String> {
-        let setpoints = Trajectory::joint(from, to, Profile::Quintic, &self.limits, 0.0).sample_at_rate(self.rate_hz);
-        check_setpoints(&self.spec, &from, &setpoints, self.rate_hz).map_err(|e| e.to_string())?;
-        Ok(setpoints)
+        let path: Vec<Joints> = (0..=JOINT_SAMPLES).map(|k| from.lerp(&to, k as f64 / JOINT_SAMPLES as f64)).collect();
+        self.timed(from, &path)
     }
 
-    /// A checked straight line of the grasp point from `from` (solved by `start`) to `to`.
+    /// A checked straight line of the grasp point from `from` (solved by `start`) to `to`, in the shortest time the
+    /// limits allow.
     fn line(&self, start: Joints, from: Pose, to: Pose) -> Result<Vec<Setpoint>, String> {
-        let t = Trajectory::line(&self.kin, start, from, to, Profile::Quintic, &self.limits, 0.0)
-            .map_err(|e| e.to_string())?;
-        let setpoints = t.sample_at_rate(self.rate_hz);
+        let path = line_path(&self.kin, start, &from, &to, LINE_SAMPLES).map_err(|e| e.to_string())?;
+        self.timed(start, &path)
+    }
+
+    /// The setpoints of a joint path from `start` (q at evenly spaced points of it), time-optimal within the motion
+    /// limits less `TIMING_MARGIN`, every one checked.
+    fn timed(&self, start: Joints, path: &[Joints]) -> Result<Vec<Setpoint>, String> {
+        let limits = MotionLimits {
+            velocity_rad_s: self.limits.velocity_rad_s.map(|v| v * (1.0 - TIMING_MARGIN)),
+            acceleration_rad_s2: self.limits.acceleration_rad_s2.map(|a| a * (1.0 - TIMING_MARGIN)),
+        };
+        let setpoints = time_optimal(path, &limits, self.rate_hz);
         check_setpoints(&self.spec, &start, &setpoints, self.rate_hz).map_err(|e| e.to_string())?;
         Ok(setpoints)
     }

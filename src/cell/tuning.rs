@@ -105,3 +105,13 @@ pub const STOP_POLL: Duration = Duration::from_millis(20);
 /// 20 mm ball between fingers open 40 mm, and 0.5 deg moves a point 300 mm away by 2.6 mm, about as much.
 pub const AGREE_MM: f64 = 3.0;
 pub const AGREE_DEG: f64 = 0.5;
+
+// Timing planned moves.
+
+/// Points along a joint-space move and along a straight line of the grasp point at which the time-optimal timing
+/// checks the limits (a line's solved by IK at each).
+pub const JOINT_SAMPLES: usize = 64;
+pub const LINE_SAMPLES: usize = 256;
+/// The share of the motion limits the time-optimal timing leaves unused: the limits hold exactly at its points
+/// and, on a line, the acceleration overshoots them by up to about 6% between them (measured at the control rate).
+pub const TIMING_MARGIN: f64 = 0.08;
