@@ -1,5 +1,5 @@
 //! The sorting cell: planning picks, the sorting loop and its report, the camera feed beside the motion, following
-//! moving objects, what the cell tells an observer and a recording of it, the per-frame perception and planning of `dry-run`, and the cell's tuning constants.
+//! moving objects, what the cell tells an observer, a recording of it and its live view, the per-frame perception and planning of `dry-run`, and the cell's tuning constants.
 
 pub mod dry_run;
 pub mod feed;
@@ -13,3 +13,4 @@ pub mod run;
 pub mod startup;
 pub mod track;
 pub mod tuning;
+pub mod view;

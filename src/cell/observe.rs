@@ -48,3 +48,15 @@ pub enum Step {
 pub trait Observer: Send + Sync {
     fn observe(&self, event: &Event<'_>);
 }
+
+/// Several observers told of each event in turn (a recording and a live view at once); each returns at once, so
+/// the whole does.
+pub struct Fanout(pub Vec<Arc<dyn Observer>>);
+
+impl Observer for Fanout {
+    fn observe(&self, event: &Event<'_>) {
+        for o in &self.0 {
+            o.observe(event);
+        }
+    }
+}

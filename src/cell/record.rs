@@ -363,7 +363,7 @@ fn photo_name(index: u64, t_ms: u128) -> String {
 }
 
 /// The photo encoded as `ext` (".png", ".jpg") with one OpenCV parameter.
-fn encode(photo: &opencv::core::Mat, ext: &str, param: i32, value: i32) -> Result<Vec<u8>> {
+pub(super) fn encode(photo: &opencv::core::Mat, ext: &str, param: i32, value: i32) -> Result<Vec<u8>> {
     let mut buf = Vector::<u8>::new();
     let params = Vector::from_slice(&[param, value]);
     let encoded = opencv::imgcodecs::imencode(ext, photo, &mut buf, &params)

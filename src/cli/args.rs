@@ -505,6 +505,16 @@ pub struct RunArgs {
     /// goals, planned moves, events) for Foxglove. `sorter dry-run --images DIR` replays it.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
+    /// Show the run live in a browser: serve a page on this address (default 127.0.0.1:8080) with the latest
+    /// photo and its detections, each object's state, the joints, the passes and the counters; the JSON behind it
+    /// at /api/state, the photo at /api/frame.jpg, server-sent events at /api/events. Loopback only, unless
+    /// --view-public.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = sorter::cell::view::DEFAULT_ADDR)]
+    pub view: Option<String>,
+    /// Allow --view on an address other machines can reach (the page has no login: anyone who can reach it sees
+    /// the cell).
+    #[arg(long, requires = "view")]
+    pub view_public: bool,
     /// Print the run report as one JSON document instead of the text summary (the progress log stays on stderr).
     #[arg(long)]
     pub json: bool,

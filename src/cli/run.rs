@@ -8,11 +8,12 @@ use super::{BadArgument, STOP};
 use anyhow::{Context, Result};
 use sorter::camera::settings::CameraSettings;
 use sorter::cell;
-use sorter::cell::observe::Observer;
+use sorter::cell::observe::{Fanout, Observer};
 use sorter::cell::record::{self, Recorder};
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::cell::startup::Registration;
+use sorter::cell::view::{self, LiveView};
 use sorter::config::{Config, ConfigSource};
 use sorter::files;
 use sorter::handeye::{self, HandEye};
@@ -94,13 +95,29 @@ pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
     result
 }
 
-/// A run's options with a recorder observing it, started into `dir` (checked already), if one is asked for.
+/// A run's options with a recorder observing it too (beside the live view, if any), started into `dir` (checked
+/// already), if one is asked for.
 fn recording(options: &RunOptions, dir: Option<&Path>) -> Result<(RunOptions, Option<Arc<Recorder>>)> {
     let Some(dir) = dir else { return Ok((options.clone(), None)) };
     let recorder = Recorder::start(dir)?;
     let shared = Arc::clone(&recorder);
-    let observer: Arc<dyn Observer> = shared;
+    let mut observers: Vec<Arc<dyn Observer>> = vec![shared];
+    observers.extend(options.observer.clone());
+    let observer: Arc<dyn Observer> = match observers.len() {
+        1 => observers.remove(0),
+        _ => Arc::new(Fanout(observers)),
+    };
     Ok((RunOptions { observer: Some(observer), ..options.clone() }, Some(recorder)))
+}
+
+/// The live view asked for by `--view`, serving already (so a refused address or a port in use is an error
+/// before anything moves), its address printed.
+fn live_view(config: &Config, addr: Option<&str>, public: bool) -> Result<Option<Arc<dyn Observer>>> {
+    let Some(text) = addr else { return Ok(None) };
+    let addr = view::parse_addr(text, public).map_err(|e| BadArgument::new("--view", e))?;
+    let live = LiveView::start(addr, &config.colors).map_err(|e| BadArgument::new("--view", format!("{e:#}")))?;
+    eprintln!("sorter: live view at {}", live.url());
+    Ok(Some(live))
 }
 
 /// Checks the arguments and runs the cell they ask for: its report and how it ended, or an error before there was
@@ -117,9 +134,12 @@ fn start(config: &Config, a: RunArgs) -> Result<(Report, Result<()>, Option<Arc<
         handeye,
         annotate,
         record,
+        view,
+        view_public,
         json: _,
     } = a;
-    let options = RunOptions { watch, annotate, observer: None };
+    let observer = live_view(config, view.as_deref(), view_public)?;
+    let options = RunOptions { watch, annotate, observer };
     let record = record.as_deref();
     let measure = handeye.then_some(Measure::Marker { poses: config.handeye.poses });
     match port {
