@@ -1,7 +1,7 @@
 //! The live view of a run (`sorter run --view ADDR`): a small web server in the process serving one self-contained
 //! page that shows the latest photo with its detections, each object's state, the arm's joints over the last
 //! seconds, the pass log and the counters. Observing only hands the event to a channel (bounded, never waited
-//! for); a thread below ordinary work keeps the view's state from it and publishes it as JSON; each browser
+//! for); a thread keeps the view's state from it and publishes it as JSON; each browser
 //! connection has its own thread with read and write time limits, and there are at most `MAX_CLIENTS` of them, so
 //! a slow or stuck browser costs the cell nothing and memory stays bounded.
 
@@ -109,14 +109,12 @@ impl LiveView {
         std::thread::Builder::new()
             .name("view".into())
             .spawn(move || {
-                below_ordinary_work();
                 keep_state(&updates, &keeping);
             })
             .context("starting the live view's thread")?;
         std::thread::Builder::new()
             .name("view-server".into())
             .spawn(move || {
-                below_ordinary_work();
                 serve(&listener, &shared);
             })
             .context("starting the live view's server")?;
@@ -360,12 +358,13 @@ fn serve(listener: &TcpListener, shared: &Arc<Shared>) {
         if shared.clients.fetch_add(1, Ordering::Relaxed) >= MAX_CLIENTS {
             shared.clients.fetch_sub(1, Ordering::Relaxed);
             let _ = respond(&mut stream, "503 Service Unavailable", "text/plain", b"too many connections\n", false);
+            close(&mut stream, Duration::from_millis(50));
             continue;
         }
         let serving = Arc::clone(shared);
         let spawned = std::thread::Builder::new().name("view-client".into()).spawn(move || {
-            below_ordinary_work();
             let _ = answer(&mut stream, &serving);
+            close(&mut stream, Duration::from_millis(500));
             serving.clients.fetch_sub(1, Ordering::Relaxed);
         });
         if spawned.is_err() {
@@ -415,6 +414,15 @@ fn answer(stream: &mut TcpStream, shared: &Shared) -> std::io::Result<()> {
     }
 }
 
+/// Closes a connection after its answer: the sending side first, then what the client still sends is read (for
+/// at most `within` and 64 KiB) and dropped, so that the client gets the whole answer rather than a reset for
+/// unread data.
+fn close(stream: &mut TcpStream, within: Duration) {
+    let _ = stream.shutdown(std::net::Shutdown::Write);
+    let _ = stream.set_read_timeout(Some(within));
+    let _ = std::io::copy(&mut stream.take(64 * 1024), &mut std::io::sink());
+}
+
 /// The request's head up to its blank line, or None if it is not text or is too long.
 fn read_head(stream: &mut TcpStream) -> std::io::Result<Option<String>> {
     let mut head = Vec::new();
@@ -446,7 +454,8 @@ fn respond(stream: &mut TcpStream, status: &str, kind: &str, body: &[u8], head_o
     stream.flush()
 }
 
-/// The newest photo with its detections drawn, as JPEG (encoded once per photo, on the first request for it).
+/// The newest photo with its detections drawn, at half size (the page's), as JPEG: encoded once per photo, on the
+/// first request for it (a tenth of a core at five photos a second while a page is open; nothing when none is).
 fn frame_jpeg(shared: &Shared) -> Result<Option<Arc<Vec<u8>>>> {
     let Some(shot) = shared.photo.lock().unwrap_or_else(|p| p.into_inner()).clone() else { return Ok(None) };
     if let Some((index, jpeg)) = &*shared.jpeg.lock().unwrap_or_else(|p| p.into_inner()) {
@@ -455,7 +464,10 @@ fn frame_jpeg(shared: &Shared) -> Result<Option<Arc<Vec<u8>>>> {
         }
     }
     let drawn = annotate(&shot.photo, &shot.frame, &shared.colors)?;
-    let jpeg = Arc::new(encode(&drawn, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?);
+    let mut half = opencv::core::Mat::default();
+    let size = opencv::core::Size::default();
+    opencv::imgproc::resize(&drawn, &mut half, size, 0.5, 0.5, opencv::imgproc::INTER_AREA)?;
+    let jpeg = Arc::new(encode(&half, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?);
     *shared.jpeg.lock().unwrap_or_else(|p| p.into_inner()) = Some((shot.index, Arc::clone(&jpeg)));
     Ok(Some(jpeg))
 }
@@ -491,12 +503,6 @@ fn events(stream: &mut TcpStream, shared: &Shared, head_only: bool) -> std::io::
         }
         stream.flush()?;
     }
-}
-
-/// Puts the calling thread at the lowest ordinary priority (nice 19 on Linux): the view takes little time from
-/// anything else, yet still gets some on a busy machine.
-fn below_ordinary_work() {
-    let _ = thread_priority::set_current_thread_priority(thread_priority::ThreadPriority::Min);
 }
 
 #[cfg(test)]
