@@ -106,13 +106,8 @@ fn refused_addresses_move_nothing() {
 
 /// `sorter run ARGS --json` started, its stderr lines sent on as they come.
 fn start(args: &[&str]) -> (Child, Receiver<String>) {
-    let mut child = sorter_command()
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child =
+        sorter_command().args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     let stderr = child.stderr.take().unwrap();
     std::thread::spawn(move || {
@@ -211,7 +206,13 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
     }
     drop(events);
 
-    wait_for("both sorted", Duration::from_secs(120), || state(port)["counters"]["sorted"] == 2);
+    let mut child = child;
+    wait_for("both sorted", Duration::from_secs(120), || {
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("sorter ended ({status}): {}", lines.try_iter().collect::<Vec<_>>().join("\n"));
+        }
+        state(port)["counters"]["sorted"] == 2
+    });
     let s = state(port);
     let objects = s["objects"].as_array().unwrap();
     assert_eq!(objects.len(), 2, "{s}");
@@ -232,6 +233,7 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
     drop(stuck);
 
     let late = |r: &Value| r["control"]["late_p99_ms"].as_f64().unwrap();
+    eprintln!("control p99: {} ms with stuck clients on the view, {} ms without", late(&with), late(&without));
     assert!(with["control"]["cycles"].as_u64().unwrap() > 100, "{}", with["control"]);
     assert!(
         late(&with) <= late(&without) + MARGIN_MS,
@@ -257,4 +259,5 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
         (60..300).filter(|&y| (660..1270).any(|x| matches!(at(x, y), [0..=40, 90..=140, 0..=40]))).collect();
     let bands = green_rows.windows(2).filter(|p| p[1] > p[0] + 1).count() + usize::from(!green_rows.is_empty());
     assert_eq!(bands, 2, "rows of sorted-green text in the table: {green_rows:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
