@@ -91,6 +91,27 @@ pub struct RecordStats {
     pub dropped_messages: u64,
     /// Why writing stopped early, if it did (the run went on unrecorded).
     pub error: Option<String>,
+    /// Where the writer's time went (ms, summed over the run).
+    pub writer_ms: WriterTime,
+}
+
+/// The writer thread's time by step (ms, summed): encoding the photos as PNG and as JPEG, writing the PNG files,
+/// making the other messages' JSON (the photos' base64 included), and writing the MCAP file.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct WriterTime {
+    pub png: f64,
+    pub jpeg: f64,
+    pub photo_files: f64,
+    pub json: f64,
+    pub mcap: f64,
+}
+
+/// Milliseconds since `t`, and restarts it.
+fn lap(t: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let ms = (now - *t).as_secs_f64() * 1e3;
+    *t = now;
+    ms
 }
 
 /// A message waiting for the writer, stamped (ns on the recording's clock) as it was queued.
@@ -231,6 +252,7 @@ impl Recorder {
             let t = t.max(last);
             last = t;
             let written = self.encode(t, item, &mut stats).and_then(|messages| {
+                let mut clock = Instant::now();
                 for (topic, data) in messages {
                     sequence[topic] += 1;
                     let header = mcap::records::MessageHeader {
@@ -242,6 +264,7 @@ impl Recorder {
                     mcap.write_to_known_channel(&header, &data)?;
                     stats.messages += 1;
                 }
+                stats.writer_ms.mcap += lap(&mut clock);
                 Ok(())
             });
             if let Err(e) = written {
@@ -258,14 +281,18 @@ impl Recorder {
     /// The MCAP messages (topic, JSON) of one queued item; a photo is also written to the photo folder.
     fn encode(&self, t: u64, item: Queued, stats: &mut RecordStats) -> Result<Vec<(usize, Vec<u8>)>> {
         let stamp = json!({"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000});
+        let mut clock = Instant::now();
         let messages = match item {
             Queued::Photo(shot) => {
                 let taken = self.stamp(shot.taken);
                 let png = encode(&shot.photo, ".png", opencv::imgcodecs::IMWRITE_PNG_COMPRESSION, PNG_LEVEL)?;
+                stats.writer_ms.png += lap(&mut clock);
                 let jpeg = encode(&shot.photo, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?;
+                stats.writer_ms.jpeg += lap(&mut clock);
                 let name = photo_name(shot.index, shot.taken.saturating_duration_since(self.start).as_millis());
                 let file = self.dir.join(PHOTOS_DIR).join(&name);
                 std::fs::write(&file, &png).with_context(|| format!("writing {}", file.display()))?;
+                stats.writer_ms.photo_files += lap(&mut clock);
                 stats.photos += 1;
                 let taken = json!({"sec": taken / 1_000_000_000, "nsec": taken % 1_000_000_000});
                 let image = json!({
@@ -305,7 +332,9 @@ impl Recorder {
             }
             Queued::End => Vec::new(),
         };
-        messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect()
+        let encoded = messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect();
+        stats.writer_ms.json += lap(&mut clock);
+        encoded
     }
 }
 
