@@ -32,8 +32,6 @@ pub const PHOTOS_DIR: &str = "photos";
 const MAX_QUEUED_PHOTOS: usize = 12;
 /// Other messages waiting to be written at most (a few hundred bytes each; a minute of control cycles).
 const MAX_QUEUED_MESSAGES: usize = 6000;
-/// PNG compression level for the photos: OpenCV's fastest that still compresses (lossless at every level).
-const PNG_LEVEL: i32 = 1;
 /// JPEG quality of the photos in the MCAP file, for viewing (the lossless photos are the PNG files): a tenth of
 /// the PNG's size.
 const JPEG_QUALITY: i32 = 90;
@@ -285,7 +283,7 @@ impl Recorder {
         let messages = match item {
             Queued::Photo(shot) => {
                 let taken = self.stamp(shot.taken);
-                let png = encode(&shot.photo, ".png", opencv::imgcodecs::IMWRITE_PNG_COMPRESSION, PNG_LEVEL)?;
+                let png = encode_png(&shot.photo)?;
                 stats.writer_ms.png += lap(&mut clock);
                 let jpeg = encode(&shot.photo, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?;
                 stats.writer_ms.jpeg += lap(&mut clock);
@@ -389,6 +387,32 @@ fn lower_priority() {
 /// names sort in capture order.
 fn photo_name(index: u64, t_ms: u128) -> String {
     format!("{index:06}_{t_ms:08}ms.png")
+}
+
+/// The photo (8-bit BGR) as a lossless PNG, by the `png` crate's fast compressor with the Sub filter: measured
+/// in the writer thread on the 2-core machine, OpenCV's encoder at its fastest level took about 580 ms a photo at
+/// 1280x720 (so the writer kept a third of the photos), this one a small fraction of that.
+fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
+    use opencv::prelude::*;
+    anyhow::ensure!(photo.typ() == opencv::core::CV_8UC3, "a photo to record is not 8-bit BGR");
+    let continuous;
+    let photo = if photo.is_continuous() {
+        photo
+    } else {
+        continuous = photo.try_clone()?;
+        &continuous
+    };
+    let rgb: Vec<u8> = photo.data_bytes()?.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    let mut out = Vec::with_capacity(rgb.len() / 2);
+    let mut encoder = png::Encoder::new(&mut out, photo.cols() as u32, photo.rows() as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fast);
+    encoder.set_filter(png::FilterType::Sub);
+    let mut writer = encoder.write_header().context("encoding a photo as PNG")?;
+    writer.write_image_data(&rgb).context("encoding a photo as PNG")?;
+    writer.finish().context("encoding a photo as PNG")?;
+    Ok(out)
 }
 
 /// The photo encoded as `ext` (".png", ".jpg") with one OpenCV parameter.
