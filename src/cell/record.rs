@@ -390,8 +390,9 @@ fn photo_name(index: u64, t_ms: u128) -> String {
 }
 
 /// The photo (8-bit BGR) as a lossless PNG, by the `png` crate's fast compressor with the Sub filter: measured
-/// in the writer thread on the 2-core machine, OpenCV's encoder at its fastest level took about 580 ms a photo at
-/// 1280x720 (so the writer kept a third of the photos), this one a small fraction of that.
+/// in the writer thread (idle priority) on a loaded 2-core machine, OpenCV's encoder at its fastest level took about
+/// 580 ms a photo at 1280x720 and the writer kept 20 of 50 photos; this one 94-280 ms, and nearly every photo was
+/// kept (its files are larger: 1.4 MB against 0.85).
 fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
     use opencv::prelude::*;
     anyhow::ensure!(photo.typ() == opencv::core::CV_8UC3, "a photo to record is not 8-bit BGR");
