@@ -115,6 +115,16 @@ fn refused_addresses_move_nothing() {
     assert_eq!(out.status.code(), Some(2), "--view-public needs --view");
 }
 
+/// Waits until `done` holds, asking every 200 ms (as a page would, not faster: the run being measured shares the
+/// machine with this test); fails naming `what` after `limit`.
+fn poll(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
+    let t0 = std::time::Instant::now();
+    while !done() {
+        assert!(t0.elapsed() < limit, "waited {limit:?} for {what}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
 /// `sorter run ARGS --json` started, its stderr lines sent on as they come.
 fn start(args: &[&str]) -> (Child, Receiver<String>) {
     let mut child =
@@ -185,7 +195,7 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
     let page = String::from_utf8(page).unwrap();
     assert!(page.contains("<canvas") && page.contains("EventSource"), "the page");
     assert!(!page.contains("http://") && !page.contains("https://") && !page.contains("src=\"/"), "not self-contained");
-    wait_for("a photo", Duration::from_secs(60), || get(port, "/api/frame.jpg").0 == "HTTP/1.1 200 OK");
+    poll("a photo", Duration::from_secs(60), || get(port, "/api/frame.jpg").0 == "HTTP/1.1 200 OK");
     let (_, headers, jpeg) = get(port, "/api/frame.jpg");
     assert!(headers.contains("Content-Type: image/jpeg"), "{headers}");
     assert_eq!(&jpeg[..3], b"\xff\xd8\xff", "JPEG magic");
@@ -218,7 +228,7 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
     drop(events);
 
     let mut child = child;
-    wait_for("both sorted", Duration::from_secs(120), || {
+    poll("both sorted", Duration::from_secs(120), || {
         if let Some(status) = child.try_wait().unwrap() {
             panic!("sorter ended ({status}): {}", lines.try_iter().collect::<Vec<_>>().join("\n"));
         }
