@@ -18,9 +18,9 @@ const SCENARIO: &str = "[[objects]]\ncolor = \"red\"\nboard_mm = [60.0, 30.0]\n\
                         [[objects]]\ncolor = \"green\"\nboard_mm = [170.0, 40.0]\n";
 
 /// How late the control cycles may start (p99) with stuck clients on the view: within twice the figure without, plus
-/// this (ms), on the same scenario. Two runs of it differ that much on a loaded 2-core machine (4.8 ms without, 11.2
-/// with, while a build ran beside); an observer that waited on a stuck client would stall the loop for good (the
-/// servos' Bus Watchdog stops them after 100 ms).
+/// this (ms), on the same scenario. Measured on a loaded 2-core machine: 2.0 and 2.6 ms with, 2.1 and 2.0 without;
+/// runs of the same scenario there differ by up to about 2.5 ms from the load alone. An observer that waited on a
+/// stuck client would stall the loop for good (the servos' Bus Watchdog stops them after 100 ms).
 const MARGIN_MS: f64 = 3.0;
 
 /// A free port on the loopback interface (bound, then released).
