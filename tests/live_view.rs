@@ -6,7 +6,7 @@ mod common;
 
 use common::{config, sorter, sorter_command, temp_dir, wait_for};
 use serde_json::Value;
-use sorter::cell::view::LiveView;
+use sorter::cell::live_view::LiveView;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::process::{Child, Command, Stdio};

@@ -4,6 +4,7 @@
 pub mod dry_run;
 pub mod feed;
 mod follow;
+pub mod live_view;
 pub mod observe;
 pub mod perception;
 pub mod plan;
@@ -13,4 +14,3 @@ pub mod run;
 pub mod startup;
 pub mod track;
 pub mod tuning;
-pub mod view;

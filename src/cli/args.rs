@@ -509,7 +509,7 @@ pub struct RunArgs {
     /// photo and its detections, each object's state, the joints, the passes and the counters; the JSON behind it
     /// at /api/state, the photo at /api/frame.jpg, server-sent events at /api/events. Loopback only, unless
     /// --view-public.
-    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = sorter::cell::view::DEFAULT_ADDR)]
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = sorter::cell::live_view::DEFAULT_ADDR)]
     pub view: Option<String>,
     /// Allow --view on an address other machines can reach (the page has no login: anyone who can reach it sees
     /// the cell).

@@ -8,12 +8,12 @@ use super::{BadArgument, STOP};
 use anyhow::{Context, Result};
 use sorter::camera::settings::CameraSettings;
 use sorter::cell;
+use sorter::cell::live_view::{self, LiveView};
 use sorter::cell::observe::{Fanout, Observer};
 use sorter::cell::record::{self, Recorder};
 use sorter::cell::report::{Outcome, RunReport, RunStatus};
 use sorter::cell::run::{Cell, Options as RunOptions};
 use sorter::cell::startup::Registration;
-use sorter::cell::view::{self, LiveView};
 use sorter::config::{Config, ConfigSource};
 use sorter::files;
 use sorter::handeye::{self, HandEye};
@@ -114,7 +114,7 @@ fn recording(options: &RunOptions, dir: Option<&Path>) -> Result<(RunOptions, Op
 /// before anything moves), its address printed.
 fn live_view(config: &Config, addr: Option<&str>, public: bool) -> Result<Option<Arc<dyn Observer>>> {
     let Some(text) = addr else { return Ok(None) };
-    let addr = view::parse_addr(text, public).map_err(|e| BadArgument::new("--view", e))?;
+    let addr = live_view::parse_addr(text, public).map_err(|e| BadArgument::new("--view", e))?;
     let live = LiveView::start(addr, &config.colors).map_err(|e| BadArgument::new("--view", format!("{e:#}")))?;
     eprintln!("sorter: live view at {}", live.url());
     Ok(Some(live))

@@ -44,7 +44,7 @@ const JPEG_QUALITY: i32 = 80;
 /// An idle event stream gets a comment this often, so that a dead connection is found.
 const KEEP_ALIVE: Duration = Duration::from_secs(10);
 
-const PAGE: &str = include_str!("view.html");
+const PAGE: &str = include_str!("live_view.html");
 
 /// Where to serve, checked: a loopback address, or any with `public`. The reason as text if refused.
 pub fn parse_addr(text: &str, public: bool) -> Result<SocketAddr, String> {
