@@ -32,8 +32,6 @@ pub const PHOTOS_DIR: &str = "photos";
 const MAX_QUEUED_PHOTOS: usize = 12;
 /// Other messages waiting to be written at most (a few hundred bytes each; a minute of control cycles).
 const MAX_QUEUED_MESSAGES: usize = 6000;
-/// PNG compression level for the photos: OpenCV's fastest that still compresses (lossless at every level).
-const PNG_LEVEL: i32 = 1;
 /// JPEG quality of the photos in the MCAP file, for viewing (the lossless photos are the PNG files): a tenth of
 /// the PNG's size.
 const JPEG_QUALITY: i32 = 90;
@@ -91,6 +89,27 @@ pub struct RecordStats {
     pub dropped_messages: u64,
     /// Why writing stopped early, if it did (the run went on unrecorded).
     pub error: Option<String>,
+    /// Where the writer's time went (ms, summed over the run).
+    pub writer_ms: WriterTime,
+}
+
+/// The writer thread's time by step (ms, summed): encoding the photos as PNG and as JPEG, writing the PNG files,
+/// making the other messages' JSON (the photos' base64 included), and writing the MCAP file.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct WriterTime {
+    pub png: f64,
+    pub jpeg: f64,
+    pub photo_files: f64,
+    pub json: f64,
+    pub mcap: f64,
+}
+
+/// Milliseconds since `t`, and restarts it.
+fn lap(t: &mut Instant) -> f64 {
+    let now = Instant::now();
+    let ms = (now - *t).as_secs_f64() * 1e3;
+    *t = now;
+    ms
 }
 
 /// A message waiting for the writer, stamped (ns on the recording's clock) as it was queued.
@@ -231,6 +250,7 @@ impl Recorder {
             let t = t.max(last);
             last = t;
             let written = self.encode(t, item, &mut stats).and_then(|messages| {
+                let mut clock = Instant::now();
                 for (topic, data) in messages {
                     sequence[topic] += 1;
                     let header = mcap::records::MessageHeader {
@@ -242,6 +262,7 @@ impl Recorder {
                     mcap.write_to_known_channel(&header, &data)?;
                     stats.messages += 1;
                 }
+                stats.writer_ms.mcap += lap(&mut clock);
                 Ok(())
             });
             if let Err(e) = written {
@@ -258,14 +279,18 @@ impl Recorder {
     /// The MCAP messages (topic, JSON) of one queued item; a photo is also written to the photo folder.
     fn encode(&self, t: u64, item: Queued, stats: &mut RecordStats) -> Result<Vec<(usize, Vec<u8>)>> {
         let stamp = json!({"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000});
+        let mut clock = Instant::now();
         let messages = match item {
             Queued::Photo(shot) => {
                 let taken = self.stamp(shot.taken);
-                let png = encode(&shot.photo, ".png", opencv::imgcodecs::IMWRITE_PNG_COMPRESSION, PNG_LEVEL)?;
+                let png = encode_png(&shot.photo)?;
+                stats.writer_ms.png += lap(&mut clock);
                 let jpeg = encode(&shot.photo, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?;
+                stats.writer_ms.jpeg += lap(&mut clock);
                 let name = photo_name(shot.index, shot.taken.saturating_duration_since(self.start).as_millis());
                 let file = self.dir.join(PHOTOS_DIR).join(&name);
                 std::fs::write(&file, &png).with_context(|| format!("writing {}", file.display()))?;
+                stats.writer_ms.photo_files += lap(&mut clock);
                 stats.photos += 1;
                 let taken = json!({"sec": taken / 1_000_000_000, "nsec": taken % 1_000_000_000});
                 let image = json!({
@@ -305,7 +330,9 @@ impl Recorder {
             }
             Queued::End => Vec::new(),
         };
-        messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect()
+        let encoded = messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect();
+        stats.writer_ms.json += lap(&mut clock);
+        encoded
     }
 }
 
@@ -362,8 +389,35 @@ fn photo_name(index: u64, t_ms: u128) -> String {
     format!("{index:06}_{t_ms:08}ms.png")
 }
 
+/// The photo (8-bit BGR) as a lossless PNG, by the `png` crate's fast compressor with the Sub filter: measured
+/// in the writer thread (idle priority) on a loaded 2-core machine, OpenCV's encoder at its fastest level took about
+/// 580 ms a photo at 1280x720 and the writer kept 20 of 50 photos; this one 94-280 ms, and nearly every photo was
+/// kept (its files are larger: 1.4 MB against 0.85).
+fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
+    use opencv::prelude::*;
+    anyhow::ensure!(photo.typ() == opencv::core::CV_8UC3, "a photo to record is not 8-bit BGR");
+    let continuous;
+    let photo = if photo.is_continuous() {
+        photo
+    } else {
+        continuous = photo.try_clone()?;
+        &continuous
+    };
+    let rgb: Vec<u8> = photo.data_bytes()?.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    let mut out = Vec::with_capacity(rgb.len() / 2);
+    let mut encoder = png::Encoder::new(&mut out, photo.cols() as u32, photo.rows() as u32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fast);
+    encoder.set_filter(png::FilterType::Sub);
+    let mut writer = encoder.write_header().context("encoding a photo as PNG")?;
+    writer.write_image_data(&rgb).context("encoding a photo as PNG")?;
+    writer.finish().context("encoding a photo as PNG")?;
+    Ok(out)
+}
+
 /// The photo encoded as `ext` (".png", ".jpg") with one OpenCV parameter.
-fn encode(photo: &opencv::core::Mat, ext: &str, param: i32, value: i32) -> Result<Vec<u8>> {
+pub(super) fn encode(photo: &opencv::core::Mat, ext: &str, param: i32, value: i32) -> Result<Vec<u8>> {
     let mut buf = Vector::<u8>::new();
     let params = Vector::from_slice(&[param, value]);
     let encoded = opencv::imgcodecs::imencode(ext, photo, &mut buf, &params)
