@@ -70,6 +70,7 @@ fn check(report: &Value, stderr: &str, not_binned: &[usize]) {
     let status = if not_binned.is_empty() { "done" } else { "not_cleared" };
     assert_eq!(report["status"], status, "{stderr}");
     assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
+    assert_eq!(report["world"]["finger_collisions"], 0, "{}", report["world"]["finger_collision_details"]);
     let world = objects(&report["world"], "objects");
     let mut binned = 0;
     for o in &world {
@@ -210,6 +211,32 @@ fn cubes_and_caps_are_sorted_and_a_block_too_wide_is_reported() {
         assert!(world
             .iter()
             .any(|o| o["kind"] == kind && o["final"] == format!("bin:{}", o["expected_bin"].as_str().unwrap())));
+    }
+}
+
+/// The shipped config with `from` replaced by `to`, written to a fresh folder: its path.
+fn config_with(name: &str, from: &str, to: &str) -> PathBuf {
+    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
+    let changed = text.replace(from, to);
+    assert_ne!(changed, text, "{from} is not in the config");
+    let config: PathBuf = common::temp_dir("cell").join(name);
+    std::fs::write(&config, changed).unwrap();
+    config
+}
+
+#[test]
+fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
+    // The simulator sees what the check prevents: with it off, the fingers land on the touching red and green.
+    let config = config_with("blind.toml", "grasp_attempts = 2", "grasp_attempts = 2\ncheck_neighbours = false");
+    let (report, stderr) = run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/crowded.toml"]);
+    assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
+    let hits = objects(&report["world"], "finger_collision_details");
+    assert!(!hits.is_empty(), "no finger collision while grabbing blindly\n{stderr}");
+    assert_eq!(report["world"]["finger_collisions"].as_u64(), Some(hits.len() as u64));
+    // The neighbours met are the touching red (0) and green (1), met while the hand went for the other.
+    for h in &hits {
+        let (object, grasping) = (h["object"].as_u64().unwrap(), h["grasping"].as_u64());
+        assert!(object <= 1 && grasping.is_some_and(|g| g <= 1 && g != object), "{h}");
     }
 }
 

@@ -21,20 +21,10 @@ use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector3};
 use serde::Serialize;
 use std::f64::consts::FRAC_PI_2;
 
-/// The gripper model: the opening (mm between the fingers' inner faces) is linear in the gripper servo's angle,
-/// `GRIPPER_WIDE_MM` at `GRIPPER_WIDE_DEG` and `GRIPPER_NARROW_MM` at `GRIPPER_NARROW_DEG`, i.e.
-/// opening = 26 - 0.4 deg (mm), never below 0. These are the simulated hardware's, not config keys: the config's
-/// open and closed angles are what the controller commands.
-pub const GRIPPER_WIDE_DEG: f64 = -35.0;
-/// See [`GRIPPER_WIDE_DEG`].
-pub const GRIPPER_WIDE_MM: f64 = 40.0;
-/// See [`GRIPPER_WIDE_DEG`].
-pub const GRIPPER_NARROW_DEG: f64 = 50.0;
-/// See [`GRIPPER_WIDE_DEG`].
-pub const GRIPPER_NARROW_MM: f64 = 6.0;
-
-/// Opening change per degree of gripper angle (mm/deg, negative: a larger angle is more closed).
-const GRIPPER_MM_PER_DEG: f64 = (GRIPPER_NARROW_MM - GRIPPER_WIDE_MM) / (GRIPPER_NARROW_DEG - GRIPPER_WIDE_DEG);
+/// The simulated gripper's opening (mm between the fingers' inner faces) against its servo angle (deg): its own
+/// truth, as a caliper would measure it, interpolated between rows (see [`crate::gripper`]). Not config keys: the
+/// config's `[gripper] opening_mm_at_deg` is the controller's calibration of it, and the shipped one matches.
+pub const GRIPPER_MM_AT_DEG: [[f64; 2]; 4] = [[-35.0, 40.0], [-10.0, 31.0], [15.0, 20.0], [50.0, 6.0]];
 
 /// A grasp needs the grasp point this close to the object's centre horizontally...
 const GRASP_REACH_XY_MM: f64 = 6.0;
@@ -46,15 +36,16 @@ const CONTACT_GAP_S: f64 = 0.5;
 /// A held object drops once the fingers are this much wider than it.
 const RELEASE_SLACK_MM: f64 = 2.0;
 
-/// The finger opening (mm, inner faces) at gripper angle `angle_rad` (servo frame, 0 at raw 2048).
+/// The finger opening (mm, inner faces) at gripper angle `angle_rad` (servo frame, 0 at raw 2048), by
+/// [`GRIPPER_MM_AT_DEG`] (held at its ends).
 pub fn gripper_opening_mm(angle_rad: f64) -> f64 {
-    (GRIPPER_WIDE_MM + (angle_rad.to_degrees() - GRIPPER_WIDE_DEG) * GRIPPER_MM_PER_DEG).max(0.0)
+    crate::gripper::opening_mm(&GRIPPER_MM_AT_DEG, angle_rad.to_degrees())
 }
 
-/// The gripper angle (rad) at which the fingers are `opening_mm` apart: the inverse of [`gripper_opening_mm`] for
-/// openings of 0 and up.
+/// The gripper angle (rad) at which the fingers are `opening_mm` apart: the inverse of [`gripper_opening_mm`]
+/// within the table's range.
 pub fn gripper_angle_rad(opening_mm: f64) -> f64 {
-    (GRIPPER_WIDE_DEG + (opening_mm - GRIPPER_WIDE_MM) / GRIPPER_MM_PER_DEG).to_radians()
+    crate::gripper::angle_deg(&GRIPPER_MM_AT_DEG, opening_mm).to_radians()
 }
 
 /// The extent (mm) of an object across the fingers' closing direction, which points at `closing_rad` from the robot
