@@ -248,5 +248,8 @@ fn touching_balls_are_sorted_when_the_fingers_fit_and_reported_when_not() {
     let skipped: Vec<Value> = objects(&report, "objects").into_iter().filter(|o| o["outcome"] == "skipped").collect();
     assert_eq!(skipped.len(), 2, "{stderr}");
     assert!(skipped.iter().all(|o| o["reason"].as_str().unwrap().starts_with("too close")), "{skipped:?}");
+    // The oranges 34 mm apart are both picked at once: the fingers open to the ball plus the clearance, not fully
+    // (fully open, the first one tried is skipped for the other).
+    assert!(!stderr.lines().any(|l| l.contains("orange") && l.contains("skipped")), "{stderr}");
     assert!(objects(&report, "passes").len() < 10, "the cell kept photographing\n{stderr}");
 }

@@ -79,9 +79,7 @@ impl Finger {
         let along = move |k: usize, i: usize| -self.half[k] + 2.0 * self.half[k] * i as f64 / n[k] as f64;
         (0..=n[0]).flat_map(move |i| {
             (0..=n[1]).flat_map(move |j| {
-                (0..=n[2]).map(move |l| {
-                    self.center + self.axes * Vector3::new(along(0, i), along(1, j), along(2, l))
-                })
+                (0..=n[2]).map(move |l| self.center + self.axes * Vector3::new(along(0, i), along(1, j), along(2, l)))
             })
         })
     }
@@ -100,7 +98,8 @@ impl Finger {
             return None;
         }
         let offsets: Vec<Vector3<f64>> = self.samples().map(|p| p - center).collect();
-        let is_inside = |d: &Vector3<f64>| inside_along(shape, d, &Vector2::x()).is_some_and(|(lo, hi)| lo < 0.0 && hi > 0.0);
+        let is_inside =
+            |d: &Vector3<f64>| inside_along(shape, d, &Vector2::x()).is_some_and(|(lo, hi)| lo < 0.0 && hi > 0.0);
         let inside: Vec<&Vector3<f64>> = offsets.iter().filter(|d| is_inside(d)).collect();
         if inside.is_empty() {
             return None;
@@ -110,10 +109,8 @@ impl Finger {
                 let dir = Vector2::new(1.0, 0.0).rotate_deg(360.0 * k as f64 / DIRECTIONS as f64);
                 // The finger and the object are convex: the moves along `dir` at which they meet form one interval
                 // around 0, the union of every point's; out of it past its end.
-                let t = offsets
-                    .iter()
-                    .filter_map(|d| inside_along(shape, d, &dir).map(|(_, hi)| hi))
-                    .fold(0.0, f64::max);
+                let t =
+                    offsets.iter().filter_map(|d| inside_along(shape, d, &dir).map(|(_, hi)| hi)).fold(0.0, f64::max);
                 (t, dir)
             })
             .collect();

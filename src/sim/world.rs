@@ -383,7 +383,9 @@ impl World {
     fn clear_at(&self, id: usize, to: Point2<f64>) -> bool {
         let shape = &self.things[id].shape;
         self.things.iter().enumerate().all(|(other, t)| match t.place {
-            Place::Board(p) if other != id && t.marker.is_none() => (p - to).norm() >= touching_mm(shape, &t.shape) - 1e-6,
+            Place::Board(p) if other != id && t.marker.is_none() => {
+                (p - to).norm() >= touching_mm(shape, &t.shape) - 1e-6
+            }
             _ => true,
         })
     }

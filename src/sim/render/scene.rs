@@ -1,8 +1,8 @@
 //! What the renderer draws: the board, the objects and their colours, the bins, the arm, and how surfaces are lit.
 
 use super::geometry::Solid;
-use crate::sim::fingers::{fingers, FINGER_BACK_MM, FINGER_THICKNESS_MM};
 use crate::kinematics::{Joints, Kinematics};
+use crate::sim::fingers::{fingers, FINGER_BACK_MM, FINGER_THICKNESS_MM};
 use crate::vision::board::Pattern;
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 
