@@ -96,7 +96,7 @@ fn a_ball_is_grasped_at_its_width_carried_and_dropped_into_its_bin() {
     go(&mut arm, center.x, center.y, center.z + 40.0);
     go(&mut arm, center.x, center.y, center.z);
     let closed = grip(&mut arm, false);
-    // A 20 mm ball stops the fingers at opening 20 mm: 26 - 0.4 deg = 20 -> +15 deg.
+    // A 20 mm ball stops the fingers at opening 20 mm: the simulated gripper's table says +15 deg.
     assert!((gripper_angle_rad(20.0).to_degrees() - 15.0).abs() < 1e-9);
     let deg = closed.gripper_rad.to_degrees();
     assert!((deg - 15.0).abs() < 3.0, "gripper stopped at {deg:.2} deg, not near 15 deg");
@@ -284,13 +284,14 @@ fn unknown_colours_are_refused() {
 }
 
 #[test]
-fn the_gripper_model_is_linear_between_its_open_and_closed_angles() {
-    for (deg, mm) in [(-35.0, 40.0), (50.0, 6.0), (15.0, 20.0), (0.0, 26.0)] {
+fn the_gripper_model_is_its_table_interpolated() {
+    // The rows, and 0 deg two fifths of the way from -10 deg (31 mm) to 15 deg (20 mm).
+    for (deg, mm) in [(-35.0, 40.0), (-10.0, 31.0), (15.0, 20.0), (50.0, 6.0), (0.0, 26.6)] {
         let rad = f64::to_radians(deg);
         assert!((gripper_opening_mm(rad) - mm).abs() < 1e-9, "{deg} deg");
         assert!((gripper_angle_rad(mm) - rad).abs() < 1e-12, "{mm} mm");
     }
-    assert_eq!(gripper_opening_mm(80f64.to_radians()), 0.0, "never below 0");
+    assert_eq!(gripper_opening_mm(80f64.to_radians()), 6.0, "held at the table's end");
 }
 
 #[test]
