@@ -152,6 +152,9 @@ pub struct CellConfig {
     /// together), not wider (and never wider than `gripper.open_deg` opens them).
     #[serde(default = "default_grasp_clearance_mm")]
     pub grasp_clearance_mm: f64,
+    /// The order objects are picked in (default: the least travel over the whole board).
+    #[serde(default)]
+    pub order: PickOrder,
 }
 
 fn default_grasp_clearance_mm() -> f64 {
@@ -160,6 +163,17 @@ fn default_grasp_clearance_mm() -> f64 {
 
 fn checks_neighbours() -> bool {
     true
+}
+
+/// The order the sorting loop picks a photo's objects in.
+#[derive(Clone, Copy, Debug, Default, Deserialize, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PickOrder {
+    /// Every object the photo showed, in the order with the least travel (hand to object, to its bin, to the next).
+    #[default]
+    Travel,
+    /// One colour per photo, in the config's order, nearest first.
+    Color,
 }
 
 /// Arm geometry and hard limits.

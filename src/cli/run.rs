@@ -237,7 +237,7 @@ fn hardware(
     if let Some(Measure::Marker { poses }) = measure {
         let stored = Some(storage::load_extrinsics(&config.camera.extrinsics)?);
         let setup = handeye::Setup { config: &config, intrinsics: calib.intrinsics, stored, poses, stop: &STOP };
-        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal)?;
+        let m = handeye::calibrate(&mut arm, camera.as_mut(), &setup, &mut handeye::Terminal::default())?;
         let e = m.extrinsics.as_ref().context("the measurement has no registration")?;
         localizer = Localizer::new(calib.intrinsics, &e.camera_from_board, &m.board, config.objects.ball_radius_mm);
         reference = e.board_light.clone().or(reference);
@@ -297,8 +297,16 @@ fn print_summary(report: &RunReport) {
     );
     let t = &report.time_s;
     println!(
-        "time: motion {:.1} s, gripper {:.1} s, photos {:.1} s, parking {:.1} s, planning {:.3} s, waiting {:.1} s",
-        t.motion, t.gripper, t.photos, t.parking, t.planning, t.waiting
+        "time: motion {:.1} s, gripper {:.1} s, photos {:.1} s, parking {:.1} s (for {} of {} photos), planning {:.3} s, \
+         waiting {:.1} s",
+        t.motion,
+        t.gripper,
+        t.photos,
+        t.parking,
+        report.pass_photos.parked,
+        report.pass_photos.parked + report.pass_photos.in_place,
+        t.planning,
+        t.waiting
     );
     for o in report.objects.iter().filter(|o| o.outcome != Outcome::Sorted) {
         let why = o.reason.clone().unwrap_or_else(|| "on the board, not yet tried".into());
