@@ -67,11 +67,7 @@ pub fn port(port: &str) -> Vec<Check> {
     match std::fs::OpenOptions::new().read(true).write(true).open(path) {
         Ok(_) => checks.push(Check::ok(format!("{port}: this user may open it"))),
         Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {
-            checks.push(Check::problem(
-                format!("{port}: this user may not open it ({e})"),
-                "join the group that owns serial ports, then log out and in again: `sudo usermod -aG dialout $USER` \
-                 (`ls -l` on the port shows the group)",
-            ));
+            checks.push(Check::problem(format!("{port}: this user may not open it ({e})"), access_fix(&meta)));
             return checks;
         }
         Err(e) => {
@@ -88,6 +84,32 @@ pub fn port(port: &str) -> Vec<Check> {
         ),
     });
     checks
+}
+
+/// How to get access to a port this user may not open: join the group that owns it, or, when its mode gives its
+/// group no access, a udev rule that does.
+fn access_fix(meta: &std::fs::Metadata) -> String {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let group = group_name(meta.gid()).unwrap_or_else(|| "dialout".into());
+    if meta.permissions().mode() & 0o060 == 0o060 {
+        format!("join the group that owns it, `{group}`, then log out and in again: `sudo usermod -aG {group} $USER`")
+    } else {
+        "only its owner may open it (its group has no access): a udev rule gives serial adapters to `dialout`: \
+         `echo 'SUBSYSTEM==\"tty\", KERNEL==\"ttyUSB*\", GROUP=\"dialout\", MODE=\"0660\"' | sudo tee \
+         /etc/udev/rules.d/99-dynamixel-port.rules`, replug the adapter, then `sudo usermod -aG dialout $USER` and \
+         log out and in again"
+            .into()
+    }
+}
+
+/// The name of group `gid`, from /etc/group.
+fn group_name(gid: u32) -> Option<String> {
+    let groups = std::fs::read_to_string("/etc/group").ok()?;
+    groups.lines().find_map(|line| {
+        let mut fields = line.split(':');
+        let name = fields.next()?;
+        (fields.nth(1)?.parse::<u32>().ok()? == gid).then(|| name.to_owned())
+    })
 }
 
 /// The other processes that have `port` open, as "NAME (pid N)", from /proc/*/fd.

@@ -179,6 +179,34 @@ fn a_missing_port_a_file_and_a_port_held_by_another_process_are_problems() {
 }
 
 #[test]
+fn a_port_this_user_may_not_open_is_a_problem_with_the_group_fix() {
+    // The simulated arm's pseudo-terminal is its owner's alone (mode 600): another user may not open it. Run as
+    // root (CI is), the doctor runs as `nobody`; as anyone else the test cannot change user and says so.
+    if !Command::new("id").arg("-u").output().is_ok_and(|o| o.stdout.starts_with(b"0\n")) {
+        eprintln!("not root: the port-permission check was not exercised");
+        return;
+    }
+    let dir = temp_dir("doctor-access");
+    let link = dir.join("arm");
+    let sim = start_sim(&link, &[]);
+    let out = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", env!("CARGO_BIN_EXE_sorter")])
+        .args(["--config", "config/sorter.toml", "doctor", "--no-camera", "--json", "--port"])
+        .arg(&link)
+        .output()
+        .expect("setpriv (util-linux)");
+    stop_sim(sim);
+    let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON document");
+    let port: Vec<&Value> = v["checks"].as_array().unwrap().iter().filter(|c| c["section"] == "port").collect();
+    let last = port.last().unwrap();
+    assert_eq!(last["status"], "problem", "{port:?}");
+    assert!(last["what"].as_str().unwrap().contains("this user may not open it"), "{port:?}");
+    assert!(last["fix"].as_str().unwrap().contains("its group has no access"), "{port:?}");
+    assert!(v["checks"].as_array().unwrap().iter().all(|c| c["section"] != "servos"), "no scan without access");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn missing_calibration_files_are_named() {
     let dir = temp_dir("doctor-calib");
     // The built-in config in an empty folder: no calibration yet, each a problem naming its file.
