@@ -92,6 +92,8 @@ impl SimCell {
             stop: AtomicBool::new(false),
             history: Mutex::new(Vec::new()),
         });
+        // Stepped once before any photo: a photo never shows the world before its objects are on the board.
+        drop(shared.world_now());
         let kin = config.kinematics();
         let stepper = {
             let shared = Arc::clone(&shared);
