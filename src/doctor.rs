@@ -155,17 +155,16 @@ pub fn latency(port: &str) -> Option<Check> {
 /// The rate a new XM430 comes at.
 const FACTORY_BAUD: u32 = 57_600;
 
-/// The servos found at one baud rate.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Found {
-    pub baud: u32,
-    pub servos: Vec<(u8, u16, u8)>,
+/// The servos found at one baud rate: (id, model, firmware) each.
+struct Found {
+    baud: u32,
+    servos: Vec<(u8, u16, u8)>,
 }
 
 /// Scans at the configured rate and, unless every configured servo answered there, at every XM430 rate
 /// (Protocol 2.0), then pings the servos still missing (and ID 1) in Protocol 1.0 at every rate; the checks: what
 /// answered where, and what differs from the config.
-pub fn servos(port: &str, servos: &ServoConfig, progress: &dyn Fn(&str)) -> (Vec<Check>, Vec<Found>) {
+pub fn servos(port: &str, servos: &ServoConfig, progress: &dyn Fn(&str)) -> Vec<Check> {
     let want: Vec<u8> = servos.joint_ids.iter().copied().chain([servos.gripper_id]).collect();
     let margin = Duration::from_secs_f64(servos.reply_margin_ms / 1e3);
     let scan = |baud: u32| -> Result<Vec<PingInfo>, String> {
@@ -192,7 +191,7 @@ pub fn servos(port: &str, servos: &ServoConfig, progress: &dyn Fn(&str)) -> (Vec
             Ok(_) => {}
             Err(e) => {
                 checks.push(Check::problem(format!("scanning {port} at {baud} baud: {e}"), "check the port above"));
-                return (checks, found);
+                return checks;
             }
         }
         // As many servos as the arm has: there are no more to look for.
@@ -209,7 +208,7 @@ pub fn servos(port: &str, servos: &ServoConfig, progress: &dyn Fn(&str)) -> (Vec
             Ok(old) => in_protocol1 = old,
             Err(e) => {
                 checks.push(Check::problem(format!("pinging {port} in Protocol 1.0: {e}"), "check the port above"));
-                return (checks, found);
+                return checks;
             }
         }
     }
@@ -274,7 +273,7 @@ pub fn servos(port: &str, servos: &ServoConfig, progress: &dyn Fn(&str)) -> (Vec
             ),
         ));
     }
-    (checks, found)
+    checks
 }
 
 /// The servos among `ids` (and the factory's ID 1) that answer a Protocol 1.0 ping, at each of `rates`: (baud, id).

@@ -396,14 +396,8 @@ fn photo_name(index: u64, t_ms: u128) -> String {
 fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
     use opencv::prelude::*;
     anyhow::ensure!(photo.typ() == opencv::core::CV_8UC3, "a photo to record is not 8-bit BGR");
-    let continuous;
-    let photo = if photo.is_continuous() {
-        photo
-    } else {
-        continuous = photo.try_clone()?;
-        &continuous
-    };
-    let rgb: Vec<u8> = photo.data_bytes()?.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
+    let bgr = crate::vision::photo::pixel_bytes(photo)?;
+    let rgb: Vec<u8> = bgr.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
     let mut out = Vec::with_capacity(rgb.len() / 2);
     let mut encoder = png::Encoder::new(&mut out, photo.cols() as u32, photo.rows() as u32);
     encoder.set_color(png::ColorType::Rgb);

@@ -21,7 +21,7 @@ pub fn run(config: &Config, a: DoctorArgs) -> Result<()> {
             let spinner = ProgressBar::new_spinner();
             spinner.enable_steady_tick(Duration::from_millis(100));
             sections
-                .push(("servos", doctor::servos(port, &config.servos, &|step| spinner.set_message(step.to_owned())).0));
+                .push(("servos", doctor::servos(port, &config.servos, &|step| spinner.set_message(step.to_owned()))));
             spinner.finish_and_clear();
         }
     }

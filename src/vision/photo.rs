@@ -72,6 +72,16 @@ impl From<FileError> for PhotoError {
     }
 }
 
+/// A Mat's pixel bytes, row after row: borrowed when the Mat is one continuous block, else from a continuous copy
+/// (a region of interest, for instance).
+pub fn pixel_bytes(mat: &Mat) -> opencv::Result<std::borrow::Cow<'_, [u8]>> {
+    if mat.is_continuous() {
+        Ok(std::borrow::Cow::Borrowed(mat.data_bytes()?))
+    } else {
+        Ok(std::borrow::Cow::Owned(mat.try_clone()?.data_bytes()?.to_vec()))
+    }
+}
+
 /// Reads a photo as 8-bit grayscale.
 pub fn load_gray(path: &Path) -> Result<Mat, PhotoError> {
     let bytes = read_checked(path)?;

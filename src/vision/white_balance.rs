@@ -152,14 +152,7 @@ impl BoardSampler {
                 calibration: (self.width as u32, self.height as u32),
             });
         }
-        let owned;
-        let bgr = if bgr.is_continuous() {
-            bgr
-        } else {
-            owned = bgr.try_clone()?;
-            &owned
-        };
-        let data = bgr.data_bytes()?;
+        let data = super::photo::pixel_bytes(bgr)?;
         let decode = decode_table();
         let mut light = BoardLight { squares: Vec::with_capacity(self.squares.len()) };
         let mut rel_sigma = Vec::with_capacity(self.squares.len());
