@@ -18,7 +18,7 @@ use crate::kinematics::{Joints, Kinematics, Refusal};
 use crate::trajectory::{Profile, Setpoint, Trajectory};
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Model number of the XM430-W350.
 pub const XM430_W350: u16 = 1020;
@@ -345,6 +345,8 @@ const ARRIVE_WITHIN: Duration = Duration::from_millis(500);
 pub struct Arm<T: Transport> {
     client: Client<T>,
     spec: ArmSpec,
+    /// When the gripper was last told to open (on the client's clock).
+    opened_at: Option<Instant>,
     /// Told of every control cycle, if set ([`Arm::on_cycle`]).
     cycle_hook: Option<CycleHook>,
     timing: CycleTiming,
@@ -443,7 +445,7 @@ impl<T: Transport> Arm<T> {
         if !missing.is_empty() {
             return Err(ArmError::Silent { missing, found, baud: spec.baud });
         }
-        Ok(Arm { client, spec, cycle_hook: None, timing: CycleTiming::default() })
+        Ok(Arm { client, spec, opened_at: None, cycle_hook: None, timing: CycleTiming::default() })
     }
 
     /// Sets (or with None, removes) the hook told of every control cycle.
@@ -624,10 +626,36 @@ impl<T: Transport> Arm<T> {
     /// per cycle a sync write of the goals and a sync read of the state, watching the following error, with the
     /// Bus Watchdog on. `stop` (set by Ctrl-C) ends the stream and holds position.
     pub fn stream(&mut self, setpoints: &[Setpoint], stop: &AtomicBool) -> Result<StreamReport, ArmError> {
+        self.stream_planned(setpoints, None, stop)
+    }
+
+    /// [`Arm::stream`], telling the gripper to open in the same control cycle as setpoint `open_at` is sent (the
+    /// moment is kept: [`Arm::opened_at`]), without waiting for it.
+    pub fn stream_opening(
+        &mut self,
+        setpoints: &[Setpoint],
+        open_at: usize,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
+        self.stream_planned(setpoints, Some(open_at), stop)
+    }
+
+    /// Checks `setpoints` from where the arm is, then streams them, the gripper told to open with `open_at`.
+    fn stream_planned(
+        &mut self,
+        setpoints: &[Setpoint],
+        open_at: Option<usize>,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
         let rate = self.spec.control_rate_hz;
         let start_state = self.read_state()?;
         check_setpoints(&self.spec, &start_state.joints, setpoints, rate)?;
-        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), stop)
+        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), open_at, stop)
+    }
+
+    /// When the gripper was last told to open, if it was.
+    pub fn opened_at(&self) -> Option<Instant> {
+        self.opened_at
     }
 
     /// Streams goals computed cycle by cycle (velocity-level control): `next(k, t_s, last_goal)` gives the goal of
@@ -649,17 +677,23 @@ impl<T: Transport> Arm<T> {
             })?;
             Ok(Some(q))
         };
-        let result = self.streaming(&mut checked, stop);
+        let result = self.streaming(&mut checked, None, stop);
         if matches!(result, Err(ArmError::Refused { .. })) {
             self.hold()?;
         }
         result
     }
 
-    /// The streaming loop of `stream` and `follow`, with the Bus Watchdog on for its duration.
-    fn streaming(&mut self, next: &mut GoalSource<'_>, stop: &AtomicBool) -> Result<StreamReport, ArmError> {
+    /// The streaming loop of `stream` and `follow`, with the Bus Watchdog on for its duration; the gripper told to
+    /// open with goal `open_at`, if given.
+    fn streaming(
+        &mut self,
+        next: &mut GoalSource<'_>,
+        open_at: Option<usize>,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
         let retries_before = self.client.stats().retries;
-        let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(next, stop));
+        let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(next, open_at, stop));
         // Whatever happened (even a watchdog only partly set), leave it off so the idle arm keeps taking goals.
         let off = self.set_watchdog(Duration::ZERO);
         let mut report = result?;
@@ -668,7 +702,12 @@ impl<T: Transport> Arm<T> {
         Ok(report)
     }
 
-    fn stream_checked(&mut self, next: &mut GoalSource<'_>, stop: &AtomicBool) -> Result<StreamReport, ArmError> {
+    fn stream_checked(
+        &mut self,
+        next: &mut GoalSource<'_>,
+        open_at: Option<usize>,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
         let period = Duration::from_secs_f64(1.0 / self.spec.control_rate_hz);
         let mut t0 = self.client.now();
         let mut report = StreamReport::default();
@@ -693,6 +732,9 @@ impl<T: Transport> Arm<T> {
             }
             let Some(goal) = next(k, (period * k as u32).as_secs_f64(), &last_sent)? else { break };
             let state = self.send_goals(&goal)?;
+            if open_at == Some(k) {
+                self.gripper(true)?;
+            }
             report.setpoints += 1;
             last_sent = goal;
             // The goal sent one cycle ago is what the servo has been chasing.
@@ -799,6 +841,9 @@ impl<T: Transport> Arm<T> {
         let rad = if open { self.spec.gripper_open_rad } else { self.spec.gripper_closed_rad };
         let id = self.spec.gripper_id;
         self.client.write_register(id, &ct::GOAL_POSITION, i64::from(ct::rad_to_counts(rad)))?;
+        if open {
+            self.opened_at = Some(self.client.now());
+        }
         Ok(())
     }
 
@@ -825,6 +870,26 @@ impl<T: Transport> Arm<T> {
             if stop.load(Ordering::Relaxed) {
                 return Err(ArmError::Interrupted);
             }
+        }
+    }
+
+    /// Waits until the gripper has opened to at least `rad` (or `within` passes, or Ctrl-C): whether it did.
+    pub fn wait_gripper_open(&mut self, rad: f64, within: Duration, stop: &AtomicBool) -> Result<bool, ArmError> {
+        let deadline = self.client.now() + within;
+        let opens_down = self.spec.gripper_open_rad < self.spec.gripper_closed_rad;
+        let opened = |now: f64| if opens_down { now <= rad } else { now >= rad };
+        loop {
+            if opened(self.read_state()?.gripper_rad) {
+                return Ok(true);
+            }
+            if self.client.now() >= deadline {
+                return Ok(false);
+            }
+            if stop.load(Ordering::Relaxed) {
+                return Err(ArmError::Interrupted);
+            }
+            let next = self.client.now() + Duration::from_millis(5);
+            self.client.sleep_until(next);
         }
     }
 

@@ -144,6 +144,20 @@ pub struct CellConfig {
     pub empty_wait_s: f64,
     /// Grasps tried on one object before it is given up as missed.
     pub grasp_attempts: u32,
+    /// The order objects are picked in (default: the least travel over the whole board).
+    #[serde(default)]
+    pub order: PickOrder,
+}
+
+/// The order the sorting loop picks a photo's objects in.
+#[derive(Clone, Copy, Debug, Default, Deserialize, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PickOrder {
+    /// Every object the photo showed, in the order with the least travel (hand to object, to its bin, to the next).
+    #[default]
+    Travel,
+    /// One colour per photo, in the config's order, nearest first.
+    Color,
 }
 
 /// Arm geometry and hard limits.

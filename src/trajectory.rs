@@ -206,24 +206,7 @@ impl Trajectory {
         min_s: f64,
     ) -> Result<Self, PlanError> {
         let n = LINE_SAMPLES;
-        let mut samples = Vec::with_capacity(n + 1);
-        let mut prev = start;
-        for k in 0..=n {
-            let s = profile.eval(k as f64 / n as f64)[0];
-            let pose = lerp_pose(&from, &to, s);
-            let q = kin.ik(&pose, &prev).map_err(|source| PlanError::Unreachable { fraction: s, source })?;
-            // A smooth line moves no joint by anything near 0.1 rad in 1/256 of its duration.
-            let (joint, jump) =
-                (0..4).map(|j| (j, (q.0[j] - prev.0[j]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
-            if k == 0 && jump > 1e-6 {
-                return Err(PlanError::StartMismatch { jump_rad: jump });
-            }
-            if k > 0 && jump > 0.1 {
-                return Err(PlanError::Discontinuous { fraction: s, at_mm: pose.position_mm, joint, jump_rad: jump });
-            }
-            samples.push(q);
-            prev = q;
-        }
+        let samples = solve_line(kin, start, &from, &to, (0..=n).map(|k| profile.eval(k as f64 / n as f64)[0]))?;
         let h = 1.0 / n as f64;
         let mut peak_v = [0.0f64; 4];
         let mut peak_a = [0.0f64; 4];
@@ -292,10 +275,161 @@ impl Trajectory {
     }
 }
 
+/// The joint path of a straight line of the grasp point (and linear pitch change) from `from` to `to`, starting in
+/// configuration `start` (which should solve `from`): q at `n` + 1 evenly spaced points of it, for
+/// [`time_optimal`].
+pub fn line_path(kin: &Kinematics, start: Joints, from: &Pose, to: &Pose, n: usize) -> Result<Vec<Joints>, PlanError> {
+    solve_line(kin, start, from, to, (0..=n).map(|k| k as f64 / n as f64))
+}
+
+/// q along the line from `from` to `to` at each fraction of `fractions` (increasing from 0, closely spaced), each
+/// IK call seeded by the last solution, from `start`.
+fn solve_line(
+    kin: &Kinematics,
+    start: Joints,
+    from: &Pose,
+    to: &Pose,
+    fractions: impl Iterator<Item = f64>,
+) -> Result<Vec<Joints>, PlanError> {
+    let mut samples = Vec::new();
+    let mut prev = start;
+    for s in fractions {
+        let pose = lerp_pose(from, to, s);
+        let q = kin.ik(&pose, &prev).map_err(|source| PlanError::Unreachable { fraction: s, source })?;
+        // A smooth line moves no joint by anything near 0.1 rad in 1/256 of it.
+        let (joint, jump) =
+            (0..4).map(|j| (j, (q.0[j] - prev.0[j]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+        if samples.is_empty() && jump > 1e-6 {
+            return Err(PlanError::StartMismatch { jump_rad: jump });
+        }
+        if !samples.is_empty() && jump > 0.1 {
+            return Err(PlanError::Discontinuous { fraction: s, at_mm: pose.position_mm, joint, jump_rad: jump });
+        }
+        samples.push(q);
+        prev = q;
+    }
+    Ok(samples)
+}
+
 /// Linear interpolation between two poses.
 fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
     Pose {
         position_mm: a.position_mm + (b.position_mm - a.position_mm) * s,
         pitch_rad: a.pitch_rad + (b.pitch_rad - a.pitch_rad) * s,
     }
+}
+
+/// The fastest timing of a geometric joint path within the limits: `path` is q at evenly spaced progress s = k / n
+/// (k = 0..=n), from rest to rest; setpoints at `rate_hz` (the last one exactly at the path's end).
+///
+/// Time-optimal parameterisation by phase-plane integration: with x = (ds/dt)^2, every joint's speed
+/// |q'(s)| sqrt(x) <= v and acceleration |q'(s) s'' + q''(s) x| <= a bound x at each grid point; a forward pass
+/// accelerates as hard as the limits allow from rest, a backward pass brakes as hard as they allow into rest, and
+/// the lower of the two is the profile (bang-bang in s'', so the acceleration jumps where a limit changes).
+/// `limits` should carry a margin for the grid: the constraints hold exactly at its points only (between them, on
+/// a curved joint path, the acceleration sampled at the control rate was seen up to 6% over).
+pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec<Setpoint> {
+    let n = path.len().saturating_sub(1);
+    if n == 0 {
+        return path.iter().map(|q| Setpoint { t_s: 0.0, joints: *q, velocity: Joints::default() }).collect();
+    }
+    let h = 1.0 / n as f64;
+    // dq/ds and d2q/ds2 at every grid point (one-sided at the ends).
+    let d1: Vec<[f64; 4]> = (0..=n)
+        .map(|k| {
+            let (a, b) = (k.saturating_sub(1), (k + 1).min(n));
+            std::array::from_fn(|j| (path[b].0[j] - path[a].0[j]) / ((b - a) as f64 * h))
+        })
+        .collect();
+    let d2: Vec<[f64; 4]> = (0..=n)
+        .map(|k| {
+            if n < 2 {
+                return [0.0; 4];
+            }
+            let m = k.clamp(1, n - 1);
+            std::array::from_fn(|j| (path[m + 1].0[j] - 2.0 * path[m].0[j] + path[m - 1].0[j]) / (h * h))
+        })
+        .collect();
+    // The range of s'' the acceleration limits allow at grid point k with x = s'^2 (empty if lo > hi).
+    let accel_range = |k: usize, x: f64| -> (f64, f64) {
+        (0..4).fold((f64::NEG_INFINITY, f64::INFINITY), |(lo, hi), j| {
+            let (a, b, c) = (limits.acceleration_rad_s2[j], d1[k][j], d2[k][j] * x);
+            if b.abs() < 1e-12 {
+                return (lo, hi);
+            }
+            let (l, u) = ((-a - c) / b, (a - c) / b);
+            (lo.max(l.min(u)), hi.min(l.max(u)))
+        })
+    };
+    // The highest x at each point: the speed limits, then as high as the acceleration limits leave s'' a range.
+    let x_max: Vec<f64> = (0..=n)
+        .map(|k| {
+            let by_speed = (0..4)
+                .filter(|&j| d1[k][j].abs() > 1e-12)
+                .map(|j| (limits.velocity_rad_s[j] / d1[k][j]).powi(2))
+                .fold(f64::INFINITY, f64::min);
+            let feasible = |x: f64| {
+                let (lo, hi) = accel_range(k, x);
+                lo <= hi
+            };
+            if feasible(by_speed) {
+                return by_speed;
+            }
+            let (mut lo, mut hi) = (0.0, by_speed.min(1e9));
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if feasible(mid) {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            lo
+        })
+        .collect();
+    let mut x = vec![0.0; n + 1];
+    // Each step's s'' within the limits at both of its ends (a few rounds: the far end's range depends on x there).
+    for k in 0..n {
+        let mut next = x_max[k + 1];
+        for _ in 0..4 {
+            let up = accel_range(k, x[k]).1.min(accel_range(k + 1, next).1);
+            next = (x[k] + 2.0 * h * up.max(0.0)).min(x_max[k + 1]);
+        }
+        x[k + 1] = next;
+    }
+    x[n] = 0.0;
+    for k in (0..n).rev() {
+        let mut before = x[k];
+        for _ in 0..4 {
+            let down = accel_range(k + 1, x[k + 1]).0.max(accel_range(k, before).0);
+            before = x[k].min(x[k + 1] - 2.0 * h * down.min(0.0));
+        }
+        x[k] = before;
+    }
+    // The time at each grid point, s'' constant between them.
+    let mut t = vec![0.0; n + 1];
+    for k in 0..n {
+        let v = x[k].sqrt() + x[k + 1].sqrt();
+        t[k + 1] = t[k] + if v > 0.0 { 2.0 * h / v } else { 0.0 };
+    }
+    let total = t[n];
+    let dt = 1.0 / rate_hz;
+    let steps = (total / dt).ceil() as usize;
+    let mut k = 0;
+    (0..=steps)
+        .map(|m| {
+            let at = (m as f64 * dt).min(total);
+            while k + 1 < n && t[k + 1] < at {
+                k += 1;
+            }
+            let span = t[k + 1] - t[k];
+            let u = (x[k + 1] - x[k]) / (2.0 * h);
+            let tau = (at - t[k]).clamp(0.0, span);
+            let rate = x[k].sqrt() + u * tau;
+            let f = if span > 0.0 { ((x[k].sqrt() * tau + 0.5 * u * tau * tau) / h).clamp(0.0, 1.0) } else { 1.0 };
+            let joints = if m == steps { path[n] } else { path[k].lerp(&path[k + 1], f) };
+            let velocity = Joints(std::array::from_fn(|j| (path[k + 1].0[j] - path[k].0[j]) / h * rate.max(0.0)));
+            Setpoint { t_s: at, joints, velocity: if m == steps { Joints::default() } else { velocity } }
+        })
+        .collect()
 }

@@ -60,6 +60,21 @@ fn run_loaded(args: &[&str], load: Load) -> (Value, String) {
     (serde_json::from_slice(&out.stdout).expect("one JSON document"), stderr)
 }
 
+/// config/sorter.toml with `from` replaced by `to`, written to a file of its own (its path).
+fn config_with(name: &str, from: &str, to: &str) -> PathBuf {
+    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
+    let changed = text.replace(from, to);
+    assert_ne!(changed, text, "{from}");
+    let path = common::temp_dir(name).join("sorter.toml");
+    std::fs::write(&path, changed).unwrap();
+    path
+}
+
+/// The config with one colour per photo (`cell.order = "color"`), in a folder `name` of its own.
+fn by_color(name: &str) -> PathBuf {
+    config_with(name, "order = \"travel\"", "order = \"color\"")
+}
+
 fn objects(report: &Value, key: &str) -> Vec<Value> {
     report[key].as_array().unwrap_or_else(|| panic!("no {key} in {report}")).clone()
 }
@@ -97,11 +112,28 @@ fn the_default_scenario_is_sorted() {
     assert!(lines.next().is_some_and(|l| l.starts_with("sorter: running the simulated cell")), "{stderr}");
     check(&report, &stderr, &[]);
     assert_eq!(objects(&report["world"], "objects").len(), 8);
-    // Passes go colour by colour, and the cell stops after the configured empty photos.
+    // The first pass picks all seven objects its photo shows, whatever their colours (least travel first); the one
+    // put down later is picked after the next photo, and the cell stops after the configured empty photos.
     let passes = objects(&report, "passes");
-    assert!(passes.iter().filter(|p| p["color"].is_null()).count() >= 2);
+    let attempted = |p: &Value| p["attempted"].as_array().unwrap().len();
+    assert_eq!((attempted(&passes[0]), attempted(&passes[1])), (7, 1), "{stderr}");
+    assert!(passes.iter().all(|p| p["color"].is_null()));
+    assert!(passes.iter().filter(|p| attempted(p) == 0).count() >= 2);
+    // The photos after the drops are taken over a bin, out of the board's view; only where the arm starts parks.
+    let photos = &report["pass_photos"];
+    assert_eq!(photos["parked"].as_u64().unwrap() + photos["in_place"].as_u64().unwrap(), passes.len() as u64);
+    assert!(photos["in_place"].as_u64().unwrap() >= 2, "{photos}");
     let rate = report["sorted_per_min"].as_f64().unwrap();
-    eprintln!("default scenario: {rate:.1} objects/min, time {}", report["time_s"]);
+    eprintln!("default scenario: {rate:.1} objects/min, time {}, photos {photos}", report["time_s"]);
+}
+
+#[test]
+fn ten_balls_spread_over_the_board_are_sorted() {
+    let (report, stderr) = run(&["--scenario", "scenarios/spread.toml"]);
+    check(&report, &stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 10);
+    let rate = report["sorted_per_min"].as_f64().unwrap();
+    eprintln!("spread: {rate:.1} objects/min, time {}, photos {}", report["time_s"], report["pass_photos"]);
 }
 
 #[test]
@@ -115,12 +147,7 @@ fn balls_added_while_it_works_are_found_and_sorted() {
 #[test]
 fn an_unreachable_ball_is_skipped_with_the_reason() {
     // With the hand held straight down, the far corner is out of reach.
-    let text = std::fs::read_to_string("config/sorter.toml").unwrap();
-    let strict = text.replace("min_grasp_pitch_deg = 45.0", "min_grasp_pitch_deg = 90.0");
-    assert_ne!(strict, text);
-    let dir = common::temp_dir("cell");
-    let config: PathBuf = dir.join("strict.toml");
-    std::fs::write(&config, strict).unwrap();
+    let config = config_with("cell-strict", "min_grasp_pitch_deg = 45.0", "min_grasp_pitch_deg = 90.0");
     let (report, stderr) = run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/far-corner.toml"]);
     check(&report, &stderr, &[0]);
     let skipped: Vec<Value> = objects(&report, "objects").into_iter().filter(|o| o["outcome"] == "skipped").collect();
@@ -139,10 +166,17 @@ fn an_unreachable_ball_is_skipped_with_the_reason() {
     assert!(tilted < 90.0, "{tilted}");
 }
 
+/// Also the per-colour order (`cell.order = "color"`), on the same short run: one pass per colour, in the config's
+/// order.
 #[test]
 fn bus_faults_are_ridden_out() {
-    let (report, stderr) = run(&["--scenario", "scenarios/three.toml", "--faults", "drop=0.001,corrupt=0.001,seed=7"]);
+    let config = by_color("cell-faults");
+    let faults = "drop=0.001,corrupt=0.001,seed=7";
+    let (report, stderr) =
+        run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/three.toml", "--faults", faults]);
     check(&report, &stderr, &[]);
+    let colors: Vec<&str> = report["passes"].as_array().unwrap().iter().filter_map(|p| p["color"].as_str()).collect();
+    assert_eq!(colors, ["red", "orange", "green"], "{stderr}");
     let faults = &report["faults"];
     assert!(faults["dropped"].as_u64().unwrap() + faults["corrupted"].as_u64().unwrap() > 20, "{faults}");
 }
@@ -171,10 +205,15 @@ fn realtime_the_default_scenario_is_sorted_while_every_core_is_busy() {
 
 #[test]
 fn a_pushed_ball_is_followed_closely_then_sorted() {
-    let (report, stderr) = run_loaded(&["--scenario", "scenarios/pushed.toml"], Load::Alone);
+    // One colour per photo: the red balls first, while the green one is pushed (the least-travel order would pick
+    // the green one first, before it moves).
+    let config = by_color("cell-pushed");
+    let (report, stderr) =
+        run_loaded(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/pushed.toml"], Load::Alone);
     check(&report, &stderr, &[]);
     // The simulator's own account of the hand against the ball while the cell followed it (35 mm/s).
     let t = &report["tracking"];
+    assert!(t.is_object(), "the cell never followed the ball\n{stderr}");
     let (mean, max, samples) =
         (t["mean_error_mm"].as_f64().unwrap(), t["max_error_mm"].as_f64().unwrap(), t["samples"].as_u64().unwrap());
     // README's figures, measured on the quiet development machine: mean 1.6 mm, max 11.3 mm (at the path's corner);
@@ -186,6 +225,10 @@ fn a_pushed_ball_is_followed_closely_then_sorted() {
     assert_eq!(follows.len(), 1, "{stderr}");
     let f = &follows[0];
     assert_eq!(f["ended"], "still");
+    // The cell's own account (the hand when each photo was taken against where it showed the ball) agrees with the
+    // simulator's.
+    let told = f["mean_error_mm"].as_f64().unwrap();
+    assert!((told - mean).abs() <= 2.0, "the cell says {told:.1} mm, the simulator {mean:.1} mm\n{stderr}");
     // It followed from photos (how many per second depends on the machine's load: printed, not asserted).
     assert!(f["photo_rate_hz"].as_f64().unwrap() > 0.0, "{f}");
     eprintln!(

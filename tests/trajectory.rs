@@ -3,7 +3,7 @@
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 use sorter::kinematics::{Joints, Kinematics, Pose};
-use sorter::trajectory::{MotionLimits, Polynomial, Profile, Setpoint, Trajectory};
+use sorter::trajectory::{line_path, time_optimal, MotionLimits, Polynomial, Profile, Setpoint, Trajectory};
 
 const LIMITS: MotionLimits =
     MotionLimits { velocity_rad_s: [4.8, 4.0, 3.0, 4.8], acceleration_rad_s2: [20.0, 15.0, 25.0, 30.0] };
@@ -167,4 +167,67 @@ fn a_line_from_a_configuration_that_is_not_at_its_start_is_refused() {
     let e = Trajectory::line(&kin, elsewhere, from, Pose::new(200.0, 0.0, 10.0, 90.0), Profile::Quintic, &LIMITS, 0.0)
         .unwrap_err();
     assert!(e.to_string().contains("plan from where the arm is"), "{e}");
+}
+
+/// Peak |velocity| and |acceleration| per joint of setpoints, by finite differences over their times (the last
+/// step may be shorter than the others).
+fn setpoint_peaks(s: &[Setpoint]) -> ([f64; 4], [f64; 4]) {
+    let (mut v, mut a) = ([0.0f64; 4], [0.0f64; 4]);
+    let rate = |k: usize, j: usize| (s[k].joints.0[j] - s[k - 1].joints.0[j]) / (s[k].t_s - s[k - 1].t_s);
+    for k in 1..s.len() {
+        for j in 0..4 {
+            v[j] = v[j].max(rate(k, j).abs());
+            if k + 1 < s.len() {
+                a[j] = a[j].max((2.0 * (rate(k + 1, j) - rate(k, j)) / (s[k + 1].t_s - s[k - 1].t_s)).abs());
+            }
+        }
+    }
+    (v, a)
+}
+
+#[test]
+fn time_optimal_timing_is_within_limits_at_rest_at_the_ends_and_faster_than_the_quintic() {
+    let rate = 1000.0;
+    // A long joint move (speed-limited: accelerate, cruise, brake) and a short one (never reaches the speed).
+    for (to, cruise) in [(Joints([1.5, -0.8, 0.6, 0.4]), true), (Joints([0.1, 0.05, 0.0, -0.05]), false)] {
+        let from = Joints::default();
+        let path: Vec<Joints> = (0..=64).map(|k| from.lerp(&to, f64::from(k) / 64.0)).collect();
+        let s = time_optimal(&path, &LIMITS, rate);
+        assert_rest_at_ends(&s, &from, &to);
+        let (v, a) = setpoint_peaks(&s);
+        for j in 0..4 {
+            assert!(v[j] <= LIMITS.velocity_rad_s[j] * 1.001, "joint {j}: {} rad/s", v[j]);
+            assert!(a[j] <= LIMITS.acceleration_rad_s2[j] * 1.02, "joint {j}: {} rad/s2", a[j]);
+        }
+        // The exact time-optimal duration for the limiting joint (0: 1.5 rad at 4.8 rad/s, 20 rad/s2).
+        let d = (to.0[0] - from.0[0]).abs();
+        let (vm, am) = (LIMITS.velocity_rad_s[0], LIMITS.acceleration_rad_s2[0]);
+        let best = if cruise { d / vm + vm / am } else { 2.0 * (d / am).sqrt() };
+        let took = s.last().unwrap().t_s;
+        assert!((took - best).abs() < 0.01, "{took} s against {best} s");
+        let quintic = Trajectory::joint(from, to, Profile::Quintic, &LIMITS, 0.0).duration_s();
+        assert!(took < 0.9 * quintic, "{took} s against the quintic's {quintic} s");
+    }
+    // A straight line of the grasp point at the control rate (the path is linear between its solved points, so a
+    // much finer sampling sees its curvature at those points only): within the limits, on the line, at rest at
+    // both ends.
+    let kin = Kinematics::default();
+    let (from, to) = (Pose::new(150.0, -80.0, 40.0, 90.0), Pose::new(180.0, 120.0, 40.0, 70.0));
+    let start = kin.ik(&from, &Joints::default()).unwrap();
+    let s = time_optimal(&line_path(&kin, start, &from, &to, 256).unwrap(), &LIMITS, 100.0);
+    let end = s.last().unwrap().joints;
+    assert_rest_at_ends(&s, &start, &end);
+    assert!((kin.fk(&end).position_mm - to.position_mm).norm() < 1e-6);
+    let (v, a) = setpoint_peaks(&s);
+    for j in 0..4 {
+        assert!(v[j] <= LIMITS.velocity_rad_s[j] * 1.01, "joint {j}: {} rad/s", v[j]);
+        assert!(a[j] <= LIMITS.acceleration_rad_s2[j] * 1.07, "joint {j}: {} rad/s2", a[j]);
+    }
+    let dir = (to.position_mm - from.position_mm).normalize();
+    for p in &s {
+        let off = kin.fk(&p.joints).position_mm - from.position_mm;
+        assert!((off - dir * off.dot(&dir)).norm() < 0.1, "{off:?} off the line");
+    }
+    let quintic = Trajectory::line(&kin, start, from, to, Profile::Quintic, &LIMITS, 0.0).unwrap().duration_s();
+    assert!(s.last().unwrap().t_s < quintic, "{} s against the quintic's {quintic} s", s.last().unwrap().t_s);
 }

@@ -1,6 +1,7 @@
-//! The planning half of `dry-run`: for one recorded frame's detections, the passes the cell would make (colour by
-//! colour in the config's order, nearest first from where the hand is), each pick planned in full from where the
-//! previous one left the arm, exactly as the running cell plans them. Moves nothing.
+//! The planning half of `dry-run`: for one recorded frame's detections, the passes the cell makes with
+//! `cell.order = "color"` (colour by colour in the config's order, nearest first from where the hand is), each pick
+//! planned in full from where the previous one left the arm, exactly as the running cell plans them. Moves nothing.
+//! (The default order, least travel over the whole board, is not planned here yet.)
 
 use super::plan::{nearest, Planner};
 use crate::config::Config;

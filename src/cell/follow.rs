@@ -7,7 +7,9 @@ use super::observe::Step;
 use super::report::{FollowRecord, Outcome, RunReport};
 use super::run::{nearest_within, Cell, Run};
 use super::track::{find_mover, Follower, Mover, Track};
-use super::tuning::{AT_REST_RAD_S, HAND_LOW_MM, IDLE_FPS, LOST_S, MATCH_MM, MOVER_KNOWN_MM, SAME_OBJECT_MM, STILL_MM};
+use super::tuning::{
+    AT_REST_RAD_S, HAND_LOW_MM, IDLE_FPS, KEEP_S, LOST_S, MATCH_MM, MOVER_KNOWN_MM, SAME_OBJECT_MM, STILL_MM,
+};
 use crate::arm::{ArmError, StreamReport};
 use crate::config::TrackingConfig;
 use crate::dynamixel::Transport;
@@ -15,6 +17,7 @@ use crate::kinematics::{Joints, Kinematics, Pose};
 use crate::trajectory::Setpoint;
 use anyhow::Result;
 use nalgebra::{Point3, Vector3};
+use std::collections::VecDeque;
 use std::time::Instant;
 
 impl<T: Transport> Cell<'_, T> {
@@ -200,8 +203,12 @@ struct Following<'f> {
     dq: Joints,
     /// The last photo looked at.
     last_photo: u64,
-    /// Per cycle, the horizontal distance between the hand and where the object was believed to be (mm); per photo
-    /// used, from its being taken to the setpoint computed from it (ms); photos looked at.
+    /// Where the hand's goals put it in the last cycles (feed s, mm), to be set against each photo's sighting.
+    hands: VecDeque<(f64, Point3<f64>)>,
+    /// Control cycles while following; per photo used, the horizontal distance between the hand when it was taken
+    /// and where it showed the object (mm), and from its being taken to the setpoint computed from it (ms); photos
+    /// looked at.
+    cycles: usize,
     errors: Vec<f64>,
     latencies: Vec<f64>,
     photos: usize,
@@ -230,6 +237,8 @@ impl<'f> Following<'f> {
             began,
             dq: Joints::default(),
             last_photo,
+            hands: VecDeque::new(),
+            cycles: 0,
             errors: Vec::new(),
             latencies: Vec::new(),
             photos: 0,
@@ -243,13 +252,17 @@ impl<'f> Following<'f> {
     fn step(&mut self, last: &Joints) -> Option<Joints> {
         let now = Instant::now();
         let now_s = self.feed.seconds(now);
+        let hand = Point3::from(self.follower.kin.fk(last).position_mm);
+        self.hands.push_back((now_s, hand));
+        while self.hands.front().is_some_and(|(t, _)| now_s - t > KEEP_S) {
+            self.hands.pop_front();
+        }
         self.look(now);
         if self.ended.is_none() {
             self.ended_at = Some(now);
             let (t_last, _) = self.track.latest()?;
             self.ended = self.reason_to_end(now_s - t_last);
         }
-        let hand = Point3::from(self.follower.kin.fk(last).position_mm);
         let (q, next_dq) = if self.ended.is_some() {
             // Slow to rest within the acceleration limits, then end.
             if self.dq.0.iter().all(|v| v.abs() < AT_REST_RAD_S) {
@@ -258,7 +271,7 @@ impl<'f> Following<'f> {
             self.follower.step(last, &self.dq, &hand, &Vector3::zeros())
         } else {
             let object = self.track.predict(now_s)?;
-            self.errors.push((hand - object).xy().norm());
+            self.cycles += 1;
             let v = self.track.velocity();
             let above = object + Vector3::z() * self.tc.height_mm;
             self.follower.step(last, &self.dq, &above, &Vector3::new(v.x, v.y, 0.0))
@@ -281,6 +294,11 @@ impl<'f> Following<'f> {
         if let Some(p) = matching(found, &expected) {
             self.track.push(t_shot, p);
             self.latencies.push((now - shot.taken).as_secs_f64() * 1e3);
+            // The hand's goal of the cycle nearest the photo, once following has begun and until it ends.
+            let when = self.hands.iter().min_by(|a, b| (a.0 - t_shot).abs().total_cmp(&(b.0 - t_shot).abs()));
+            if let Some((_, hand)) = when.filter(|(t, _)| self.ended.is_none() && t_shot >= *t - 0.05) {
+                self.errors.push((hand - p).xy().norm());
+            }
         }
     }
 
@@ -311,7 +329,7 @@ impl<'f> Following<'f> {
             Err(e) => return Err(e.into()),
         };
         record.ended_s = (self.ended_at.unwrap_or_else(Instant::now) - start).as_secs_f64();
-        record.cycles = self.errors.len();
+        record.cycles = self.cycles;
         record.mean_error_mm = self.errors.iter().sum::<f64>() / self.errors.len().max(1) as f64;
         record.max_error_mm = self.errors.iter().copied().fold(0.0, f64::max);
         record.latency_ms_mean = self.latencies.iter().sum::<f64>() / self.latencies.len().max(1) as f64;

@@ -2,11 +2,13 @@
 //! and lift, the carry over the bin; every segment solved by IK and time-scaled to the motion limits, and every
 //! setpoint checked against the joint limits, the table and the speed limits. Pure: no I/O.
 
-use super::tuning::{FINGER_MM, FINGER_ROOM_MM, PITCH_STEP_DEG};
+use super::tuning::{
+    FINGER_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, RELEASE_WITHIN_MM, TIMING_MARGIN,
+};
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::Config;
 use crate::kinematics::{Joints, Kinematics, Pose};
-use crate::trajectory::{MotionLimits, Profile, Setpoint, Trajectory};
+use crate::trajectory::{line_path, time_optimal, MotionLimits, Setpoint};
 use crate::vision::detect::Kind;
 use nalgebra::{Point3, Vector2};
 use std::fmt;
@@ -36,6 +38,9 @@ pub struct PickPlan {
     pub lift: Vec<Setpoint>,
     /// Over the bin's drop point.
     pub carry: Vec<Setpoint>,
+    /// The setpoint of the carry from which on the grasp point stays over the bin's opening: the gripper is told to
+    /// open there.
+    pub release_at: usize,
 }
 
 impl PickPlan {
@@ -137,13 +142,18 @@ impl Planner {
         width_across_mm: Option<f64>,
         neighbours: &[(Point3<f64>, f64)],
     ) -> Result<PickPlan, Skip> {
-        let (_, drop_mm) = self.drops.iter().find(|(c, _)| c == color).ok_or_else(|| Skip::NoBin(color.into()))?;
+        let drop_mm = self.drop_point(color).ok_or_else(|| Skip::NoBin(color.into()))?;
         let half_width_mm = width_across_mm.map_or_else(|| self.half_width_mm(kind), |w| w / 2.0);
-        let target = Target { grasp_mm, drop_mm: *drop_mm, half_width_mm };
+        let target = Target { grasp_mm, drop_mm, half_width_mm };
         if let Some(skip) = self.crowding(&target, neighbours) {
             return Err(skip);
         }
         self.pick(from, &target)
+    }
+
+    /// The drop point of `color`'s bin (robot frame, mm), if it has one.
+    pub fn drop_point(&self, color: &str) -> Option<Point3<f64>> {
+        self.drops.iter().find(|(c, _)| c == color).map(|(_, p)| *p)
     }
 
     /// The arm's kinematic model the planner checks with.
@@ -156,18 +166,28 @@ impl Planner {
         self.park
     }
 
-    /// A checked joint-space move from `from` to `to`.
+    /// A checked joint-space move from `from` to `to`, straight in joint space, in the shortest time the limits
+    /// allow.
     pub fn joint_move(&self, from: Joints, to: Joints) -> Result<Vec<Setpoint>, String> {
-        let setpoints = Trajectory::joint(from, to, Profile::Quintic, &self.limits, 0.0).sample_at_rate(self.rate_hz);
-        check_setpoints(&self.spec, &from, &setpoints, self.rate_hz).map_err(|e| e.to_string())?;
-        Ok(setpoints)
+        let path: Vec<Joints> = (0..=JOINT_SAMPLES).map(|k| from.lerp(&to, k as f64 / JOINT_SAMPLES as f64)).collect();
+        self.timed(from, &path)
     }
 
-    /// A checked straight line of the grasp point from `from` (solved by `start`) to `to`.
+    /// A checked straight line of the grasp point from `from` (solved by `start`) to `to`, in the shortest time the
+    /// limits allow.
     fn line(&self, start: Joints, from: Pose, to: Pose) -> Result<Vec<Setpoint>, String> {
-        let t = Trajectory::line(&self.kin, start, from, to, Profile::Quintic, &self.limits, 0.0)
-            .map_err(|e| e.to_string())?;
-        let setpoints = t.sample_at_rate(self.rate_hz);
+        let path = line_path(&self.kin, start, &from, &to, LINE_SAMPLES).map_err(|e| e.to_string())?;
+        self.timed(start, &path)
+    }
+
+    /// The setpoints of a joint path from `start` (q at evenly spaced points of it), time-optimal within the motion
+    /// limits less `TIMING_MARGIN`, every one checked.
+    fn timed(&self, start: Joints, path: &[Joints]) -> Result<Vec<Setpoint>, String> {
+        let limits = MotionLimits {
+            velocity_rad_s: self.limits.velocity_rad_s.map(|v| v * (1.0 - TIMING_MARGIN)),
+            acceleration_rad_s2: self.limits.acceleration_rad_s2.map(|a| a * (1.0 - TIMING_MARGIN)),
+        };
+        let setpoints = time_optimal(path, &limits, self.rate_hz);
         check_setpoints(&self.spec, &start, &setpoints, self.rate_hz).map_err(|e| e.to_string())?;
         Ok(setpoints)
     }
@@ -233,7 +253,19 @@ impl Planner {
         let over_bin =
             self.kin.ik(&Pose::new(d.x, d.y, d.z, 90.0), &above).map_err(|e| Skip::BinUnreachable(e.to_string()))?;
         let carry = self.joint_move(above, over_bin).map_err(Skip::BinUnreachable)?;
-        Ok(PickPlan { pitch_deg, above, grasp, over_bin, approach, descend, lift, carry })
+        let release_at = self.release_at(&carry, &d);
+        Ok(PickPlan { pitch_deg, above, grasp, over_bin, approach, descend, lift, carry, release_at })
+    }
+
+    /// The first setpoint of `carry` from which on to its end the grasp point stays within `RELEASE_WITHIN_MM` of
+    /// the drop point `drop_mm` horizontally and no lower than that below it (the last setpoint if none before).
+    fn release_at(&self, carry: &[Setpoint], drop_mm: &Point3<f64>) -> usize {
+        let over = |s: &&Setpoint| {
+            let p = self.grasp_point(&s.joints);
+            (p - drop_mm).xy().norm() <= RELEASE_WITHIN_MM && p.z >= drop_mm.z - RELEASE_WITHIN_MM
+        };
+        let within = carry.iter().rev().take_while(over).count().max(1);
+        carry.len().saturating_sub(within)
     }
 
     /// The height of the grasp point above the table at a configuration (for checks and reports).

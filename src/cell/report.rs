@@ -197,6 +197,8 @@ pub struct RunReport {
     pub bus_retries: u64,
     /// Where the time of the run went (s).
     pub time_s: TimeBreakdown,
+    /// Where the arm was for the photos that began the passes.
+    pub pass_photos: PhotoPlaces,
     /// Every time the cell followed a moving object.
     pub follows: Vec<FollowRecord>,
     /// Every time the gripper let go of something held over a bin, and what the photo after made of it.
@@ -241,8 +243,8 @@ pub struct FollowRecord {
     pub ended: String,
     /// Where the controller believed the object to be when following began (robot frame, mm).
     pub start_mm: [f64; 3],
-    /// Control cycles, and the horizontal distance (mm) between the hand and where the controller believed the
-    /// object to be (the simulator's report has the true one).
+    /// Control cycles, and the horizontal distance (mm) between the hand (its goal) when each photo was taken and
+    /// where that photo showed the object (the simulator's report has the true one).
     pub cycles: usize,
     pub mean_error_mm: f64,
     pub max_error_mm: f64,
@@ -251,6 +253,14 @@ pub struct FollowRecord {
     pub latency_ms_max: f64,
     /// Photos used while following, per second.
     pub photo_rate_hz: f64,
+}
+
+/// Where the arm was for the photos that began the passes: parked first (some part of it was in the camera's view of
+/// the board), or left where it was (out of the view, over a bin for instance).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct PhotoPlaces {
+    pub parked: u32,
+    pub in_place: u32,
 }
 
 /// Where a run's time went (s).

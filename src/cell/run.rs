@@ -1,20 +1,23 @@
-//! The sorting loop: park out of the camera's way, photograph, detect; then for one colour, pick and drop every ball
-//! of it that can be picked, and photograph again (so objects added meanwhile are found); until the board has shown
-//! nothing to pick for a few photos. Every pick is planned in full before the arm moves; a grasp is confirmed from
+//! The sorting loop: out of the camera's way (parked only if the arm is in its view of the board), photograph,
+//! detect; then pick and drop every object the photo showed that can be picked, in the order with the least travel
+//! (or, with `cell.order = "color"`, those of one colour, nearest first), and photograph again (so objects added
+//! meanwhile are found); until the board has shown nothing to pick for a few photos. Every pick is planned in full before the arm moves; a grasp is confirmed from
 //! the gripper's own position and current; Ctrl-C, a servo alert or a lost reply stop the arm where it is, and the
 //! report is kept either way. Objects seen moving are followed and picked once still (see `follow`).
 
 use super::feed::Feed;
 use super::observe::{Event, Observer, Step};
+use super::order::{least_travel, Stop};
 use super::plan::{nearest, PickPlan, Planner, Skip};
 use super::report::{
     ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, RegionRecord, RunReport, TimeBreakdown,
     Verdict,
 };
 use super::tuning::{AT_GOAL_RAD, IDLE_FPS, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
+use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
-use crate::config::Config;
+use crate::config::{Config, PickOrder};
 use crate::dynamixel::Transport;
 use crate::kinematics::Joints;
 use crate::vision::annotate::annotate;
@@ -38,10 +41,12 @@ pub struct Options {
     pub observer: Option<Arc<dyn Observer>>,
 }
 
-/// What the steps of one run share: the pick planner, the camera feed, when the run began and who observes it.
+/// What the steps of one run share: the pick planner, the camera feed, the camera's view of the board (None
+/// without a camera model: then the arm parks for every photo), when the run began and who observes it.
 pub(super) struct Run<'f> {
     pub planner: Planner,
     pub feed: &'f Feed,
+    pub view: Option<ArmView>,
     pub start: Instant,
     pub observer: Option<&'f dyn Observer>,
 }
@@ -91,7 +96,10 @@ impl<T: Transport> Cell<'_, T> {
                     .name("camera".into())
                     .spawn_scoped(s, || feed.run(camera, detector, observer))
                     .map_err(anyhow::Error::from);
-                let run = Run { planner: Planner::new(self.config), feed: &feed, start, observer };
+                let view = detector.camera().zip(detector.search_region_px()).map(|(camera, region)| {
+                    ArmView::new(camera, self.config.kinematics(), region, self.config.cell.open_width_mm)
+                });
+                let run = Run { planner: Planner::new(self.config), feed: &feed, view, start, observer };
                 let result = camera_thread.and_then(|_| self.sort(&run, options, &mut report));
                 feed.finish();
                 result
@@ -104,18 +112,18 @@ impl<T: Transport> Cell<'_, T> {
         (report, result)
     }
 
-    /// The loop: a pass per photo, each picking one colour (the next in the config's order that has something to
-    /// pick), until enough photos in a row have had nothing to pick.
+    /// The loop: a pass per photo, each picking everything it showed (or one colour: the next in the config's order
+    /// that has something to pick), until enough photos in a row have had nothing to pick.
     fn sort(&mut self, run: &Run<'_>, options: &Options, report: &mut RunReport) -> Result<()> {
         // Photos in a row with nothing picked, and where the search for the next colour starts.
         let mut empty = 0;
         let mut turn = 0;
         loop {
             self.check_stop()?;
-            self.park(run, &mut report.time_s)?;
+            self.clear_view(run, report)?;
             let (mut record, seen) = self.photograph(run, options, report)?;
             let pass = record.pass;
-            let Some(k) = self.next_color(report, &seen, turn) else {
+            let Some((todo, k)) = self.pass_targets(report, &seen, turn) else {
                 let clear = record.detected == 0 && record.rejected.is_empty();
                 let regions = regions_seen(&record);
                 report.passes.push(record);
@@ -132,11 +140,11 @@ impl<T: Transport> Cell<'_, T> {
                 self.wait_empty(&mut report.time_s)?;
                 continue;
             };
-            turn = k + 1;
-            let config = self.config;
-            let color = &config.colors[k].name;
-            record.color = Some(color.clone());
-            let picked = self.pick_color(run, report, &seen, color, &mut record);
+            if let Some(k) = k {
+                turn = k + 1;
+                record.color = Some(self.config.colors[k].name.clone());
+            }
+            let picked = self.pick_pass(run, report, &seen, todo, &mut record);
             let clear = record.detected == 0 && record.rejected.is_empty();
             report.passes.push(record);
             if picked? {
@@ -151,6 +159,18 @@ impl<T: Transport> Cell<'_, T> {
                 self.wait_empty(&mut report.time_s)?;
             }
         }
+    }
+
+    /// Before a pass's photo: the arm stays where it is if no part of it covers the board's region in the image (by
+    /// the camera model), else it parks. Each counted in the report.
+    fn clear_view(&mut self, run: &Run<'_>, report: &mut RunReport) -> Result<()> {
+        let here = self.arm.read_state()?.joints;
+        if run.view.as_ref().is_some_and(|v| !v.covers(&here)) {
+            report.pass_photos.in_place += 1;
+            return Ok(());
+        }
+        report.pass_photos.parked += 1;
+        self.park(run, &mut report.time_s)
     }
 
     /// Moves the arm to park, out of the camera's view (the time counted as parking).
@@ -230,12 +250,22 @@ impl<T: Transport> Cell<'_, T> {
         Ok((record, seen))
     }
 
-    /// The next colour from `turn` on, in the config's order, that has something to pick among `seen` (its index).
-    fn next_color(&self, report: &RunReport, seen: &[usize], turn: usize) -> Option<usize> {
+    /// What a pass picks among the objects `seen`: all that can be picked, or with `cell.order = "color"` those of
+    /// the next colour from `turn` on (in the config's order) that has any, with that colour's index. None if
+    /// nothing can be picked.
+    fn pass_targets(&self, report: &RunReport, seen: &[usize], turn: usize) -> Option<(Vec<usize>, Option<usize>)> {
         let colors = &self.config.colors;
-        (0..colors.len())
-            .map(|k| (turn + k) % colors.len())
-            .find(|&k| report.objects.iter().any(|o| pickable(o, seen) && o.color == colors[k].name))
+        let of = |color: Option<&str>| -> Vec<usize> {
+            let wanted = |o: &&ObjectRecord| pickable(o, seen) && color.is_none_or(|c| o.color == c);
+            report.objects.iter().filter(wanted).map(|o| o.id).collect()
+        };
+        match self.config.cell.order {
+            PickOrder::Travel => Some((of(None), None)).filter(|(todo, _)| !todo.is_empty()),
+            PickOrder::Color => (0..colors.len())
+                .map(|k| (turn + k) % colors.len())
+                .map(|k| (of(Some(&colors[k].name)), Some(k)))
+                .find(|(todo, _)| !todo.is_empty()),
+        }
     }
 
     /// Whether `empty` photos in a row with nothing picked end the run: `cell.empty_photos` of them, unless watching.
@@ -251,21 +281,20 @@ impl<T: Transport> Cell<'_, T> {
         Ok(())
     }
 
-    /// Picks the objects of the pass's colour that its photo showed, each time the one nearest the hand, until none
-    /// is left or something is seen moving (followed and picked first; the rest waits for the next photo). Whether
-    /// the arm went for anything.
-    fn pick_color(
+    /// Picks the pass's objects `todo` (of the pass's photo), each time the next in the order of least travel from
+    /// where the hand is (one colour: the one nearest the hand), until none is left or something is seen moving
+    /// (followed and picked first; the rest waits for the next photo). Whether the arm went for anything.
+    fn pick_pass(
         &mut self,
         run: &Run<'_>,
         report: &mut RunReport,
         seen: &[usize],
-        color: &str,
+        mut todo: Vec<usize>,
         record: &mut PassRecord,
     ) -> Result<bool> {
-        let mut todo: Vec<usize> =
-            report.objects.iter().filter(|o| pickable(o, seen) && o.color == color).map(|o| o.id).collect();
+        let what = record.color.as_deref().map_or_else(|| "least travel first".to_string(), |c| c.to_string());
         (self.log)(&format!(
-            "pass {}: {} object(s){} seen, picking {} {color}",
+            "pass {}: {} object(s){} seen, picking {} ({what})",
             record.pass,
             record.detected,
             regions_seen(record),
@@ -277,7 +306,7 @@ impl<T: Transport> Cell<'_, T> {
                 // Whatever else moved meanwhile is looked at again after the next photo.
                 return Ok(true);
             }
-            let Some(id) = self.take_nearest(&run.planner, report, &mut todo)? else { break };
+            let Some(id) = self.take_next(&run.planner, report, &mut todo)? else { break };
             if near_pending_drop(report, id) {
                 // Where an object was just picked: the next photo says first what that pick took.
                 continue;
@@ -289,12 +318,28 @@ impl<T: Transport> Cell<'_, T> {
         Ok(moved)
     }
 
-    /// The object of `todo` nearest the hand, taken off the list.
-    fn take_nearest(&mut self, planner: &Planner, report: &RunReport, todo: &mut Vec<usize>) -> Result<Option<usize>> {
+    /// The object of `todo` to pick next, taken off the list: the first of the order of least travel from where the
+    /// hand is, or with `cell.order = "color"` the one nearest the hand.
+    fn take_next(&mut self, planner: &Planner, report: &RunReport, todo: &mut Vec<usize>) -> Result<Option<usize>> {
         let here = self.hand(planner)?;
-        let places: Vec<(usize, Point3<f64>)> =
-            todo.iter().map(|&id| (id, Point3::from(report.objects[id].robot_mm))).collect();
-        Ok(nearest(&here, &places).map(|i| todo.swap_remove(i)))
+        let place = |id: usize| Point3::from(report.objects[id].robot_mm);
+        let next = match self.config.cell.order {
+            PickOrder::Travel => {
+                let stops: Vec<Stop> = todo
+                    .iter()
+                    .map(|&id| {
+                        let drop_mm = planner.drop_point(&report.objects[id].color).unwrap_or_else(|| place(id));
+                        Stop { grasp_mm: place(id), drop_mm }
+                    })
+                    .collect();
+                least_travel(&here, &stops).first().copied()
+            }
+            PickOrder::Color => {
+                let places: Vec<(usize, Point3<f64>)> = todo.iter().map(|&id| (id, place(id))).collect();
+                nearest(&here, &places)
+            }
+        };
+        Ok(next.map(|i| todo.swap_remove(i)))
     }
 
     /// Tries to pick object `id` with `neighbours` (position and half width, mm) beside it; a drop over its bin is
@@ -556,7 +601,9 @@ impl<T: Transport> Cell<'_, T> {
         Ok(())
     }
 
-    /// Moves a planned pick: approach, descend, close, lift, and if held, carry and open.
+    /// Moves a planned pick: approach, descend, close, lift, and if held, carry, the gripper told to open once over
+    /// the bin's opening; it ends once the fingers are half open (the object let go), and the next move starts while
+    /// they finish opening.
     fn execute(
         &mut self,
         run: &Run<'_>,
@@ -582,11 +629,19 @@ impl<T: Transport> Cell<'_, T> {
             timing.gripper_s += t.elapsed().as_secs_f64();
             return Ok(());
         }
-        timing.motion_s += self.arm.stream(&plan.carry, self.stop)?.duration_s;
+        let before = Instant::now();
+        let carried = self.arm.stream_opening(&plan.carry, plan.release_at, self.stop);
+        timing.released = self.arm.opened_at().filter(|t| *t >= before);
+        timing.motion_s += carried?.duration_s;
         let t = Instant::now();
-        timing.released = Some(t);
         run.step(Step::Drop { object: object.id, bin: object.bin.clone() });
-        self.gripper(true)?;
+        let g = &self.config.gripper;
+        let half_open = ((closed_at + g.open_deg) / 2.0).to_radians();
+        let within = Duration::from_secs_f64(self.config.cell.gripper_s);
+        if !self.arm.wait_gripper_open(half_open, within, self.stop)? {
+            // Not half open in time: wait for it to stop, as when it opens standing still.
+            self.gripper(true)?;
+        }
         timing.gripper_s += t.elapsed().as_secs_f64();
         Ok(())
     }

@@ -3,7 +3,7 @@
 //! object's own plus a proportional correction, capped) turned into joint velocities by damped least squares near
 //! singularities, capped by the joint speed and acceleration limits. Pure: no I/O.
 
-use super::tuning::{CHAIN_RMS_MM, CHAIN_S, CHAIN_STEP_MM, KEEP_S, MAX_MISSES, VELOCITY_S};
+use super::tuning::{CHAIN_REACH_S, CHAIN_RMS_MM, CHAIN_S, CHAIN_STEP_MM, KEEP_S, MAX_MISSES, VELOCITY_S};
 use crate::kinematics::{Joints, Kinematics, SingularityGuard};
 use crate::trajectory::MotionLimits;
 use crate::vision::detect::Kind;
@@ -139,7 +139,7 @@ pub struct Mover {
 
 /// An object of the latest photo that has been moving at `min_speed_mm_s` or more: chained back through the
 /// earlier photos (nearest of its colour, a step at most `CHAIN_STEP_MM`, missing from at most `MAX_MISSES` photos
-/// in a row), over at least `CHAIN_S`, moving steadily
+/// in a row); its longest recent stretch of at least four sightings over at least `CHAIN_S` that moves steadily
 /// (a straight-line fit within `CHAIN_RMS_MM`), so that a ball hidden by the arm for a photo, or one seen lifted in
 /// the gripper, is not taken for one. Objects within `exclude_mm` of `hand` (the gripper's) are ignored.
 pub fn find_mover(history: &[Sighting], min_speed_mm_s: f64, hand: &Point3<f64>, exclude_mm: f64) -> Option<Mover> {
@@ -151,7 +151,9 @@ pub fn find_mover(history: &[Sighting], min_speed_mm_s: f64, hand: &Point3<f64>,
         let mut chain = vec![(latest.t_s, *p)];
         let mut misses = 0;
         for s in history.iter().rev().skip(1) {
-            if latest.t_s - s.t_s > 2.0 * CHAIN_S + 0.3 {
+            // Back `2 * CHAIN_S + 0.3` s, or as far as four sightings when photos come slower (a loaded machine).
+            let age = latest.t_s - s.t_s;
+            if age > CHAIN_REACH_S || (age > 2.0 * CHAIN_S + 0.3 && chain.len() >= 4) {
                 break;
             }
             let last = chain.last().map_or(*p, |c| c.1);
@@ -171,21 +173,25 @@ pub fn find_mover(history: &[Sighting], min_speed_mm_s: f64, hand: &Point3<f64>,
             }
         }
         chain.reverse();
-        let span = chain.last()?.0 - chain.first()?.0;
-        if chain.len() < 4 || span < CHAIN_S {
-            continue;
-        }
-        let mut track = Track::default();
-        for (t, q) in &chain {
-            track.push(*t, *q);
-        }
-        let v = track.velocity();
-        let (t_last, p_last) = track.latest()?;
-        let rms = (chain.iter().map(|(t, q)| (q - (p_last + v * (t - t_last))).xy().norm_squared()).sum::<f64>()
-            / chain.len() as f64)
-            .sqrt();
-        if v.xy().norm() >= min_speed_mm_s && rms <= CHAIN_RMS_MM {
-            return Some(Mover { color: color.clone(), kind: *kind, track });
+        // The longest recent stretch that is steady: a ball that has just started moving is one, its sightings at
+        // rest before that are not part of its motion.
+        for start in 0..chain.len().saturating_sub(3) {
+            let stretch = &chain[start..];
+            if stretch.last()?.0 - stretch.first()?.0 < CHAIN_S {
+                break;
+            }
+            let mut track = Track::default();
+            for (t, q) in stretch {
+                track.push(*t, *q);
+            }
+            let v = track.velocity();
+            let (t_last, p_last) = track.latest()?;
+            let rms = (stretch.iter().map(|(t, q)| (q - (p_last + v * (t - t_last))).xy().norm_squared()).sum::<f64>()
+                / stretch.len() as f64)
+                .sqrt();
+            if v.xy().norm() >= min_speed_mm_s && rms <= CHAIN_RMS_MM {
+                return Some(Mover { color: color.clone(), kind: *kind, track });
+            }
         }
     }
     None
@@ -232,6 +238,13 @@ mod tests {
         let jump: Vec<Sighting> =
             (0..10).map(|k| sighting(f64::from(k) * 0.1, &[("red", if k < 5 { 150.0 } else { 175.0 }, 0.0)])).collect();
         assert!(find_mover(&jump, 10.0, &hand, 40.0).is_none());
+        // One that has just started moving after lying still, seen at 6 photos/s: its motion is found, at about its
+        // speed (the fit may take in the last sighting at rest).
+        let started: Vec<Sighting> = (0..10)
+            .map(|k| sighting(f64::from(k) / 6.0, &[("red", 150.0 + 35.0 / 6.0 * f64::from((k - 5).max(0)), 0.0)]))
+            .collect();
+        let m = find_mover(&started, 10.0, &hand, 40.0).unwrap();
+        assert!((m.track.velocity().x - 35.0).abs() < 5.0, "{:?}", m.track.velocity());
         // Still objects are not movers; nor is one next to the hand.
         let still: Vec<Sighting> = (0..10).map(|k| sighting(f64::from(k) * 0.1, &[("red", 150.0, 0.0)])).collect();
         assert!(find_mover(&still, 10.0, &hand, 40.0).is_none());

@@ -30,9 +30,11 @@ pub const MOVER_KNOWN_MM: f64 = 150.0;
 /// loop.
 pub const IDLE_FPS: f64 = 6.0;
 
-/// How much of the past the feed keeps (s): more than the oldest photo a mover's chain reaches back to
-/// (`2 * CHAIN_S + 0.3` s).
+/// How much of the past the feed keeps (s): as far as a mover's chain reaches back (`CHAIN_REACH_S`).
 pub const HISTORY_S: f64 = 2.0;
+/// The farthest back a mover's chain reaches (s): `2 * CHAIN_S + 0.3` s normally, farther (up to this) until it has
+/// four sightings when photos come slowly.
+pub const CHAIN_REACH_S: f64 = 1.6;
 
 /// While following: a sighting farther than this (mm, horizontal) from where the followed object was expected is
 /// another object. A ball at the hand's top speed (150 mm/s) moves 10 mm between photos at 15 per second: this
@@ -84,6 +86,12 @@ pub const PITCH_STEP_DEG: f64 = 5.0;
 
 // Moving and waiting.
 
+/// The gripper is told to open during the carry from the setpoint on which the grasp point is within this (mm,
+/// horizontally and below) of the bin's drop point to the carry's end, so the fingers let go while the hand closes
+/// in. A bin's opening must be wider than this plus an object's radius: the simulated cups' 40 mm radius leaves a
+/// 20 mm ball 30 mm of room, twice this.
+pub const RELEASE_WITHIN_MM: f64 = 15.0;
+
 /// A joint within this (rad) of its goal is there, and no move is planned: under one encoder count (0.0015 rad).
 pub const AT_GOAL_RAD: f64 = 1e-3;
 
@@ -97,3 +105,13 @@ pub const STOP_POLL: Duration = Duration::from_millis(20);
 /// 20 mm ball between fingers open 40 mm, and 0.5 deg moves a point 300 mm away by 2.6 mm, about as much.
 pub const AGREE_MM: f64 = 3.0;
 pub const AGREE_DEG: f64 = 0.5;
+
+// Timing planned moves.
+
+/// Points along a joint-space move and along a straight line of the grasp point at which the time-optimal timing
+/// checks the limits (a line's solved by IK at each).
+pub const JOINT_SAMPLES: usize = 64;
+pub const LINE_SAMPLES: usize = 256;
+/// The share of the motion limits the time-optimal timing leaves unused: the limits hold exactly at its points
+/// and, on a line, the acceleration overshoots them by up to about 6% between them (measured at the control rate).
+pub const TIMING_MARGIN: f64 = 0.08;

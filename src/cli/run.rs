@@ -317,8 +317,16 @@ fn print_summary(report: &RunReport) {
     );
     let t = &report.time_s;
     println!(
-        "time: motion {:.1} s, gripper {:.1} s, photos {:.1} s, parking {:.1} s, planning {:.3} s, waiting {:.1} s",
-        t.motion, t.gripper, t.photos, t.parking, t.planning, t.waiting
+        "time: motion {:.1} s, gripper {:.1} s, photos {:.1} s, parking {:.1} s (for {} of {} photos), planning {:.3} s, \
+         waiting {:.1} s",
+        t.motion,
+        t.gripper,
+        t.photos,
+        t.parking,
+        report.pass_photos.parked,
+        report.pass_photos.parked + report.pass_photos.in_place,
+        t.planning,
+        t.waiting
     );
     for o in report.objects.iter().filter(|o| o.outcome != Outcome::Sorted) {
         let why = o.reason.clone().unwrap_or_else(|| "on the board, not yet tried".into());

@@ -8,6 +8,7 @@ use super::localize::Localizer;
 use super::white_balance::{BoardLight, BoardSampler, WhiteBalance};
 use super::{Result, VisionError};
 use crate::config::{ColorConfig, Config};
+use crate::projection::Camera;
 use nalgebra::{Point2, Point3, Vector2};
 use opencv::core::{self, Mat, Point, Rect, Scalar, Vector};
 use opencv::imgproc;
@@ -235,6 +236,19 @@ impl Detector {
         k.map_or_else(|| self.object_heights_mm.iter().copied().fold(0.0, f64::max), |k| self.object_heights_mm[k])
     }
 
+    /// The board's region in the image that photos are searched in (convex, px): the board with its border and a
+    /// margin, from the table up to the tallest object; None without a localizer or a search limited to the board.
+    pub fn search_region_px(&self) -> Option<Vec<Point2<f64>>> {
+        let (loc, (lo, hi)) = (self.localizer?, self.board_mm?);
+        let tallest = self.object_heights_mm.iter().copied().fold(2.0 * loc.ball_radius_mm, f64::max);
+        Some(loc.region_px(lo, hi, &[0.0, tallest]))
+    }
+
+    /// The camera model objects are located with (None without a calibrated, registered camera).
+    pub fn camera(&self) -> Option<Camera> {
+        self.localizer.map(|l| l.camera)
+    }
+
     /// The configured colours, in order.
     pub fn colors(&self) -> &[ColorConfig] {
         &self.colors
@@ -258,12 +272,10 @@ impl Detector {
         }
         let white_balance = self.white_balance(bgr)?;
         let map = white_balance.as_ref().and_then(WhiteBalance::map);
-        let (Some(loc), Some((lo, hi))) = (self.localizer, self.board_mm) else {
+        let Some(region) = self.search_region_px() else {
             let masks = color::masks(bgr, &self.classifier, full, None, map.as_ref())?;
             return Ok(Search { region_px: Vec::new(), masks, white_balance });
         };
-        let tallest = self.object_heights_mm.iter().copied().fold(2.0 * loc.ball_radius_mm, f64::max);
-        let region = loc.region_px(lo, hi, &[0.0, tallest]);
         let xs = region.iter().map(|p| p.x);
         let ys = region.iter().map(|p| p.y);
         let x0 = xs.clone().fold(f64::INFINITY, f64::min).floor().max(0.0) as i32;

@@ -123,7 +123,7 @@ pub fn sphere_sight(
 }
 
 /// The convex hull of points, counter-clockwise in image coordinates (Andrew's monotone chain).
-fn convex_hull(mut points: Vec<Point2<f64>>) -> Vec<Point2<f64>> {
+pub(crate) fn convex_hull(mut points: Vec<Point2<f64>>) -> Vec<Point2<f64>> {
     points.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
     points.dedup();
     if points.len() < 3 {

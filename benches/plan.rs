@@ -1,0 +1,45 @@
+//! Planning speed of the cell: a whole pick planned (IK, the straight descent and lift, the carry, every setpoint
+//! checked), the pick order over a board of objects, and whether the arm is in the camera's view of the board.
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use nalgebra::Point3;
+use sorter::cell::order::{least_travel, Stop};
+use sorter::cell::plan::Planner;
+use sorter::cell::view::ArmView;
+use sorter::config::Config;
+use sorter::kinematics::Joints;
+use sorter::sim::photos::{self, Lens};
+use sorter::vision::detect::{Detector, Kind};
+use sorter::vision::localize::Localizer;
+use std::path::Path;
+
+fn benches(c: &mut Criterion) {
+    let config = Config::load(Path::new("config/sorter.toml")).expect("the shipped config");
+    let planner = Planner::new(&config);
+    let park = Joints::from_deg(config.motion.park_deg);
+    let grasp = Point3::new(160.0, 20.0, 10.0);
+    assert!(planner.plan_object(park, "red", Kind::Ball, grasp, None, &[]).is_ok());
+    c.bench_function("plan_pick", |b| {
+        b.iter(|| planner.plan_object(black_box(park), "red", Kind::Ball, black_box(grasp), None, &[]))
+    });
+    let bins: Vec<Point3<f64>> = config.bins.values().map(|b| Point3::from(b.position_mm)).collect();
+    for n in [8, 12] {
+        let stops: Vec<Stop> = (0..n)
+            .map(|k| {
+                let (x, y) = (90.0 + (k as f64 * 37.0) % 120.0, -100.0 + (k as f64 * 53.0) % 260.0);
+                Stop { grasp_mm: Point3::new(x, y, 10.0), drop_mm: bins[k % bins.len()] }
+            })
+            .collect();
+        c.bench_function(&format!("pick_order_{n}_objects"), |b| {
+            b.iter(|| least_travel(black_box(&Point3::new(0.0, 200.0, 40.0)), black_box(&stops)))
+        });
+    }
+    let camera = photos::cell_camera(&config, Lens::Pinhole);
+    let localizer = Localizer { camera, ball_radius_mm: config.objects.ball_radius_mm };
+    let region = Detector::new(&config, Some(localizer), true).search_region_px().expect("a search region");
+    let view = ArmView::new(camera, config.kinematics(), region, config.cell.open_width_mm);
+    c.bench_function("arm_in_view", |b| b.iter(|| view.covers(black_box(&park))));
+}
+
+criterion_group!(plan, benches);
+criterion_main!(plan);
