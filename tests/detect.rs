@@ -187,6 +187,72 @@ fn touching_balls_are_separated() {
 }
 
 #[test]
+fn every_ball_of_a_long_touching_cluster_is_found_or_in_a_rejected_region() {
+    // A board of touching balls (22 mm apart) of mixed colours, half sorted: the row of ten nearest the camera,
+    // a yellow and a green ball at its near end, was left out whole (neither found nor reported) when the rest of
+    // its region held more than one more ball. (Balls of the farther rows that nearer ones hide all but a sliver of
+    // cannot be seen in this photo at all.)
+    let c = config();
+    let placed = [
+        ball("green", 22.0, 0.0),
+        ball("yellow", 44.0, 0.0),
+        ball("orange", 66.0, 0.0),
+        ball("red", 88.0, 0.0),
+        ball("red", 110.0, 0.0),
+        ball("yellow", 22.0, 22.0),
+        ball("orange", 44.0, 22.0),
+        ball("red", 66.0, 22.0),
+        ball("red", 88.0, 22.0),
+        ball("green", 110.0, 22.0),
+        ball("yellow", 132.0, 22.0),
+        ball("orange", 22.0, 44.0),
+        ball("red", 66.0, 44.0),
+        ball("green", 88.0, 44.0),
+        ball("yellow", 110.0, 44.0),
+        ball("orange", 132.0, 44.0),
+        ball("orange", 0.0, 66.0),
+        ball("red", 22.0, 66.0),
+        ball("red", 44.0, 66.0),
+        ball("green", 66.0, 66.0),
+        ball("yellow", 88.0, 66.0),
+        ball("orange", 110.0, 66.0),
+        ball("red", 132.0, 66.0),
+        ball("red", 154.0, 66.0),
+        ball("green", 176.0, 66.0),
+        ball("yellow", 198.0, 66.0),
+    ];
+    let camera = photos::cell_camera(&c, Lens::Pinhole);
+    let shot = shoot(&c, camera, CellRenderer::DEFAULT_LIGHT, &placed, 0);
+    let inside = |poly: &[Point2<f64>], p: Point2<f64>| {
+        let mut odd = false;
+        for (a, b) in poly.iter().zip(poly.iter().cycle().skip(1)) {
+            if (a.y > p.y) != (b.y > p.y) && p.x < a.x + (p.y - a.y) * (b.x - a.x) / (b.y - a.y) {
+                odd = !odd;
+            }
+        }
+        odd
+    };
+    let near_row = shot.truth.iter().zip(&placed).filter(|(_, b)| b.board_mm[1] == 66.0);
+    for ((color, _, p), _) in near_row {
+        let found = shot
+            .frame
+            .detections
+            .iter()
+            .any(|d| &d.color == color && d.robot_mm.is_some_and(|q| (q.xy() - p.xy()).norm() < 15.0));
+        let px = camera.project_world(p).unwrap();
+        let rejected = shot.frame.rejected.iter().any(|r| !r.speck && inside(&r.outline_px, px));
+        assert!(
+            found || rejected,
+            "the {color} ball at ({:.0}, {:.0}) is neither found nor in a rejected region: \
+             {:?}",
+            p.x,
+            p.y,
+            shot.frame.rejected.iter().map(|r| (&r.reason, r.pixel)).collect::<Vec<_>>()
+        );
+    }
+}
+
+#[test]
 fn an_empty_board_shows_nothing() {
     let c = config();
     for (k, light) in [CellRenderer::DEFAULT_LIGHT, Light { toward: Vector3::new(-1.0, 1.0, 0.4), brightness: 1.3 }]

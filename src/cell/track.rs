@@ -3,7 +3,9 @@
 //! object's own plus a proportional correction, capped) turned into joint velocities by damped least squares near
 //! singularities, capped by the joint speed and acceleration limits. Pure: no I/O.
 
-use super::tuning::{CHAIN_REACH_S, CHAIN_RMS_MM, CHAIN_S, CHAIN_STEP_MM, KEEP_S, MAX_MISSES, VELOCITY_S};
+use super::tuning::{
+    CHAIN_REACH_S, CHAIN_RMS_MM, CHAIN_S, CHAIN_STEP_MM, KEEP_S, MAX_MISSES, SAME_OBJECT_MM, VELOCITY_S,
+};
 use crate::kinematics::{Joints, Kinematics, SingularityGuard};
 use crate::trajectory::MotionLimits;
 use crate::vision::detect::Kind;
@@ -139,15 +141,20 @@ pub struct Mover {
 
 /// An object of the latest photo that has been moving at `min_speed_mm_s` or more: chained back through the
 /// earlier photos (nearest of its colour, a step at most `CHAIN_STEP_MM`, missing from at most `MAX_MISSES` photos
-/// in a row); its longest recent stretch of at least four sightings over at least `CHAIN_S` that moves steadily
-/// (a straight-line fit within `CHAIN_RMS_MM`), so that a ball hidden by the arm for a photo, or one seen lifted in
-/// the gripper, is not taken for one. Objects within `exclude_mm` of `hand` (the gripper's) are ignored.
+/// in a row, and ending where a neighbour of its colour could explain a sighting: another one within a step, or
+/// one within `SAME_OBJECT_MM` of where another object of its colour is in the latest photo); its longest recent
+/// stretch of at least four sightings over at least `CHAIN_S` that moves steadily (a straight-line fit within
+/// `CHAIN_RMS_MM`), so that a ball hidden by the arm for a photo, one seen lifted in the gripper, or touching balls
+/// of one colour whose sightings swap or merge, are not taken for one. Objects within `exclude_mm` of `hand` (the
+/// gripper's) are ignored.
 pub fn find_mover(history: &[Sighting], min_speed_mm_s: f64, hand: &Point3<f64>, exclude_mm: f64) -> Option<Mover> {
     let latest = history.last()?;
     for (color, kind, p) in &latest.objects {
         if (p - hand).xy().norm() < exclude_mm {
             continue;
         }
+        let others: Vec<&Point3<f64>> =
+            latest.objects.iter().filter(|(c, _, q)| c == color && q != p).map(|(_, _, q)| q).collect();
         let mut chain = vec![(latest.t_s, *p)];
         let mut misses = 0;
         for s in history.iter().rev().skip(1) {
@@ -157,12 +164,14 @@ pub fn find_mover(history: &[Sighting], min_speed_mm_s: f64, hand: &Point3<f64>,
                 break;
             }
             let last = chain.last().map_or(*p, |c| c.1);
-            let next = s
-                .objects
-                .iter()
-                .filter(|(c, _, q)| c == color && (q - last).xy().norm() <= CHAIN_STEP_MM)
-                .min_by(|a, b| (a.2 - last).norm().total_cmp(&(b.2 - last).norm()));
+            let mut near = s.objects.iter().filter(|(c, _, q)| c == color && (q - last).xy().norm() <= CHAIN_STEP_MM);
+            let (next, another) = (near.next(), near.next());
+            // Sightings a neighbour of its colour can explain are not this object's: two within a step (which is
+            // which cannot be told), or one where another object of its colour is now (touching balls of one
+            // colour swap or merge between photos). The chain ends there.
+            let neighbours = |q: &Point3<f64>| others.iter().any(|o| (q - *o).xy().norm() < SAME_OBJECT_MM);
             match next {
+                Some((_, _, q)) if another.is_some() || neighbours(q) => break,
                 Some((_, _, q)) => {
                     chain.push((s.t_s, *q));
                     misses = 0;
@@ -245,6 +254,25 @@ mod tests {
             .collect();
         let m = find_mover(&started, 10.0, &hand, 40.0).unwrap();
         assert!((m.track.velocity().x - 35.0).abs() < 5.0, "{:?}", m.track.velocity());
+        // Two touching red balls, 22 mm apart and still, seen as one at first, then one sighting drifting from the
+        // other to where it is: a steady line (found when the neighbour was not looked at), but one the neighbour
+        // explains.
+        let swapped: Vec<Sighting> = (0..10)
+            .map(|k| {
+                let drift = 172.0 - 22.0 * f64::from((k - 4).clamp(0, 5)) / 5.0;
+                sighting(f64::from(k) / 6.0, &[("red", drift, 0.0), ("red", 172.0, 0.0)])
+            })
+            .map(|mut s| {
+                s.objects.dedup_by(|a, b| (a.2 - b.2).norm() < 1.0);
+                s
+            })
+            .collect();
+        assert!(find_mover(&swapped, 10.0, &hand, 40.0).is_none());
+        // A red ball moving past a still red one 25 mm from its path is not taken for a mover while it passes.
+        let passing: Vec<Sighting> = (0..10)
+            .map(|k| sighting(f64::from(k) * 0.1, &[("red", 150.0 + 3.5 * f64::from(k), 0.0), ("red", 165.0, 25.0)]))
+            .collect();
+        assert!(find_mover(&passing, 10.0, &hand, 40.0).is_none());
         // Still objects are not movers; nor is one next to the hand.
         let still: Vec<Sighting> = (0..10).map(|k| sighting(f64::from(k) * 0.1, &[("red", 150.0, 0.0)])).collect();
         assert!(find_mover(&still, 10.0, &hand, 40.0).is_none());

@@ -420,16 +420,29 @@ impl Detector {
             // Balls touching something else: what the discs leave of the region is that something: more balls
             // (a cluster), an object (a ball against a cube), or, if too small for either, nothing; unless a lone
             // circle explained little of the region, which then is one object whose end looked round (a cap).
-            for rest in remainder(contour, &discs, offset)? {
+            // What the balls found in a piece leave of it is looked at in turn: a long cluster's rest holds more
+            // than one more ball, and what is not a ball in it must still be accounted for.
+            let speck_px2 = SPECK * std::f64::consts::PI * r_lo * r_lo;
+            let mut pieces: Vec<Vector<Point>> = remainder(contour, &discs, offset)?.into_iter().collect();
+            while let Some(rest) = pieces.pop() {
                 let area = imgproc::contour_area(&rest, false)?;
-                if area <= SPECK * std::f64::consts::PI * r_lo * r_lo {
+                if area <= speck_px2 {
                     continue;
                 }
                 let edge: Vec<Point2<f64>> =
                     rest.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
-                let (more, _, _) = self.balls(masks, &edge, (r_lo, r_hi))?;
+                let (more, more_discs, _) = self.balls(masks, &edge, (r_lo, r_hi))?;
                 if !more.is_empty() {
                     balls.extend(more);
+                    // Searched again only if the new discs took at least a speck from it (so this ends); else it
+                    // is what it is, an object or a region.
+                    for piece in remainder(&rest, &more_discs, offset)? {
+                        if imgproc::contour_area(&piece, false)? < area - speck_px2 {
+                            pieces.push(piece);
+                        } else {
+                            others.push(piece);
+                        }
+                    }
                 } else if area >= std::f64::consts::PI * r_lo * r_lo {
                     others.push(rest);
                 } else if balls.len() == 1 && explained < 0.5 * points.len() as f64 {
