@@ -1,5 +1,6 @@
-//! Frame time of the cell renderer with the static background cached: 8 balls on the board and the arm reaching over
-//! it, at 640x480 and 1280x720.
+//! The cell renderer: building it for the simulated cell's 1280x720 camera (every viewing ray unprojected through the
+//! lens and the static scene shaded once), and the frame time with that background cached: 8 balls on the board and
+//! the arm reaching over it, at 640x480 and 1280x720.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::Point3;
@@ -9,8 +10,19 @@ use sorter::sim::photos;
 use sorter::sim::render::{default_cell_camera, ArmState, CellRenderer, NamedColor, Object, Shape};
 use std::path::Path;
 
+fn config() -> Config {
+    Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap()
+}
+
+/// Building the renderer the simulated cell starts with (its camera's lens has distortion to undo per ray).
+fn build(c: &mut Criterion) {
+    let config = config();
+    let (camera, scene) = (photos::cell_camera(&config, photos::Lens::Pinhole), photos::cell_scene(&config));
+    c.bench_function("build_renderer_1280x720", |b| b.iter(|| CellRenderer::new(camera, scene.clone())));
+}
+
 fn frames(c: &mut Criterion) {
-    let config = Config::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"))).unwrap();
+    let config = config();
     let scene = photos::cell_scene(&config);
     let objects: Vec<Object> = (0..8)
         .map(|i| {
@@ -36,4 +48,9 @@ fn frames(c: &mut Criterion) {
 }
 
 criterion_group!(benches, frames);
-criterion_main!(benches);
+criterion_group! {
+    name = building;
+    config = Criterion::default().sample_size(10);
+    targets = build
+}
+criterion_main!(benches, building);

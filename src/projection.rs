@@ -314,6 +314,27 @@ fn first_fold(slope: impl Fn(f64) -> f64, max: f64) -> f64 {
     max
 }
 
+/// Whether the pinhole's radial map r (1 + k1 r^2 + k2 r^4 + k3 r^6) rises all the way from 0 to radius sqrt(`r2`)
+/// (and `r2` is below 100^2, the model's sane reach): its slope, a cubic g(s) = 1 + 3 k1 s + 5 k2 s^2 + 7 k3 s^3 in
+/// s = r^2 with g(0) = 1, stays positive on [0, r2] exactly when it does at r2 and at its turning points inside.
+/// Closed form, as every unprojection asks it (the renderer does several million).
+fn radial_increasing_to(k1: f64, k2: f64, k3: f64, r2: f64) -> bool {
+    let g = |s: f64| 1.0 + s * (3.0 * k1 + s * (5.0 * k2 + s * 7.0 * k3));
+    // g'(s) = 3 k1 + 10 k2 s + 21 k3 s^2.
+    let turning: [Option<f64>; 2] = if k3 == 0.0 {
+        [(k2 != 0.0).then(|| -3.0 * k1 / (10.0 * k2)), None]
+    } else {
+        let disc = 100.0 * k2 * k2 - 252.0 * k1 * k3;
+        if disc < 0.0 {
+            [None, None]
+        } else {
+            let root = disc.sqrt();
+            [Some((-10.0 * k2 + root) / (42.0 * k3)), Some((-10.0 * k2 - root) / (42.0 * k3))]
+        }
+    };
+    r2 < 1e4 && g(r2) > 0.0 && turning.iter().flatten().all(|&s| !(s > 0.0 && s < r2) || g(s) > 0.0)
+}
+
 /// Newton inversion of the pinhole distortion, refusing solutions where the map folds over.
 fn undistort_pinhole(k: [f64; 5], d: Vector2<f64>) -> Result<Vector2<f64>, ProjectionError> {
     let normalized = [d.x, d.y];
@@ -329,8 +350,7 @@ fn undistort_pinhole(k: [f64; 5], d: Vector2<f64>) -> Result<Vector2<f64>, Proje
             let [k1, k2, _, _, k3] = k;
             let r2 = p.norm_squared();
             let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-            let fold = first_fold(|r| 1.0 + r * r * (3.0 * k1 + r * r * (5.0 * k2 + r * r * 7.0 * k3)), 100.0);
-            if j.determinant() <= 0.0 || j.trace() <= 0.0 || radial <= 0.0 || r2.sqrt() >= fold {
+            if j.determinant() <= 0.0 || j.trace() <= 0.0 || radial <= 0.0 || !radial_increasing_to(k1, k2, k3, r2) {
                 return Err(ProjectionError::OutsideValidRegion { normalized });
             }
             return Ok(p);
@@ -347,4 +367,36 @@ fn undistort_pinhole(k: [f64; 5], d: Vector2<f64>) -> Result<Vector2<f64>, Proje
         }
     }
     Err(ProjectionError::NoConvergence { normalized, residual })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::radial_increasing_to;
+    use rand::{Rng, SeedableRng};
+
+    /// The closed-form check agrees with a dense scan of the slope (every 0.0005 of radius up to 4) for random
+    /// lenses, mild and folding, including narrow dips that a coarse geometric scan steps over.
+    #[test]
+    fn the_closed_form_rise_check_matches_a_dense_scan_of_the_slope() {
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(3);
+        let (mut folded, mut checked) = (0, 0);
+        for _ in 0..2000 {
+            let [k1, k2, k3]: [f64; 3] = [rng.gen_range(-1.0..0.5), rng.gen_range(-0.5..0.5), rng.gen_range(-0.2..0.2)];
+            let slope = |r: f64| 1.0 + r * r * (3.0 * k1 + r * r * (5.0 * k2 + r * r * 7.0 * k3));
+            let fold = (1..=8000).map(|i| f64::from(i) * 0.0005).find(|&r| slope(r) <= 0.0).unwrap_or(f64::INFINITY);
+            folded += usize::from(fold.is_finite());
+            for r in [0.05, 0.3, 0.6, 0.9, 1.2, 1.6, 2.5, 3.9] {
+                // Away from the fold itself, where the scan's step and the closed form may disagree.
+                if (r - fold).abs() > 0.001 {
+                    assert_eq!(
+                        radial_increasing_to(k1, k2, k3, r * r),
+                        r < fold,
+                        "k {k1} {k2} {k3}, r {r}, fold {fold}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(folded > 500 && checked > 15000, "{folded} folded lenses, {checked} checks");
+    }
 }

@@ -175,6 +175,10 @@ fn no_board(grays: &[&Mat], pattern: &Pattern, stop: &AtomicBool) -> Result<Visi
         if n > 0 && best.is_none_or(|(_, m)| n > m) {
             best = Some((other, n));
         }
+        // Found in every photo: no later size can be found in more (and the first such is kept).
+        if n == grays.len() {
+            break;
+        }
     }
     Ok(VisionError::NoBoardInAny {
         pattern: pattern.to_string(),
