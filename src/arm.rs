@@ -838,10 +838,16 @@ impl<T: Transport> Arm<T> {
 
     /// Opens or closes the gripper (current-based position: it stops on an object at the current limit).
     pub fn gripper(&mut self, open: bool) -> Result<(), ArmError> {
-        let rad = if open { self.spec.gripper_open_rad } else { self.spec.gripper_closed_rad };
+        self.gripper_to(if open { self.spec.gripper_open_rad } else { self.spec.gripper_closed_rad })
+    }
+
+    /// Sends the gripper towards angle `rad`, clamped to its open and closed angles (without waiting).
+    pub fn gripper_to(&mut self, rad: f64) -> Result<(), ArmError> {
+        let rad = rad.clamp(self.spec.gripper_open_rad, self.spec.gripper_closed_rad);
         let id = self.spec.gripper_id;
         self.client.write_register(id, &ct::GOAL_POSITION, i64::from(ct::rad_to_counts(rad)))?;
-        if open {
+        // Told to open fully (a release); opening part way for a grasp is not that.
+        if rad <= self.spec.gripper_open_rad {
             self.opened_at = Some(self.client.now());
         }
         Ok(())
@@ -850,7 +856,13 @@ impl<T: Transport> Arm<T> {
     /// Opens or closes the gripper and waits until it stops moving (or `within` passes): where it is (deg), and
     /// whether it had stopped.
     pub fn grip(&mut self, open: bool, within: Duration, stop: &AtomicBool) -> Result<(f64, bool), ArmError> {
-        self.gripper(open)?;
+        let rad = if open { self.spec.gripper_open_rad } else { self.spec.gripper_closed_rad };
+        self.grip_to(rad, within, stop)
+    }
+
+    /// Sends the gripper towards angle `rad` ([`Arm::gripper_to`]) and waits as [`Arm::grip`] does.
+    pub fn grip_to(&mut self, rad: f64, within: Duration, stop: &AtomicBool) -> Result<(f64, bool), ArmError> {
+        self.gripper_to(rad)?;
         let deadline = self.client.now() + within;
         let mut last = f64::NAN;
         let mut still = 0;

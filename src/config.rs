@@ -144,9 +144,25 @@ pub struct CellConfig {
     pub empty_wait_s: f64,
     /// Grasps tried on one object before it is given up as missed.
     pub grasp_attempts: u32,
+    /// Whether a pick is refused when a neighbour is where a finger would go (default true). False grabs blindly:
+    /// only for showing in the simulator what the check prevents (its fingers then meet the neighbours).
+    #[serde(default = "checks_neighbours")]
+    pub check_neighbours: bool,
+    /// Before a grasp the fingers open to the object's measured width across them plus this (mm, both sides
+    /// together), not wider (and never wider than `gripper.open_deg` opens them).
+    #[serde(default = "default_grasp_clearance_mm")]
+    pub grasp_clearance_mm: f64,
     /// The order objects are picked in (default: the least travel over the whole board).
     #[serde(default)]
     pub order: PickOrder,
+}
+
+fn default_grasp_clearance_mm() -> f64 {
+    8.0
+}
+
+fn checks_neighbours() -> bool {
+    true
 }
 
 /// The order the sorting loop picks a photo's objects in.
@@ -202,6 +218,27 @@ pub struct GripperConfig {
     pub open_deg: f64,
     pub closed_deg: f64,
     pub current_limit_ma: f64,
+    /// The fingers' opening (mm, inner faces) at gripper angles (deg): `[deg, mm]` rows, angles rising, openings
+    /// falling, covering `open_deg..closed_deg`; interpolated between rows (see [`crate::gripper`]).
+    #[serde(default = "default_opening_table")]
+    pub opening_mm_at_deg: Vec<[f64; 2]>,
+}
+
+/// The OpenManipulator-X gripper's opening as measured with a caliper (the shipped config's table).
+fn default_opening_table() -> Vec<[f64; 2]> {
+    vec![[-35.0, 40.0], [-10.0, 31.0], [15.0, 20.0], [50.0, 6.0]]
+}
+
+impl GripperConfig {
+    /// The fingers' opening (mm) at gripper angle `deg`, by the calibrated table.
+    pub fn opening_mm(&self, deg: f64) -> f64 {
+        crate::gripper::opening_mm(&self.opening_mm_at_deg, deg)
+    }
+
+    /// The gripper angle (deg) that opens the fingers `opening_mm`, by the calibrated table (within its range).
+    pub fn angle_deg(&self, opening_mm: f64) -> f64 {
+        crate::gripper::angle_deg(&self.opening_mm_at_deg, opening_mm)
+    }
 }
 
 /// What planned motion uses.
@@ -604,6 +641,7 @@ impl Config {
         let positive = [
             ("cell.approach_mm", c.approach_mm, 200.0, "mm"),
             ("cell.open_width_mm", c.open_width_mm, 100.0, "mm"),
+            ("cell.grasp_clearance_mm", c.grasp_clearance_mm, 40.0, "mm"),
             ("cell.holding_margin_deg", c.holding_margin_deg, 180.0, "deg"),
             ("cell.gripper_s", c.gripper_s, 10.0, "s"),
             ("cell.empty_wait_s", c.empty_wait_s, 60.0, "s"),
@@ -699,6 +737,8 @@ impl Config {
                 ),
             ));
         }
+        crate::gripper::check(&g.opening_mm_at_deg, g.open_deg, g.closed_deg)
+            .map_err(|e| ("gripper.opening_mm_at_deg".to_string(), e))?;
         if !(g.current_limit_ma.is_finite() && g.current_limit_ma > 0.0 && g.current_limit_ma <= 3200.0) {
             return Err((
                 "gripper.current_limit_ma".into(),

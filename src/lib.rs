@@ -15,6 +15,7 @@ pub mod config;
 pub mod doctor;
 pub mod dynamixel;
 pub mod files;
+pub mod gripper;
 pub mod handeye;
 pub mod kinematics;
 pub mod progress;

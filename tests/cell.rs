@@ -85,6 +85,7 @@ fn check(report: &Value, stderr: &str, not_binned: &[usize]) {
     let status = if not_binned.is_empty() { "done" } else { "not_cleared" };
     assert_eq!(report["status"], status, "{stderr}");
     assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
+    assert_eq!(report["world"]["finger_collisions"], 0, "{}", report["world"]["finger_collision_details"]);
     let world = objects(&report["world"], "objects");
     let mut binned = 0;
     for o in &world {
@@ -257,6 +258,22 @@ fn cubes_and_caps_are_sorted_and_a_block_too_wide_is_reported() {
 }
 
 #[test]
+fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
+    // The simulator sees what the check prevents: with it off, the fingers land on the touching red and green.
+    let config = config_with("blind", "grasp_attempts = 2", "grasp_attempts = 2\ncheck_neighbours = false");
+    let (report, stderr) = run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/crowded.toml"]);
+    assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
+    let hits = objects(&report["world"], "finger_collision_details");
+    assert!(!hits.is_empty(), "no finger collision while grabbing blindly\n{stderr}");
+    assert_eq!(report["world"]["finger_collisions"].as_u64(), Some(hits.len() as u64));
+    // The neighbours met are the touching red (0) and green (1), met while the hand went for the other.
+    for h in &hits {
+        let (object, grasping) = (h["object"].as_u64().unwrap(), h["grasping"].as_u64());
+        assert!(object <= 1 && grasping.is_some_and(|g| g <= 1 && g != object), "{h}");
+    }
+}
+
+#[test]
 fn touching_balls_are_sorted_when_the_fingers_fit_and_reported_when_not() {
     let (report, stderr) = run(&["--scenario", "scenarios/crowded.toml"]);
     // Red and green block each other's fingers: skipped, and the cell still ends.
@@ -264,5 +281,8 @@ fn touching_balls_are_sorted_when_the_fingers_fit_and_reported_when_not() {
     let skipped: Vec<Value> = objects(&report, "objects").into_iter().filter(|o| o["outcome"] == "skipped").collect();
     assert_eq!(skipped.len(), 2, "{stderr}");
     assert!(skipped.iter().all(|o| o["reason"].as_str().unwrap().starts_with("too close")), "{skipped:?}");
+    // The oranges 34 mm apart are both picked at once: the fingers open to the ball plus the clearance, not fully
+    // (fully open, the first one tried is skipped for the other).
+    assert!(!stderr.lines().any(|l| l.contains("orange") && l.contains("skipped")), "{stderr}");
     assert!(objects(&report, "passes").len() < 10, "the cell kept photographing\n{stderr}");
 }

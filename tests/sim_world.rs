@@ -96,7 +96,7 @@ fn a_ball_is_grasped_at_its_width_carried_and_dropped_into_its_bin() {
     go(&mut arm, center.x, center.y, center.z + 40.0);
     go(&mut arm, center.x, center.y, center.z);
     let closed = grip(&mut arm, false);
-    // A 20 mm ball stops the fingers at opening 20 mm: 26 - 0.4 deg = 20 -> +15 deg.
+    // A 20 mm ball stops the fingers at opening 20 mm: the simulated gripper's table says +15 deg.
     assert!((gripper_angle_rad(20.0).to_degrees() - 15.0).abs() < 1e-9);
     let deg = closed.gripper_rad.to_degrees();
     assert!((deg - 15.0).abs() < 3.0, "gripper stopped at {deg:.2} deg, not near 15 deg");
@@ -284,11 +284,62 @@ fn unknown_colours_are_refused() {
 }
 
 #[test]
-fn the_gripper_model_is_linear_between_its_open_and_closed_angles() {
-    for (deg, mm) in [(-35.0, 40.0), (50.0, 6.0), (15.0, 20.0), (0.0, 26.0)] {
+fn the_gripper_model_is_its_table_interpolated() {
+    // The rows, and 0 deg two fifths of the way from -10 deg (31 mm) to 15 deg (20 mm).
+    for (deg, mm) in [(-35.0, 40.0), (-10.0, 31.0), (15.0, 20.0), (50.0, 6.0), (0.0, 26.6)] {
         let rad = f64::to_radians(deg);
         assert!((gripper_opening_mm(rad) - mm).abs() < 1e-9, "{deg} deg");
         assert!((gripper_angle_rad(mm) - rad).abs() < 1e-12, "{mm} mm");
     }
-    assert_eq!(gripper_opening_mm(80f64.to_radians()), 0.0, "never below 0");
+    assert_eq!(gripper_opening_mm(80f64.to_radians()), 6.0, "held at the table's end");
+}
+
+#[test]
+fn a_finger_landing_on_a_neighbour_pushes_it_away_and_is_counted() {
+    // Red and green touching across the fingers' closing direction (board x is nearly robot y here).
+    let (world, mut arm) = world_and_arm(vec![ball("red", [100.0, 50.0]), ball("green", [121.0, 50.0])]);
+    let (red, green) = (position_mm(&world, 0).unwrap(), position_mm(&world, 1).unwrap());
+    go(&mut arm, red.x, red.y, red.z + 40.0);
+    grip(&mut arm, true);
+    assert!(world.world().finger_collisions().is_empty(), "nothing met 40 mm up");
+    // Down onto the red with the fingers open 40 mm: the right finger (20..26 mm out) lands in the green (11..31).
+    go(&mut arm, red.x, red.y, red.z);
+    let hits = world.world().finger_collisions().to_vec();
+    assert_eq!(hits.len(), 1, "{hits:?}");
+    let hit = &hits[0];
+    assert_eq!((hit.object, hit.grasping, hit.stopped), (1, Some(0), false), "{hit:?}");
+    let moved = position_mm(&world, 1).unwrap();
+    // Pushed out of the finger's way along the closing direction: its near side now at the finger's outer face.
+    let across = (green - red).xy().normalize();
+    let out = (moved - red).xy().dot(&across);
+    assert!((out - 36.0).abs() < 1.5, "the green's centre {out:.1} mm out, not 26 + 10");
+    assert!((Point3::from(hit.to_mm) - moved).norm() < 1e-6 && (Point3::from(hit.from_mm) - green).norm() < 0.5);
+    // The red was between the fingers: untouched, and still grasped.
+    assert_eq!(position_mm(&world, 0), Some(red));
+    grip(&mut arm, false);
+    assert_eq!(final_place(&world, 0), "gripper");
+    // The green no longer moves, and lifting the hand out touches nothing more.
+    go(&mut arm, red.x, red.y, red.z + 50.0);
+    assert_eq!(world.world().finger_collisions().len(), 1);
+    assert_eq!(position_mm(&world, 1), Some(moved));
+}
+
+#[test]
+fn a_ball_pushed_by_a_finger_escapes_where_there_is_room() {
+    // Three in a row across the closing direction: the finger lands in the middle one, which cannot go towards
+    // either neighbour and escapes sideways into free space.
+    let (world, mut arm) =
+        world_and_arm(vec![ball("red", [100.0, 50.0]), ball("green", [121.0, 50.0]), ball("yellow", [141.0, 50.0])]);
+    let (red, yellow) = (position_mm(&world, 0).unwrap(), position_mm(&world, 2).unwrap());
+    go(&mut arm, red.x, red.y, red.z + 40.0);
+    grip(&mut arm, true);
+    go(&mut arm, red.x, red.y, red.z);
+    let hits = world.world().finger_collisions().to_vec();
+    assert_eq!(hits.len(), 1, "{hits:?}");
+    assert_eq!((hits[0].object, hits[0].shoved.len()), (1, 0), "{hits:?}");
+    let green = position_mm(&world, 1).unwrap();
+    for other in [red, yellow] {
+        assert!((green - other).xy().norm() >= 20.0 - 1e-6, "{green} overlaps {other}");
+    }
+    assert_eq!((position_mm(&world, 0), position_mm(&world, 2)), (Some(red), Some(yellow)));
 }

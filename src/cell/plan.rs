@@ -6,7 +6,7 @@ use super::tuning::{
     FINGER_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, RELEASE_WITHIN_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
-use crate::config::Config;
+use crate::config::{Config, GripperConfig};
 use crate::kinematics::{Joints, Kinematics, Pose};
 use crate::trajectory::{line_path, time_optimal, MotionLimits, Setpoint};
 use crate::vision::detect::Kind;
@@ -20,6 +20,8 @@ struct Target {
     drop_mm: Point3<f64>,
     /// Half its width across the gripper's closing direction (mm).
     half_width_mm: f64,
+    /// How far the fingers open for it (mm).
+    opening_mm: f64,
 }
 
 /// A planned pick: the segments in order, each as setpoints at the control rate.
@@ -27,6 +29,8 @@ struct Target {
 pub struct PickPlan {
     /// Hand pitch used for the grasp (deg; 90 = straight down).
     pub pitch_deg: f64,
+    /// The gripper angle (deg) to descend with: the fingers open to the object's width plus the clearance.
+    pub open_deg: f64,
     pub above: Joints,
     pub grasp: Joints,
     pub over_bin: Joints,
@@ -92,7 +96,10 @@ pub struct Planner {
     rate_hz: f64,
     approach_mm: f64,
     min_pitch_deg: f64,
-    open_width_mm: f64,
+    /// The gripper's calibrated opening, and the clearance a grasp opens the fingers to beyond the object's width.
+    gripper: GripperConfig,
+    grasp_clearance_mm: f64,
+    check_neighbours: bool,
     park: Joints,
     ball_radius_mm: f64,
     object_height_mm: f64,
@@ -110,7 +117,9 @@ impl Planner {
             rate_hz: config.motion.control_rate_hz,
             approach_mm: config.cell.approach_mm,
             min_pitch_deg: config.cell.min_grasp_pitch_deg,
-            open_width_mm: config.cell.open_width_mm,
+            gripper: config.gripper.clone(),
+            grasp_clearance_mm: config.cell.grasp_clearance_mm,
+            check_neighbours: config.cell.check_neighbours,
             park: Joints::from_deg(config.motion.park_deg),
             ball_radius_mm: config.objects.ball_radius_mm,
             object_height_mm: config.objects.object_height_mm,
@@ -144,11 +153,17 @@ impl Planner {
     ) -> Result<PickPlan, Skip> {
         let drop_mm = self.drop_point(color).ok_or_else(|| Skip::NoBin(color.into()))?;
         let half_width_mm = width_across_mm.map_or_else(|| self.half_width_mm(kind), |w| w / 2.0);
-        let target = Target { grasp_mm, drop_mm, half_width_mm };
+        let opening_mm = (2.0 * half_width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
+        let target = Target { grasp_mm, drop_mm, half_width_mm, opening_mm };
         if let Some(skip) = self.crowding(&target, neighbours) {
             return Err(skip);
         }
         self.pick(from, &target)
+    }
+
+    /// The fingers' opening (mm) with the gripper at `gripper.open_deg`, by its calibrated table.
+    fn full_opening_mm(&self) -> f64 {
+        self.gripper.opening_mm(self.gripper.open_deg)
     }
 
     /// The drop point of `color`'s bin (robot frame, mm), if it has one.
@@ -198,14 +213,18 @@ impl Planner {
         Vector2::new(-radial.y, radial.x)
     }
 
-    /// Why `target` cannot be grasped with the fingers as they are: too wide for them, or a neighbour (robot-frame
-    /// centre, with its half width) where a finger would be.
+    /// Why `target` cannot be grasped with the fingers opened for it: too wide for them, or a neighbour
+    /// (robot-frame centre, with its half width) where a finger would be.
     fn crowding(&self, target: &Target, neighbours: &[(Point3<f64>, f64)]) -> Option<Skip> {
-        if 2.0 * (target.half_width_mm + FINGER_ROOM_MM) > self.open_width_mm {
-            return Some(Skip::TooWide { width_mm: 2.0 * target.half_width_mm, open_mm: self.open_width_mm });
+        let full_mm = self.full_opening_mm();
+        if 2.0 * (target.half_width_mm + FINGER_ROOM_MM) > full_mm {
+            return Some(Skip::TooWide { width_mm: 2.0 * target.half_width_mm, open_mm: full_mm });
+        }
+        if !self.check_neighbours {
+            return None;
         }
         let across = Planner::closing_direction(&target.grasp_mm);
-        let reach = self.open_width_mm / 2.0 + FINGER_MM / 2.0;
+        let reach = target.opening_mm / 2.0 + FINGER_MM / 2.0;
         neighbours
             .iter()
             .filter_map(|(p, half)| {
@@ -253,8 +272,9 @@ impl Planner {
         let over_bin =
             self.kin.ik(&Pose::new(d.x, d.y, d.z, 90.0), &above).map_err(|e| Skip::BinUnreachable(e.to_string()))?;
         let carry = self.joint_move(above, over_bin).map_err(Skip::BinUnreachable)?;
+        let open_deg = self.gripper.angle_deg(target.opening_mm);
         let release_at = self.release_at(&carry, &d);
-        Ok(PickPlan { pitch_deg, above, grasp, over_bin, approach, descend, lift, carry, release_at })
+        Ok(PickPlan { pitch_deg, open_deg, above, grasp, over_bin, approach, descend, lift, carry, release_at })
     }
 
     /// The first setpoint of `carry` from which on to its end the grasp point stays within `RELEASE_WITHIN_MM` of

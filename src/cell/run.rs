@@ -611,9 +611,14 @@ impl<T: Transport> Cell<'_, T> {
         plan: &PickPlan,
         timing: &mut PickTiming,
     ) -> Result<()> {
-        for segment in [&plan.approach, &plan.descend] {
-            timing.motion_s += self.arm.stream(segment, self.stop)?.duration_s;
-        }
+        // The fingers go to the object's opening during the approach, and are there before the descent.
+        self.arm.gripper_to(plan.open_deg.to_radians())?;
+        timing.motion_s += self.arm.stream(&plan.approach, self.stop)?.duration_s;
+        let t = Instant::now();
+        let within = Duration::from_secs_f64(self.config.cell.gripper_s);
+        self.arm.grip_to(plan.open_deg.to_radians(), within, self.stop)?;
+        timing.gripper_s += t.elapsed().as_secs_f64();
+        timing.motion_s += self.arm.stream(&plan.descend, self.stop)?.duration_s;
         let t = Instant::now();
         let (closed_at, settled) = self.gripper(false)?;
         timing.gripper_s += t.elapsed().as_secs_f64();

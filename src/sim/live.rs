@@ -10,7 +10,7 @@ use super::photos::{cell_camera, cell_scene, Lens};
 use super::render::{CellRenderer, CellScene, Rgb};
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults, SimHandle};
-use super::world::{World, WorldObject};
+use super::world::{FingerCollision, World, WorldObject};
 use crate::config::Config;
 use crate::dynamixel::control_table as ct;
 use crate::kinematics::Joints;
@@ -158,6 +158,11 @@ impl SimCell {
     /// The truth about every object now.
     pub fn objects(&self) -> Vec<WorldObject> {
         self.shared.world_now().objects()
+    }
+
+    /// Every time a finger has met an object not between the fingers, so far.
+    pub fn finger_collisions(&self) -> Vec<FingerCollision> {
+        self.shared.world_now().finger_collisions().to_vec()
     }
 
     /// A person puts the hand-eye marker (a ball of `color`, `radius_mm`) between the open fingers, its centre at

@@ -2,6 +2,7 @@
 //! the world of objects the gripper moves, the renderer that stands in for the camera, the running cell that ties
 //! them together, `sorter run`'s simulated session, scenarios, and rendered photos with their ground truth.
 
+pub mod fingers;
 pub mod footprint;
 pub mod live;
 pub mod operator;

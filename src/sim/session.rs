@@ -9,7 +9,7 @@ use super::photos::{self, Lens, PhotoRequest};
 use super::render::Illuminant;
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};
-use super::world::WorldObject;
+use super::world::{FingerCollision, WorldObject};
 use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::report::RunReport;
@@ -95,6 +95,10 @@ pub struct Truth {
 #[derive(Serialize)]
 pub struct World {
     pub objects: Vec<WorldObject>,
+    /// How many times a finger met an object other than the one between the fingers (pushed it or stopped on it).
+    pub finger_collisions: usize,
+    /// Each of those contacts: the object, where it was and where the finger left it.
+    pub finger_collision_details: Vec<FingerCollision>,
 }
 
 /// What fault injection did.
@@ -343,7 +347,10 @@ pub fn run(
     let violation_details = sim.violations();
     let report = SimReport {
         run,
-        world: World { objects: sim.objects() },
+        world: {
+            let details = sim.finger_collisions();
+            World { objects: sim.objects(), finger_collisions: details.len(), finger_collision_details: details }
+        },
         violations: violation_details.len(),
         violation_details,
         faults: sim.fault_stats().into(),

@@ -2,10 +2,13 @@
 //! in a bin, on the floor), moved by the scenario's pushes and by the arm's gripper as the simulated servos report it.
 //!
 //! The world reads the servos' present positions; it acts on them only through the gripper servo's obstacle (an
-//! object between closing fingers stops them). Not modelled: collisions of the arm with objects, bins or the board
-//! (an arm sweeping through an object leaves it where it is), objects touching each other, and objects rolling or
-//! bouncing when dropped.
+//! object between closing fingers stops them). The fingers are solid (see `fingers`): one that meets an object on the
+//! board other than the one between them pushes it out of its way (and that object pushes any it then overlaps),
+//! or stops on a flat top, and every such contact is counted. Not modelled: the rest of the arm meeting objects,
+//! bins or the board (a link sweeping through an object leaves it where it is), a finger stopped on a top holding
+//! the arm up (the contact is counted, the arm goes on), objects rolling on by themselves or bouncing when dropped.
 
+use super::fingers::{fingers, shove, touching_mm, Contact, Finger};
 use super::photos::{board, render_color, shape};
 use super::render::{ArmState, Bin, Board, Object, Rgb, Shape};
 use super::scenario::{Scenario, ScenarioObject};
@@ -14,41 +17,35 @@ use super::SimError;
 use crate::config::Config;
 use crate::dynamixel::control_table as ct;
 use crate::kinematics::{Joints, Kinematics};
-use nalgebra::{Isometry3, Point2, Point3, Vector3};
+use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector3};
 use serde::Serialize;
 use std::f64::consts::FRAC_PI_2;
 
-/// The gripper model: the opening (mm between the fingers' inner faces) is linear in the gripper servo's angle,
-/// `GRIPPER_WIDE_MM` at `GRIPPER_WIDE_DEG` and `GRIPPER_NARROW_MM` at `GRIPPER_NARROW_DEG`, i.e.
-/// opening = 26 - 0.4 deg (mm), never below 0. These are the simulated hardware's, not config keys: the config's
-/// open and closed angles are what the controller commands.
-pub const GRIPPER_WIDE_DEG: f64 = -35.0;
-/// See [`GRIPPER_WIDE_DEG`].
-pub const GRIPPER_WIDE_MM: f64 = 40.0;
-/// See [`GRIPPER_WIDE_DEG`].
-pub const GRIPPER_NARROW_DEG: f64 = 50.0;
-/// See [`GRIPPER_WIDE_DEG`].
-pub const GRIPPER_NARROW_MM: f64 = 6.0;
-
-/// Opening change per degree of gripper angle (mm/deg, negative: a larger angle is more closed).
-const GRIPPER_MM_PER_DEG: f64 = (GRIPPER_NARROW_MM - GRIPPER_WIDE_MM) / (GRIPPER_NARROW_DEG - GRIPPER_WIDE_DEG);
+/// The simulated gripper's opening (mm between the fingers' inner faces) against its servo angle (deg): its own
+/// truth, as a caliper would measure it, interpolated between rows (see [`crate::gripper`]). Not config keys: the
+/// config's `[gripper] opening_mm_at_deg` is the controller's calibration of it, and the shipped one matches.
+pub const GRIPPER_MM_AT_DEG: [[f64; 2]; 4] = [[-35.0, 40.0], [-10.0, 31.0], [15.0, 20.0], [50.0, 6.0]];
 
 /// A grasp needs the grasp point this close to the object's centre horizontally...
 const GRASP_REACH_XY_MM: f64 = 6.0;
 /// ...and vertically.
 const GRASP_REACH_Z_MM: f64 = 8.0;
+/// A finger touching an object again within this time (s) of the last touch is the same contact going on (a
+/// descent pushes a little at every step).
+const CONTACT_GAP_S: f64 = 0.5;
 /// A held object drops once the fingers are this much wider than it.
 const RELEASE_SLACK_MM: f64 = 2.0;
 
-/// The finger opening (mm, inner faces) at gripper angle `angle_rad` (servo frame, 0 at raw 2048).
+/// The finger opening (mm, inner faces) at gripper angle `angle_rad` (servo frame, 0 at raw 2048), by
+/// [`GRIPPER_MM_AT_DEG`] (held at its ends).
 pub fn gripper_opening_mm(angle_rad: f64) -> f64 {
-    (GRIPPER_WIDE_MM + (angle_rad.to_degrees() - GRIPPER_WIDE_DEG) * GRIPPER_MM_PER_DEG).max(0.0)
+    crate::gripper::opening_mm(&GRIPPER_MM_AT_DEG, angle_rad.to_degrees())
 }
 
-/// The gripper angle (rad) at which the fingers are `opening_mm` apart: the inverse of [`gripper_opening_mm`] for
-/// openings of 0 and up.
+/// The gripper angle (rad) at which the fingers are `opening_mm` apart: the inverse of [`gripper_opening_mm`]
+/// within the table's range.
 pub fn gripper_angle_rad(opening_mm: f64) -> f64 {
-    (GRIPPER_WIDE_DEG + (opening_mm - GRIPPER_WIDE_MM) / GRIPPER_MM_PER_DEG).to_radians()
+    crate::gripper::angle_deg(&GRIPPER_MM_AT_DEG, opening_mm).to_radians()
 }
 
 /// The extent (mm) of an object across the fingers' closing direction, which points at `closing_rad` from the robot
@@ -104,6 +101,8 @@ struct Thing {
     place: Place,
     /// Held at least once: it no longer follows its scenario path.
     was_held: bool,
+    /// Pushed by a finger (or by an object a finger pushed): it no longer follows its scenario path either.
+    pushed: bool,
     /// Bus time it fell into a bin.
     binned_at_s: Option<f64>,
     /// The hand-eye marker, not one of the scenario's objects: where its centre sits in the tool frame when held.
@@ -131,6 +130,26 @@ pub struct WorldObject {
     pub binned_at_s: Option<f64>,
 }
 
+/// A finger meeting an object that was not between the fingers: from the first touch to the last (touches less
+/// than 0.5 s apart are one contact).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FingerCollision {
+    /// The object met (index in the scenario).
+    pub object: usize,
+    pub color: String,
+    /// Bus time (s) of the first touch.
+    pub t_s: f64,
+    /// Robot-frame centre (mm) when first touched, and when last touched (where the finger left it).
+    pub from_mm: [f64; 3],
+    pub to_mm: [f64; 3],
+    /// Whether the finger came to rest on its top (it was not pushed then).
+    pub stopped: bool,
+    /// The object between the fingers at the first touch (the one being grasped), if any.
+    pub grasping: Option<usize>,
+    /// Other objects it was pushed into and moved in turn.
+    pub shoved: Vec<usize>,
+}
+
 /// The physical state of the simulated cell's objects, advanced by [`World::step`] against the simulated bus.
 ///
 /// Rules: an object appears on the board at its scenario time and is pushed along its scenario path until the
@@ -152,6 +171,9 @@ pub struct World {
     closing_on: Option<usize>,
     arm: ArmState,
     grasp_mm: Point3<f64>,
+    /// Every finger contact so far; the ones going on (object, index into it, bus time last touched).
+    collisions: Vec<FingerCollision>,
+    touching: Vec<(usize, usize, f64)>,
 }
 
 impl World {
@@ -175,6 +197,7 @@ impl World {
                     expected_bin,
                     place: Place::Pending,
                     was_held: false,
+                    pushed: false,
                     binned_at_s: None,
                     marker: None,
                 })
@@ -200,6 +223,8 @@ impl World {
             closing_on: None,
             grasp_mm: Point3::from(kinematics.fk(&arm.joints).position_mm),
             arm,
+            collisions: Vec::new(),
+            touching: Vec::new(),
         })
     }
 
@@ -209,7 +234,7 @@ impl World {
         for thing in self.things.iter_mut().filter(|t| t.marker.is_none()) {
             let pushed = match thing.place {
                 Place::Pending => true,
-                Place::Board(_) => !thing.was_held,
+                Place::Board(_) => !thing.was_held && !thing.pushed,
                 _ => false,
             };
             if let Some([x, y]) = thing.source.board_position_at(t_s).filter(|_| pushed) {
@@ -223,6 +248,7 @@ impl World {
         let opening_mm = gripper_opening_mm(ct::counts_to_rad(gripper.position.round() as i32));
         self.arm = ArmState { joints, gripper_opening_mm: opening_mm };
         self.grasp_mm = Point3::from(self.kinematics.fk(&joints).position_mm);
+        self.fingers_meet(t_s);
         // The fingers close along the pitch axis: horizontal, square to the arm's vertical plane through the base.
         let closing_rad = joints.0[0] + FRAC_PI_2;
         if let Some((id, yaw_vs_closing_rad)) = self.held() {
@@ -263,6 +289,137 @@ impl World {
             set_gripper_obstacle(bus, &gripper, Some(obstacle));
             self.closing_on = Some(id);
         }
+    }
+
+    /// The fingers as they are now (see `fingers`).
+    fn fingers(&self) -> [Finger; 2] {
+        let f = self.kinematics.frames(&self.arm.joints);
+        let column = |m: &nalgebra::Matrix4<f64>, c: usize| m.fixed_view::<3, 1>(0, c).into_owned();
+        fingers(self.grasp_mm, column(&f[5], 0), column(&f[2], 2), self.arm.gripper_opening_mm)
+    }
+
+    /// Each object on the board that a finger meets (but the one between the fingers, closed on or held) is pushed
+    /// out of its way, and pushes in turn what it then overlaps; or the finger stops on it. Each contact is noted
+    /// from its first step to its last.
+    fn fingers_meet(&mut self, t_s: f64) {
+        let fingers = self.fingers();
+        // The object the hand is centred over, at any height: the one being grasped.
+        let grasping = (0..self.things.len())
+            .filter(|&id| matches!(self.things[id].place, Place::Board(_)))
+            .map(|id| (id, self.grasp_offset_mm(id).0))
+            .filter(|(_, xy)| *xy <= GRASP_REACH_XY_MM)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(id, _)| id);
+        let mut touched = Vec::new();
+        for id in 0..self.things.len() {
+            if Some(id) == grasping || Some(id) == self.closing_on || self.things[id].marker.is_some() {
+                continue;
+            }
+            let start = self.position_mm(id);
+            let mut stopped = false;
+            let mut met = false;
+            let mut shoved = Vec::new();
+            // A few rounds: a push out of one finger's way is checked against both again.
+            for _ in 0..4 {
+                let Place::Board(at) = self.things[id].place else { break };
+                let Some(center) = self.position_mm(id) else { break };
+                let free = |m: Vector2<f64>| self.clear_at(id, at + m);
+                let contact = fingers.iter().find_map(|f| f.contact(&self.things[id].shape, &center, free));
+                match contact {
+                    None => break,
+                    Some(Contact::Stop) => (met, stopped) = (true, true),
+                    Some(Contact::Push(m)) => {
+                        met = true;
+                        self.things[id].place = Place::Board(at + m);
+                        self.things[id].pushed = true;
+                        shoved.extend(self.shove_from(id));
+                    }
+                }
+                if stopped {
+                    break;
+                }
+            }
+            if met {
+                touched.push((id, start, stopped, shoved));
+            }
+        }
+        // A contact goes on while the finger touches the object again within `CONTACT_GAP_S`.
+        self.touching.retain(|&(_, _, last)| t_s - last <= CONTACT_GAP_S);
+        for (id, start, stopped, shoved) in touched {
+            let here: [f64; 3] = self.position_mm(id).map_or([0.0; 3], |p| p.coords.into());
+            let k = match self.touching.iter().position(|(o, _, _)| *o == id) {
+                Some(i) => {
+                    self.touching[i].2 = t_s;
+                    self.touching[i].1
+                }
+                None => {
+                    let from_mm = start.map_or(here, |p| p.coords.into());
+                    self.collisions.push(FingerCollision {
+                        object: id,
+                        color: self.things[id].source.color.clone(),
+                        t_s,
+                        from_mm,
+                        to_mm: here,
+                        stopped,
+                        grasping,
+                        shoved: Vec::new(),
+                    });
+                    self.touching.push((id, self.collisions.len() - 1, t_s));
+                    self.collisions.len() - 1
+                }
+            };
+            let c = &mut self.collisions[k];
+            c.to_mm = here;
+            c.stopped |= stopped;
+            for s in shoved {
+                if !c.shoved.contains(&s) {
+                    c.shoved.push(s);
+                }
+            }
+        }
+    }
+
+    /// Whether object `id` moved to `to` would overlap no other object on the board.
+    fn clear_at(&self, id: usize, to: Point2<f64>) -> bool {
+        let shape = &self.things[id].shape;
+        self.things.iter().enumerate().all(|(other, t)| match t.place {
+            Place::Board(p) if other != id && t.marker.is_none() => {
+                (p - to).norm() >= touching_mm(shape, &t.shape) - 1e-6
+            }
+            _ => true,
+        })
+    }
+
+    /// The objects on the board that object `id` now overlaps are moved straight away from it until they touch it
+    /// (and those they then overlap, a few levels deep); the ones moved.
+    fn shove_from(&mut self, id: usize) -> Vec<usize> {
+        let mut moved = Vec::new();
+        let mut from = vec![id];
+        for _ in 0..4 {
+            let mut next = Vec::new();
+            for &a in &from {
+                let Place::Board(pa) = self.things[a].place else { continue };
+                for b in 0..self.things.len() {
+                    if b == a || self.things[b].marker.is_some() || Some(b) == self.closing_on {
+                        continue;
+                    }
+                    let Place::Board(mut pb) = self.things[b].place else { continue };
+                    if shove(pa, &mut pb, touching_mm(&self.things[a].shape, &self.things[b].shape)) {
+                        self.things[b].place = Place::Board(pb);
+                        self.things[b].pushed = true;
+                        if !moved.contains(&b) && b != id {
+                            moved.push(b);
+                        }
+                        next.push(b);
+                    }
+                }
+            }
+            if next.is_empty() {
+                break;
+            }
+            from = next;
+        }
+        moved
     }
 
     /// The held object `id` follows the hand, or drops when the fingers open wide enough or torque goes off.
@@ -353,6 +510,7 @@ impl World {
             expected_bin: String::new(),
             place: Place::Offered,
             was_held: false,
+            pushed: false,
             binned_at_s: None,
             marker: Some(offset_mm),
         });
@@ -388,6 +546,11 @@ impl World {
     /// The arm as the last step saw it: present joints and finger opening.
     pub fn arm(&self) -> ArmState {
         self.arm
+    }
+
+    /// Every finger contact so far, in the order they began.
+    pub fn finger_collisions(&self) -> &[FingerCollision] {
+        &self.collisions
     }
 
     /// The truth about every object, in scenario order (the hand-eye marker is none of them).

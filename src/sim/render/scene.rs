@@ -2,6 +2,7 @@
 
 use super::geometry::Solid;
 use crate::kinematics::{Joints, Kinematics};
+use crate::sim::fingers::{fingers, FINGER_BACK_MM, FINGER_THICKNESS_MM};
 use crate::vision::board::Pattern;
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 
@@ -219,10 +220,6 @@ pub const BASE_HALF_MM: f64 = 28.0;
 const SERVO: [f32; 3] = [44.0, 44.0, 48.0];
 const LINK: [f32; 3] = [196.0, 198.0, 202.0];
 const FINGER: [f32; 3] = [70.0, 70.0, 74.0];
-/// How far the fingers reach back from the grasp point, and past it.
-const FINGER_BACK_MM: f64 = 38.0;
-const FINGER_PAST_MM: f64 = 6.0;
-const FINGER_THICKNESS_MM: f64 = 6.0;
 
 /// The arm as solids with their albedo: base, turret, links and joint servos along the DH frames, the hand and two
 /// fingers `gripper_opening_mm` apart along the pitch axis.
@@ -254,16 +251,8 @@ pub(super) fn arm_solids(kin: &Kinematics, arm: &ArmState) -> Vec<(Solid, [f32; 
         (link(o[4], palm, [14.0, 16.0]), SERVO),
         (link(palm - hand_x * 3.0, palm, [arm.gripper_opening_mm / 2.0 + FINGER_THICKNESS_MM, 12.0]), FINGER),
     ];
-    for side in [-1.0, 1.0] {
-        let offset = pitch_axis * side * (arm.gripper_opening_mm + FINGER_THICKNESS_MM) / 2.0;
-        let finger = Solid::segment_box(
-            palm + offset,
-            tool + hand_x * FINGER_PAST_MM + offset,
-            pitch_axis,
-            [FINGER_THICKNESS_MM / 2.0, 8.0],
-            0.0,
-        );
-        solids.push((finger, FINGER));
+    for finger in fingers(tool, hand_x, pitch_axis, arm.gripper_opening_mm) {
+        solids.push((Solid::Box { center: finger.center, axes: finger.axes, half: finger.half }, FINGER));
     }
     solids
 }
