@@ -115,23 +115,28 @@ fn hand_eye_calibration_finds_a_raised_tilted_and_turned_board() {
 #[test]
 fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
     let (report, stderr) = json(&["run", "--scenario", "scenarios/board-error.toml"]);
-    // The balls are all still there: the board is not cleared, and every one is left on it.
-    assert_eq!(report["status"], "not_cleared", "{stderr}");
-    assert_eq!(report["left"]["objects"].as_array().map(Vec::len), Some(3), "{stderr}");
+    // The controller believes every ball about the board's error from where it is, so every grasp lands that far
+    // off: it closes on nothing, or a finger lands on the ball and shoves it (sometimes into the grasp: the
+    // simulator counts each such contact). Never a clean run, and the report says what the world shows.
     let world = report["world"]["objects"].as_array().unwrap();
     let objects = report["objects"].as_array().unwrap();
-    // Every pick misses by about the board's error, and the report says so: nothing sorted, all missed.
-    assert!(world.iter().all(|o| o["final"] == "board" && o["was_held"] == false), "{stderr}");
     assert_eq!(objects.len(), world.len());
-    for o in objects {
-        assert_eq!(o["outcome"], "missed", "{o}");
+    let missed = objects.iter().filter(|o| o["outcome"] == "missed").count();
+    let shoved = report["world"]["finger_collisions"].as_u64().unwrap() as usize;
+    assert!(missed + shoved >= objects.len(), "{missed} missed, {shoved} finger collisions\n{stderr}");
+    let sorted = objects.iter().filter(|o| o["outcome"] == "sorted").count();
+    let binned = world.iter().filter(|o| o["final"] == format!("bin:{}", o["expected_bin"].as_str().unwrap())).count();
+    assert_eq!(sorted, binned, "{stderr}");
+    let on_board = world.iter().filter(|o| o["final"] == "board").count();
+    assert_eq!(report["left"]["objects"].as_array().map(Vec::len), Some(on_board), "{stderr}");
+    assert_eq!(report["status"] == "not_cleared", on_board > 0, "{stderr}");
+    // Where the missed ones were believed to be: about the board's error from the nearest ball.
+    for o in objects.iter().filter(|o| o["outcome"] == "missed") {
         let seen = o["robot_mm"].as_array().unwrap();
         let nearest = world
             .iter()
-            .map(|w| {
-                let p = w["position_mm"].as_array().unwrap();
-                (f(&p[0]) - f(&seen[0])).hypot(f(&p[1]) - f(&seen[1]))
-            })
+            .filter_map(|w| w["position_mm"].as_array())
+            .map(|p| (f(&p[0]) - f(&seen[0])).hypot(f(&p[1]) - f(&seen[1])))
             .fold(f64::INFINITY, f64::min);
         assert!((7.0..16.0).contains(&nearest), "believed {nearest:.1} mm from the truth: {o}");
     }

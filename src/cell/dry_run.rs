@@ -3,7 +3,7 @@
 //! planned in full from where the previous one left the arm, exactly as the running cell plans them. Moves nothing.
 //! (The default order, least travel over the whole board, is not planned here yet.)
 
-use super::plan::{nearest, Planner};
+use super::plan::{nearest, Obstacle, Planner};
 use crate::config::Config;
 use crate::vision::detect::{Detection, Detector};
 use nalgebra::Point3;
@@ -70,11 +70,11 @@ pub fn plan_passes(
             let grasp = d.robot_mm.unwrap_or_else(Point3::origin);
             let Some(bin) = config.bin_of(&d.color) else { continue };
             let width = detector.width_across_mm(d, &Planner::closing_direction(&grasp));
-            let neighbours: Vec<(Point3<f64>, f64)> = detections
+            let neighbours: Vec<Obstacle> = detections
                 .iter()
                 .enumerate()
                 .filter(|(j, _)| *j != i && !taken.contains(j))
-                .filter_map(|(_, o)| o.robot_mm.map(|p| (p, planner.half_width_mm(o.kind))))
+                .filter_map(|(_, o)| o.robot_mm.map(|p| planner.obstacle(o.kind, p)))
                 .collect();
             let plan =
                 planner.plan_object(here, &d.color, d.kind, grasp, width, &neighbours).map_err(|s| s.to_string());

@@ -4,6 +4,7 @@
 
 use super::feed::Feed;
 use super::observe::Step;
+use super::plan::Obstacle;
 use super::report::{FollowRecord, Outcome, RunReport};
 use super::run::{nearest_within, Cell, Run};
 use super::track::{find_mover, Follower, Mover, Track};
@@ -97,9 +98,9 @@ impl<T: Transport> Cell<'_, T> {
         Ok((record, last))
     }
 
-    /// What is beside a followed object that has come to rest at `at` in the latest photo (position and half width,
-    /// mm): every other detection there.
-    fn neighbours_now(&self, run: &Run<'_>, at: &Point3<f64>) -> Result<Vec<(Point3<f64>, f64)>> {
+    /// What is beside a followed object that has come to rest at `at` in the latest photo, for the fingers to keep
+    /// off: every other detection there.
+    fn neighbours_now(&self, run: &Run<'_>, at: &Point3<f64>) -> Result<Vec<Obstacle>> {
         Ok(run
             .feed
             .latest()?
@@ -107,8 +108,8 @@ impl<T: Transport> Cell<'_, T> {
                 shot.frame
                     .detections
                     .iter()
-                    .filter_map(|d| d.robot_mm.map(|p| (p, run.planner.half_width_mm(d.kind))))
-                    .filter(|(p, _)| (p - at).xy().norm() > SAME_OBJECT_MM)
+                    .filter_map(|d| d.robot_mm.map(|p| run.planner.obstacle(d.kind, p)))
+                    .filter(|o| (o.center_mm - at).xy().norm() > SAME_OBJECT_MM)
                     .collect()
             })
             .unwrap_or_default())

@@ -1,17 +1,65 @@
 //! Planning a pick before the arm moves: where to grasp, with which hand pitch, the approach, the straight descent
 //! and lift, the carry over the bin; every segment solved by IK and time-scaled to the motion limits, and every
-//! setpoint checked against the joint limits, the table and the speed limits. Pure: no I/O.
+//! setpoint checked against the joint limits, the table and the speed limits; the fingers' solids along the descent
+//! kept off every other object seen. And planning a push that separates objects that block each other's fingers.
+//! Pure: no I/O.
 
 use super::tuning::{
-    FINGER_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, RELEASE_WITHIN_MM, TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_MM, PUSH_MM_S,
+    PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
 use crate::kinematics::{Joints, Kinematics, Pose};
-use crate::trajectory::{line_path, time_optimal, MotionLimits, Setpoint};
+use crate::sim::fingers::{hand_fingers, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
+use crate::sim::render::Shape;
+use crate::trajectory::{line_path, time_optimal, MotionLimits, Profile, Setpoint, Trajectory};
+use crate::vision::board::{Pattern, PRINTED_BORDER_SQUARES};
 use crate::vision::detect::Kind;
-use nalgebra::{Point3, Vector2};
+use nalgebra::{Isometry3, Point2, Point3, Vector2};
 use std::fmt;
+
+/// Something on the board the fingers must keep off, as the controller knows it: its centre (robot frame, mm) and
+/// its solid (a ball as seen; anything else, or a region not taken for an object, as an upright cylinder around it).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Obstacle {
+    pub center_mm: Point3<f64>,
+    pub shape: Shape,
+}
+
+impl Obstacle {
+    /// How far it reaches horizontally from its centre (mm).
+    pub fn radius_mm(&self) -> f64 {
+        match self.shape {
+            Shape::Ball { radius_mm } => radius_mm,
+            Shape::Cylinder { diameter_mm, .. } => diameter_mm / 2.0,
+            Shape::Cube { size_mm, .. } => size_mm * std::f64::consts::FRAC_1_SQRT_2,
+        }
+    }
+}
+
+/// A planned push: the closed fingers set down beside a ball, moved straight so that it rolls from `from_mm` to
+/// `to_mm` ahead of them, and lifted; each segment as setpoints at the control rate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PushPlan {
+    pub from_mm: Point3<f64>,
+    pub to_mm: Point3<f64>,
+    /// From the present configuration to above where the fingers go down.
+    pub approach: Vec<Setpoint>,
+    /// Straight down beside the ball.
+    pub descend: Vec<Setpoint>,
+    /// Straight along the push, at `PUSH_MM_S` at most.
+    pub push: Vec<Setpoint>,
+    /// Straight back up.
+    pub lift: Vec<Setpoint>,
+}
+
+impl PushPlan {
+    /// Its segments in order, named.
+    pub fn segments(&self) -> [(&'static str, &[Setpoint]); 4] {
+        [("approach", &self.approach), ("descend", &self.descend), ("push", &self.push), ("lift", &self.lift)]
+    }
+}
 
 /// Something to pick: where to grasp it (robot frame, mm) and its bin's drop point.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -59,8 +107,9 @@ impl PickPlan {
 pub enum Skip {
     /// No grasp pitch in the allowed range reaches it (the last reason tried).
     Unreachable(String),
-    /// A neighbour is where a finger would go.
-    TooClose { neighbour_mm: Point3<f64>, distance_mm: f64 },
+    /// A neighbour is where a finger would go (its solid within `FINGER_ROOM_MM` of a finger's, somewhere on the
+    /// descent).
+    TooClose { neighbour_mm: Point3<f64> },
     /// Its bin cannot be reached from above it.
     BinUnreachable(String),
     /// Wider across the fingers' closing direction than they open, with room to spare (mm).
@@ -73,9 +122,11 @@ impl fmt::Display for Skip {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Skip::Unreachable(why) => write!(f, "unreachable: {why}"),
-            Skip::TooClose { neighbour_mm: p, distance_mm } => {
-                write!(f, "too close to the object at ({:.1}, {:.1}) mm: {distance_mm:.1} mm from a finger", p.x, p.y)
-            }
+            Skip::TooClose { neighbour_mm: p } => write!(
+                f,
+                "too close to the object at ({:.1}, {:.1}) mm: a finger would come within {FINGER_ROOM_MM} mm of it",
+                p.x, p.y
+            ),
             Skip::BinUnreachable(why) => write!(f, "its bin cannot be reached: {why}"),
             Skip::NoBin(color) => write!(f, "colour `{color}` has no bin"),
             Skip::TooWide { width_mm, open_mm } => write!(
@@ -103,6 +154,9 @@ pub struct Planner {
     park: Joints,
     ball_radius_mm: f64,
     object_height_mm: f64,
+    /// The board's frame from the robot's, and its outline in it (border included, mm): a push stays on it.
+    board_from_robot: Isometry3<f64>,
+    board_outline_mm: (Point2<f64>, Point2<f64>),
     /// Each colour and its bin's drop point.
     drops: Vec<(String, Point3<f64>)>,
 }
@@ -123,6 +177,11 @@ impl Planner {
             park: Joints::from_deg(config.motion.park_deg),
             ball_radius_mm: config.objects.ball_radius_mm,
             object_height_mm: config.objects.object_height_mm,
+            board_from_robot: config.robot_from_board().inverse(),
+            board_outline_mm: {
+                let [cols, rows] = config.board.inner_corners;
+                Pattern { cols, rows, square_mm: config.board.square_mm }.outline_mm(PRINTED_BORDER_SQUARES)
+            },
             drops: config
                 .colors
                 .iter()
@@ -140,6 +199,26 @@ impl Planner {
         }
     }
 
+    /// An object of `kind` seen at `center_mm`, as something the fingers keep off: a ball of the configured radius;
+    /// anything else an upright cylinder as wide as a cube of the configured height turned 45 degrees, reaching from
+    /// its centre an object's height up and down.
+    pub fn obstacle(&self, kind: Kind, center_mm: Point3<f64>) -> Obstacle {
+        let shape = match kind {
+            Kind::Ball => Shape::Ball { radius_mm: self.ball_radius_mm },
+            Kind::Object => {
+                Shape::Cylinder { diameter_mm: 2.0 * self.half_width_mm(kind), height_mm: 2.0 * self.object_height_mm }
+            }
+        };
+        Obstacle { center_mm, shape }
+    }
+
+    /// A region of the photo not taken for an object, centred at `center_mm` (a ball's centre height) and reaching
+    /// `reach_mm` from it: an upright cylinder that wide, two balls tall.
+    pub fn region_obstacle(&self, center_mm: Point3<f64>, reach_mm: f64) -> Obstacle {
+        let shape = Shape::Cylinder { diameter_mm: 2.0 * reach_mm, height_mm: 4.0 * self.ball_radius_mm };
+        Obstacle { center_mm, shape }
+    }
+
     /// The pick of an object of `color` and `kind` grasped at `grasp_mm` (with its measured width across the
     /// fingers, if known) among `neighbours`, planned from `from`: the checks and the plan `run` and `dry-run` share.
     pub fn plan_object(
@@ -149,16 +228,145 @@ impl Planner {
         kind: Kind,
         grasp_mm: Point3<f64>,
         width_across_mm: Option<f64>,
-        neighbours: &[(Point3<f64>, f64)],
+        neighbours: &[Obstacle],
     ) -> Result<PickPlan, Skip> {
         let drop_mm = self.drop_point(color).ok_or_else(|| Skip::NoBin(color.into()))?;
         let half_width_mm = width_across_mm.map_or_else(|| self.half_width_mm(kind), |w| w / 2.0);
         let opening_mm = (2.0 * half_width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
         let target = Target { grasp_mm, drop_mm, half_width_mm, opening_mm };
-        if let Some(skip) = self.crowding(&target, neighbours) {
-            return Err(skip);
+        let full_mm = self.full_opening_mm();
+        if 2.0 * (target.half_width_mm + FINGER_ROOM_MM) > full_mm {
+            return Err(Skip::TooWide { width_mm: 2.0 * target.half_width_mm, open_mm: full_mm });
         }
-        self.pick(from, &target)
+        let neighbours = if self.check_neighbours { neighbours } else { &[] };
+        self.pick(from, &target, neighbours)
+    }
+
+    /// The first of `obstacles` that a finger, `opening_mm` apart from the other and grown by `FINGER_ROOM_MM`,
+    /// meets at some of `path`'s setpoints (every one within a few mm of travel of the last checked, and the last).
+    fn fingers_meet<'o>(&self, path: &[Setpoint], opening_mm: f64, obstacles: &'o [Obstacle]) -> Option<&'o Obstacle> {
+        if obstacles.is_empty() {
+            return None;
+        }
+        let step = (path.len() / 8).max(1);
+        let checked = path.iter().step_by(step).chain(path.last());
+        checked
+            .map(|s| hand_fingers(&self.kin, &s.joints, opening_mm).map(|f| f.grown(FINGER_ROOM_MM)))
+            .find_map(|fingers| obstacles.iter().find(|o| fingers.iter().any(|f| f.meets(&o.shape, &o.center_mm))))
+    }
+
+    /// A push of the ball `object` that separates it from the `others`: the fingers closed and set down beside it, then
+    /// moved straight (along the arm's reach or across it, the fingers' faces square to the way) so that it ends
+    /// `SEPARATE_MM` clear of every other object and `EDGE_ROOM_MM` inside the board's edge, passing no object closer
+    /// than it already is (or than `PUSH_ROOM_MM`); the shortest such push (up to `PUSH_MM`), every segment checked
+    /// as a pick's is and the fingers kept off the others. Why none can be planned otherwise.
+    pub fn plan_push(&self, from: Joints, object: &Obstacle, others: &[Obstacle]) -> Result<PushPlan, String> {
+        let Shape::Ball { radius_mm: r } = object.shape else { return Err("only balls are pushed".into()) };
+        let a = object.center_mm;
+        let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
+        let radial = a.xy().coords.try_normalize(1e-9).unwrap_or(Vector2::x());
+        let across = Planner::closing_direction(&a);
+        // Each way: the direction, how far ahead of the grasp point the leading face is, and the grasp point's offset
+        // across the way (along the reach, one finger's narrow face is centred on the ball; across it, a finger's broad
+        // face).
+        let side = across * (closed_mm + FINGER_THICKNESS_MM) / 2.0;
+        let ways = [
+            (radial, FINGER_WIDTH_MM / 2.0, side),
+            (-radial, FINGER_WIDTH_MM / 2.0, side),
+            (across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
+            (-across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
+        ];
+        let mut last = format!("no free place within {PUSH_MM} mm on the board");
+        let steps = (PUSH_MM / 5.0).floor() as usize;
+        for distance_mm in (2..=steps).map(|k| 5.0 * k as f64) {
+            for (way, lead_mm, offset) in ways {
+                let to = a.xy() + way * distance_mm;
+                if !self.on_board(to, r + EDGE_ROOM_MM) || !clear_path(&a.xy(), &to, r, others) {
+                    continue;
+                }
+                let start = a.xy() - way * (r + lead_mm + PUSH_GAP_MM) + offset;
+                let end = start + way * (distance_mm + PUSH_GAP_MM);
+                let to_mm = Point3::new(to.x, to.y, a.z);
+                match self.push_at(from, start, end, a.z, object, others) {
+                    Ok((approach, descend, push, lift)) => {
+                        return Ok(PushPlan { from_mm: a, to_mm, approach, descend, push, lift })
+                    }
+                    Err(why) => last = why,
+                }
+            }
+        }
+        Err(last)
+    }
+
+    /// Whether a horizontal robot-frame point is on the board `margin_mm` inside its edge.
+    fn on_board(&self, p: Point2<f64>, margin_mm: f64) -> bool {
+        let b = self.board_from_robot * Point3::new(p.x, p.y, 0.0);
+        let (lo, hi) = self.board_outline_mm;
+        b.x >= lo.x + margin_mm && b.x <= hi.x - margin_mm && b.y >= lo.y + margin_mm && b.y <= hi.y - margin_mm
+    }
+
+    /// The segments of a push with the grasp point from `start` to `end` at height `z_mm` (the steepest pitch that
+    /// works): approach, descent (the fingers kept off `object` and the `others`), the push (kept off the others),
+    /// lift.
+    #[allow(clippy::type_complexity)]
+    fn push_at(
+        &self,
+        from: Joints,
+        start: Point2<f64>,
+        end: Point2<f64>,
+        z_mm: f64,
+        object: &Obstacle,
+        others: &[Obstacle],
+    ) -> Result<(Vec<Setpoint>, Vec<Setpoint>, Vec<Setpoint>, Vec<Setpoint>), String> {
+        let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
+        let mut everything = others.to_vec();
+        everything.push(*object);
+        let mut last = String::from("no pitch tried");
+        let steps = ((90.0 - self.min_pitch_deg) / PITCH_STEP_DEG).ceil() as usize;
+        for k in 0..=steps {
+            let pitch = (90.0 - PITCH_STEP_DEG * k as f64).max(self.min_pitch_deg);
+            let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
+            let planned = (|| {
+                let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
+                let descend = self.line(above, pose(start, self.approach_mm), pose(start, 0.0))?;
+                let down = descend.last().map_or(above, |s| s.joints);
+                if let Some(o) = self.fingers_meet(&descend, closed_mm, &everything) {
+                    return Err(format!(
+                        "a finger would meet the object at ({:.1}, {:.1}) mm going down",
+                        o.center_mm.x, o.center_mm.y
+                    ));
+                }
+                let length_mm = (end - start).norm();
+                let slow_s = Profile::Quintic.peak_velocity() * length_mm / PUSH_MM_S;
+                let line = Trajectory::line(
+                    &self.kin,
+                    down,
+                    pose(start, 0.0),
+                    pose(end, 0.0),
+                    Profile::Quintic,
+                    &self.limits,
+                    slow_s,
+                )
+                .map_err(|e| e.to_string())?;
+                let push = line.sample_at_rate(self.rate_hz);
+                check_setpoints(&self.spec, &down, &push, self.rate_hz).map_err(|e| e.to_string())?;
+                if let Some(o) = self.fingers_meet(&push, closed_mm, others) {
+                    return Err(format!(
+                        "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
+                        o.center_mm.x, o.center_mm.y
+                    ));
+                }
+                let pushed = push.last().map_or(down, |s| s.joints);
+                let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
+                let approach = self.joint_move(from, above)?;
+                Ok((approach, descend, push, lift))
+            })();
+            match planned {
+                Ok(segments) => return Ok(segments),
+                Err(why) => last = format!("{why} (at pitch {pitch:.0} deg)"),
+            }
+        }
+        Err(last)
     }
 
     /// The fingers' opening (mm) with the gripper at `gripper.open_deg`, by its calibrated table.
@@ -213,42 +421,15 @@ impl Planner {
         Vector2::new(-radial.y, radial.x)
     }
 
-    /// Why `target` cannot be grasped with the fingers opened for it: too wide for them, or a neighbour
-    /// (robot-frame centre, with its half width) where a finger would be.
-    fn crowding(&self, target: &Target, neighbours: &[(Point3<f64>, f64)]) -> Option<Skip> {
-        let full_mm = self.full_opening_mm();
-        if 2.0 * (target.half_width_mm + FINGER_ROOM_MM) > full_mm {
-            return Some(Skip::TooWide { width_mm: 2.0 * target.half_width_mm, open_mm: full_mm });
-        }
-        if !self.check_neighbours {
-            return None;
-        }
-        let across = Planner::closing_direction(&target.grasp_mm);
-        let reach = target.opening_mm / 2.0 + FINGER_MM / 2.0;
-        neighbours
-            .iter()
-            .filter_map(|(p, half)| {
-                // Distance from the neighbour's edge to the nearer finger's face.
-                let d = [1.0, -1.0]
-                    .map(|side| (p.xy() - (target.grasp_mm.xy() + across * side * reach)).norm())
-                    .into_iter()
-                    .fold(f64::INFINITY, f64::min);
-                let gap = d - half - FINGER_MM / 2.0;
-                (gap < FINGER_ROOM_MM).then_some((*p, gap.max(0.0)))
-            })
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map(|(neighbour_mm, distance_mm)| Skip::TooClose { neighbour_mm, distance_mm })
-    }
-
     /// Plans a whole pick from configuration `from`: above the object at the steepest pitch that works, down, up,
     /// over the bin. Nothing is returned unless every segment is within all limits.
-    fn pick(&self, from: Joints, target: &Target) -> Result<PickPlan, Skip> {
+    fn pick(&self, from: Joints, target: &Target, neighbours: &[Obstacle]) -> Result<PickPlan, Skip> {
         let mut last = Skip::Unreachable("no pitch tried".into());
         let steps = ((90.0 - self.min_pitch_deg) / PITCH_STEP_DEG).ceil() as usize;
         // 90, 85, ... and the lowest allowed pitch itself.
         for k in 0..=steps {
             let pitch = (90.0 - PITCH_STEP_DEG * k as f64).max(self.min_pitch_deg);
-            match self.pick_at(from, target, pitch) {
+            match self.pick_at(from, target, pitch, neighbours) {
                 Ok(plan) => return Ok(plan),
                 Err(Skip::Unreachable(why)) => last = Skip::Unreachable(format!("{why} (at pitch {pitch:.0} deg)")),
                 // A lower pitch puts the hand elsewhere over the object, and the carry starts from there.
@@ -258,13 +439,22 @@ impl Planner {
         Err(last)
     }
 
-    fn pick_at(&self, from: Joints, target: &Target, pitch_deg: f64) -> Result<PickPlan, Skip> {
+    fn pick_at(
+        &self,
+        from: Joints,
+        target: &Target,
+        pitch_deg: f64,
+        neighbours: &[Obstacle],
+    ) -> Result<PickPlan, Skip> {
         let p = target.grasp_mm;
         let grasp_pose = Pose::new(p.x, p.y, p.z, pitch_deg);
         let above_pose = Pose::new(p.x, p.y, p.z + self.approach_mm, pitch_deg);
         let unreachable = |e: String| Skip::Unreachable(e);
         let above = self.kin.ik(&above_pose, &from).map_err(|e| unreachable(e.to_string()))?;
         let descend = self.line(above, above_pose, grasp_pose).map_err(unreachable)?;
+        if let Some(o) = self.fingers_meet(&descend, target.opening_mm, neighbours) {
+            return Err(Skip::TooClose { neighbour_mm: o.center_mm });
+        }
         let grasp = descend.last().map_or(above, |s| s.joints);
         let lift = self.line(grasp, grasp_pose, above_pose).map_err(unreachable)?;
         let approach = self.joint_move(from, above).map_err(unreachable)?;
@@ -292,6 +482,19 @@ impl Planner {
     pub fn grasp_point(&self, q: &Joints) -> Point3<f64> {
         Point3::from(self.kin.fk(q).position_mm)
     }
+}
+
+/// Whether a ball of radius `r_mm` moved straight from `from` to `to` passes none of `others` closer than it
+/// already is to it or than `PUSH_ROOM_MM`, and ends `SEPARATE_MM` clear of each.
+fn clear_path(from: &Point2<f64>, to: &Point2<f64>, r_mm: f64, others: &[Obstacle]) -> bool {
+    let way = to - from;
+    others.iter().all(|o| {
+        let c = o.center_mm.xy();
+        let touching = r_mm + o.radius_mm();
+        let t = ((c - from).dot(&way) / way.norm_squared()).clamp(0.0, 1.0);
+        let closest = (c - (from + way * t)).norm();
+        closest >= (touching + PUSH_ROOM_MM).min((c - from).norm()) && (c - to).norm() >= touching + SEPARATE_MM
+    })
 }
 
 /// The index in `places` of the one nearest `hand` horizontally: the cell picks nearest first.

@@ -203,6 +203,8 @@ pub struct RunReport {
     pub follows: Vec<FollowRecord>,
     /// Every time the gripper let go of something held over a bin, and what the photo after made of it.
     pub drops: Vec<DropRecord>,
+    /// Every push that separated objects blocking each other's fingers.
+    pub pushes: Vec<PushRecord>,
     /// What the last photo showed on the board (none if no photo was taken).
     pub left: Option<Left>,
     /// How late the control cycles started against their schedule.
@@ -255,6 +257,24 @@ pub struct FollowRecord {
     pub photo_rate_hz: f64,
 }
 
+/// A push of an object with the closed gripper, to free it (and what blocked it) for the fingers: from where, to where
+/// it was planned to go, and where the photo after saw it (None if that photo did not show it, or none came).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PushRecord {
+    pub object: usize,
+    /// The object it was pushed away from (whose fingers it blocked, or which blocked its).
+    pub blocked: Vec<usize>,
+    /// Robot frame (mm).
+    pub from_mm: [f64; 3],
+    pub to_mm: [f64; 3],
+    /// The pass whose photo came next, and where it showed the object.
+    pub seen_in_pass: Option<usize>,
+    pub seen_mm: Option<[f64; 3]>,
+    /// From the run's start (s), and how long it took (s).
+    pub t_s: f64,
+    pub duration_s: f64,
+}
+
 /// Where the arm was for the photos that began the passes: parked first (some part of it was in the camera's view of
 /// the board), or left where it was (out of the view, over a bin for instance).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
@@ -272,6 +292,8 @@ pub struct TimeBreakdown {
     pub planning: f64,
     pub parking: f64,
     pub waiting: f64,
+    /// Pushing objects apart (all of it: moving to the push, the push, the lift).
+    pub pushing: f64,
 }
 impl RunStatus {
     /// How a run with this result ended, with `left` what its last photo showed on the board: an interruption

@@ -8,12 +8,12 @@
 use super::feed::Feed;
 use super::observe::{Event, Observer, Step};
 use super::order::{least_travel, Stop};
-use super::plan::{nearest, PickPlan, Planner, Skip};
+use super::plan::{nearest, Obstacle, PickPlan, Planner, PushPlan, Skip};
 use super::report::{
-    ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, RegionRecord, RunReport, TimeBreakdown,
-    Verdict,
+    ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, PushRecord, RegionRecord, RunReport,
+    TimeBreakdown, Verdict,
 };
-use super::tuning::{AT_GOAL_RAD, IDLE_FPS, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
+use super::tuning::{AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
 use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
@@ -127,7 +127,7 @@ impl<T: Transport> Cell<'_, T> {
                 let clear = record.detected == 0 && record.rejected.is_empty();
                 let regions = regions_seen(&record);
                 report.passes.push(record);
-                if self.follow_movers(run, report)? {
+                if self.follow_movers(run, report)? || self.separate(run, report, &seen)? {
                     empty = 0;
                     continue;
                 }
@@ -147,7 +147,7 @@ impl<T: Transport> Cell<'_, T> {
             let picked = self.pick_pass(run, report, &seen, todo, &mut record);
             let clear = record.detected == 0 && record.rejected.is_empty();
             report.passes.push(record);
-            if picked? {
+            if picked? || self.separate(run, report, &seen)? {
                 empty = 0;
             } else {
                 // Everything there was skipped: as good as an empty board until something changes.
@@ -217,13 +217,17 @@ impl<T: Transport> Cell<'_, T> {
             })
             .collect();
         let known = report.objects.len();
-        let seen = self.update(report, &frame.detections, pass);
+        let (seen, moved) = self.update(report, &frame.detections, pass);
+        for push in report.pushes.iter_mut().filter(|p| p.seen_in_pass.is_none()) {
+            push.seen_in_pass = Some(pass);
+            push.seen_mm = seen.contains(&push.object).then(|| report.objects[push.object].robot_mm);
+        }
         for o in &report.objects[known..] {
             run.step(Step::Seen { object: o.id, color: o.color.clone(), kind: o.kind, robot_mm: o.robot_mm });
         }
         let pending: Vec<usize> =
             (0..report.drops.len()).filter(|&k| report.drops[k].verdict == Verdict::Pending).collect();
-        self.judge_drops(report, &seen, &rejected);
+        self.judge_drops(report, &seen, &moved, &rejected);
         for d in pending.iter().map(|&k| &report.drops[k]) {
             let sorted = d.verdict == Verdict::Confirmed;
             run.step(Step::Judged { object: d.object, sorted, reason: d.reason.clone() });
@@ -311,9 +315,19 @@ impl<T: Transport> Cell<'_, T> {
                 // Where an object was just picked: the next photo says first what that pick took.
                 continue;
             }
-            let others = neighbours(&run.planner, report, seen, id);
+            let others = neighbours(&run.planner, report, seen, &record.rejected, id);
             moved |= self.attempt(run, report, id, &others)?;
             record.attempted.push(id);
+            // Those its fingers' way was blocked by are tried again in this pass once it has left the board.
+            if report.objects[id].outcome.left_in_gripper() {
+                let at = Point3::from(report.objects[id].robot_mm);
+                for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::Skipped && seen.contains(&o.id)) {
+                    if o.blocked_by.is_some_and(|b| (Point3::from(b) - at).xy().norm() < SAME_OBJECT_MM) {
+                        (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
+                        todo.push(o.id);
+                    }
+                }
+            }
         }
         Ok(moved)
     }
@@ -349,7 +363,7 @@ impl<T: Transport> Cell<'_, T> {
         run: &Run<'_>,
         report: &mut RunReport,
         id: usize,
-        neighbours: &[(Point3<f64>, f64)],
+        neighbours: &[Obstacle],
     ) -> Result<bool> {
         let tries = report.objects[id].attempts.len();
         let picked_at_mm = report.objects[id].robot_mm;
@@ -372,11 +386,13 @@ impl<T: Transport> Cell<'_, T> {
         Ok(report.objects[id].attempts.len() > tries)
     }
 
-    /// Judges the drops since the last photo by this one, which showed the objects `seen` and the `regions` not taken
-    /// for objects: a drop is confirmed (its object sorted) if the object's place is clear; if the object is still
-    /// there, something else was carried; if something else is there, what was carried is not known. Objects within
-    /// the fingers' span at the pick that this photo does not show were carried along.
-    fn judge_drops(&mut self, report: &mut RunReport, seen: &[usize], regions: &[RegionRecord]) {
+    /// Judges the drops since the last photo by this one, which showed the objects `seen` (of which those `moved`
+    /// were known elsewhere before) and the `regions` not taken for objects: a drop is confirmed (its object sorted)
+    /// if the object's place is clear, or holds only a known object that moved there (a neighbour nudged, its own
+    /// place now empty); if the object is still there, something else was carried; if something else is there, what
+    /// was carried is not known. Objects within the fingers' span at the pick that this photo does not show were
+    /// carried along.
+    fn judge_drops(&mut self, report: &mut RunReport, seen: &[usize], moved: &[usize], regions: &[RegionRecord]) {
         for k in 0..report.drops.len() {
             if report.drops[k].verdict != Verdict::Pending {
                 continue;
@@ -390,7 +406,10 @@ impl<T: Transport> Cell<'_, T> {
                 .copied()
                 .filter(|b| !seen.contains(b) && report.objects[*b].outcome.on_board())
                 .collect();
-            let there = seen.iter().map(|&n| &report.objects[n]).find(|o| o.id != id && near(&o.robot_mm));
+            let there = seen
+                .iter()
+                .map(|&n| &report.objects[n])
+                .find(|o| o.id != id && !moved.contains(&o.id) && near(&o.robot_mm));
             let (verdict, reason) = if seen.contains(&id) {
                 (Verdict::StillOnBoard, Some("it is still where it was: something else was carried".to_string()))
             } else if let Some(o) = there {
@@ -460,18 +479,18 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// Matches a photo's detections to the objects known so far (same colour, within `SAME_OBJECT_MM`) and adds
-    /// the new ones; the ids of the objects seen.
-    fn update(&self, report: &mut RunReport, detections: &[Detection], pass: usize) -> Vec<usize> {
-        // A dropped object the next photo has not yet judged may still be where it was (not anywhere else).
-        let pending: Vec<usize> =
-            report.drops.iter().filter(|d| d.verdict == Verdict::Pending).map(|d| d.object).collect();
+    /// the new ones; the ids of the objects seen, and of those of them seen moved from where they were known.
+    fn update(&self, report: &mut RunReport, detections: &[Detection], pass: usize) -> (Vec<usize>, Vec<usize>) {
         let located: Vec<(&Detection, Point3<f64>)> =
             detections.iter().filter_map(|d| d.robot_mm.map(|p| (d, p))).collect();
         let mut matched: Vec<Option<usize>> = vec![None; located.len()];
-        // Each detection is the nearest known object of its colour where it was (within `SAME_OBJECT_MM`); then
+        // Each detection is the nearest object of its colour known on the board where it was (within
+        // `SAME_OBJECT_MM`); then one dropped since the last photo, at the place it was picked from (the pick took
+        // something else), unless a known object of its colour that was beside it (within `DISPLACED_MM`) is not
+        // where it was: that one has moved there, and what was dropped was what was picked (the count tells). Then
         // those left are objects that moved: the nearest known one of their colour not seen in this photo (within
         // `MOVED_MM`). The rest are new.
-        for (limit, moved) in [(SAME_OBJECT_MM, false), (MOVED_MM, true)] {
+        let match_round = |matched: &mut Vec<Option<usize>>, limit: f64, allowed: &dyn Fn(&ObjectRecord) -> bool| {
             for (k, (d, p)) in located.iter().enumerate() {
                 if matched[k].is_some() {
                     continue;
@@ -479,12 +498,31 @@ impl<T: Transport> Cell<'_, T> {
                 let candidates = report
                     .objects
                     .iter()
-                    .filter(|o| o.outcome.on_board() || !moved && pending.contains(&o.id))
-                    .filter(|o| o.color == d.color && !matched.contains(&Some(o.id)))
+                    .filter(|o| allowed(o) && o.color == d.color && !matched.contains(&Some(o.id)))
                     .map(|o| (o.id, (Point3::from(o.robot_mm) - p).xy().norm()));
                 matched[k] = nearest_within(candidates, limit);
             }
-        }
+        };
+        match_round(&mut matched, SAME_OBJECT_MM, &|o| o.outcome.on_board());
+        let unmatched: Vec<&ObjectRecord> =
+            report.objects.iter().filter(|o| o.outcome.on_board() && !matched.contains(&Some(o.id))).collect();
+        let picked_here: Vec<usize> = report
+            .drops
+            .iter()
+            .filter(|d| d.verdict == Verdict::Pending)
+            .filter(|d| {
+                let (color, at) = (&report.objects[d.object].color, Point3::from(d.picked_at_mm));
+                !unmatched
+                    .iter()
+                    .any(|o| &o.color == color && (Point3::from(o.robot_mm) - at).xy().norm() < DISPLACED_MM)
+            })
+            .map(|d| d.object)
+            .collect();
+        match_round(&mut matched, SAME_OBJECT_MM, &|o| picked_here.contains(&o.id));
+        let before = matched.clone();
+        match_round(&mut matched, MOVED_MM, &|o| o.outcome.on_board());
+        let moved: Vec<usize> =
+            matched.iter().zip(&before).filter(|(_, b)| b.is_none()).filter_map(|(m, _)| *m).collect();
         let mut seen = Vec::with_capacity(located.len());
         for ((d, p), known) in located.iter().zip(matched) {
             let id = known.unwrap_or_else(|| {
@@ -504,7 +542,97 @@ impl<T: Transport> Cell<'_, T> {
                 (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
             }
         }
-        seen
+        (seen, moved)
+    }
+
+    /// When the objects the last photo showed that are left to pick all block each other's fingers: a push that
+    /// moves one of them (the first of those blocked, or what blocks it, that can be pushed) into free space, moved
+    /// with the gripper closed, then everything skipped for a neighbour is looked at again after the next photo.
+    /// Whether the arm pushed anything.
+    fn separate(&mut self, run: &Run<'_>, report: &mut RunReport, seen: &[usize]) -> Result<bool> {
+        let blocked: Vec<(usize, [f64; 3])> = seen
+            .iter()
+            .filter_map(|&id| {
+                let o = &report.objects[id];
+                o.blocked_by.filter(|_| o.outcome == Outcome::Skipped).map(|b| (id, b))
+            })
+            .collect();
+        if blocked.is_empty() || !self.config.cell.check_neighbours {
+            return Ok(false);
+        }
+        let regions = report.passes.last().map(|p| p.rejected.clone()).unwrap_or_default();
+        let here = self.arm.read_state()?.joints;
+        let t = Instant::now();
+        let mut found: Option<(usize, usize, PushPlan)> = None;
+        let mut why = Vec::new();
+        'candidates: for &(id, by) in &blocked {
+            let blocker = seen
+                .iter()
+                .copied()
+                .find(|&n| (Point3::from(report.objects[n].robot_mm) - Point3::from(by)).xy().norm() < SAME_OBJECT_MM);
+            for (object, other) in [Some((id, blocker)), blocker.map(|b| (b, Some(id)))].into_iter().flatten() {
+                let o = &report.objects[object];
+                if o.kind != Kind::Ball {
+                    continue;
+                }
+                let me = run.planner.obstacle(o.kind, Point3::from(o.robot_mm));
+                let others = neighbours(&run.planner, report, seen, &regions, object);
+                match run.planner.plan_push(here, &me, &others) {
+                    Ok(plan) => {
+                        found = Some((object, other.unwrap_or(id), plan));
+                        break 'candidates;
+                    }
+                    Err(e) => why.push(format!("object {object}: {e}")),
+                }
+            }
+        }
+        report.time_s.planning += t.elapsed().as_secs_f64();
+        let Some((object, from_next_to, plan)) = found else {
+            (self.log)(&format!(
+                "  {} object(s) block each other and none can be pushed apart: {}",
+                blocked.len(),
+                why.join("; ")
+            ));
+            return Ok(false);
+        };
+        let segments = plan.segments();
+        run.tell(Event::Planned { what: "push", object: Some(object), segments: &segments });
+        let started = Instant::now();
+        let closed = self.config.gripper.closed_deg.to_radians();
+        let within = Duration::from_secs_f64(self.config.cell.gripper_s);
+        // The fingers close on the way, and are closed before they go down.
+        self.arm.gripper_to(closed)?;
+        self.arm.stream(&plan.approach, self.stop)?;
+        self.arm.grip_to(closed, within, self.stop)?;
+        for part in [&plan.descend, &plan.push, &plan.lift] {
+            self.arm.stream(part, self.stop)?;
+        }
+        let duration_s = started.elapsed().as_secs_f64();
+        report.time_s.pushing += duration_s;
+        let (from, to) = (plan.from_mm, plan.to_mm);
+        (self.log)(&format!(
+            "  {}: pushed from ({:.1}, {:.1}) to ({:.1}, {:.1}) mm, away from object {from_next_to} ({duration_s:.2} s)",
+            describe(&report.objects[object]),
+            from.x,
+            from.y,
+            to.x,
+            to.y
+        ));
+        report.pushes.push(PushRecord {
+            object,
+            blocked: vec![from_next_to],
+            from_mm: from.coords.into(),
+            to_mm: to.coords.into(),
+            seen_mm: None,
+            seen_in_pass: None,
+            t_s: started.saturating_duration_since(run.start).as_secs_f64(),
+            duration_s,
+        });
+        // The board has changed: whatever was skipped for a neighbour is planned again from the next photo.
+        for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::Skipped && o.blocked_by.is_some()) {
+            (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
+        }
+        Ok(true)
     }
 
     /// One attempt at an object: planned in full, then moved; its outcome recorded.
@@ -512,7 +640,7 @@ impl<T: Transport> Cell<'_, T> {
         &mut self,
         run: &Run<'_>,
         object: &mut ObjectRecord,
-        neighbours: &[(Point3<f64>, f64)],
+        neighbours: &[Obstacle],
         time: &mut TimeBreakdown,
     ) -> Result<()> {
         let t = Instant::now();
@@ -528,7 +656,7 @@ impl<T: Transport> Cell<'_, T> {
         ) {
             Ok(plan) => plan,
             Err(skip) => {
-                if let Skip::TooClose { neighbour_mm: n, .. } = skip {
+                if let Skip::TooClose { neighbour_mm: n } = skip {
                     object.blocked_by = Some([n.x, n.y, n.z]);
                 }
                 run.step(Step::Skip { object: object.id, reason: skip.to_string() });
@@ -693,14 +821,25 @@ fn pickable(o: &ObjectRecord, seen: &[usize]) -> bool {
     o.outcome == Outcome::OnBoard && seen.contains(&o.id)
 }
 
-/// What is beside object `id` (position and half width, mm): everything else the pass's photo showed, but what has
-/// been taken away since.
-fn neighbours(planner: &Planner, report: &RunReport, seen: &[usize], id: usize) -> Vec<(Point3<f64>, f64)> {
-    seen.iter()
+/// What is beside object `id`, for the fingers to keep off: everything else the pass's photo showed (objects, but
+/// what has been taken away since, and the `regions` not taken for objects).
+fn neighbours(
+    planner: &Planner,
+    report: &RunReport,
+    seen: &[usize],
+    regions: &[RegionRecord],
+    id: usize,
+) -> Vec<Obstacle> {
+    let objects = seen
+        .iter()
         .map(|&n| &report.objects[n])
         .filter(|o| o.id != id && !o.outcome.left_in_gripper())
-        .map(|o| (Point3::from(o.robot_mm), planner.half_width_mm(o.kind)))
-        .collect()
+        .map(|o| planner.obstacle(o.kind, Point3::from(o.robot_mm)));
+    let regions = regions
+        .iter()
+        .filter_map(|r| r.robot_mm.zip(r.reach_mm))
+        .map(|(c, reach)| planner.region_obstacle(Point3::from(c), reach));
+    objects.chain(regions).collect()
 }
 
 /// The item of `candidates` (each with its distance) nearest, if closer than `limit`.

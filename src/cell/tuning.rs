@@ -75,10 +75,30 @@ pub const MAX_MISSES: usize = 2;
 
 // Grasping.
 
-/// Finger thickness (mm), and the room (mm) to leave between a finger and a neighbour. The room is twice the
-/// location error.
-pub const FINGER_MM: f64 = 6.0;
+/// The room (mm) a plan leaves between a finger's solid and anything else seen: twice the location error.
 pub const FINGER_ROOM_MM: f64 = 2.0;
+
+/// A known object of a dropped one's colour that was within this (mm, horizontal) of where it was picked, and is no
+/// longer where it was, is the one a photo after shows at that place: a touching neighbour nudged onto it (the
+/// fingers' reach from the object's centre: half a full opening, 20 mm, and a ball's diameter, 20 mm).
+pub const DISPLACED_MM: f64 = 40.0;
+
+// Separating objects that block each other.
+
+/// A push moves a ball at most this far (mm), in steps of 5 mm from 10 mm: far enough to take it out of a cluster of
+/// touching balls (two diameters and more), short enough to stay near where it was seen.
+pub const PUSH_MM: f64 = 60.0;
+/// A pushed ball ends with this gap (mm) to every other object: a finger (6 mm) with the grasp clearance's half
+/// (4 mm) and `FINGER_ROOM_MM` on each side, so that it and they can be picked.
+pub const SEPARATE_MM: f64 = 14.0;
+/// On its way it passes no other object closer than this (mm, edge to edge), unless it already is.
+pub const PUSH_ROOM_MM: f64 = 2.0;
+/// It ends at least this far (mm) inside the board's edge from its own edge.
+pub const EDGE_ROOM_MM: f64 = 10.0;
+/// The fingers go down this far (mm) from the ball before they push it: more than `FINGER_ROOM_MM`.
+pub const PUSH_GAP_MM: f64 = 4.0;
+/// A push moves the hand no faster than this (mm/s): a ball pushed gently rolls on little once the fingers stop.
+pub const PUSH_MM_S: f64 = 40.0;
 
 /// Pitches tried for a grasp, from straight down (90 deg) to `cell.min_grasp_pitch_deg`, this far apart (deg): a
 /// handful of inverse kinematics solves per pick, and a pitch within 5 deg of the steepest one that reaches.

@@ -12,6 +12,7 @@
 //! a cylinder's) when that is shallower than the way out sideways does not move: the finger stops on it.
 
 use super::render::Shape;
+use crate::kinematics::{Joints, Kinematics};
 use nalgebra::{Matrix3, Point2, Point3, Vector2, Vector3};
 
 /// How far the fingers reach back from the grasp point along the hand, and past it (mm).
@@ -62,7 +63,32 @@ pub fn fingers(tool: Point3<f64>, hand: Vector3<f64>, closing: Vector3<f64>, ope
     })
 }
 
+/// The two fingers of the arm at joints `q`, `opening_mm` apart: along the tool's x axis, closing along the pitch
+/// axis (the z axis of the shoulder's frame).
+pub fn hand_fingers(kin: &Kinematics, q: &Joints, opening_mm: f64) -> [Finger; 2] {
+    let f = kin.frames(q);
+    let column = |m: &nalgebra::Matrix4<f64>, c: usize| m.fixed_view::<3, 1>(0, c).into_owned();
+    let tool = Point3::from(column(&f[5], 3));
+    fingers(tool, column(&f[5], 0), column(&f[2], 2), opening_mm)
+}
+
 impl Finger {
+    /// The finger grown by `margin_mm` on every side: the room a plan keeps between a finger and what it must not
+    /// touch.
+    pub fn grown(&self, margin_mm: f64) -> Finger {
+        Finger { half: self.half.add_scalar(margin_mm), ..*self }
+    }
+
+    /// Whether the finger meets an object of `shape` whose centre is at `center` (a sample of the finger inside
+    /// it: grow the finger by the sample spacing, 2 mm, to be sure of a meeting that shallow).
+    pub fn meets(&self, shape: &Shape, center: &Point3<f64>) -> bool {
+        if (self.center - center).norm() > self.bounding_radius_mm() + reach_mm(shape) {
+            return false;
+        }
+        self.samples()
+            .any(|p| inside_along(shape, &(p - center), &Vector2::x()).is_some_and(|(lo, hi)| lo < 0.0 && hi > 0.0))
+    }
+
     /// The finger's lowest point's height (mm).
     pub fn lowest_mm(&self) -> f64 {
         self.center.z - (0..3).map(|k| (self.axes[(2, k)] * self.half[k]).abs()).sum::<f64>()
@@ -89,12 +115,7 @@ impl Finger {
     /// whole finger out of it and that `free` allows (the way is clear; if no way is, the least move of all), or a
     /// stop on its flat top if the finger is in it less deep than that from above.
     pub fn contact(&self, shape: &Shape, center: &Point3<f64>, free: impl Fn(Vector2<f64>) -> bool) -> Option<Contact> {
-        let reach = match *shape {
-            Shape::Ball { radius_mm } => radius_mm,
-            Shape::Cube { size_mm, .. } => size_mm * 0.87,
-            Shape::Cylinder { diameter_mm, height_mm } => (diameter_mm / 2.0).hypot(height_mm / 2.0),
-        };
-        if (self.center - center).norm() > self.bounding_radius_mm() + reach {
+        if (self.center - center).norm() > self.bounding_radius_mm() + reach_mm(shape) {
             return None;
         }
         let offsets: Vec<Vector3<f64>> = self.samples().map(|p| p - center).collect();
@@ -122,6 +143,15 @@ impl Finger {
         };
         // Just past touching, so that the finger and the object then no longer meet despite rounding.
         Some(if from_above < push { Contact::Stop } else { Contact::Push(along * (push + 1e-6)) })
+    }
+}
+
+/// The radius of a sphere around an object's centre that holds it (mm).
+fn reach_mm(shape: &Shape) -> f64 {
+    match *shape {
+        Shape::Ball { radius_mm } => radius_mm,
+        Shape::Cube { size_mm, .. } => size_mm * 0.87,
+        Shape::Cylinder { diameter_mm, height_mm } => (diameter_mm / 2.0).hypot(height_mm / 2.0),
     }
 }
 

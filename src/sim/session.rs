@@ -95,10 +95,14 @@ pub struct Truth {
 #[derive(Serialize)]
 pub struct World {
     pub objects: Vec<WorldObject>,
-    /// How many times a finger met an object other than the one between the fingers (pushed it or stopped on it).
+    /// How many times a finger, open, met an object other than the one between the fingers (pushed it or stopped
+    /// on it).
     pub finger_collisions: usize,
     /// Each of those contacts: the object, where it was and where the finger left it.
     pub finger_collision_details: Vec<FingerCollision>,
+    /// Each contact of the closed fingers with an object: the pushes (with the objects each pushed object moved in
+    /// turn, none if it was pushed into free space).
+    pub pushes: Vec<FingerCollision>,
 }
 
 /// What fault injection did.
@@ -348,8 +352,13 @@ pub fn run(
     let report = SimReport {
         run,
         world: {
-            let details = sim.finger_collisions();
-            World { objects: sim.objects(), finger_collisions: details.len(), finger_collision_details: details }
+            let (pushes, details): (Vec<_>, Vec<_>) = sim.finger_collisions().into_iter().partition(|c| c.closed);
+            World {
+                objects: sim.objects(),
+                finger_collisions: details.len(),
+                finger_collision_details: details,
+                pushes,
+            }
         },
         violations: violation_details.len(),
         violation_details,

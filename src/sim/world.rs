@@ -8,7 +8,7 @@
 //! bins or the board (a link sweeping through an object leaves it where it is), a finger stopped on a top holding
 //! the arm up (the contact is counted, the arm goes on), objects rolling on by themselves or bouncing when dropped.
 
-use super::fingers::{fingers, shove, touching_mm, Contact, Finger};
+use super::fingers::{hand_fingers, shove, touching_mm, Contact, Finger};
 use super::photos::{board, render_color, shape};
 use super::render::{ArmState, Bin, Board, Object, Rgb, Shape};
 use super::scenario::{Scenario, ScenarioObject};
@@ -33,6 +33,8 @@ const GRASP_REACH_Z_MM: f64 = 8.0;
 /// A finger touching an object again within this time (s) of the last touch is the same contact going on (a
 /// descent pushes a little at every step).
 const CONTACT_GAP_S: f64 = 0.5;
+/// Fingers at most this much (mm) wider apart than fully closed are closed: what they touch, they push.
+const CLOSED_SLACK_MM: f64 = 0.5;
 /// A held object drops once the fingers are this much wider than it.
 const RELEASE_SLACK_MM: f64 = 2.0;
 
@@ -148,6 +150,9 @@ pub struct FingerCollision {
     pub grasping: Option<usize>,
     /// Other objects it was pushed into and moved in turn.
     pub shoved: Vec<usize>,
+    /// Whether the fingers were closed (on nothing) at the first touch: a push with the closed gripper, not a finger
+    /// landing where it should not.
+    pub closed: bool,
 }
 
 /// The physical state of the simulated cell's objects, advanced by [`World::step`] against the simulated bus.
@@ -174,6 +179,8 @@ pub struct World {
     /// Every finger contact so far; the ones going on (object, index into it, bus time last touched).
     collisions: Vec<FingerCollision>,
     touching: Vec<(usize, usize, f64)>,
+    /// The finger opening (mm) with the gripper closed as far as the config's `closed_deg`.
+    closed_mm: f64,
 }
 
 impl World {
@@ -225,6 +232,7 @@ impl World {
             arm,
             collisions: Vec::new(),
             touching: Vec::new(),
+            closed_mm: gripper_opening_mm(config.gripper.closed_deg.to_radians()),
         })
     }
 
@@ -293,9 +301,7 @@ impl World {
 
     /// The fingers as they are now (see `fingers`).
     fn fingers(&self) -> [Finger; 2] {
-        let f = self.kinematics.frames(&self.arm.joints);
-        let column = |m: &nalgebra::Matrix4<f64>, c: usize| m.fixed_view::<3, 1>(0, c).into_owned();
-        fingers(self.grasp_mm, column(&f[5], 0), column(&f[2], 2), self.arm.gripper_opening_mm)
+        hand_fingers(&self.kinematics, &self.arm.joints, self.arm.gripper_opening_mm)
     }
 
     /// Each object on the board that a finger meets (but the one between the fingers, closed on or held) is pushed
@@ -363,6 +369,7 @@ impl World {
                         stopped,
                         grasping,
                         shoved: Vec::new(),
+                        closed: self.arm.gripper_opening_mm <= self.closed_mm + CLOSED_SLACK_MM,
                     });
                     self.touching.push((id, self.collisions.len() - 1, t_s));
                     self.collisions.len() - 1
