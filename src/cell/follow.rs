@@ -98,9 +98,9 @@ impl<T: Transport> Cell<'_, T> {
         Ok((record, last))
     }
 
-    /// What is beside a followed object that has come to rest at `at` in the latest photo, for the fingers to keep
-    /// off: every other detection there.
-    fn neighbours_now(&self, run: &Run<'_>, at: &Point3<f64>) -> Result<Vec<Obstacle>> {
+    /// What is beside an object at `at` in the latest photo (a followed one come to rest, or one about to be picked),
+    /// for the fingers to keep off: every other detection there.
+    pub(super) fn neighbours_now(&self, run: &Run<'_>, at: &Point3<f64>) -> Result<Vec<Obstacle>> {
         Ok(run
             .feed
             .latest()?

@@ -281,12 +281,15 @@ impl Planner {
         for distance_mm in (2..=steps).map(|k| 5.0 * k as f64) {
             for (way, lead_mm, offset) in ways {
                 let to = a.xy() + way * distance_mm;
-                if !self.on_board(to, r + EDGE_ROOM_MM) || !clear_path(&a.xy(), &to, r, others) {
+                let to_mm = Point3::new(to.x, to.y, a.z);
+                if !self.on_board(to, r + EDGE_ROOM_MM)
+                    || !clear_path(&a.xy(), &to, r, others)
+                    || !self.room_to_pick(from, &to_mm, 2.0 * r, others)
+                {
                     continue;
                 }
                 let start = a.xy() - way * (r + lead_mm + PUSH_GAP_MM) + offset;
                 let end = start + way * (distance_mm + PUSH_GAP_MM);
-                let to_mm = Point3::new(to.x, to.y, a.z);
                 match self.push_at(from, start, end, a.z, object, others) {
                     Ok((approach, descend, push, lift)) => {
                         return Ok(PushPlan { from_mm: a, to_mm, approach, descend, push, lift })
@@ -296,6 +299,18 @@ impl Planner {
             }
         }
         Err(last)
+    }
+
+    /// Whether an object `width_mm` wide at `at_mm` could be picked with the hand straight down (or at the lowest
+    /// pitch, where that does not reach) without a finger meeting any of `others`.
+    fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
+        let opening_mm = (width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
+        [90.0, self.min_pitch_deg].iter().any(|&pitch| {
+            self.kin.ik(&Pose::new(at_mm.x, at_mm.y, at_mm.z, pitch), &from).is_ok_and(|q| {
+                let at = [Setpoint { t_s: 0.0, joints: q, velocity: Joints::default() }];
+                self.fingers_meet(&at, opening_mm, others).is_none()
+            })
+        })
     }
 
     /// Whether a horizontal robot-frame point is on the board `margin_mm` inside its edge.
@@ -485,7 +500,8 @@ impl Planner {
 }
 
 /// Whether a ball of radius `r_mm` moved straight from `from` to `to` passes none of `others` closer than it
-/// already is to it or than `PUSH_ROOM_MM`, and ends `SEPARATE_MM` clear of each.
+/// already is to it or than `PUSH_ROOM_MM`, and ends no closer to any than `SEPARATE_MM` unless it was so already
+/// and now is farther.
 fn clear_path(from: &Point2<f64>, to: &Point2<f64>, r_mm: f64, others: &[Obstacle]) -> bool {
     let way = to - from;
     others.iter().all(|o| {
@@ -493,7 +509,8 @@ fn clear_path(from: &Point2<f64>, to: &Point2<f64>, r_mm: f64, others: &[Obstacl
         let touching = r_mm + o.radius_mm();
         let t = ((c - from).dot(&way) / way.norm_squared()).clamp(0.0, 1.0);
         let closest = (c - (from + way * t)).norm();
-        closest >= (touching + PUSH_ROOM_MM).min((c - from).norm()) && (c - to).norm() >= touching + SEPARATE_MM
+        let (start, end) = ((c - from).norm(), (c - to).norm());
+        closest >= (touching + PUSH_ROOM_MM).min(start) && (end >= touching + SEPARATE_MM || end > start)
     })
 }
 

@@ -315,7 +315,10 @@ impl<T: Transport> Cell<'_, T> {
                 // Where an object was just picked: the next photo says first what that pick took.
                 continue;
             }
-            let others = neighbours(&run.planner, report, seen, &record.rejected, id);
+            // What the pass's photo showed, and what the latest photo shows now (a ball rolled in since, or one the
+            // arm hid from the pass's photo).
+            let mut others = neighbours(&run.planner, report, seen, &record.rejected, id);
+            others.extend(self.neighbours_now(run, &Point3::from(report.objects[id].robot_mm))?);
             moved |= self.attempt(run, report, id, &others)?;
             record.attempted.push(id);
             // Those its fingers' way was blocked by are tried again in this pass once it has left the board.

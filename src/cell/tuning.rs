@@ -88,11 +88,13 @@ pub const DISPLACED_MM: f64 = 40.0;
 /// A push moves a ball at most this far (mm), in steps of 5 mm from 10 mm: far enough to take it out of a cluster of
 /// touching balls (two diameters and more), short enough to stay near where it was seen.
 pub const PUSH_MM: f64 = 60.0;
-/// A pushed ball ends with this gap (mm) to every other object: a finger (6 mm) with the grasp clearance's half
-/// (4 mm) and `FINGER_ROOM_MM` on each side, so that it and they can be picked.
+/// A pushed ball ends where it can be picked, and with this gap (mm) to every other object it has not moved away
+/// from: a finger (6 mm) with the grasp clearance's half (4 mm) and `FINGER_ROOM_MM` on each side, so that they can
+/// be picked too.
 pub const SEPARATE_MM: f64 = 14.0;
-/// On its way it passes no other object closer than this (mm, edge to edge), unless it already is.
-pub const PUSH_ROOM_MM: f64 = 2.0;
+/// On its way it passes no other object closer than this (mm, edge to edge), unless it already is: the location
+/// error.
+pub const PUSH_ROOM_MM: f64 = 1.0;
 /// It ends at least this far (mm) inside the board's edge from its own edge.
 pub const EDGE_ROOM_MM: f64 = 10.0;
 /// The fingers go down this far (mm) from the ball before they push it: more than `FINGER_ROOM_MM`.
