@@ -273,16 +273,41 @@ fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
     }
 }
 
+/// The cell's pushes against the simulator's: each push of the report is one contact of the closed fingers with
+/// that ball in the world, which moved no other object, and the photo after saw the ball within 5 mm of where the
+/// push was planned to leave it. The number of pushes.
+fn check_pushes(report: &Value, stderr: &str) -> usize {
+    let pushes = objects(report, "pushes");
+    let world = objects(&report["world"], "pushes");
+    assert_eq!(pushes.len(), world.len(), "the cell's pushes against the world's\n{world:?}\n{stderr}");
+    for w in &world {
+        assert_eq!(w["shoved"].as_array().map(Vec::len), Some(0), "a push moved another object: {w}");
+    }
+    let point = |v: &Value| v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap();
+    for p in &pushes {
+        let (to, seen) = (point(&p["to_mm"]), point(&p["seen_mm"]));
+        assert!((to[0] - seen[0]).hypot(to[1] - seen[1]) < 5.0, "pushed elsewhere than planned: {p}");
+    }
+    pushes.len()
+}
+
 #[test]
-fn touching_balls_are_sorted_when_the_fingers_fit_and_reported_when_not() {
+fn touching_balls_are_sorted_when_the_fingers_fit_and_pushed_apart_when_not() {
     let (report, stderr) = run(&["--scenario", "scenarios/crowded.toml"]);
-    // Red and green block each other's fingers: skipped, and the cell still ends.
-    check(&report, &stderr, &[0, 1]);
-    let skipped: Vec<Value> = objects(&report, "objects").into_iter().filter(|o| o["outcome"] == "skipped").collect();
-    assert_eq!(skipped.len(), 2, "{stderr}");
-    assert!(skipped.iter().all(|o| o["reason"].as_str().unwrap().starts_with("too close")), "{skipped:?}");
+    // Red and green block each other's fingers: one is pushed away, then both are sorted.
+    check(&report, &stderr, &[]);
+    assert_eq!(check_pushes(&report, &stderr), 1, "{stderr}");
     // The oranges 34 mm apart are both picked at once: the fingers open to the ball plus the clearance, not fully
     // (fully open, the first one tried is skipped for the other).
     assert!(!stderr.lines().any(|l| l.contains("orange") && l.contains("skipped")), "{stderr}");
     assert!(objects(&report, "passes").len() < 10, "the cell kept photographing\n{stderr}");
+}
+
+#[test]
+fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
+    // Pairs in both directions and a row of four across the closing direction, on one board.
+    let (report, stderr) = run(&["--scenario", "scenarios/crowd-groups.toml"]);
+    check(&report, &stderr, &[]);
+    let pushes = check_pushes(&report, &stderr);
+    assert!((1..=4).contains(&pushes), "{pushes} pushes\n{stderr}");
 }

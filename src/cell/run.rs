@@ -13,7 +13,7 @@ use super::report::{
     ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, PushRecord, RegionRecord, RunReport,
     TimeBreakdown, Verdict,
 };
-use super::tuning::{AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
+use super::tuning::{AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
 use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
@@ -549,7 +549,8 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// When the objects the last photo showed that are left to pick all block each other's fingers: a push that
-    /// moves one of them (the first of those blocked, or what blocks it, that can be pushed) into free space, moved
+    /// moves one of them (the first of those blocked, or what blocks it, that can be pushed and has been pushed fewer
+    /// than `MAX_PUSHES` times) into free space, moved
     /// with the gripper closed, then everything skipped for a neighbour is looked at again after the next photo.
     /// Whether the arm pushed anything.
     fn separate(&mut self, run: &Run<'_>, report: &mut RunReport, seen: &[usize]) -> Result<bool> {
@@ -575,7 +576,8 @@ impl<T: Transport> Cell<'_, T> {
                 .find(|&n| (Point3::from(report.objects[n].robot_mm) - Point3::from(by)).xy().norm() < SAME_OBJECT_MM);
             for (object, other) in [Some((id, blocker)), blocker.map(|b| (b, Some(id)))].into_iter().flatten() {
                 let o = &report.objects[object];
-                if o.kind != Kind::Ball {
+                let pushed = report.pushes.iter().filter(|p| p.object == object).count();
+                if o.kind != Kind::Ball || pushed >= MAX_PUSHES {
                     continue;
                 }
                 let me = run.planner.obstacle(o.kind, Point3::from(o.robot_mm));

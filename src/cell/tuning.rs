@@ -99,6 +99,9 @@ pub const PUSH_ROOM_MM: f64 = 1.0;
 pub const EDGE_ROOM_MM: f64 = 10.0;
 /// The fingers go down this far (mm) from the ball before they push it: more than `FINGER_ROOM_MM`.
 pub const PUSH_GAP_MM: f64 = 4.0;
+/// A ball is pushed at most this many times: a push that did not free it (it ended elsewhere than planned, or others
+/// moved) is tried once more, and then the cell goes on without (so a run always ends).
+pub const MAX_PUSHES: usize = 2;
 /// A push moves the hand no faster than this (mm/s): a ball pushed gently rolls on little once the fingers stop.
 pub const PUSH_MM_S: f64 = 40.0;
 
