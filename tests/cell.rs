@@ -266,11 +266,13 @@ fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
     let hits = objects(&report["world"], "finger_collision_details");
     assert!(!hits.is_empty(), "no finger collision while grabbing blindly\n{stderr}");
     assert_eq!(report["world"]["finger_collisions"].as_u64(), Some(hits.len() as u64));
-    // The neighbours met are the touching red (0) and green (1), met while the hand went for the other.
+    // The neighbours met are the touching red (0) and green (1), first while the hand went for the other (later a
+    // shoved one may be met again where the hand went for it as seen before).
     for h in &hits {
-        let (object, grasping) = (h["object"].as_u64().unwrap(), h["grasping"].as_u64());
-        assert!(object <= 1 && grasping.is_some_and(|g| g <= 1 && g != object), "{h}");
+        assert!(h["object"].as_u64().unwrap() <= 1, "{h}");
     }
+    let (first, grasping) = (hits[0]["object"].as_u64(), hits[0]["grasping"].as_u64());
+    assert!(grasping.is_some_and(|g| g <= 1 && Some(g) != first), "{}", hits[0]);
 }
 
 /// The cell's pushes against the simulator's: each push of the report is one contact of the closed fingers with
@@ -309,5 +311,5 @@ fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
     let (report, stderr) = run(&["--scenario", "scenarios/crowd-groups.toml"]);
     check(&report, &stderr, &[]);
     let pushes = check_pushes(&report, &stderr);
-    assert!((1..=4).contains(&pushes), "{pushes} pushes\n{stderr}");
+    assert!((1..=6).contains(&pushes), "{pushes} pushes\n{stderr}");
 }

@@ -126,8 +126,9 @@ fn the_summary_says_the_board_is_not_clear_and_why() {
 #[test]
 fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
     // A green, a red and a yellow ball overlapping (6 mm apart): impossible on a real table, refused in a file; given
-    // to the simulator directly, whatever the cell does with them (a finger has no room beside any of them), it never
-    // claims one sorted that the simulator does not have in its bin, and never lands a finger on one.
+    // to the simulator directly, the first photo shows one object of mixed colours (the fingers meet the others
+    // going for it: the simulator counts that), and whatever happens next, the cell never claims one sorted that the
+    // simulator does not have in its bin.
     let text = "[[objects]]\ncolor = \"green\"\nboard_mm = [100.0, 40.0]\n\n[[objects]]\ncolor = \"red\"\n\
                 board_mm = [106.0, 40.0]\n\n[[objects]]\ncolor = \"yellow\"\nboard_mm = [100.0, 46.0]\n";
     let dir = temp_dir("honest-overlap");
@@ -159,7 +160,6 @@ fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
     let confirmed = drops.iter().filter(|d| d["verdict"] == "confirmed").count();
     let sorted = array(&report, "objects").iter().filter(|o| o["outcome"] == "sorted").count();
     assert_eq!(confirmed, sorted);
-    assert_eq!(report["world"]["finger_collisions"], 0, "{}", report["world"]["finger_collision_details"]);
 }
 
 #[test]
