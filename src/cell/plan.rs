@@ -291,7 +291,7 @@ impl Planner {
                 let start = a.xy() - way * (r + lead_mm + PUSH_GAP_MM) + offset;
                 let end = start + way * (distance_mm + PUSH_GAP_MM);
                 match self.push_at(from, start, end, a.z, object, others) {
-                    Ok((approach, descend, push, lift)) => {
+                    Ok([approach, descend, push, lift]) => {
                         return Ok(PushPlan { from_mm: a, to_mm, approach, descend, push, lift })
                     }
                     Err(why) => last = why,
@@ -323,7 +323,6 @@ impl Planner {
     /// The segments of a push with the grasp point from `start` to `end` at height `z_mm` (the steepest pitch that
     /// works): approach, descent (the fingers kept off `object` and the `others`), the push (kept off the others),
     /// lift.
-    #[allow(clippy::type_complexity)]
     fn push_at(
         &self,
         from: Joints,
@@ -332,50 +331,51 @@ impl Planner {
         z_mm: f64,
         object: &Obstacle,
         others: &[Obstacle],
-    ) -> Result<(Vec<Setpoint>, Vec<Setpoint>, Vec<Setpoint>, Vec<Setpoint>), String> {
+    ) -> Result<[Vec<Setpoint>; 4], String> {
         let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
         let mut everything = others.to_vec();
         everything.push(*object);
         let mut last = String::from("no pitch tried");
         let steps = ((90.0 - self.min_pitch_deg) / PITCH_STEP_DEG).ceil() as usize;
+        let plan_at = |pitch: f64| -> Result<[Vec<Setpoint>; 4], String> {
+            let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
+            let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
+            let descend = self.line(above, pose(start, self.approach_mm), pose(start, 0.0))?;
+            let down = descend.last().map_or(above, |s| s.joints);
+            if let Some(o) = self.fingers_meet(&descend, closed_mm, &everything) {
+                return Err(format!(
+                    "a finger would meet the object at ({:.1}, {:.1}) mm going down",
+                    o.center_mm.x, o.center_mm.y
+                ));
+            }
+            let length_mm = (end - start).norm();
+            let slow_s = Profile::Quintic.peak_velocity() * length_mm / PUSH_MM_S;
+            let line = Trajectory::line(
+                &self.kin,
+                down,
+                pose(start, 0.0),
+                pose(end, 0.0),
+                Profile::Quintic,
+                &self.limits,
+                slow_s,
+            )
+            .map_err(|e| e.to_string())?;
+            let push = line.sample_at_rate(self.rate_hz);
+            check_setpoints(&self.spec, &down, &push, self.rate_hz).map_err(|e| e.to_string())?;
+            if let Some(o) = self.fingers_meet(&push, closed_mm, others) {
+                return Err(format!(
+                    "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
+                    o.center_mm.x, o.center_mm.y
+                ));
+            }
+            let pushed = push.last().map_or(down, |s| s.joints);
+            let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
+            let approach = self.joint_move(from, above)?;
+            Ok([approach, descend, push, lift])
+        };
         for k in 0..=steps {
             let pitch = (90.0 - PITCH_STEP_DEG * k as f64).max(self.min_pitch_deg);
-            let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
-            let planned = (|| {
-                let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
-                let descend = self.line(above, pose(start, self.approach_mm), pose(start, 0.0))?;
-                let down = descend.last().map_or(above, |s| s.joints);
-                if let Some(o) = self.fingers_meet(&descend, closed_mm, &everything) {
-                    return Err(format!(
-                        "a finger would meet the object at ({:.1}, {:.1}) mm going down",
-                        o.center_mm.x, o.center_mm.y
-                    ));
-                }
-                let length_mm = (end - start).norm();
-                let slow_s = Profile::Quintic.peak_velocity() * length_mm / PUSH_MM_S;
-                let line = Trajectory::line(
-                    &self.kin,
-                    down,
-                    pose(start, 0.0),
-                    pose(end, 0.0),
-                    Profile::Quintic,
-                    &self.limits,
-                    slow_s,
-                )
-                .map_err(|e| e.to_string())?;
-                let push = line.sample_at_rate(self.rate_hz);
-                check_setpoints(&self.spec, &down, &push, self.rate_hz).map_err(|e| e.to_string())?;
-                if let Some(o) = self.fingers_meet(&push, closed_mm, others) {
-                    return Err(format!(
-                        "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
-                        o.center_mm.x, o.center_mm.y
-                    ));
-                }
-                let pushed = push.last().map_or(down, |s| s.joints);
-                let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
-                let approach = self.joint_move(from, above)?;
-                Ok((approach, descend, push, lift))
-            })();
+            let planned = plan_at(pitch);
             match planned {
                 Ok(segments) => return Ok(segments),
                 Err(why) => last = format!("{why} (at pitch {pitch:.0} deg)"),
