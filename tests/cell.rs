@@ -85,6 +85,7 @@ fn check(report: &Value, stderr: &str, not_binned: &[usize]) {
     let status = if not_binned.is_empty() { "done" } else { "not_cleared" };
     assert_eq!(report["status"], status, "{stderr}");
     assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
+    assert_eq!(report["world"]["finger_collisions"], 0, "{}", report["world"]["finger_collision_details"]);
     let world = objects(&report["world"], "objects");
     let mut binned = 0;
     for o in &world {
@@ -257,12 +258,58 @@ fn cubes_and_caps_are_sorted_and_a_block_too_wide_is_reported() {
 }
 
 #[test]
-fn touching_balls_are_sorted_when_the_fingers_fit_and_reported_when_not() {
+fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
+    // The simulator sees what the check prevents: with it off, the fingers land on the touching red and green.
+    let config = config_with("blind", "grasp_attempts = 2", "grasp_attempts = 2\ncheck_neighbours = false");
+    let (report, stderr) = run(&["--config", config.to_str().unwrap(), "--scenario", "scenarios/crowded.toml"]);
+    assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
+    let hits = objects(&report["world"], "finger_collision_details");
+    assert!(!hits.is_empty(), "no finger collision while grabbing blindly\n{stderr}");
+    assert_eq!(report["world"]["finger_collisions"].as_u64(), Some(hits.len() as u64));
+    // The neighbours met are the touching red (0) and green (1), first while the hand went for the other (later a
+    // shoved one may be met again where the hand went for it as seen before).
+    for h in &hits {
+        assert!(h["object"].as_u64().unwrap() <= 1, "{h}");
+    }
+    let (first, grasping) = (hits[0]["object"].as_u64(), hits[0]["grasping"].as_u64());
+    assert!(grasping.is_some_and(|g| g <= 1 && Some(g) != first), "{}", hits[0]);
+}
+
+/// The cell's pushes against the simulator's: each push of the report is one contact of the closed fingers with
+/// that ball in the world, which moved no other object, and the photo after saw the ball within 5 mm of where the
+/// push was planned to leave it. The number of pushes.
+fn check_pushes(report: &Value, stderr: &str) -> usize {
+    let pushes = objects(report, "pushes");
+    let world = objects(&report["world"], "pushes");
+    assert_eq!(pushes.len(), world.len(), "the cell's pushes against the world's\n{world:?}\n{stderr}");
+    for w in &world {
+        assert_eq!(w["shoved"].as_array().map(Vec::len), Some(0), "a push moved another object: {w}");
+    }
+    let point = |v: &Value| v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap();
+    for p in &pushes {
+        let (to, seen) = (point(&p["to_mm"]), point(&p["seen_mm"]));
+        assert!((to[0] - seen[0]).hypot(to[1] - seen[1]) < 5.0, "pushed elsewhere than planned: {p}");
+    }
+    pushes.len()
+}
+
+#[test]
+fn touching_balls_are_sorted_when_the_fingers_fit_and_pushed_apart_when_not() {
     let (report, stderr) = run(&["--scenario", "scenarios/crowded.toml"]);
-    // Red and green block each other's fingers: skipped, and the cell still ends.
-    check(&report, &stderr, &[0, 1]);
-    let skipped: Vec<Value> = objects(&report, "objects").into_iter().filter(|o| o["outcome"] == "skipped").collect();
-    assert_eq!(skipped.len(), 2, "{stderr}");
-    assert!(skipped.iter().all(|o| o["reason"].as_str().unwrap().starts_with("too close")), "{skipped:?}");
+    // Red and green block each other's fingers: one is pushed away, then both are sorted.
+    check(&report, &stderr, &[]);
+    assert_eq!(check_pushes(&report, &stderr), 1, "{stderr}");
+    // The oranges 34 mm apart are both picked at once: the fingers open to the ball plus the clearance, not fully
+    // (fully open, the first one tried is skipped for the other).
+    assert!(!stderr.lines().any(|l| l.contains("orange") && l.contains("skipped")), "{stderr}");
     assert!(objects(&report, "passes").len() < 10, "the cell kept photographing\n{stderr}");
+}
+
+#[test]
+fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
+    // Pairs in both directions and a row of four across the closing direction, on one board.
+    let (report, stderr) = run(&["--scenario", "scenarios/crowd-groups.toml"]);
+    check(&report, &stderr, &[]);
+    let pushes = check_pushes(&report, &stderr);
+    assert!((1..=6).contains(&pushes), "{pushes} pushes\n{stderr}");
 }

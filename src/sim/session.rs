@@ -9,7 +9,7 @@ use super::photos::{self, Lens, PhotoRequest};
 use super::render::Illuminant;
 use super::scenario::Scenario;
 use super::servos::{FaultStats, Faults};
-use super::world::WorldObject;
+use super::world::{FingerCollision, WorldObject};
 use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::report::RunReport;
@@ -95,6 +95,14 @@ pub struct Truth {
 #[derive(Serialize)]
 pub struct World {
     pub objects: Vec<WorldObject>,
+    /// How many times a finger, open, met an object other than the one between the fingers (pushed it or stopped
+    /// on it).
+    pub finger_collisions: usize,
+    /// Each of those contacts: the object, where it was and where the finger left it.
+    pub finger_collision_details: Vec<FingerCollision>,
+    /// Each contact of the closed fingers with an object: the pushes (with the objects each pushed object moved in
+    /// turn, none if it was pushed into free space).
+    pub pushes: Vec<FingerCollision>,
 }
 
 /// What fault injection did.
@@ -343,7 +351,15 @@ pub fn run(
     let violation_details = sim.violations();
     let report = SimReport {
         run,
-        world: World { objects: sim.objects() },
+        world: {
+            let (pushes, details): (Vec<_>, Vec<_>) = sim.finger_collisions().into_iter().partition(|c| c.closed);
+            World {
+                objects: sim.objects(),
+                finger_collisions: details.len(),
+                finger_collision_details: details,
+                pushes,
+            }
+        },
         violations: violation_details.len(),
         violation_details,
         faults: sim.fault_stats().into(),
