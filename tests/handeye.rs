@@ -136,7 +136,11 @@ fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
         assert!((7.0..16.0).contains(&nearest), "believed {nearest:.1} mm from the truth: {o}");
     }
 
-    let (report, stderr) = json(&["run", "--handeye", "--scenario", "scenarios/board-error.toml"]);
+    let rec = temp_dir("record").join("rec");
+    let _ = std::fs::remove_dir_all(&rec);
+    let record = ["--record", rec.to_str().unwrap()];
+    let (report, stderr) =
+        json(&[&["run", "--handeye", "--scenario", "scenarios/board-error.toml"][..], &record].concat());
     assert_eq!(report["status"], "done", "{stderr}");
     assert_eq!(report["violations"], 0, "{}", report["violation_details"]);
     for o in report["world"]["objects"].as_array().unwrap() {
@@ -145,6 +149,29 @@ fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
     let sorted = report["objects"].as_array().unwrap().iter().filter(|o| o["outcome"] == "sorted").count();
     assert_eq!(sorted, 3, "{stderr}");
     check_board(&report["handeye"], "run --handeye");
+
+    // The recording keeps what the run sorted with: the measured board pose in its config (the config's own is
+    // 12 mm off), and the registration measured through, not the one the run was given.
+    let translation = |text: &str| -> Vec<f64> {
+        let doc: toml::Value = toml::from_str(text).unwrap();
+        doc["board"]["robot_from_board"]["translation_mm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_float().unwrap())
+            .collect()
+    };
+    let recorded = translation(&std::fs::read_to_string(rec.join("config.toml")).unwrap());
+    let measured = report["handeye"]["robot_from_board"]["translation_mm"].as_array().unwrap();
+    let given = translation(sorter::config::BUILT_IN);
+    for k in 0..3 {
+        assert!((recorded[k] - f(&measured[k])).abs() < 1e-3, "recorded {recorded:?}, measured {measured:?}");
+    }
+    assert!((recorded[0] - given[0]).hypot(recorded[1] - given[1]) > 5.0, "recorded {recorded:?}, given {given:?}");
+    let registration = std::fs::read_to_string(rec.join("extrinsics.yml")).unwrap();
+    let given = std::fs::read_to_string(report["extrinsics"].as_str().unwrap()).unwrap();
+    assert_ne!(registration, given, "the recording has the registration the run was given");
+    assert!(registration.contains("robot_from_camera"), "{registration}");
 }
 
 #[test]

@@ -3,10 +3,18 @@
 //! states and goals), the planned moves and the loop's steps, each on its own topic, JSON-encoded with a JSON
 //! schema. Observing only queues (bounded: a photo or a message that finds the queue full is dropped and counted,
 //! never waited for); a writer thread encodes and writes, so memory stays bounded however long the run.
+//!
+//! The writer runs at ordinary priority and its encoding is kept cheap (about 7 ms of CPU a 1280x720 photo): on a
+//! busy machine the kernel shares the CPU between processes (each session's autogroup) before it shares it between a
+//! process's threads, so whatever time the writer spends runnable counts against the control loop's share, however
+//! low its own priority. A writer at idle priority was starved yet runnable most of the run and made the loop's
+//! p99 lateness two to three times worse; one at ordinary priority that does its little work at once does not.
 
 use super::feed::Shot;
 use super::observe::{Event, Observer};
 use crate::arm::ArmState;
+use crate::config::Config;
+use crate::handeye::HandEye;
 use crate::kinematics::Joints;
 use crate::vision::detect::Detection;
 use anyhow::{Context, Result};
@@ -30,11 +38,13 @@ pub const MCAP_FILE: &str = "run.mcap";
 pub const PHOTOS_DIR: &str = "photos";
 /// Photos waiting to be written at most (each a full-size BGR image: 2.8 MB at 1280x720).
 const MAX_QUEUED_PHOTOS: usize = 12;
+/// The photos in the MCAP file are for viewing (the lossless photos are the PNG files): JPEG at this quality, this
+/// fraction of the photo's width and height. At 1280x720: 640x360, about 23 kB and 3.5 ms a photo (at full size
+/// and quality 90 it was 117 kB and 9.5 ms).
+const JPEG_QUALITY: i32 = 80;
+const JPEG_SCALE: f64 = 0.5;
 /// Other messages waiting to be written at most (a few hundred bytes each; a minute of control cycles).
 const MAX_QUEUED_MESSAGES: usize = 6000;
-/// JPEG quality of the photos in the MCAP file, for viewing (the lossless photos are the PNG files): a tenth of
-/// the PNG's size.
-const JPEG_QUALITY: i32 = 90;
 
 /// The topics of the MCAP file: name, schema name, JSON schema.
 const TOPICS: [(&str, &str, &str); 6] = [
@@ -93,8 +103,10 @@ pub struct RecordStats {
     pub writer_ms: WriterTime,
 }
 
-/// The writer thread's time by step (ms, summed): encoding the photos as PNG and as JPEG, writing the PNG files,
-/// making the other messages' JSON (the photos' base64 included), and writing the MCAP file.
+/// The writer thread's CPU time by step (ms, summed): encoding the photos as PNG and as JPEG, writing the PNG
+/// files, making the messages' JSON (the photos' base64 included), and writing the MCAP file; and how long it
+/// waited, ready to run, for a CPU (`waited`: long on a busy machine). From the kernel's account of the thread
+/// (Linux's schedstat); where that cannot be read, the steps' wall-clock time and `waited` 0.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct WriterTime {
     pub png: f64,
@@ -102,14 +114,66 @@ pub struct WriterTime {
     pub photo_files: f64,
     pub json: f64,
     pub mcap: f64,
+    pub waited: f64,
 }
 
-/// Milliseconds since `t`, and restarts it.
-fn lap(t: &mut Instant) -> f64 {
-    let now = Instant::now();
-    let ms = (now - *t).as_secs_f64() * 1e3;
-    *t = now;
-    ms
+/// The calling thread's clock: its CPU time, from the kernel's account of it (`/proc/thread-self/schedstat`: ns
+/// run, ns waited ready to run), or the wall clock where that cannot be read.
+struct ThreadClock {
+    schedstat: Option<File>,
+    wall: Instant,
+    /// The CPU time at the last lap, and at the start (ns run, ns waited).
+    last: (u64, u64),
+    first: (u64, u64),
+}
+
+impl ThreadClock {
+    /// The clock of the calling thread (the file names the thread that opens it).
+    fn start() -> ThreadClock {
+        let schedstat = File::open("/proc/thread-self/schedstat").ok();
+        let mut clock = ThreadClock { schedstat, wall: Instant::now(), last: (0, 0), first: (0, 0) };
+        clock.last = clock.read().unwrap_or_default();
+        clock.first = clock.last;
+        clock
+    }
+
+    fn read(&mut self) -> Option<(u64, u64)> {
+        use std::os::unix::fs::FileExt;
+        let mut buf = [0u8; 96];
+        let n = self.schedstat.as_ref()?.read_at(&mut buf, 0).ok()?;
+        let text = std::str::from_utf8(&buf[..n]).ok()?;
+        let mut fields = text.split_whitespace().map(|w| w.parse::<u64>().ok());
+        let read = (fields.next()??, fields.next()??);
+        if read.0 == 0 && read.1 == 0 {
+            // A kernel without the account: its file reads zeros.
+            self.schedstat = None;
+            return None;
+        }
+        Some(read)
+    }
+
+    /// Milliseconds of the thread's CPU time (or of the wall clock) since the last lap.
+    fn lap(&mut self) -> f64 {
+        let now = Instant::now();
+        let wall_ms = (now - self.wall).as_secs_f64() * 1e3;
+        self.wall = now;
+        match self.read() {
+            Some(read) => {
+                let ms = read.0.saturating_sub(self.last.0) as f64 / 1e6;
+                self.last = read;
+                ms
+            }
+            None => wall_ms,
+        }
+    }
+
+    /// Milliseconds the thread has waited ready to run since its clock started (0 where that is not known).
+    fn waited_ms(&mut self) -> f64 {
+        match self.read() {
+            Some(read) => read.1.saturating_sub(self.first.1) as f64 / 1e6,
+            None => 0.0,
+        }
+    }
 }
 
 /// A message waiting for the writer, stamped (ns on the recording's clock) as it was queued.
@@ -169,10 +233,7 @@ impl Recorder {
         let writing = Arc::clone(&recorder);
         let handle = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || {
-                lower_priority();
-                writing.write_all(&queued, mcap, channels, path)
-            })
+            .spawn(move || writing.write_all(&queued, mcap, channels, path))
             .context("starting the recording's writer thread")?;
         *recorder.writer.lock().unwrap_or_else(|p| p.into_inner()) = Some(handle);
         Ok(recorder)
@@ -234,6 +295,7 @@ impl Recorder {
         path: PathBuf,
     ) -> RecordStats {
         let mut stats = RecordStats::default();
+        let mut clock = ThreadClock::start();
         let mut sequence = [0u32; TOPICS.len()];
         let mut failed = None;
         let mut last = 0;
@@ -249,8 +311,7 @@ impl Recorder {
             }
             let t = t.max(last);
             last = t;
-            let written = self.encode(t, item, &mut stats).and_then(|messages| {
-                let mut clock = Instant::now();
+            let written = self.encode(t, item, &mut stats, &mut clock).and_then(|messages| {
                 for (topic, data) in messages {
                     sequence[topic] += 1;
                     let header = mcap::records::MessageHeader {
@@ -262,7 +323,7 @@ impl Recorder {
                     mcap.write_to_known_channel(&header, &data)?;
                     stats.messages += 1;
                 }
-                stats.writer_ms.mcap += lap(&mut clock);
+                stats.writer_ms.mcap += clock.lap();
                 Ok(())
             });
             if let Err(e) = written {
@@ -272,25 +333,32 @@ impl Recorder {
         if let Err(e) = mcap.finish() {
             failed.get_or_insert(format!("finishing {}: {e}", path.display()));
         }
+        stats.writer_ms.mcap += clock.lap();
+        stats.writer_ms.waited = clock.waited_ms();
         stats.error = failed;
         stats
     }
 
     /// The MCAP messages (topic, JSON) of one queued item; a photo is also written to the photo folder.
-    fn encode(&self, t: u64, item: Queued, stats: &mut RecordStats) -> Result<Vec<(usize, Vec<u8>)>> {
+    fn encode(
+        &self,
+        t: u64,
+        item: Queued,
+        stats: &mut RecordStats,
+        clock: &mut ThreadClock,
+    ) -> Result<Vec<(usize, Vec<u8>)>> {
         let stamp = json!({"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000});
-        let mut clock = Instant::now();
         let messages = match item {
             Queued::Photo(shot) => {
                 let taken = self.stamp(shot.taken);
                 let png = encode_png(&shot.photo)?;
-                stats.writer_ms.png += lap(&mut clock);
-                let jpeg = encode(&shot.photo, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?;
-                stats.writer_ms.jpeg += lap(&mut clock);
+                stats.writer_ms.png += clock.lap();
+                let jpeg = encode_jpeg_preview(&shot.photo)?;
+                stats.writer_ms.jpeg += clock.lap();
                 let name = photo_name(shot.index, shot.taken.saturating_duration_since(self.start).as_millis());
                 let file = self.dir.join(PHOTOS_DIR).join(&name);
                 std::fs::write(&file, &png).with_context(|| format!("writing {}", file.display()))?;
-                stats.writer_ms.photo_files += lap(&mut clock);
+                stats.writer_ms.photo_files += clock.lap();
                 stats.photos += 1;
                 let taken = json!({"sec": taken / 1_000_000_000, "nsec": taken % 1_000_000_000});
                 let image = json!({
@@ -331,7 +399,7 @@ impl Recorder {
             Queued::End => Vec::new(),
         };
         let encoded = messages.into_iter().map(|(topic, v)| Ok((topic, serde_json::to_vec(&v)?))).collect();
-        stats.writer_ms.json += lap(&mut clock);
+        stats.writer_ms.json += clock.lap();
         encoded
     }
 }
@@ -368,46 +436,48 @@ impl Observer for Recorder {
     }
 }
 
-/// Puts the calling thread below ordinary work (Linux's idle class, else the lowest priority allowed): the writer
-/// takes only time nothing else wants, so the control loop never waits for it (if it falls behind, the queue's
-/// bound drops and counts what does not fit).
-fn lower_priority() {
-    use thread_priority::{
-        set_current_thread_priority, set_thread_priority_and_policy, thread_native_id, NormalThreadSchedulePolicy,
-        ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
-    };
-    let idle = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle);
-    let zero = ThreadPriorityValue::try_from(0u8).expect("0 is a valid priority");
-    if set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Crossplatform(zero), idle).is_err() {
-        let _ = set_current_thread_priority(ThreadPriority::Min);
-    }
-}
-
 /// A photo's file name: its count in the feed and its capture time (ms from the recording's start), so that the
 /// names sort in capture order.
 fn photo_name(index: u64, t_ms: u128) -> String {
     format!("{index:06}_{t_ms:08}ms.png")
 }
 
-/// The photo (8-bit BGR) as a lossless PNG, by the `png` crate's fast compressor with the Sub filter: measured
-/// in the writer thread (idle priority) on a loaded 2-core machine, OpenCV's encoder at its fastest level took about
-/// 580 ms a photo at 1280x720 and the writer kept 20 of 50 photos; this one 94-280 ms, and nearly every photo was
-/// kept (its files are larger: 1.4 MB against 0.85).
+/// The photo (8-bit BGR) as a lossless PNG without compression (stored deflate blocks, no filter): the pixels
+/// reordered to RGB and checksummed, about 3 ms of CPU at 1280x720 where the `png` crate's fastest compressor took
+/// 25 ms (its files were half the size: 1.4 MB against 2.8).
 fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
     use opencv::prelude::*;
     anyhow::ensure!(photo.typ() == opencv::core::CV_8UC3, "a photo to record is not 8-bit BGR");
     let bgr = crate::vision::photo::pixel_bytes(photo)?;
-    let rgb: Vec<u8> = bgr.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]).collect();
-    let mut out = Vec::with_capacity(rgb.len() / 2);
+    let row = photo.cols() as usize * 3;
+    let stored = fdeflate::StoredOnlyCompressor::<()>::compressed_size(bgr.len() + photo.rows() as usize);
+    let mut zlib = fdeflate::StoredOnlyCompressor::new(std::io::Cursor::new(Vec::with_capacity(stored)))?;
+    // Each row: its filter type (0, none), then its pixels.
+    let mut line = vec![0u8; row + 1];
+    for pixels in bgr.chunks_exact(row) {
+        for (rgb, bgr) in line[1..].chunks_exact_mut(3).zip(pixels.chunks_exact(3)) {
+            rgb.copy_from_slice(&[bgr[2], bgr[1], bgr[0]]);
+        }
+        zlib.write_data(&line)?;
+    }
+    let idat = zlib.finish()?.into_inner();
+    let mut out = Vec::with_capacity(idat.len() + 64);
     let mut encoder = png::Encoder::new(&mut out, photo.cols() as u32, photo.rows() as u32);
     encoder.set_color(png::ColorType::Rgb);
     encoder.set_depth(png::BitDepth::Eight);
-    encoder.set_compression(png::Compression::Fast);
-    encoder.set_filter(png::FilterType::Sub);
     let mut writer = encoder.write_header().context("encoding a photo as PNG")?;
-    writer.write_image_data(&rgb).context("encoding a photo as PNG")?;
+    writer.write_chunk(png::chunk::IDAT, &idat).context("encoding a photo as PNG")?;
     writer.finish().context("encoding a photo as PNG")?;
     Ok(out)
+}
+
+/// The photo for viewing in the MCAP file: scaled by `JPEG_SCALE`, JPEG at `JPEG_QUALITY`.
+fn encode_jpeg_preview(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
+    let mut small = opencv::core::Mat::default();
+    let zero = opencv::core::Size::default();
+    opencv::imgproc::resize(photo, &mut small, zero, JPEG_SCALE, JPEG_SCALE, opencv::imgproc::INTER_AREA)
+        .context("scaling a photo down")?;
+    encode(&small, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)
 }
 
 /// The photo encoded as `ext` (".png", ".jpg") with one OpenCV parameter.
@@ -443,20 +513,35 @@ pub fn discard(dir: &Path) {
     let _ = std::fs::remove_dir_all(dir.join(PHOTOS_DIR));
 }
 
-/// Copies what the run used into the recording: the config file, the calibration and the registration.
-pub fn save_inputs(dir: &Path, config: Option<&Path>, calibration: &Path, extrinsics: &Path) -> Result<()> {
+/// Writes what the run used into the recording: the config file (the built-in one's text without one), the
+/// calibration and the registration; with `measured` (`--handeye`), what the run sorted with instead of what it was
+/// given: the config with the measured board pose, and the registration measured through.
+pub fn save_inputs(
+    dir: &Path,
+    config: Option<&Path>,
+    calibration: &Path,
+    extrinsics: &Path,
+    measured: Option<&HandEye>,
+) -> Result<()> {
+    let text = match config {
+        Some(from) => crate::files::read_text(from)?,
+        None => crate::config::BUILT_IN.to_string(),
+    };
+    let text = match measured {
+        Some(m) => Config::with_board_pose(&text, config.unwrap_or(Path::new("the built-in config")), &m.board)?,
+        None => text,
+    };
     let config_to = dir.join(CONFIG_FILE);
-    match config {
-        Some(from) => std::fs::copy(from, &config_to)
+    std::fs::write(&config_to, text).with_context(|| format!("writing {}", config_to.display()))?;
+    let calibration_to = dir.join(CALIBRATION_FILE);
+    std::fs::copy(calibration, &calibration_to)
+        .with_context(|| format!("copying {} into {}", calibration.display(), calibration_to.display()))?;
+    let extrinsics_to = dir.join(EXTRINSICS_FILE);
+    match measured.and_then(|m| m.extrinsics.as_ref()) {
+        Some(e) => crate::vision::storage::save_extrinsics(&extrinsics_to, e)?,
+        None => std::fs::copy(extrinsics, &extrinsics_to)
             .map(drop)
-            .with_context(|| format!("copying {} into {}", from.display(), config_to.display()))?,
-        // The built-in default: its text.
-        None => std::fs::write(&config_to, crate::config::BUILT_IN)
-            .with_context(|| format!("writing {}", config_to.display()))?,
-    }
-    for (from, name) in [(calibration, CALIBRATION_FILE), (extrinsics, EXTRINSICS_FILE)] {
-        let to = dir.join(name);
-        std::fs::copy(from, &to).with_context(|| format!("copying {} into {}", from.display(), to.display()))?;
+            .with_context(|| format!("copying {} into {}", extrinsics.display(), extrinsics_to.display()))?,
     }
     Ok(())
 }

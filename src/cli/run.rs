@@ -64,9 +64,9 @@ pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
         None => None,
     };
     if let (Some(recorder), Some(dir), Some(report)) = (recorder, &record, &report) {
-        let (calibration, extrinsics) = match report {
-            Report::Simulated(r) => (r.calibration.clone(), r.extrinsics.clone()),
-            Report::Real(_) => (config.camera.calibration.clone(), config.camera.extrinsics.clone()),
+        let (calibration, extrinsics, measured) = match report {
+            Report::Simulated(r) => (&r.calibration, &r.extrinsics, r.handeye.as_ref().map(|m| &m.handeye)),
+            Report::Real(h) => (&config.camera.calibration, &config.camera.extrinsics, h.measured.as_ref()),
         };
         let stats = recorder.finish();
         let dropped = match (stats.dropped_photos, stats.dropped_messages) {
@@ -82,7 +82,7 @@ pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
         if let Some(e) = &stats.error {
             eprintln!("warning: the recording stopped early: {e}");
         }
-        record::save_inputs(dir, source.file(), &calibration, &extrinsics)?;
+        record::save_inputs(dir, source.file(), calibration, extrinsics, measured)?;
         record::save_report(dir, doc.clone().unwrap_or_default(), &stats)?;
     }
     match (doc, &report, &result) {
