@@ -158,7 +158,7 @@ fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
             .as_array()
             .unwrap()
             .iter()
-            .map(|v| v.as_float().unwrap())
+            .map(|v| v.as_float().or(v.as_integer().map(|i| i as f64)).unwrap())
             .collect()
     };
     let recorded = translation(&std::fs::read_to_string(rec.join("config.toml")).unwrap());
