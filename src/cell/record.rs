@@ -4,11 +4,12 @@
 //! schema. Observing only queues (bounded: a photo or a message that finds the queue full is dropped and counted,
 //! never waited for); a writer thread encodes and writes, so memory stays bounded however long the run.
 //!
-//! The writer runs at ordinary priority and its encoding is kept cheap (about 7 ms of CPU a 1280x720 photo): on a
-//! busy machine the kernel shares the CPU between processes (each session's autogroup) before it shares it between a
-//! process's threads, so whatever time the writer spends runnable counts against the control loop's share, however
-//! low its own priority. A writer at idle priority was starved yet runnable most of the run and made the loop's
-//! p99 lateness two to three times worse; one at ordinary priority that does its little work at once does not.
+//! The writer runs at ordinary priority and its encoding is kept cheap (about 17 ms of CPU a 1280x720 photo on a
+//! loaded machine): on a busy machine the kernel shares the CPU between sessions (their autogroups) before it
+//! shares it between a process's threads, so whatever time the writer spends runnable counts against the control
+//! loop's share, however low its own priority. A writer at idle priority was starved yet runnable most of the run and made the loop's
+//! p99 lateness two to three times worse; one at ordinary priority that does its little work at once costs it less
+//! (README.md, Performance, has the figures).
 
 use super::feed::Shot;
 use super::observe::{Event, Observer};
@@ -39,8 +40,8 @@ pub const PHOTOS_DIR: &str = "photos";
 /// Photos waiting to be written at most (each a full-size BGR image: 2.8 MB at 1280x720).
 const MAX_QUEUED_PHOTOS: usize = 12;
 /// The photos in the MCAP file are for viewing (the lossless photos are the PNG files): JPEG at this quality, this
-/// fraction of the photo's width and height. At 1280x720: 640x360, about 23 kB and 3.5 ms a photo (at full size
-/// and quality 90 it was 117 kB and 9.5 ms).
+/// fraction of the photo's width and height. At 1280x720: 640x360, about 23 kB and 3.0-3.5 ms of CPU a photo (at
+/// full size and quality 90 it was 117 kB and 9.5 ms).
 const JPEG_QUALITY: i32 = 80;
 const JPEG_SCALE: f64 = 0.5;
 /// Other messages waiting to be written at most (a few hundred bytes each; a minute of control cycles).
@@ -443,8 +444,8 @@ fn photo_name(index: u64, t_ms: u128) -> String {
 }
 
 /// The photo (8-bit BGR) as a lossless PNG without compression (stored deflate blocks, no filter): the pixels
-/// reordered to RGB and checksummed, about 3 ms of CPU at 1280x720 where the `png` crate's fastest compressor took
-/// 25 ms (its files were half the size: 1.4 MB against 2.8).
+/// reordered to RGB and checksummed, about 10 ms of CPU at 1280x720 on a loaded machine where the `png` crate's
+/// fastest compressor took 22-25 ms (its files were half the size: 1.4 MB against 2.8).
 fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
     use opencv::prelude::*;
     anyhow::ensure!(photo.typ() == opencv::core::CV_8UC3, "a photo to record is not 8-bit BGR");
