@@ -49,6 +49,14 @@ pub fn port(port: &str) -> Vec<Check> {
     let path = Path::new(port);
     let meta = match std::fs::metadata(path) {
         Ok(m) => m,
+        // A folder on the way this user may not enter: the port may well be there.
+        Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {
+            return vec![Check::problem(
+                format!("{port}: this user may not reach it ({e})"),
+                "a folder on its path is closed to this user: use the port's own name under /dev (`ls -l /dev/serial/by-id` \
+                 shows where a link points), or open the folder to this user",
+            )]
+        }
         Err(e) => {
             return vec![Check::problem(
                 format!("{port}: not there ({e})"),

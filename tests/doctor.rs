@@ -8,6 +8,7 @@ use common::{sorter, sorter_command, temp_dir};
 use serde_json::Value;
 use sorter::projection::{Distortion, Intrinsics};
 use sorter::vision::storage::{self, CameraFile};
+use std::os::unix::fs::PermissionsExt;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
@@ -178,6 +179,17 @@ fn a_missing_port_a_file_and_a_port_held_by_another_process_are_problems() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `sorter doctor --port PORT --json` run as `nobody` (root changes user with setpriv); its JSON.
+fn doctor_as_nobody(port: &Path) -> Value {
+    let out = Command::new("setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", env!("CARGO_BIN_EXE_sorter")])
+        .args(["--config", "config/sorter.toml", "doctor", "--no-camera", "--json", "--port"])
+        .arg(port)
+        .output()
+        .expect("setpriv (util-linux)");
+    serde_json::from_slice(&out.stdout).expect("one JSON document")
+}
+
 #[test]
 fn a_port_this_user_may_not_open_is_a_problem_with_the_group_fix() {
     // The simulated arm's pseudo-terminal is its owner's alone (mode 600): another user may not open it. Run as
@@ -186,17 +198,20 @@ fn a_port_this_user_may_not_open_is_a_problem_with_the_group_fix() {
         eprintln!("not root: the port-permission check was not exercised");
         return;
     }
-    let dir = temp_dir("doctor-access");
+    // Under /tmp, which every user may enter (a private TMPDIR would hide the port from `nobody` altogether: that
+    // case is checked below).
+    let dir = Path::new("/tmp").join(format!("sorter-doctor-access-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
     let link = dir.join("arm");
     let sim = start_sim(&link, &[]);
-    let out = Command::new("setpriv")
-        .args(["--reuid=65534", "--regid=65534", "--clear-groups", env!("CARGO_BIN_EXE_sorter")])
-        .args(["--config", "config/sorter.toml", "doctor", "--no-camera", "--json", "--port"])
-        .arg(&link)
-        .output()
-        .expect("setpriv (util-linux)");
+    // The folder closed to others: the doctor says it cannot reach the port, not that it is not there.
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700)).unwrap();
+    let closed = doctor_as_nobody(&link);
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let port: Vec<&Value> = closed["checks"].as_array().unwrap().iter().filter(|c| c["section"] == "port").collect();
+    assert!(port.last().unwrap()["what"].as_str().unwrap().contains("this user may not reach it"), "{port:?}");
+    let v = doctor_as_nobody(&link);
     stop_sim(sim);
-    let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON document");
     let port: Vec<&Value> = v["checks"].as_array().unwrap().iter().filter(|c| c["section"] == "port").collect();
     let last = port.last().unwrap();
     assert_eq!(last["status"], "problem", "{port:?}");
