@@ -94,11 +94,8 @@ fn hand_eye_calibration_finds_the_board_where_the_config_says() {
     hand_eye_calibration_finds_the_board_the_camera_and_the_marker("scenarios/demo.toml");
 }
 
-#[test]
-fn hand_eye_calibration_finds_a_misplaced_board() {
-    hand_eye_calibration_finds_the_board_the_camera_and_the_marker("scenarios/board-error.toml");
-}
-
+// `scenarios/board-error.toml`'s board (shifted and turned) is measured by `run --handeye` below, checked against
+// the truth there; the board here is off in every way, so every check above runs on it.
 #[test]
 fn hand_eye_calibration_finds_a_raised_tilted_and_turned_board() {
     let dir = temp_dir("tilted");
