@@ -8,7 +8,7 @@ use super::scene::{arm_solids, illumination, table_albedo, ArmState, Bin, Board,
 use super::NOISE_SIGMA;
 use crate::kinematics::Kinematics;
 use crate::projection::{Camera, Distortion, Intrinsics, ProjectionError};
-use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point2, Point3, Vector2, Vector3};
 
 /// The static cell, in the robot frame (mm, z up, table at z = 0).
 #[derive(Clone, Debug, PartialEq)]
@@ -81,15 +81,16 @@ impl Prim {
         self.solid.intersect(o, d)
     }
 
-    /// A box containing the solid and the table area its shadow darkens.
-    fn bounds(&self) -> (Point3<f64>, Point3<f64>) {
+    /// A box containing the solid and the table area its shadow darkens: an axis-aligned one for an object that
+    /// casts a shadow, the solid's own oriented box for the arm's parts (which cast none), as its centre, unit axes
+    /// and half extents.
+    fn bounds(&self) -> (Point3<f64>, Matrix3<f64>, Vector3<f64>) {
+        let Some((c, r)) = self.occluder else { return self.solid.oriented_bounds() };
         let (mut lo, mut hi) = self.solid.bounds();
-        if let Some((c, r)) = self.occluder {
-            let reach = Vector3::new(SHADOW_REACH * r, SHADOW_REACH * r, 0.0);
-            lo = lo.inf(&(Point3::new(c.x, c.y, 0.0) - reach));
-            hi = hi.sup(&(Point3::new(c.x, c.y, 0.0) + reach));
-        }
-        (lo, hi)
+        let reach = Vector3::new(SHADOW_REACH * r, SHADOW_REACH * r, 0.0);
+        lo = lo.inf(&(Point3::new(c.x, c.y, 0.0) - reach));
+        hi = hi.sup(&(Point3::new(c.x, c.y, 0.0) + reach));
+        (nalgebra::center(&lo, &hi), Matrix3::identity(), (hi - lo) / 2.0)
     }
 
     /// The fraction of light left at table point `p` under this object: the solid angle of the occluding sphere,
@@ -327,15 +328,16 @@ impl CellRenderer {
         }))
     }
 
-    /// The tiles (x0, y0, x1, y1, inclusive) that a world box can cover on screen: the projections of a 3x3x3 grid
-    /// of its points, plus a margin; the whole image if any of them does not project, None if it is off screen.
-    fn tile_range(&self, (lo, hi): (Point3<f64>, Point3<f64>)) -> Option<[usize; 4]> {
+    /// The tiles (x0, y0, x1, y1, inclusive) that a world box (centre, unit axes, half extents) can cover on
+    /// screen: the projections of a 3x3x3 grid of its points, plus a margin; the whole image if any of them does not
+    /// project, None if it is off screen.
+    fn tile_range(&self, (center, axes, half): (Point3<f64>, Matrix3<f64>, Vector3<f64>)) -> Option<[usize; 4]> {
         let (w, h) = (self.camera.intrinsics.width as f64, self.camera.intrinsics.height as f64);
         let (mut min, mut max) =
             (Point2::new(f64::INFINITY, f64::INFINITY), Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY));
         for i in 0..27 {
-            let f = Vector3::new((i % 3) as f64, (i / 3 % 3) as f64, (i / 9) as f64) / 2.0;
-            let p = lo + (hi - lo).component_mul(&f);
+            let f = Vector3::new((i % 3) as f64, (i / 3 % 3) as f64, (i / 9) as f64) - Vector3::repeat(1.0);
+            let p = center + axes * half.component_mul(&f);
             match self.camera.project_world(&p) {
                 Ok(px) => {
                     min = min.inf(&px);

@@ -133,6 +133,20 @@ impl Solid {
         (c - extent, c + extent)
     }
 
+    /// An oriented box that contains the solid: its centre, unit axes (columns) and half extents along them. Much
+    /// tighter than [`Solid::bounds`] for a long solid lying diagonally (an arm's link).
+    pub fn oriented_bounds(&self) -> (Point3<f64>, Matrix3<f64>, Vector3<f64>) {
+        match *self {
+            Solid::Sphere { center, radius } => (center, Matrix3::identity(), Vector3::repeat(radius)),
+            Solid::Box { center, axes, half } => (center, axes, half),
+            Solid::Cylinder { center, axis, half_len, radius } => {
+                let u = axis.cross(&if axis.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() }).normalize();
+                let v = axis.cross(&u);
+                (center, Matrix3::from_columns(&[u, v, axis]), Vector3::new(radius, radius, half_len))
+            }
+        }
+    }
+
     /// The radius of a sphere around [`Solid::center`] that contains the solid.
     pub fn bounding_radius(&self) -> f64 {
         match *self {
