@@ -7,7 +7,7 @@
 
 use super::feed::Shot;
 use super::observe::{Event, Observer, Step};
-use super::record::encode;
+use super::record::encode_jpeg_preview;
 use crate::arm::ArmState;
 use crate::config::ColorConfig;
 use crate::vision::annotate::annotate;
@@ -39,8 +39,6 @@ const HISTORY: Duration = Duration::from_secs(10);
 const SAMPLE_EVERY: Duration = Duration::from_millis(100);
 /// Pass log entries kept (the newest).
 const MAX_PASSES: usize = 50;
-/// JPEG quality of the annotated photo.
-const JPEG_QUALITY: i32 = 80;
 /// An idle event stream gets a comment this often, so that a dead connection is found.
 const KEEP_ALIVE: Duration = Duration::from_secs(10);
 
@@ -463,11 +461,8 @@ fn frame_jpeg(shared: &Shared) -> Result<Option<Arc<Vec<u8>>>> {
             return Ok(Some(Arc::clone(jpeg)));
         }
     }
-    let drawn = annotate(&shot.photo, &shot.frame, &shared.colors)?;
-    let mut half = opencv::core::Mat::default();
-    let size = opencv::core::Size::default();
-    opencv::imgproc::resize(&drawn, &mut half, size, 0.5, 0.5, opencv::imgproc::INTER_AREA)?;
-    let jpeg = Arc::new(encode(&half, ".jpg", opencv::imgcodecs::IMWRITE_JPEG_QUALITY, JPEG_QUALITY)?);
+    // The recording's viewing copy: half size, JPEG.
+    let jpeg = Arc::new(encode_jpeg_preview(&annotate(&shot.photo, &shot.frame, &shared.colors)?)?);
     *shared.jpeg.lock().unwrap_or_else(|p| p.into_inner()) = Some((shot.index, Arc::clone(&jpeg)));
     Ok(Some(jpeg))
 }

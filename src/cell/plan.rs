@@ -232,9 +232,9 @@ impl Planner {
     ) -> Result<PickPlan, Skip> {
         let drop_mm = self.drop_point(color).ok_or_else(|| Skip::NoBin(color.into()))?;
         let half_width_mm = width_across_mm.map_or_else(|| self.half_width_mm(kind), |w| w / 2.0);
-        let opening_mm = (2.0 * half_width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
-        let target = Target { grasp_mm, drop_mm, half_width_mm, opening_mm };
         let full_mm = self.full_opening_mm();
+        let opening_mm = (2.0 * half_width_mm + self.grasp_clearance_mm).min(full_mm);
+        let target = Target { grasp_mm, drop_mm, half_width_mm, opening_mm };
         if 2.0 * (target.half_width_mm + FINGER_ROOM_MM) > full_mm {
             return Err(Skip::TooWide { width_mm: 2.0 * target.half_width_mm, open_mm: full_mm });
         }
@@ -336,7 +336,6 @@ impl Planner {
         let mut everything = others.to_vec();
         everything.push(*object);
         let mut last = String::from("no pitch tried");
-        let steps = ((90.0 - self.min_pitch_deg) / PITCH_STEP_DEG).ceil() as usize;
         let plan_at = |pitch: f64| -> Result<[Vec<Setpoint>; 4], String> {
             let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
             let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
@@ -373,10 +372,8 @@ impl Planner {
             let approach = self.joint_move(from, above)?;
             Ok([approach, descend, push, lift])
         };
-        for k in 0..=steps {
-            let pitch = (90.0 - PITCH_STEP_DEG * k as f64).max(self.min_pitch_deg);
-            let planned = plan_at(pitch);
-            match planned {
+        for pitch in self.pitches() {
+            match plan_at(pitch) {
                 Ok(segments) => return Ok(segments),
                 Err(why) => last = format!("{why} (at pitch {pitch:.0} deg)"),
             }
@@ -436,14 +433,18 @@ impl Planner {
         Vector2::new(-radial.y, radial.x)
     }
 
+    /// The hand pitches a grasp or a push is tried at, steepest first (deg): 90, 85, ... and the lowest allowed
+    /// pitch itself.
+    fn pitches(&self) -> impl Iterator<Item = f64> + '_ {
+        let steps = ((90.0 - self.min_pitch_deg) / PITCH_STEP_DEG).ceil() as usize;
+        (0..=steps).map(move |k| (90.0 - PITCH_STEP_DEG * k as f64).max(self.min_pitch_deg))
+    }
+
     /// Plans a whole pick from configuration `from`: above the object at the steepest pitch that works, down, up,
     /// over the bin. Nothing is returned unless every segment is within all limits.
     fn pick(&self, from: Joints, target: &Target, neighbours: &[Obstacle]) -> Result<PickPlan, Skip> {
         let mut last = Skip::Unreachable("no pitch tried".into());
-        let steps = ((90.0 - self.min_pitch_deg) / PITCH_STEP_DEG).ceil() as usize;
-        // 90, 85, ... and the lowest allowed pitch itself.
-        for k in 0..=steps {
-            let pitch = (90.0 - PITCH_STEP_DEG * k as f64).max(self.min_pitch_deg);
+        for pitch in self.pitches() {
             match self.pick_at(from, target, pitch, neighbours) {
                 Ok(plan) => return Ok(plan),
                 Err(Skip::Unreachable(why)) => last = Skip::Unreachable(format!("{why} (at pitch {pitch:.0} deg)")),

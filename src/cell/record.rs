@@ -473,7 +473,7 @@ fn encode_png(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
 }
 
 /// The photo for viewing in the MCAP file: scaled by `JPEG_SCALE`, JPEG at `JPEG_QUALITY`.
-fn encode_jpeg_preview(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
+pub(super) fn encode_jpeg_preview(photo: &opencv::core::Mat) -> Result<Vec<u8>> {
     let mut small = opencv::core::Mat::default();
     let zero = opencv::core::Size::default();
     opencv::imgproc::resize(photo, &mut small, zero, JPEG_SCALE, JPEG_SCALE, opencv::imgproc::INTER_AREA)
