@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
@@ -25,14 +27,6 @@ fn config() -> Config {
 /// The binary under test.
 fn sorter_bin() -> PathBuf {
     std::env::var_os("SORTER_BIN").map_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_sorter")), PathBuf::from)
-}
-
-/// A fresh, empty temporary folder.
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-bad-input-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 /// The shipped config with `key = value` lines replaced or added in their table (`table.key`).
@@ -150,7 +144,7 @@ impl Row {
 
 /// A rendered photo of the empty board (for registration), made once by `sorter sim render`.
 fn empty_board() -> Vec<u8> {
-    let dir = temp_dir("empty-board");
+    let dir = common::temp_dir("empty-board");
     let out = Command::new(env!("CARGO_BIN_EXE_sorter"))
         .args(["sim", "render", "--out"])
         .arg(&dir)
@@ -355,7 +349,7 @@ fn bad_input_is_refused_with_exit_2_naming_it_and_nothing_written_or_moved() {
     let rows = table(&empty_board());
     for (k, r) in rows.iter().enumerate() {
         let name = format!("row{k:02}");
-        let dir = temp_dir(&name);
+        let dir = common::temp_dir(&name);
         for (file, bytes) in &r.files {
             std::fs::write(dir.join(file), bytes).unwrap();
         }
@@ -364,7 +358,7 @@ fn bad_input_is_refused_with_exit_2_naming_it_and_nothing_written_or_moved() {
             .args
             .replace("{dir}", dir.to_str().unwrap())
             .replace("{port}", sim.path())
-            .replace("{name}", &format!("sorter-bad-input-{name}-{}", std::process::id()));
+            .replace("{name}", dir.file_name().and_then(|n| n.to_str()).unwrap());
         let args: Vec<String> = text.split_whitespace().map(String::from).collect();
         let (code, stderr) = run(&args, Duration::from_secs(60));
         let mut wrong = Vec::new();
@@ -384,7 +378,6 @@ fn bad_input_is_refused_with_exit_2_naming_it_and_nothing_written_or_moved() {
             let err = stderr.lines().take(4).collect::<Vec<_>>().join(" | ");
             failures.push(format!("{}: {} (sorter {text}; stderr: {err})", r.name, wrong.join(", ")));
         }
-        let _ = std::fs::remove_dir_all(&dir);
     }
     let violations = sim.lock().violations().len();
     sim.stop();
@@ -398,7 +391,7 @@ fn bad_input_is_refused_with_exit_2_naming_it_and_nothing_written_or_moved() {
 fn a_simulator_link_in_use_is_refused_and_a_stale_one_replaced() {
     let config = config();
     let first = sorter::sim::arm_bus(&config).spawn().unwrap();
-    let dir = temp_dir("link");
+    let dir = common::temp_dir("link");
     let link = dir.join("arm");
     std::os::unix::fs::symlink(first.path(), &link).unwrap();
     let (code, stderr) =

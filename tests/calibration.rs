@@ -10,7 +10,7 @@ use sorter::vision::board::{self, Pattern};
 use sorter::vision::calibration::{self, Model};
 use sorter::vision::storage::{self, CameraFile};
 use sorter::vision::{photo, registration};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::sync::atomic::AtomicBool;
 
@@ -22,12 +22,12 @@ fn pattern(c: &Config) -> Pattern {
     Pattern { cols: c.board.inner_corners[0], rows: c.board.inner_corners[1], square_mm: c.board.square_mm }
 }
 
-fn temp_dir(name: &str) -> PathBuf {
+fn temp_dir(name: &str) -> common::TempDir {
     common::temp_dir(&format!("cal-{name}"))
 }
 
 /// Renders `views` calibration photos (and `frames` cell frames) into a fresh folder; returns it and the truth.
-fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (PathBuf, Value) {
+fn render(name: &str, lens: Lens, frames: usize, views: usize) -> (common::TempDir, Value) {
     let dir = temp_dir(name);
     let req = PhotoRequest { frames, fps: 10.0, calibration_views: views, lens, seed: 7 };
     let truth = photos::render_photos(&config(), &Scenario::default(), &dir, &req, &AtomicBool::new(false)).unwrap();

@@ -4,7 +4,6 @@
 mod common;
 
 use serde_json::Value;
-use std::path::PathBuf;
 use std::sync::RwLock;
 
 /// The runs are real-time control loops that leave most of a core idle (about 0.45 core each): they run side by
@@ -61,17 +60,17 @@ fn run_loaded(args: &[&str], load: Load) -> (Value, String) {
 }
 
 /// config/sorter.toml with `from` replaced by `to`, written to a file of its own (its path).
-fn config_with(name: &str, from: &str, to: &str) -> PathBuf {
+fn config_with(name: &str, from: &str, to: &str) -> common::TempFile {
     let text = std::fs::read_to_string("config/sorter.toml").unwrap();
     let changed = text.replace(from, to);
     assert_ne!(changed, text, "{from}");
-    let path = common::temp_dir(name).join("sorter.toml");
+    let path = common::temp_dir(name).file("sorter.toml");
     std::fs::write(&path, changed).unwrap();
     path
 }
 
 /// The config with one colour per photo (`cell.order = "color"`), in a folder `name` of its own.
-fn by_color(name: &str) -> PathBuf {
+fn by_color(name: &str) -> common::TempFile {
     config_with(name, "order = \"travel\"", "order = \"color\"")
 }
 

@@ -8,15 +8,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-ctrl-c-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 fn start(args: &[&str]) -> Child {
@@ -88,7 +83,7 @@ fn listing(dir: &Path) -> Vec<PathBuf> {
 
 #[test]
 fn calibrate_stops_and_writes_no_calibration() {
-    let dir = temp_dir("calibrate");
+    let dir = common::temp_dir("calibrate");
     let photos = dir.join("photos");
     let made = Command::new(env!("CARGO_BIN_EXE_sorter"))
         .args(["sim", "render", "--frames", "0", "--calibration-views", "24", "--out"])
@@ -108,7 +103,7 @@ fn calibrate_stops_and_writes_no_calibration() {
 
 #[test]
 fn sim_render_stops_and_leaves_no_half_folder() {
-    let dir = temp_dir("render");
+    let dir = common::temp_dir("render");
     let out = dir.join("frames");
     let child = start(&[
         "sim",
@@ -176,7 +171,7 @@ impl Drop for Guard {
 #[test]
 fn run_stops_while_calibrating_its_simulated_camera_and_caches_nothing() {
     // A camera hint of its own gives this config its own calibration cache, so the run has to calibrate.
-    let dir = temp_dir("run");
+    let dir = common::temp_dir("run");
     let text = std::fs::read_to_string(root().join("config/sorter.toml")).unwrap();
     let hint = format!("position_hint_mm = [113, 282, {}]", 180 + std::process::id() % 50);
     let config = dir.join("c.toml");

@@ -24,12 +24,6 @@ fn refused(args: &[&str]) -> String {
     stderr
 }
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-handeye-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 /// The default config with `camera.extrinsics` in `dir` (so that --write cannot touch calib/), and `edit` applied.
 fn config_in(dir: &Path, edit: impl Fn(String) -> String) -> PathBuf {
     let text = std::fs::read_to_string("config/sorter.toml").unwrap();
@@ -98,7 +92,7 @@ fn hand_eye_calibration_finds_the_board_where_the_config_says() {
 // the truth there; the board here is off in every way, so every check above runs on it.
 #[test]
 fn hand_eye_calibration_finds_a_raised_tilted_and_turned_board() {
-    let dir = temp_dir("tilted");
+    let dir = common::temp_dir("tilted");
     let tilted = dir.join("tilted.toml");
     // A board off in every way the simulator allows: shifted, raised 2 mm, tilted and turned.
     std::fs::write(
@@ -138,7 +132,7 @@ fn a_misplaced_board_is_missed_without_handeye_and_sorted_with_it() {
         assert!((7.0..16.0).contains(&nearest), "believed {nearest:.1} mm from the truth: {o}");
     }
 
-    let rec = temp_dir("record").join("rec");
+    let rec = common::temp_dir("record").file("rec");
     let _ = std::fs::remove_dir_all(&rec);
     let record = ["--record", rec.to_str().unwrap()];
     let (report, stderr) =
@@ -190,7 +184,7 @@ fn touch_off_fits_the_board_from_its_corners() {
 
 #[test]
 fn write_stores_the_pose_and_keeps_the_comments() {
-    let dir = temp_dir("write");
+    let dir = common::temp_dir("write");
     let path = config_in(&dir, |t| t);
     let before = std::fs::read_to_string(&path).unwrap();
     let (report, _) = json(&[
@@ -226,7 +220,7 @@ fn bad_input_is_refused_and_nothing_is_written() {
     assert!(refused(&["handeye", "--poses", "5"]).contains("'5' for '--poses <POSES>': must be 12..=60"));
     assert!(refused(&["handeye", "--camera", "0"]).contains("--camera: needs --port"));
     assert!(refused(&["handeye", "--touch", "--poses", "14"]).contains("--poses: is for marker poses"));
-    let dir = temp_dir("bad");
+    let dir = common::temp_dir("bad");
     let wild = dir.join("wild.toml");
     std::fs::write(&wild, "[board_error]\nrotation_deg = [0.0, 0.0, 45.0]\n").unwrap();
     let e = refused(&["handeye", "--scenario", wild.to_str().unwrap()]);

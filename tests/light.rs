@@ -19,6 +19,8 @@ use sorter::vision::localize::Localizer;
 use sorter::vision::white_balance::{BoardLight, ChannelMap};
 use std::path::Path;
 
+mod common;
+
 fn config() -> Config {
     Config::load(Path::new("config/sorter.toml")).unwrap()
 }
@@ -301,8 +303,7 @@ fn the_cell_sorts_under_a_warm_dim_lamp() {
 fn the_white_reference_is_stored_with_the_registration() {
     use sorter::vision::storage::{load_extrinsics, save_extrinsics, ExtrinsicsFile};
     let b = bench();
-    let dir = std::env::temp_dir().join(format!("sorter-light-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("light");
     let path = dir.join("extrinsics.yml");
     let camera_from_board = b.camera.camera_from_world * b.config.robot_from_board();
     let light = b.registration_reference();
@@ -471,8 +472,7 @@ fn colours_are_learned_by_position_and_overlaps_refused() {
 fn colors_learn_writes_the_config_keeping_its_comments() {
     use sorter::vision::storage::{save_camera, save_extrinsics, write_png, CameraFile, ExtrinsicsFile};
     let b = bench();
-    let dir = std::env::temp_dir().join(format!("sorter-learn-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("learn");
     let (calib, extrinsics, config_path) =
         (dir.join("camera.yml"), dir.join("extrinsics.yml"), dir.join("sorter.toml"));
     let intrinsics = b.camera.intrinsics;

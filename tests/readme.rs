@@ -10,20 +10,13 @@ use nalgebra::Point3;
 use opencv::prelude::{MatTraitConst, MatTraitConstManual};
 use serde_json::Value;
 use sorter::kinematics::{Joints, Kinematics};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Output;
 
 const RECORDED: &str = "examples/recorded";
 
 fn manifest_path(path: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(path).to_str().unwrap().to_string()
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-readme-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 /// The output README shows for `$ command`: the lines after it, up to a blank line or the next `$`.
@@ -240,7 +233,7 @@ fn the_dry_run_example_on_the_shipped_frames_plans_what_the_truth_needs() {
 
 #[test]
 fn the_detect_example_and_its_tuning_aids() {
-    let dir = temp_dir("detect");
+    let dir = common::temp_dir("detect");
     let seen = dir.join("seen.png");
     let command = "sorter detect examples/recorded/frame_015.jpg --calib examples/recorded/camera.yml --extrinsics \
                    examples/recorded/extrinsics.yml --annotate /tmp/seen.png";
@@ -330,7 +323,7 @@ fn the_detect_example_and_its_tuning_aids() {
 
 #[test]
 fn the_sim_render_example_writes_what_it_says() {
-    let dir = temp_dir("render");
+    let dir = common::temp_dir("render");
     let out_dir = dir.join("cell");
     let out = run_example(
         "sorter sim render --scenario scenarios/demo.toml --out /tmp/cell --calibration-views 18",

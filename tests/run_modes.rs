@@ -34,7 +34,7 @@ fn stderr(out: &Output) -> String {
 /// shipped recorded calibration of the simulated camera, and a registration of `stored`), stopping after one empty
 /// photo; and photo folders: the empty board, and the board hidden in the first photo.
 struct Cell {
-    dir: PathBuf,
+    dir: common::TempDir,
     config: PathBuf,
     camera: PathBuf,
     extrinsics: PathBuf,
@@ -46,9 +46,7 @@ struct Cell {
 
 impl Cell {
     fn new(name: &str) -> Cell {
-        let dir = std::env::temp_dir().join(format!("sorter-run-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = common::temp_dir(&format!("run-{name}"));
         let (camera, extrinsics) = (dir.join("camera.yml"), dir.join("extrinsics.yml"));
         std::fs::copy(manifest("examples/recorded/camera.yml"), &camera).unwrap();
         std::fs::copy(manifest("examples/recorded/extrinsics.yml"), &extrinsics).unwrap();
@@ -295,9 +293,7 @@ fn the_checks_pass_a_fresh_registration_and_run_the_cell_on_the_simulated_arm() 
 #[test]
 fn watch_keeps_looking_after_the_board_is_empty_until_ctrl_c() {
     let _one = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let dir = std::env::temp_dir().join(format!("sorter-run-watch-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = common::temp_dir("run-watch");
     // One ball, put down long after a run without --watch would have ended (two empty photos, 1 s apart).
     let scenario = dir.join("late.toml");
     std::fs::write(&scenario, "[[objects]]\ncolor = \"red\"\nboard_mm = [100.0, 40.0]\nappear_after_s = 5.0\n")

@@ -32,11 +32,67 @@ pub fn sorter(args: &[&str]) -> Output {
 }
 
 /// A fresh, empty temporary folder for one test: `sorter-NAME-PID` in the system's temporary folder.
-pub fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sorter-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+pub fn temp_dir(name: &str) -> TempDir {
+    TempDir::new(&format!("sorter-{name}-{}", std::process::id()))
+}
+
+/// Derefs to the path and passes for one (`&dir`, `.arg(&dir)`).
+macro_rules! path_like {
+    ($t:ty, $field:tt) => {
+        impl std::ops::Deref for $t {
+            type Target = Path;
+            fn deref(&self) -> &Path {
+                &self.$field
+            }
+        }
+        impl AsRef<Path> for $t {
+            fn as_ref(&self) -> &Path {
+                &self.$field
+            }
+        }
+        impl AsRef<std::ffi::OsStr> for $t {
+            fn as_ref(&self) -> &std::ffi::OsStr {
+                self.$field.as_os_str()
+            }
+        }
+    };
+}
+
+/// A temporary folder removed when it goes out of scope, unless the test is failing by a panic (then it is kept
+/// to look at) or `SORTER_KEEP_TEST_FILES` is set: the suite leaves nothing behind (a full run wrote about 400 MB).
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    /// `name` in the system's temporary folder, emptied.
+    pub fn new(name: &str) -> TempDir {
+        let dir = std::env::temp_dir().join(name);
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        TempDir(dir)
+    }
+
+    /// The path `name` inside the folder, which lives as long as the path does.
+    pub fn file(self, name: &str) -> TempFile {
+        TempFile { path: self.0.join(name), _dir: self }
+    }
+}
+
+/// A path in a [`TempDir`] of its own, removed with it.
+pub struct TempFile {
+    path: PathBuf,
+    _dir: TempDir,
+}
+
+path_like!(TempFile, path);
+
+path_like!(TempDir, 0);
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if !std::thread::panicking() && std::env::var_os("SORTER_KEEP_TEST_FILES").is_none() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 /// Waits in real time until `done` holds, checking every 5 ms; fails the test, naming `what`, after `limit` (make
