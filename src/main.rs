@@ -67,8 +67,10 @@ fn vision_bad_input(e: &VisionError) -> bool {
 
 /// Runs the command with the config it names (a replayed recording's own config for `dry-run` without `--config`).
 fn run(args: Cli) -> Result<()> {
-    if let Command::Init(a) = &args.command {
-        return cli::init::run(a);
+    match &args.command {
+        Command::Init(a) => return cli::init::run(a),
+        Command::RecordWriter(a) => return cli::record_writer::run(a),
+        _ => {}
     }
     let cwd = std::env::current_dir().context("reading the working directory")?;
     let recorded = match (&args.command, &args.config) {
@@ -92,6 +94,6 @@ fn run(args: Cli) -> Result<()> {
         Command::Move(a) => cli::move_arm::run(&config, a),
         Command::Handeye(a) => cli::handeye::run(&config, config_file, a),
         Command::Doctor(a) => cli::doctor::run(&config, a),
-        Command::Init(_) => unreachable!("handled before the config is loaded"),
+        Command::Init(_) | Command::RecordWriter(_) => unreachable!("handled before the config is loaded"),
     }
 }

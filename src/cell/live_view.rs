@@ -7,7 +7,7 @@
 
 use super::feed::Shot;
 use super::observe::{Event, Observer, Step};
-use super::record::encode_jpeg_preview;
+use super::record_writer::encode_jpeg_preview;
 use crate::arm::ArmState;
 use crate::config::ColorConfig;
 use crate::vision::annotate::annotate;

@@ -11,6 +11,7 @@ pub mod order;
 pub mod perception;
 pub mod plan;
 pub mod record;
+pub mod record_writer;
 pub mod report;
 pub mod run;
 pub mod startup;

@@ -144,6 +144,17 @@ pub enum Command {
     /// USB adapter's latency timer, the servos (IDs and baud against the config, every XM430 rate tried), the
     /// calibration files and the camera. Each check: ok, warning or problem, with the fix and the command.
     Doctor(DoctorArgs),
+    /// The recording's writer, started by `run --record` in its own session: reads the run from its standard input
+    /// and writes it into DIR (not for use by hand).
+    #[command(hide = true)]
+    RecordWriter(RecordWriterArgs),
+}
+
+/// `sorter record-writer` (hidden).
+#[derive(Args)]
+pub struct RecordWriterArgs {
+    /// The recording's folder.
+    pub dir: PathBuf,
 }
 
 /// `sorter doctor`.

@@ -14,6 +14,7 @@ pub mod kin;
 pub mod move_arm;
 mod open;
 mod output;
+pub mod record_writer;
 pub mod register;
 pub mod run;
 pub mod sim;

@@ -96,10 +96,11 @@ pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
 }
 
 /// A run's options with a recorder observing it too (beside the live view, if any), started into `dir` (checked
-/// already), if one is asked for.
+/// already), if one is asked for; its writer is this binary (`sorter record-writer`).
 fn recording(options: &RunOptions, dir: Option<&Path>) -> Result<(RunOptions, Option<Arc<Recorder>>)> {
     let Some(dir) = dir else { return Ok((options.clone(), None)) };
-    let recorder = Recorder::start(dir)?;
+    let program = std::env::current_exe().context("finding the sorter binary to start the recording's writer")?;
+    let recorder = Recorder::start(dir, &program)?;
     let shared = Arc::clone(&recorder);
     let mut observers: Vec<Arc<dyn Observer>> = vec![shared];
     observers.extend(options.observer.clone());
