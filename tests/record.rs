@@ -1,13 +1,20 @@
 //! `sorter run --record` on the simulated cell, read back by independent means: the MCAP file by the MCAP
 //! project's Python reader (installed from PyPI into a venv under target/ on first use), the photos as files, and
-//! the recording replayed by `sorter dry-run --images DIR` from a folder with no config of its own.
+//! the recording replayed by `sorter dry-run --images DIR` from a folder with no config of its own; and the writer
+//! process's end: killed, the run goes on and says so; the sorter killed, the writer finishes the file and exits.
 
 mod common;
 
-use common::{sorter, sorter_command, temp_dir};
+use common::{sorter, sorter_command, temp_dir, wait_for};
 use serde_json::Value;
+use sorter::arm::ArmState;
+use sorter::cell::observe::{Event, Observer};
+use sorter::cell::record::Recorder;
+use sorter::kinematics::Joints;
+use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 const MCAP: &str = "mcap==1.6.0";
 
@@ -142,4 +149,104 @@ fn a_recorded_run_reads_back_and_replays() {
     let again = sorter(&["run", "--scenario", scenario.to_str().unwrap(), "--record", rec.to_str().unwrap()]);
     assert_eq!(again.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a recording"));
+}
+
+/// The pid of the writer process recording into `dir` (`sorter record-writer DIR`), if there is one.
+fn writer_of(dir: &Path) -> Option<u32> {
+    std::fs::read_dir("/proc").ok()?.filter_map(Result::ok).find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
+        let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
+        (args.get(1) == Some(&&b"record-writer"[..]) && args.get(2) == Some(&dir.as_os_str().as_bytes()))
+            .then_some(pid)
+    })
+}
+
+/// A process's state letter and session id (from /proc/PID/stat), None once it is gone.
+fn state_and_session(pid: u32) -> Option<(char, u64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let fields: Vec<&str> = stat[stat.rfind(')')? + 2..].split(' ').collect();
+    Some((fields[0].chars().next()?, fields[3].parse().ok()?))
+}
+
+/// A recorded run started, with its writer's pid once two photos have been written (the first one accounted for).
+fn recorded_run(dir: &Path) -> (std::process::Child, PathBuf, u32) {
+    let scenario = dir.join("two.toml");
+    std::fs::write(&scenario, SCENARIO).unwrap();
+    let rec = dir.join("rec");
+    let run = sorter_command()
+        .args(["run", "--json", "--scenario", scenario.to_str().unwrap(), "--record", rec.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut writer = None;
+    wait_for("the recording's writer", Duration::from_secs(30), || {
+        writer = writer_of(&rec);
+        writer.is_some()
+    });
+    let photos = rec.join("photos");
+    wait_for("two recorded photos", Duration::from_secs(60), || {
+        std::fs::read_dir(&photos).is_ok_and(|d| d.count() >= 2)
+    });
+    (run, rec, writer.unwrap())
+}
+
+#[test]
+fn the_writer_dying_leaves_the_run_going_and_the_sorter_dying_ends_the_writer() {
+    // The writer, in a session of its own, killed halfway: the run sorts everything and reports the recording
+    // failed, with what had been written.
+    let dir = temp_dir("record-writer-killed");
+    let (run, rec, writer) = recorded_run(&dir);
+    let (_, writer_session) = state_and_session(writer).unwrap();
+    let (_, run_session) = state_and_session(run.id()).unwrap();
+    assert_ne!(writer_session, run_session, "the writer shares the sorter's session");
+    assert!(Command::new("kill").args(["-KILL", &writer.to_string()]).status().unwrap().success());
+    let out = run.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let printed: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(printed["status"], "done", "{stderr}");
+    assert_eq!(printed["left"]["objects"], serde_json::json!([]), "{stderr}");
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(rec.join("report.json")).unwrap()).unwrap();
+    let stats = &report["recording"];
+    assert!(stats["error"].as_str().unwrap().contains("writer ended early"), "{stats}");
+    assert!(stats["photos"].as_u64().unwrap() >= 1, "{stats}");
+    assert!(stderr.contains("the recording stopped early"), "{stderr}");
+
+    // The sorter killed: the writer sees its pipe close, finishes the MCAP file and exits (no orphan left).
+    let dir = temp_dir("record-sorter-killed");
+    let (mut run, rec, writer) = recorded_run(&dir);
+    run.kill().unwrap();
+    run.wait().unwrap();
+    wait_for("the writer to exit", Duration::from_secs(20), || {
+        state_and_session(writer).is_none_or(|(state, _)| state == 'Z')
+    });
+    let bytes = std::fs::read(rec.join("run.mcap")).unwrap();
+    assert_eq!(&bytes[bytes.len() - 8..], b"\x89MCAP0\r\n", "the MCAP file is not finished");
+}
+
+/// Messages observed faster than they are written are either written or counted as dropped, never lost silently,
+/// and the file is finished either way.
+#[test]
+fn every_message_is_written_or_counted_dropped() {
+    let dir = temp_dir("record-dropped");
+    let recorder = Recorder::start(&dir, Path::new(env!("CARGO_BIN_EXE_sorter"))).unwrap();
+    let state = ArmState {
+        joints: Joints([0.1, 0.2, 0.3, 0.4]),
+        velocity: Joints::default(),
+        current_ma: [1.0; 4],
+        gripper_rad: 0.5,
+        gripper_current_ma: 2.0,
+    };
+    let pushed = 30_000;
+    for _ in 0..pushed {
+        recorder.observe(&Event::Cycle { goal: None, state: &state });
+    }
+    let stats = recorder.finish();
+    assert_eq!(stats.error, None);
+    assert_eq!(stats.messages + stats.dropped_messages, pushed, "{stats:?}");
+    assert!(stats.messages > 0, "{stats:?}");
+    let bytes = std::fs::read(dir.join("run.mcap")).unwrap();
+    assert_eq!(&bytes[bytes.len() - 8..], b"\x89MCAP0\r\n");
 }
