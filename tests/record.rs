@@ -157,8 +157,7 @@ fn writer_of(dir: &Path) -> Option<u32> {
         let pid: u32 = e.file_name().to_str()?.parse().ok()?;
         let cmdline = std::fs::read(e.path().join("cmdline")).ok()?;
         let args: Vec<&[u8]> = cmdline.split(|b| *b == 0).collect();
-        (args.get(1) == Some(&&b"record-writer"[..]) && args.get(2) == Some(&dir.as_os_str().as_bytes()))
-            .then_some(pid)
+        (args.get(1) == Some(&&b"record-writer"[..]) && args.get(2) == Some(&dir.as_os_str().as_bytes())).then_some(pid)
     })
 }
 

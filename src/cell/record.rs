@@ -36,6 +36,8 @@ pub const WRITER_COMMAND: &str = "record-writer";
 const MAX_QUEUED_PHOTOS: usize = 12;
 /// Other messages waiting to be sent at most (a few hundred bytes each; a minute of control cycles).
 const MAX_QUEUED_MESSAGES: usize = 6000;
+/// The pipe to the writer's size (Linux's largest for an unprivileged process, by default).
+const PIPE_BYTES: i32 = 1 << 20;
 /// How long the writer may take, once the run has ended, to write what is left and finish the file: then it is
 /// stopped and the recording said to have failed (it has at most a queue of photos to write, well under a second
 /// on an idle machine).
@@ -93,6 +95,8 @@ impl Recorder {
         let (Some(pipe), Some(out)) = (child.stdin.take(), child.stdout.take()) else {
             anyhow::bail!("starting the recording's writer: no pipe to it");
         };
+        // A pipe of PIPE_BYTES, not the usual 64 kB: a photo goes through in a few writes, not forty.
+        let _ = nix::fcntl::fcntl(&pipe, nix::fcntl::FcntlArg::F_SETPIPE_SZ(PIPE_BYTES));
         let mut lines = BufReader::new(out).lines();
         // Its first account: it has created the MCAP file.
         let first = lines.next().and_then(|l| serde_json::from_str::<RecordStats>(&l.ok()?).ok());

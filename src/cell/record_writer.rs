@@ -4,8 +4,10 @@
 //!
 //! Why a process: Linux shares a busy machine's CPU between sessions (their autogroups) before it shares it between
 //! a session's threads, so a writer thread's CPU time, whatever its priority, is taken from the control loop's share.
-//! A writer in its own session (it calls `setsid` as it starts) is charged to that session instead; what stays in
-//! the sorter is copying each photo's pixels into the pipe (README.md, Performance, has the figures).
+//! A writer in its own session (it calls `setsid` as it starts) is charged to that session instead, and at idle
+//! priority there it gives its core at once to a thread of the cell that wakes (a session of its own keeps it from
+//! being starved, as an idle thread in the sorter's session was); what stays in the sorter is copying each photo's
+//! pixels into the pipe (README.md, Performance, has the figures).
 //!
 //! The stream, from the recorder: frames of `kind` (u8), `stamp` (u64, ns on the recording's clock), `length` (u32)
 //! and as many bytes of payload, all little-endian. A photo: its description as JSON (u32 length first), its rows
