@@ -142,22 +142,20 @@ impl ThreadClock {
         clock
     }
 
-    fn read(&mut self) -> Option<(u64, u64)> {
+    fn read(&self) -> Option<(u64, u64)> {
         use std::os::unix::fs::FileExt;
         let mut buf = [0u8; 96];
         let n = self.schedstat.as_ref()?.read_at(&mut buf, 0).ok()?;
         let text = std::str::from_utf8(&buf[..n]).ok()?;
         let mut fields = text.split_whitespace().map(|w| w.parse::<u64>().ok());
         let read = (fields.next()??, fields.next()??);
-        if read.0 == 0 && read.1 == 0 {
-            // A kernel without the account: its file reads zeros.
-            self.schedstat = None;
-            return None;
-        }
-        Some(read)
+        // Zeros: a kernel without the account, or a thread just started that the account has not caught up with
+        // (so the file is kept, and read again at the next lap).
+        (read != (0, 0)).then_some(read)
     }
 
-    /// Milliseconds of the thread's CPU time (or of the wall clock) since the last lap.
+    /// Milliseconds of the thread's CPU time (or of the wall clock, where the account reads nothing) since the
+    /// last lap.
     pub(super) fn lap(&mut self) -> f64 {
         let now = Instant::now();
         let wall_ms = (now - self.wall).as_secs_f64() * 1e3;
