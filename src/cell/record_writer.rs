@@ -469,7 +469,7 @@ mod tests {
     /// Every message of a stream is written, in order, and the file finished; a stream that ends inside a message
     /// ends the writing there: what came before is kept and the file finished.
     #[test]
-    fn a_stream_is_written_whole_and_a_broken_one_refused() {
+    fn a_stream_is_written_whole_and_a_cut_one_up_to_the_cut() {
         let dir = std::env::temp_dir().join(format!("sorter-record-writer-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(dir.join(PHOTOS_DIR)).unwrap();
