@@ -393,7 +393,7 @@ pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec
         let mut next = x_max[k + 1];
         for _ in 0..4 {
             let up = accel_range(k, x[k]).1.min(accel_range(k + 1, next).1);
-            next = (x[k] + 2.0 * h * up.max(0.0)).min(x_max[k + 1]);
+            next = (x[k] + 2.0 * h * up).clamp(0.0, x_max[k + 1]);
         }
         x[k + 1] = next;
     }
@@ -402,7 +402,7 @@ pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec
         let mut before = x[k];
         for _ in 0..4 {
             let down = accel_range(k + 1, x[k + 1]).0.max(accel_range(k, before).0);
-            before = x[k].min(x[k + 1] - 2.0 * h * down.min(0.0));
+            before = x[k].min(x[k + 1] - 2.0 * h * down).max(0.0);
         }
         x[k] = before;
     }

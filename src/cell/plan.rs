@@ -4,6 +4,7 @@
 //! kept off every other object seen. And planning a push that separates objects that block each other's fingers.
 //! Pure: no I/O.
 
+use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
     EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_MM, PUSH_MM_S,
     PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
@@ -16,7 +17,7 @@ use crate::sim::render::Shape;
 use crate::trajectory::{line_path, time_optimal, MotionLimits, Profile, Setpoint, Trajectory};
 use crate::vision::board::{Pattern, PRINTED_BORDER_SQUARES};
 use crate::vision::detect::Kind;
-use nalgebra::{Isometry3, Point2, Point3, Vector2};
+use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector4};
 use std::fmt;
 
 /// Something on the board the fingers must keep off, as the controller knows it: its centre (robot frame, mm) and
@@ -72,33 +73,49 @@ struct Target {
     opening_mm: f64,
 }
 
-/// A planned pick: the segments in order, each as setpoints at the control rate.
+/// A planned pick: two moves, each from rest to rest as setpoints at the control rate. The arm stops only at the
+/// grasp and over the bin: the approach runs into the descent, and the lift into the carry, without stopping above
+/// the object (unless nothing else fits).
 #[derive(Clone, Debug, PartialEq)]
 pub struct PickPlan {
     /// Hand pitch used for the grasp (deg; 90 = straight down).
     pub pitch_deg: f64,
     /// The gripper angle (deg) to descend with: the fingers open to the object's width plus the clearance.
     pub open_deg: f64,
+    /// The configuration `cell.approach_mm` above the grasp point (the corner the blended moves round).
     pub above: Joints,
     pub grasp: Joints,
     pub over_bin: Joints,
-    /// From the present configuration to above the object.
-    pub approach: Vec<Setpoint>,
-    /// Straight down to the grasp point.
-    pub descend: Vec<Setpoint>,
-    /// Straight back up.
-    pub lift: Vec<Setpoint>,
-    /// Over the bin's drop point.
-    pub carry: Vec<Setpoint>,
-    /// The setpoint of the carry from which on the grasp point stays over the bin's opening: the gripper is told to
+    /// From the present configuration to the grasp: the approach, then from setpoint `descend_at` on the grasp
+    /// point's straight line down.
+    pub to_grasp: Vec<Setpoint>,
+    pub descend_at: usize,
+    /// From the grasp to over the bin's drop point: the grasp point's straight line up, then from setpoint
+    /// `carry_at` on the carry.
+    pub to_bin: Vec<Setpoint>,
+    pub carry_at: usize,
+    /// The setpoint of `to_bin` from which on the grasp point stays over the bin's opening: the gripper is told to
     /// open there.
     pub release_at: usize,
 }
 
 impl PickPlan {
-    /// The planned duration of every segment (s): approach, descend, lift, carry.
+    /// The phases in order, named, as setpoints (each phase's times are counted from the start of its move):
+    /// approach, descend (the straight part of the move to the grasp), lift (the straight part of the move from
+    /// it), carry.
+    pub fn segments(&self) -> [(&'static str, &[Setpoint]); 4] {
+        let (approach, descend) = self.to_grasp.split_at(self.descend_at);
+        let (lift, carry) = self.to_bin.split_at(self.carry_at);
+        [("approach", approach), ("descend", descend), ("lift", lift), ("carry", carry)]
+    }
+
+    /// The planned duration of every phase (s): approach, descend, lift, carry. Where a move blends two phases,
+    /// the split is where the grasp point enters (or leaves) the straight part.
     pub fn durations_s(&self) -> [f64; 4] {
-        [&self.approach, &self.descend, &self.lift, &self.carry].map(|s| s.last().map_or(0.0, |p| p.t_s))
+        let t = |s: &[Setpoint], k: usize| s.get(k).or(s.last()).map_or(0.0, |p| p.t_s);
+        let (a, b) = (t(&self.to_grasp, self.descend_at), t(&self.to_grasp, self.to_grasp.len()));
+        let (c, d) = (t(&self.to_bin, self.carry_at), t(&self.to_bin, self.to_bin.len()));
+        [a, b - a, c, d - c]
     }
 }
 
@@ -243,13 +260,24 @@ impl Planner {
     }
 
     /// The first of `obstacles` that a finger, `opening_mm` apart from the other and grown by `FINGER_ROOM_MM`,
-    /// meets at some of `path`'s setpoints (every one within a few mm of travel of the last checked, and the last).
+    /// meets at some of `path`'s setpoints (the first, every one `FINGER_CHECK_MM` of grasp-point travel from the
+    /// last checked, and the last).
     fn fingers_meet<'o>(&self, path: &[Setpoint], opening_mm: f64, obstacles: &'o [Obstacle]) -> Option<&'o Obstacle> {
         if obstacles.is_empty() {
             return None;
         }
-        let step = (path.len() / 8).max(1);
-        let checked = path.iter().step_by(step).chain(path.last());
+        let mut last: Option<Point3<f64>> = None;
+        let checked = path
+            .iter()
+            .filter(|s| {
+                let p = self.grasp_point(&s.joints);
+                let due = last.is_none_or(|l| (p - l).norm() >= FINGER_CHECK_MM);
+                if due {
+                    last = Some(p);
+                }
+                due
+            })
+            .chain(path.last());
         checked
             .map(|s| hand_fingers(&self.kin, &s.joints, opening_mm).map(|f| f.grown(FINGER_ROOM_MM)))
             .find_map(|fingers| obstacles.iter().find(|o| fingers.iter().any(|f| f.meets(&o.shape, &o.center_mm))))
@@ -467,20 +495,133 @@ impl Planner {
         let above_pose = Pose::new(p.x, p.y, p.z + self.approach_mm, pitch_deg);
         let unreachable = |e: String| Skip::Unreachable(e);
         let above = self.kin.ik(&above_pose, &from).map_err(|e| unreachable(e.to_string()))?;
-        let descend = self.line(above, above_pose, grasp_pose).map_err(unreachable)?;
-        if let Some(o) = self.fingers_meet(&descend, target.opening_mm, neighbours) {
-            return Err(Skip::TooClose { neighbour_mm: o.center_mm });
-        }
-        let grasp = descend.last().map_or(above, |s| s.joints);
-        let lift = self.line(grasp, grasp_pose, above_pose).map_err(unreachable)?;
-        let approach = self.joint_move(from, above).map_err(unreachable)?;
         let d = target.drop_mm;
         let over_bin =
             self.kin.ik(&Pose::new(d.x, d.y, d.z, 90.0), &above).map_err(|e| Skip::BinUnreachable(e.to_string()))?;
-        let carry = self.joint_move(above, over_bin).map_err(Skip::BinUnreachable)?;
+        let corner = Corner { q: above, pose: above_pose, end: grasp_pose };
+        // Rounded where that fits and keeps the fingers off the neighbours; else stopping above the object.
+        let mut to_grasp = Err(Skip::Unreachable("not planned".into()));
+        for round in [true, false] {
+            to_grasp = self.into_line(from, &corner, round).map_err(unreachable).and_then(|setpoints| {
+                match self.fingers_meet(&setpoints, target.opening_mm, neighbours) {
+                    Some(o) => Err(Skip::TooClose { neighbour_mm: o.center_mm }),
+                    None => Ok(setpoints),
+                }
+            });
+            if to_grasp.is_ok() {
+                break;
+            }
+        }
+        let to_grasp = to_grasp?;
+        let grasp = to_grasp.last().map_or(above, |s| s.joints);
+        // The way back up and over the bin is the way from the bin down to the grasp, backwards.
+        let to_bin = match self.out_of_line(over_bin, &corner, true) {
+            Ok(setpoints) => setpoints,
+            Err(_) => self.out_of_line(over_bin, &corner, false).map_err(Skip::BinUnreachable)?,
+        };
+        let top_mm = grasp_pose.position_mm.z + STRAIGHT_MM.min(self.approach_mm);
+        let low = |s: &Setpoint| self.grasp_point(&s.joints).z <= top_mm + 1e-6;
+        let descend_at = to_grasp.len() - to_grasp.iter().rev().take_while(|s| low(s)).count();
+        let carry_at = to_bin.iter().take_while(|s| low(s)).count();
         let open_deg = self.gripper.angle_deg(target.opening_mm);
-        let release_at = self.release_at(&carry, &d);
-        Ok(PickPlan { pitch_deg, open_deg, above, grasp, over_bin, approach, descend, lift, carry, release_at })
+        let release_at = self.release_at(&to_bin, &d);
+        Ok(PickPlan { pitch_deg, open_deg, above, grasp, over_bin, to_grasp, descend_at, to_bin, carry_at, release_at })
+    }
+
+    /// The straight line back up from a pick's grasp to above it (when the gripper closed on nothing).
+    pub fn retreat(&self, plan: &PickPlan) -> Result<Vec<Setpoint>, String> {
+        let (grasp, above) = (self.kin.fk(&plan.grasp), self.kin.fk(&plan.above));
+        self.line(plan.grasp, grasp, above)
+    }
+
+    /// A checked move from `from` (at rest) to the end of `corner`'s line (at rest), rounded (`round`) or not.
+    fn into_line(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
+        self.timed_pieces(from, &self.pieces(from, corner, round)?)
+    }
+
+    /// The checked move backwards: from the end of `corner`'s line (at rest) to `to` (at rest).
+    fn out_of_line(&self, to: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
+        let mut pieces = self.pieces(to, corner, round)?;
+        pieces.reverse();
+        pieces.iter_mut().for_each(|p| p.reverse());
+        let start = pieces.first().and_then(|p| p.first()).copied().unwrap_or(to);
+        self.timed_pieces(start, &pieces)
+    }
+
+    /// The joint paths of a move from `from` into `corner`'s line, each timed from rest to rest: one path when
+    /// rounded (or when `from` is the corner), else the joint-space approach to the corner and the line.
+    fn pieces(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Vec<Joints>>, String> {
+        let (a, b) = (corner.pose, corner.end);
+        let f = (STRAIGHT_MM / (a.position_mm - b.position_mm).norm()).min(1.0);
+        let top_pose = Pose {
+            position_mm: b.position_mm + (a.position_mm - b.position_mm) * f,
+            pitch_rad: b.pitch_rad + (a.pitch_rad - b.pitch_rad) * f,
+        };
+        let line =
+            |start, from: &Pose, to: &Pose, n| line_path(&self.kin, start, from, to, n).map_err(|e| e.to_string());
+        let mut down = line(corner.q, &a, &top_pose, JOINT_SAMPLES)?;
+        let straight = line(down.last().copied().unwrap_or(corner.q), &top_pose, &b, LINE_SAMPLES)?;
+        let approach_rad = joint_distance(&from, &corner.q);
+        if round && approach_rad > 1e-9 {
+            if let Some(path) = self.rounding(from, corner.q, &straight, top_pose.position_mm.z) {
+                return Ok(vec![path]);
+            }
+        }
+        down.extend_from_slice(&straight[1..]);
+        if approach_rad <= 1e-9 {
+            return Ok(vec![down]);
+        }
+        let approach = (0..=JOINT_SAMPLES).map(|k| from.lerp(&corner.q, k as f64 / JOINT_SAMPLES as f64)).collect();
+        Ok(vec![approach, down])
+    }
+
+    /// The approach from `from` straight in joint space towards `corner`, left `BLEND_RAD` before it (at most half
+    /// way) and rounded into the joint path `straight` by a quintic Hermite curve in joint space, tangent to both and
+    /// without bend where it meets them (so the timing's acceleration has no jump there); the
+    /// whole evenly spaced in joint-space arc length. None if the curve takes the grasp point more than
+    /// `ROUND_BELOW_MM` below the straight part's top `top_mm` (nor does a rounding half or a quarter that size).
+    fn rounding(&self, from: Joints, corner: Joints, straight: &[Joints], top_mm: f64) -> Option<Vec<Joints>> {
+        let v = |q: &Joints| Vector4::from(q.0);
+        let (q0, qc, q2) = (v(&from), v(&corner), v(straight.first()?));
+        let t1 = (qc - q0).try_normalize(1e-12)?;
+        let t2 = (v(straight.get(1)?) - q2).try_normalize(1e-12)?;
+        let mut r = BLEND_RAD.min((qc - q0).norm() / 2.0);
+        for _ in 0..3 {
+            let q1 = qc - t1 * r;
+            let c = (q2 - q1).norm();
+            let curve: Vec<Joints> = (0..=JOINT_SAMPLES)
+                .map(|k| {
+                    let u = k as f64 / JOINT_SAMPLES as f64;
+                    let (u3, u4, u5) = (u * u * u, u * u * u * u, u * u * u * u * u);
+                    let q = q1 * (1.0 - 10.0 * u3 + 15.0 * u4 - 6.0 * u5)
+                        + t1 * c * (u - 6.0 * u3 + 8.0 * u4 - 3.0 * u5)
+                        + q2 * (10.0 * u3 - 15.0 * u4 + 6.0 * u5)
+                        + t2 * c * (-4.0 * u3 + 7.0 * u4 - 3.0 * u5);
+                    Joints([q[0], q[1], q[2], q[3]])
+                })
+                .collect();
+            if curve.iter().all(|q| self.grasp_point(q).z >= top_mm - ROUND_BELOW_MM) {
+                let mut path = vec![from];
+                path.extend(curve);
+                path.extend_from_slice(&straight[1..]);
+                return Some(evenly_spaced(&path, JOINT_SAMPLES + LINE_SAMPLES));
+            }
+            r /= 2.0;
+        }
+        None
+    }
+
+    /// Joint paths timed one after the other, each from rest to rest, checked from `start`: one move's setpoints.
+    fn timed_pieces(&self, start: Joints, pieces: &[Vec<Joints>]) -> Result<Vec<Setpoint>, String> {
+        let mut setpoints: Vec<Setpoint> = Vec::new();
+        for piece in pieces {
+            let here = setpoints.last().map_or(start, |s| s.joints);
+            let offset_s = setpoints.last().map_or(0.0, |s| s.t_s);
+            let skip = usize::from(!setpoints.is_empty());
+            let timed = self.timed(here, piece)?;
+            setpoints.extend(timed.into_iter().skip(skip).map(|s| Setpoint { t_s: s.t_s + offset_s, ..s }));
+        }
+        Ok(setpoints)
     }
 
     /// The first setpoint of `carry` from which on to its end the grasp point stays within `RELEASE_WITHIN_MM` of
@@ -498,6 +639,41 @@ impl Planner {
     pub fn grasp_point(&self, q: &Joints) -> Point3<f64> {
         Point3::from(self.kin.fk(q).position_mm)
     }
+}
+
+/// A corner of a pick's path: the configuration `q` at `pose`, above the grasp, from which the grasp point goes
+/// straight to `end` (or back up from it).
+#[derive(Clone, Copy, Debug)]
+struct Corner {
+    q: Joints,
+    pose: Pose,
+    end: Pose,
+}
+
+/// The distance between two configurations in joint space (rad, Euclidean).
+fn joint_distance(a: &Joints, b: &Joints) -> f64 {
+    (Vector4::from(a.0) - Vector4::from(b.0)).norm()
+}
+
+/// `n` + 1 points evenly spaced in joint-space arc length along the polyline `path` (its first and last included).
+fn evenly_spaced(path: &[Joints], n: usize) -> Vec<Joints> {
+    let mut along = vec![0.0];
+    for w in path.windows(2) {
+        along.push(along[along.len() - 1] + joint_distance(&w[0], &w[1]));
+    }
+    let total = along[along.len() - 1];
+    let mut k = 0;
+    (0..=n)
+        .map(|i| {
+            let at = total * i as f64 / n as f64;
+            while k + 2 < path.len() && along[k + 1] < at {
+                k += 1;
+            }
+            let span = along[k + 1] - along[k];
+            let f = if span > 0.0 { ((at - along[k]) / span).clamp(0.0, 1.0) } else { 1.0 };
+            path[k].lerp(&path[k + 1], f)
+        })
+        .collect()
 }
 
 /// Whether a ball of radius `r_mm` moved straight from `from` to `to` passes none of `others` closer than it

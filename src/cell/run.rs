@@ -668,12 +668,7 @@ impl<T: Transport> Cell<'_, T> {
                 return self.skip(object, skip.to_string());
             }
         };
-        let segments = [
-            ("approach", &plan.approach[..]),
-            ("descend", &plan.descend[..]),
-            ("lift", &plan.lift[..]),
-            ("carry", &plan.carry[..]),
-        ];
+        let segments = plan.segments();
         run.tell(Event::Planned { what: "pick", object: Some(object.id), segments: &segments });
         run.step(Step::Pick {
             object: object.id,
@@ -734,9 +729,10 @@ impl<T: Transport> Cell<'_, T> {
         Ok(())
     }
 
-    /// Moves a planned pick: approach, descend, close, lift, and if held, carry, the gripper told to open once over
-    /// the bin's opening; it ends once the fingers are half open (the object let go), and the next move starts while
-    /// they finish opening.
+    /// Moves a planned pick: to the grasp (the approach blended into the descent), close, and if held up and over the
+    /// bin (the lift blended into the carry), the gripper told to open once over the bin's opening; it ends once the
+    /// fingers are half open (the object let go), and the next move starts while they finish opening. If not held,
+    /// straight back up.
     fn execute(
         &mut self,
         run: &Run<'_>,
@@ -744,14 +740,17 @@ impl<T: Transport> Cell<'_, T> {
         plan: &PickPlan,
         timing: &mut PickTiming,
     ) -> Result<()> {
-        // The fingers go to the object's opening during the approach, and are there before the descent.
-        self.arm.gripper_to(plan.open_deg.to_radians())?;
-        timing.motion_s += self.arm.stream(&plan.approach, self.stop)?.duration_s;
+        // The fingers go to the object's opening during the approach, and are there before the descent: they get
+        // anywhere within `cell.gripper_s`, so the arm waits first for what the approach is shorter than that.
         let t = Instant::now();
-        let within = Duration::from_secs_f64(self.config.cell.gripper_s);
-        self.arm.grip_to(plan.open_deg.to_radians(), within, self.stop)?;
+        let approach_s = plan.durations_s()[0];
+        let within = Duration::from_secs_f64((self.config.cell.gripper_s - approach_s).max(0.0));
+        match within.is_zero() {
+            true => self.arm.gripper_to(plan.open_deg.to_radians())?,
+            false => _ = self.arm.grip_to(plan.open_deg.to_radians(), within, self.stop)?,
+        }
         timing.gripper_s += t.elapsed().as_secs_f64();
-        timing.motion_s += self.arm.stream(&plan.descend, self.stop)?.duration_s;
+        timing.motion_s += self.arm.stream(&plan.to_grasp, self.stop)?.duration_s;
         let t = Instant::now();
         let (closed_at, settled) = self.gripper(false)?;
         timing.gripper_s += t.elapsed().as_secs_f64();
@@ -760,15 +759,16 @@ impl<T: Transport> Cell<'_, T> {
         timing.held = self.arm.spec().holds(closed_at, settled, timing.gripper_ma, self.config.cell.holding_margin_deg);
         let (held, gripper_ma) = (timing.held, timing.gripper_ma);
         run.step(Step::Grasp { object: object.id, held, gripper_deg: closed_at, gripper_ma });
-        timing.motion_s += self.arm.stream(&plan.lift, self.stop)?.duration_s;
         if !timing.held {
+            let retreat = run.planner.retreat(plan).map_err(|e| anyhow::anyhow!("lifting from a missed grasp: {e}"))?;
+            timing.motion_s += self.arm.stream(&retreat, self.stop)?.duration_s;
             let t = Instant::now();
             self.gripper(true)?;
             timing.gripper_s += t.elapsed().as_secs_f64();
             return Ok(());
         }
         let before = Instant::now();
-        let carried = self.arm.stream_opening(&plan.carry, plan.release_at, self.stop);
+        let carried = self.arm.stream_opening(&plan.to_bin, plan.release_at, self.stop);
         timing.released = self.arm.opened_at().filter(|t| *t >= before);
         timing.motion_s += carried?.duration_s;
         let t = Instant::now();

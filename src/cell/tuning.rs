@@ -140,3 +140,21 @@ pub const LINE_SAMPLES: usize = 256;
 /// The share of the motion limits the time-optimal timing leaves unused: the limits hold exactly at its points
 /// and, on a line, the acceleration overshoots them by up to about 6% between them (measured at the control rate).
 pub const TIMING_MARGIN: f64 = 0.08;
+
+// Blending a pick's moves.
+
+/// The last this many mm of a descent, and the first of a lift, are the grasp point's straight vertical line; above
+/// it the approach is rounded into the descent (and the lift into the carry) without stopping. The fingers reach 6 mm
+/// past the grasp point, so where the rounding ends their tips are 24 mm above the grasp point: 14 mm above the top
+/// of an object grasped at half its 20 mm height (`objects.object_height_mm`, a ball's diameter). The finger check
+/// runs over the whole path sent, so anything taller in the way is still kept off.
+pub const STRAIGHT_MM: f64 = 30.0;
+/// The rounding starts this far (rad, joint space) before the corner it replaces on the approach (at most half the
+/// approach): the corner is cut by a curve from there into the straight part, tangent to both.
+pub const BLEND_RAD: f64 = 0.4;
+/// The rounding may take the grasp point at most this far (mm) below the straight part's top (the curve's own
+/// bulge where it meets the line); a rounding that goes deeper is made smaller.
+pub const ROUND_BELOW_MM: f64 = 0.5;
+/// The finger check looks at the setpoints of a path at least this far apart (mm of grasp-point travel), and the
+/// last: as densely as an eighth of a 50 mm descent, which a 20 mm ball cannot slip through.
+pub const FINGER_CHECK_MM: f64 = 5.0;
