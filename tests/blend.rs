@@ -62,9 +62,6 @@ fn blended_picks_stop_only_at_the_grasp_and_the_bin_within_the_limits_and_straig
     let limits = config.motion_limits();
     let dt = 1.0 / config.motion.control_rate_hz;
     let plans = picks(&config);
-    let mean: Vec<f64> =
-        (0..4).map(|i| plans.iter().map(|(_, p)| p.durations_s()[i]).sum::<f64>() / plans.len() as f64).collect();
-    eprintln!("mean phases {mean:?} total {}", mean.iter().sum::<f64>());
     assert!(plans.len() >= 24, "{}", plans.len());
     let (mut peak_v, mut peak_a, mut slowest, mut off_line, mut join_a) =
         (0.0f64, 0.0f64, f64::INFINITY, 0.0f64, 0.0f64);

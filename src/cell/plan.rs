@@ -536,93 +536,11 @@ impl Planner {
 
     /// A checked move from `from` (at rest) to the end of `corner`'s line (at rest), rounded (`round`) or not.
     fn into_line(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
-        if round && std::env::var("BLEND").is_ok_and(|v| v == "quintic") {
-            return self.quintic_blend(from, corner);
-        }
         self.timed_pieces(from, &self.pieces(from, corner, round)?)
-    }
-
-    /// COMPARISON ONLY: the approach and the line each time-optimal from rest to rest, the approach's last part and
-    /// the line's part above the straight part replaced by a quintic in time matching position, speed and
-    /// acceleration at both ends, as short as the limits allow.
-    fn quintic_blend(&self, from: Joints, corner: &Corner) -> Result<Vec<Setpoint>, String> {
-        use crate::trajectory::Polynomial;
-        let dt = 1.0 / self.rate_hz;
-        let pieces = self.pieces(from, corner, false)?;
-        if pieces.len() < 2 {
-            return self.timed_pieces(from, &pieces);
-        }
-        let sj = self.timed(from, &pieces[0])?;
-        let sl = self.timed(corner.q, &pieces[1])?;
-        let top = corner.end.position_mm.z + STRAIGHT_MM;
-        let k2 = sl.iter().position(|s| self.grasp_point(&s.joints).z <= top + 1e-6).unwrap_or(0).max(1);
-        let state = |s: &[Setpoint], k: usize| -> [[f64; 3]; 4] {
-            let q = |i: usize| s[i.min(s.len() - 1)].joints;
-            let (a, b, c) = (q(k.saturating_sub(1)), q(k), q(k + 1));
-            std::array::from_fn(|j| {
-                [b.0[j], (c.0[j] - a.0[j]) / (2.0 * dt), (c.0[j] - 2.0 * b.0[j] + a.0[j]) / (dt * dt)]
-            })
-        };
-        let lim = |j: usize| {
-            (
-                self.limits.velocity_rad_s[j] * (1.0 - TIMING_MARGIN),
-                self.limits.acceleration_rad_s2[j] * (1.0 - TIMING_MARGIN),
-            )
-        };
-        let mut best: Option<Vec<Setpoint>> = None;
-        for back in (2..sj.len().saturating_sub(1)).step_by(2) {
-            let k1 = sj.len() - 1 - back;
-            let (s0, s1) = (state(&sj, k1), state(&sl, k2));
-            for steps in 2..200 {
-                let d = steps as f64 * dt;
-                let polys: Vec<Polynomial> = (0..4).map(|j| Polynomial::quintic(s0[j], s1[j], d)).collect();
-                let ok = (0..=steps).all(|m| {
-                    let t = m as f64 * dt;
-                    let q = Joints(std::array::from_fn(|j| polys[j].eval(t)[0]));
-                    (0..4).all(|j| {
-                        let e = polys[j].eval(t);
-                        let (v, a) = lim(j);
-                        e[1].abs() <= v && e[2].abs() <= a
-                    }) && self.grasp_point(&q).z >= top - ROUND_BELOW_MM
-                        && self.kin.refusal(&q).is_none()
-                });
-                if ok {
-                    let mut out: Vec<Setpoint> = sj[..=k1].to_vec();
-                    let t0 = out.last().map_or(0.0, |s| s.t_s);
-                    for m in 1..steps {
-                        let t = m as f64 * dt;
-                        out.push(Setpoint {
-                            t_s: t0 + t,
-                            joints: Joints(std::array::from_fn(|j| polys[j].eval(t)[0])),
-                            velocity: Joints(std::array::from_fn(|j| polys[j].eval(t)[1])),
-                        });
-                    }
-                    let t1 = t0 + d - sl[k2].t_s;
-                    out.extend(sl[k2..].iter().map(|s| Setpoint { t_s: s.t_s + t1, ..*s }));
-                    if best.as_ref().is_none_or(|b| b.last().map_or(0.0, |s| s.t_s) > out.last().map_or(0.0, |s| s.t_s))
-                    {
-                        best = Some(out);
-                    }
-                    break;
-                }
-            }
-        }
-        let out = best.ok_or("no quintic blend")?;
-        check_setpoints(&self.spec, &from, &out, self.rate_hz).map_err(|e| e.to_string())?;
-        Ok(out)
     }
 
     /// The checked move backwards: from the end of `corner`'s line (at rest) to `to` (at rest).
     fn out_of_line(&self, to: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
-        if round && std::env::var("BLEND").is_ok_and(|v| v == "quintic") {
-            let fwd = self.quintic_blend(to, corner)?;
-            let end = fwd.last().map_or(0.0, |s| s.t_s);
-            return Ok(fwd
-                .iter()
-                .rev()
-                .map(|s| Setpoint { t_s: end - s.t_s, joints: s.joints, velocity: Joints(s.velocity.0.map(|v| -v)) })
-                .collect());
-        }
         let mut pieces = self.pieces(to, corner, round)?;
         pieces.reverse();
         pieces.iter_mut().for_each(|p| p.reverse());
