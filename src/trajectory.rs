@@ -325,7 +325,9 @@ fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
 /// Time-optimal parameterisation by phase-plane integration: with x = (ds/dt)^2, every joint's speed
 /// |q'(s)| sqrt(x) <= v and acceleration |q'(s) s'' + q''(s) x| <= a bound x at each grid point; a forward pass
 /// accelerates as hard as the limits allow from rest, a backward pass brakes as hard as they allow into rest, and
-/// the lower of the two is the profile (bang-bang in s'', so the acceleration jumps where a limit changes).
+/// the lower of the two is the profile (bang-bang in s'', so the acceleration jumps where a limit changes). Where the
+/// path bends, the most s'' the limits allow may be negative (the bend's own acceleration leaves no room to keep the
+/// speed): the forward pass then slows down, and the backward pass likewise speeds up where the least s'' is positive.
 /// `limits` should carry a margin for the grid: the constraints hold exactly at its points only (between them, on
 /// a curved joint path, the acceleration sampled at the control rate was seen up to 6% over).
 pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec<Setpoint> {

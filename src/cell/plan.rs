@@ -502,7 +502,7 @@ impl Planner {
         // Rounded where that fits and keeps the fingers off the neighbours; else stopping above the object.
         let mut to_grasp = Err(Skip::Unreachable("not planned".into()));
         for round in [true, false] {
-            to_grasp = self.into_line(from, &corner, round).map_err(unreachable).and_then(|setpoints| {
+            to_grasp = self.move_in(from, &corner, round).map_err(unreachable).and_then(|setpoints| {
                 match self.fingers_meet(&setpoints, target.opening_mm, neighbours) {
                     Some(o) => Err(Skip::TooClose { neighbour_mm: o.center_mm }),
                     None => Ok(setpoints),
@@ -515,9 +515,9 @@ impl Planner {
         let to_grasp = to_grasp?;
         let grasp = to_grasp.last().map_or(above, |s| s.joints);
         // The way back up and over the bin is the way from the bin down to the grasp, backwards.
-        let to_bin = match self.out_of_line(over_bin, &corner, true) {
+        let to_bin = match self.move_out(over_bin, &corner, true) {
             Ok(setpoints) => setpoints,
-            Err(_) => self.out_of_line(over_bin, &corner, false).map_err(Skip::BinUnreachable)?,
+            Err(_) => self.move_out(over_bin, &corner, false).map_err(Skip::BinUnreachable)?,
         };
         let top_mm = grasp_pose.position_mm.z + STRAIGHT_MM.min(self.approach_mm);
         let low = |s: &Setpoint| self.grasp_point(&s.joints).z <= top_mm + 1e-6;
@@ -535,12 +535,12 @@ impl Planner {
     }
 
     /// A checked move from `from` (at rest) to the end of `corner`'s line (at rest), rounded (`round`) or not.
-    fn into_line(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
+    fn move_in(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
         self.timed_pieces(from, &self.pieces(from, corner, round)?)
     }
 
     /// The checked move backwards: from the end of `corner`'s line (at rest) to `to` (at rest).
-    fn out_of_line(&self, to: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
+    fn move_out(&self, to: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
         let mut pieces = self.pieces(to, corner, round)?;
         pieces.reverse();
         pieces.iter_mut().for_each(|p| p.reverse());
