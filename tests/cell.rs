@@ -313,3 +313,12 @@ fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
     let pushes = check_pushes(&report, &stderr);
     assert!((1..=6).contains(&pushes), "{pushes} pushes\n{stderr}");
 }
+
+#[test]
+fn a_cluster_of_five_a_ball_against_a_cube_and_a_ball_pushed_against_another_are_cleared() {
+    // With the crowding check off, the fingers hit a neighbour in each of these groups (measured: five contacts).
+    let (report, stderr) = run(&["--scenario", "scenarios/crowd-shapes.toml"]);
+    check(&report, &stderr, &[]);
+    let pushes = check_pushes(&report, &stderr);
+    assert!((1..=8).contains(&pushes), "{pushes} pushes\n{stderr}");
+}

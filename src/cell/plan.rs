@@ -267,12 +267,14 @@ impl Planner {
         let radial = a.xy().coords.try_normalize(1e-9).unwrap_or(Vector2::x());
         let across = Planner::closing_direction(&a);
         // Each way: the direction, how far ahead of the grasp point the leading face is, and the grasp point's offset
-        // across the way (along the reach, one finger's narrow face is centred on the ball; across it, a finger's broad
-        // face).
+        // across the way (along the reach, one finger's narrow face is centred on the ball, the other finger on either
+        // side of it, so that it can pass beside a neighbour such as a cube; across it, a finger's broad face).
         let side = across * (closed_mm + FINGER_THICKNESS_MM) / 2.0;
         let ways = [
             (radial, FINGER_WIDTH_MM / 2.0, side),
+            (radial, FINGER_WIDTH_MM / 2.0, -side),
             (-radial, FINGER_WIDTH_MM / 2.0, side),
+            (-radial, FINGER_WIDTH_MM / 2.0, -side),
             (across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
             (-across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
         ];
