@@ -276,19 +276,22 @@ fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
 }
 
 /// The cell's pushes against the simulator's: each push of the report is one contact of the closed fingers with
-/// that ball in the world, which moved no other object, and the photo after saw the ball within 5 mm of where the
-/// push was planned to leave it. The number of pushes.
+/// that ball in the world, which moved no other object and left the ball within 3 mm of where the push was planned
+/// to leave it (the room the cell keeps when it picks the ball right after the push); the photo after, if it came
+/// before the ball was picked, saw it within 5 mm of there. The number of pushes.
 fn check_pushes(report: &Value, stderr: &str) -> usize {
     let pushes = objects(report, "pushes");
     let world = objects(&report["world"], "pushes");
     assert_eq!(pushes.len(), world.len(), "the cell's pushes against the world's\n{world:?}\n{stderr}");
-    for w in &world {
-        assert_eq!(w["shoved"].as_array().map(Vec::len), Some(0), "a push moved another object: {w}");
-    }
     let point = |v: &Value| v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap();
-    for p in &pushes {
-        let (to, seen) = (point(&p["to_mm"]), point(&p["seen_mm"]));
-        assert!((to[0] - seen[0]).hypot(to[1] - seen[1]) < 5.0, "pushed elsewhere than planned: {p}");
+    let apart = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+    for (p, w) in pushes.iter().zip(&world) {
+        assert_eq!(w["shoved"].as_array().map(Vec::len), Some(0), "a push moved another object: {w}");
+        let to = point(&p["to_mm"]);
+        assert!(apart(to, point(&w["to_mm"])) < 3.0, "pushed elsewhere than planned: {p}\n{w}");
+        if !p["seen_mm"].is_null() {
+            assert!(apart(to, point(&p["seen_mm"])) < 5.0, "seen elsewhere than planned: {p}");
+        }
     }
     pushes.len()
 }

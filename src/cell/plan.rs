@@ -5,8 +5,8 @@
 //! Pure: no I/O.
 
 use super::tuning::{
-    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_MM, PUSH_MM_S,
-    PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MM,
+    PUSH_MM_S, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
@@ -28,6 +28,18 @@ pub struct Obstacle {
 }
 
 impl Obstacle {
+    /// The same, `margin_mm` larger all round: room kept for where it may be.
+    pub fn grown(&self, margin_mm: f64) -> Obstacle {
+        let shape = match self.shape {
+            Shape::Ball { radius_mm } => Shape::Ball { radius_mm: radius_mm + margin_mm },
+            Shape::Cylinder { diameter_mm, height_mm } => {
+                Shape::Cylinder { diameter_mm: diameter_mm + 2.0 * margin_mm, height_mm: height_mm + 2.0 * margin_mm }
+            }
+            Shape::Cube { size_mm, yaw_rad } => Shape::Cube { size_mm: size_mm + 2.0 * margin_mm, yaw_rad },
+        };
+        Obstacle { shape, ..*self }
+    }
+
     /// How far it reaches horizontally from its centre (mm).
     pub fn radius_mm(&self) -> f64 {
         match self.shape {
@@ -278,6 +290,8 @@ impl Planner {
             (across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
             (-across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
         ];
+        // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo.
+        let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();
         let mut last = format!("no free place within {PUSH_MM} mm on the board");
         let steps = (PUSH_MM / 5.0).floor() as usize;
         for distance_mm in (2..=steps).map(|k| 5.0 * k as f64) {
@@ -286,7 +300,7 @@ impl Planner {
                 let to_mm = Point3::new(to.x, to.y, a.z);
                 if !self.on_board(to, r + EDGE_ROOM_MM)
                     || !clear_path(&a.xy(), &to, r, others)
-                    || !self.room_to_pick(from, &to_mm, 2.0 * r, others)
+                    || !self.room_to_pick(from, &to_mm, 2.0 * r, &landing_room)
                 {
                     continue;
                 }

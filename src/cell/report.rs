@@ -67,7 +67,8 @@ pub struct ObjectRecord {
     pub color: String,
     pub kind: Kind,
     pub bin: String,
-    /// Where it was last seen (robot frame, mm).
+    /// Where it was last seen (robot frame, mm); for a ball picked right after a push, before a photo saw it again,
+    /// where the push was planned to leave it.
     pub robot_mm: [f64; 3],
     pub outcome: Outcome,
     #[serde(skip_serializing_if = "Option::is_none")]

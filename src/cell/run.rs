@@ -13,7 +13,9 @@ use super::report::{
     ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, PushRecord, RegionRecord, RunReport,
     TimeBreakdown, Verdict,
 };
-use super::tuning::{AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, SAME_OBJECT_MM, STOP_POLL};
+use super::tuning::{
+    AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM, SAME_OBJECT_MM, STOP_POLL,
+};
 use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
 use crate::camera::FrameSource;
@@ -633,11 +635,70 @@ impl<T: Transport> Cell<'_, T> {
             t_s: started.saturating_duration_since(run.start).as_secs_f64(),
             duration_s,
         });
-        // The board has changed: whatever was skipped for a neighbour is planned again from the next photo.
+        // The board has changed: whatever was skipped for a neighbour is planned again, first right away.
+        let freed: Vec<usize> = blocked.iter().map(|&(id, _)| id).filter(|&id| id != object).collect();
         for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::Skipped && o.blocked_by.is_some()) {
             (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
         }
+        self.pick_freed(run, report, seen, &regions, object, to, &freed)?;
         Ok(true)
+    }
+
+    /// Right after a push, before the next photo: the pushed ball `pushed` is picked where the push was planned to
+    /// leave it (`to_mm`; the next photo finds pushed balls within about 1.5 mm of there) if the fingers keep
+    /// `PUSH_LANDING_MM` more room than usual from everything else; then each of `freed` (skipped for a neighbour,
+    /// on the board again) is tried once, with the pushed ball, if still there, kept off as if `PUSH_LANDING_MM`
+    /// larger all round. What is not picked is planned again from the next photo, which also judges every drop.
+    #[allow(clippy::too_many_arguments, reason = "the pass's view of the board and the push's outcome")]
+    fn pick_freed(
+        &mut self,
+        run: &Run<'_>,
+        report: &mut RunReport,
+        seen: &[usize],
+        regions: &[RegionRecord],
+        pushed: usize,
+        to_mm: Point3<f64>,
+        freed: &[usize],
+    ) -> Result<()> {
+        let seen_at = report.objects[pushed].robot_mm;
+        report.objects[pushed].robot_mm = to_mm.coords.into();
+        let room: Vec<Obstacle> = neighbours(&run.planner, report, seen, regions, pushed)
+            .into_iter()
+            .chain(self.neighbours_now(run, &to_mm)?)
+            .map(|o| o.grown(PUSH_LANDING_MM))
+            .collect();
+        self.attempt(run, report, pushed, &room)?;
+        if let Some(pass) = report.passes.last_mut() {
+            pass.attempted.push(pushed);
+        }
+        let o = &mut report.objects[pushed];
+        if o.outcome == Outcome::Skipped {
+            (o.robot_mm, o.outcome, o.reason, o.blocked_by) = (seen_at, Outcome::OnBoard, None, None);
+        }
+        let landing = run.planner.obstacle(Kind::Ball, to_mm).grown(PUSH_LANDING_MM);
+        for &id in freed {
+            if !pickable(&report.objects[id], seen) {
+                continue;
+            }
+            let mut others = neighbours(&run.planner, report, seen, regions, id);
+            if report.objects[pushed].outcome.on_board() {
+                others.retain(|o| (o.center_mm - Point3::from(seen_at)).xy().norm() > 1e-6);
+                others.push(landing);
+            }
+            others.extend(self.neighbours_now(run, &Point3::from(report.objects[id].robot_mm))?);
+            self.attempt(run, report, id, &others)?;
+            if let Some(pass) = report.passes.last_mut() {
+                pass.attempted.push(id);
+            }
+        }
+        // Those still blocked wait for the next photo, as after any push.
+        for &id in freed {
+            let o = &mut report.objects[id];
+            if o.outcome == Outcome::Skipped && o.blocked_by.is_some() {
+                (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
+            }
+        }
+        Ok(())
     }
 
     /// One attempt at an object: planned in full, then moved; its outcome recorded.

@@ -99,6 +99,10 @@ pub const PUSH_ROOM_MM: f64 = 1.0;
 pub const EDGE_ROOM_MM: f64 = 10.0;
 /// The fingers go down this far (mm) from the ball before they push it: more than `FINGER_ROOM_MM`.
 pub const PUSH_GAP_MM: f64 = 4.0;
+/// A pushed ball may end this far (mm) from where its push was planned to leave it: twice the most measured in the
+/// simulated cell (1.5 mm). A push ends where the ball can be picked with that much more room than usual, and right
+/// after it the ball is picked there, or kept off as if that much larger all round.
+pub const PUSH_LANDING_MM: f64 = 3.0;
 /// A ball is pushed at most this many times: a push that did not free it (it ended elsewhere than planned, or others
 /// moved) is tried once more, and then the cell goes on without (so a run always ends).
 pub const MAX_PUSHES: usize = 2;
