@@ -646,7 +646,7 @@ impl<T: Transport> Cell<'_, T> {
 
     /// Right after a push, before the next photo: the pushed ball `pushed` is picked where the push was planned to
     /// leave it (`to_mm`; the next photo finds pushed balls within about 1.5 mm of there) if the fingers keep
-    /// `PUSH_LANDING_MM` more room than usual from everything else; then each of `freed` (skipped for a neighbour,
+    /// `PUSH_LANDING_MM` more room than usual from everything else; then each ball of `freed` (skipped for a neighbour,
     /// on the board again) is tried once, with the pushed ball, if still there, kept off as if `PUSH_LANDING_MM`
     /// larger all round. What is not picked is planned again from the next photo, which also judges every drop.
     #[allow(clippy::too_many_arguments, reason = "the pass's view of the board and the push's outcome")]
@@ -677,7 +677,9 @@ impl<T: Transport> Cell<'_, T> {
         }
         let landing = run.planner.obstacle(Kind::Ball, to_mm).grown(PUSH_LANDING_MM);
         for &id in freed {
-            if !pickable(&report.objects[id], seen) {
+            // Balls only: an object's place is the centroid of what the photo showed of it, which the pushed ball
+            // may have hidden part of (its circle places a ball from the edge it showed).
+            if !pickable(&report.objects[id], seen) || report.objects[id].kind != Kind::Ball {
                 continue;
             }
             let mut others = neighbours(&run.planner, report, seen, regions, id);
