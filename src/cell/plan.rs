@@ -6,8 +6,8 @@
 
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
-    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_MM, PUSH_MM_S,
-    PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MM,
+    PUSH_MM_S, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
@@ -29,6 +29,18 @@ pub struct Obstacle {
 }
 
 impl Obstacle {
+    /// The same, `margin_mm` larger all round: room kept for where it may be.
+    pub fn grown(&self, margin_mm: f64) -> Obstacle {
+        let shape = match self.shape {
+            Shape::Ball { radius_mm } => Shape::Ball { radius_mm: radius_mm + margin_mm },
+            Shape::Cylinder { diameter_mm, height_mm } => {
+                Shape::Cylinder { diameter_mm: diameter_mm + 2.0 * margin_mm, height_mm: height_mm + 2.0 * margin_mm }
+            }
+            Shape::Cube { size_mm, yaw_rad } => Shape::Cube { size_mm: size_mm + 2.0 * margin_mm, yaw_rad },
+        };
+        Obstacle { shape, ..*self }
+    }
+
     /// How far it reaches horizontally from its centre (mm).
     pub fn radius_mm(&self) -> f64 {
         match self.shape {
@@ -295,15 +307,19 @@ impl Planner {
         let radial = a.xy().coords.try_normalize(1e-9).unwrap_or(Vector2::x());
         let across = Planner::closing_direction(&a);
         // Each way: the direction, how far ahead of the grasp point the leading face is, and the grasp point's offset
-        // across the way (along the reach, one finger's narrow face is centred on the ball; across it, a finger's broad
-        // face).
+        // across the way (along the reach, one finger's narrow face is centred on the ball, the other finger on either
+        // side of it, so that it can pass beside a neighbour such as a cube; across it, a finger's broad face).
         let side = across * (closed_mm + FINGER_THICKNESS_MM) / 2.0;
         let ways = [
             (radial, FINGER_WIDTH_MM / 2.0, side),
+            (radial, FINGER_WIDTH_MM / 2.0, -side),
             (-radial, FINGER_WIDTH_MM / 2.0, side),
+            (-radial, FINGER_WIDTH_MM / 2.0, -side),
             (across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
             (-across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
         ];
+        // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo.
+        let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();
         let mut last = format!("no free place within {PUSH_MM} mm on the board");
         let steps = (PUSH_MM / 5.0).floor() as usize;
         for distance_mm in (2..=steps).map(|k| 5.0 * k as f64) {
@@ -312,7 +328,7 @@ impl Planner {
                 let to_mm = Point3::new(to.x, to.y, a.z);
                 if !self.on_board(to, r + EDGE_ROOM_MM)
                     || !clear_path(&a.xy(), &to, r, others)
-                    || !self.room_to_pick(from, &to_mm, 2.0 * r, others)
+                    || !self.room_to_pick(from, &to_mm, 2.0 * r, &landing_room)
                 {
                     continue;
                 }
