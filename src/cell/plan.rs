@@ -57,10 +57,10 @@ impl Obstacle {
 pub struct PushPlan {
     pub from_mm: Point3<f64>,
     pub to_mm: Point3<f64>,
-    /// From the present configuration to above where the fingers go down.
-    pub approach: Vec<Setpoint>,
-    /// Straight down beside the ball.
-    pub descend: Vec<Setpoint>,
+    /// From the present configuration down beside the ball: the approach (rounded into the descent, as a pick's, where
+    /// that fits), then from setpoint `descend_at` on the grasp point's straight line down.
+    pub to_push: Vec<Setpoint>,
+    pub descend_at: usize,
     /// Straight along the push, at `PUSH_MM_S` at most.
     pub push: Vec<Setpoint>,
     /// Straight back up.
@@ -70,7 +70,13 @@ pub struct PushPlan {
 impl PushPlan {
     /// Its segments in order, named.
     pub fn segments(&self) -> [(&'static str, &[Setpoint]); 4] {
-        [("approach", &self.approach), ("descend", &self.descend), ("push", &self.push), ("lift", &self.lift)]
+        let (approach, descend) = self.to_push.split_at(self.descend_at);
+        [("approach", approach), ("descend", descend), ("push", &self.push), ("lift", &self.lift)]
+    }
+
+    /// How long the approach takes (s): the part of the move before the straight line down.
+    pub fn approach_s(&self) -> f64 {
+        self.descend_at.checked_sub(1).and_then(|i| self.to_push.get(i)).map_or(0.0, |s| s.t_s)
     }
 }
 
@@ -335,8 +341,8 @@ impl Planner {
                 let start = a.xy() - way * (r + lead_mm + PUSH_GAP_MM) + offset;
                 let end = start + way * (distance_mm + PUSH_GAP_MM);
                 match self.push_at(from, start, end, a.z, object, others) {
-                    Ok([approach, descend, push, lift]) => {
-                        return Ok(PushPlan { from_mm: a, to_mm, approach, descend, push, lift })
+                    Ok((to_push, descend_at, push, lift)) => {
+                        return Ok(PushPlan { from_mm: a, to_mm, to_push, descend_at, push, lift })
                     }
                     Err(why) => last = why,
                 }
@@ -365,8 +371,9 @@ impl Planner {
     }
 
     /// The segments of a push with the grasp point from `start` to `end` at height `z_mm` (the steepest pitch that
-    /// works): approach, descent (the fingers kept off `object` and the `others`), the push (kept off the others),
-    /// lift.
+    /// works): the move down beside the ball (the approach rounded into the descent where that fits, as a pick's; the
+    /// fingers kept off `object` and the `others`) with the setpoint its descent starts at, the push (kept off the
+    /// others), lift.
     fn push_at(
         &self,
         from: Joints,
@@ -375,22 +382,33 @@ impl Planner {
         z_mm: f64,
         object: &Obstacle,
         others: &[Obstacle],
-    ) -> Result<[Vec<Setpoint>; 4], String> {
+    ) -> Result<(Vec<Setpoint>, usize, Vec<Setpoint>, Vec<Setpoint>), String> {
         let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
         let mut everything = others.to_vec();
         everything.push(*object);
         let mut last = String::from("no pitch tried");
-        let plan_at = |pitch: f64| -> Result<[Vec<Setpoint>; 4], String> {
+        let plan_at = |pitch: f64| -> Result<(Vec<Setpoint>, usize, Vec<Setpoint>, Vec<Setpoint>), String> {
             let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
             let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
-            let descend = self.line(above, pose(start, self.approach_mm), pose(start, 0.0))?;
-            let down = descend.last().map_or(above, |s| s.joints);
-            if let Some(o) = self.fingers_meet(&descend, closed_mm, &everything) {
-                return Err(format!(
-                    "a finger would meet the object at ({:.1}, {:.1}) mm going down",
-                    o.center_mm.x, o.center_mm.y
-                ));
+            let corner = Corner { q: above, pose: pose(start, self.approach_mm), end: pose(start, 0.0) };
+            let mut to_push = Err(String::from("not planned"));
+            for round in [true, false] {
+                to_push = self.move_in(from, &corner, round).and_then(|setpoints| {
+                    match self.fingers_meet(&setpoints, closed_mm, &everything) {
+                        Some(o) => Err(format!(
+                            "a finger would meet the object at ({:.1}, {:.1}) mm going down",
+                            o.center_mm.x, o.center_mm.y
+                        )),
+                        None => Ok(setpoints),
+                    }
+                });
+                if to_push.is_ok() {
+                    break;
+                }
             }
+            let to_push = to_push?;
+            let down = to_push.last().map_or(above, |s| s.joints);
+            let descend_at = to_push.len() - self.low_count(to_push.iter().rev(), z_mm);
             let length_mm = (end - start).norm();
             let slow_s = Profile::Quintic.peak_velocity() * length_mm / PUSH_MM_S;
             let line = Trajectory::line(
@@ -413,8 +431,7 @@ impl Planner {
             }
             let pushed = push.last().map_or(down, |s| s.joints);
             let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
-            let approach = self.joint_move(from, above)?;
-            Ok([approach, descend, push, lift])
+            Ok((to_push, descend_at, push, lift))
         };
         for pitch in self.pitches() {
             match plan_at(pitch) {
@@ -535,13 +552,19 @@ impl Planner {
             Ok(setpoints) => setpoints,
             Err(_) => self.move_out(over_bin, &corner, false).map_err(Skip::BinUnreachable)?,
         };
-        let top_mm = grasp_pose.position_mm.z + STRAIGHT_MM.min(self.approach_mm);
-        let low = |s: &Setpoint| self.grasp_point(&s.joints).z <= top_mm + 1e-6;
-        let descend_at = to_grasp.len() - to_grasp.iter().rev().take_while(|s| low(s)).count();
-        let carry_at = to_bin.iter().take_while(|s| low(s)).count();
+        let descend_at = to_grasp.len() - self.low_count(to_grasp.iter().rev(), p.z);
+        let carry_at = self.low_count(to_bin.iter(), p.z);
         let open_deg = self.gripper.angle_deg(target.opening_mm);
         let release_at = self.release_at(&to_bin, &d);
         Ok(PickPlan { pitch_deg, open_deg, above, grasp, over_bin, to_grasp, descend_at, to_bin, carry_at, release_at })
+    }
+
+    /// How many `setpoints` in a row, from the first, have the grasp point no higher than the top of the straight
+    /// line down to the height `bottom_mm` (`STRAIGHT_MM` above it, or `cell.approach_mm` if less): counted from a
+    /// move's end, where its descent starts; from its start, where its lift ends.
+    fn low_count<'s>(&self, setpoints: impl Iterator<Item = &'s Setpoint>, bottom_mm: f64) -> usize {
+        let top_mm = bottom_mm + STRAIGHT_MM.min(self.approach_mm);
+        setpoints.take_while(|s| self.grasp_point(&s.joints).z <= top_mm + 1e-6).count()
     }
 
     /// The straight line back up from a pick's grasp to above it (when the gripper closed on nothing).

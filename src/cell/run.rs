@@ -605,13 +605,9 @@ impl<T: Transport> Cell<'_, T> {
         let segments = plan.segments();
         run.tell(Event::Planned { what: "push", object: Some(object), segments: &segments });
         let started = Instant::now();
-        let closed = self.config.gripper.closed_deg.to_radians();
-        let within = Duration::from_secs_f64(self.config.cell.gripper_s);
-        // The fingers close on the way, and are closed before they go down.
-        self.arm.gripper_to(closed)?;
-        self.arm.stream(&plan.approach, self.stop)?;
-        self.arm.grip_to(closed, within, self.stop)?;
-        for part in [&plan.descend, &plan.push, &plan.lift] {
+        // The fingers close during the approach, and are closed before they go down.
+        self.fingers_during(self.config.gripper.closed_deg, plan.approach_s())?;
+        for part in [&plan.to_push, &plan.push, &plan.lift] {
             self.arm.stream(part, self.stop)?;
         }
         let duration_s = started.elapsed().as_secs_f64();
@@ -803,15 +799,9 @@ impl<T: Transport> Cell<'_, T> {
         plan: &PickPlan,
         timing: &mut PickTiming,
     ) -> Result<()> {
-        // The fingers go to the object's opening during the approach, and are there before the descent: they get
-        // anywhere within `cell.gripper_s`, so the arm waits first for what the approach is shorter than that.
+        // The fingers go to the object's opening during the approach, and are there before the descent.
         let t = Instant::now();
-        let approach_s = plan.durations_s()[0];
-        let within = Duration::from_secs_f64((self.config.cell.gripper_s - approach_s).max(0.0));
-        match within.is_zero() {
-            true => self.arm.gripper_to(plan.open_deg.to_radians())?,
-            false => _ = self.arm.grip_to(plan.open_deg.to_radians(), within, self.stop)?,
-        }
+        self.fingers_during(plan.open_deg, plan.durations_s()[0])?;
         timing.gripper_s += t.elapsed().as_secs_f64();
         timing.motion_s += self.arm.stream(&plan.to_grasp, self.stop)?.duration_s;
         let t = Instant::now();
@@ -844,6 +834,17 @@ impl<T: Transport> Cell<'_, T> {
             self.gripper(true)?;
         }
         timing.gripper_s += t.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    /// Tells the gripper to go to `deg` during an approach of `approach_s`, so that it is there before the descent:
+    /// it gets anywhere within `cell.gripper_s`, so this first waits for what the approach is shorter than that.
+    fn fingers_during(&mut self, deg: f64, approach_s: f64) -> Result<()> {
+        let within = Duration::from_secs_f64((self.config.cell.gripper_s - approach_s).max(0.0));
+        match within.is_zero() {
+            true => self.arm.gripper_to(deg.to_radians())?,
+            false => _ = self.arm.grip_to(deg.to_radians(), within, self.stop)?,
+        }
         Ok(())
     }
 
