@@ -340,10 +340,8 @@ impl Planner {
                 }
                 let start = a.xy() - way * (r + lead_mm + PUSH_GAP_MM) + offset;
                 let end = start + way * (distance_mm + PUSH_GAP_MM);
-                match self.push_at(from, start, end, a.z, object, others) {
-                    Ok((to_push, descend_at, push, lift)) => {
-                        return Ok(PushPlan { from_mm: a, to_mm, to_push, descend_at, push, lift })
-                    }
+                match self.push_at(from, start, end, to_mm, object, others) {
+                    Ok(plan) => return Ok(plan),
                     Err(why) => last = why,
                 }
             }
@@ -370,24 +368,24 @@ impl Planner {
         b.x >= lo.x + margin_mm && b.x <= hi.x - margin_mm && b.y >= lo.y + margin_mm && b.y <= hi.y - margin_mm
     }
 
-    /// The segments of a push with the grasp point from `start` to `end` at height `z_mm` (the steepest pitch that
-    /// works): the move down beside the ball (the approach rounded into the descent where that fits, as a pick's; the
-    /// fingers kept off `object` and the `others`) with the setpoint its descent starts at, the push (kept off the
-    /// others), lift.
+    /// The push of `object` to `to_mm` with the grasp point from `start` to `end` at the ball's height (the steepest
+    /// pitch that works): the move down beside the ball (the approach rounded into the descent where that fits, as a
+    /// pick's; the fingers kept off `object` and the `others`), the push (kept off the others), the lift.
     fn push_at(
         &self,
         from: Joints,
         start: Point2<f64>,
         end: Point2<f64>,
-        z_mm: f64,
+        to_mm: Point3<f64>,
         object: &Obstacle,
         others: &[Obstacle],
-    ) -> Result<(Vec<Setpoint>, usize, Vec<Setpoint>, Vec<Setpoint>), String> {
+    ) -> Result<PushPlan, String> {
+        let z_mm = object.center_mm.z;
         let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
         let mut everything = others.to_vec();
         everything.push(*object);
         let mut last = String::from("no pitch tried");
-        let plan_at = |pitch: f64| -> Result<(Vec<Setpoint>, usize, Vec<Setpoint>, Vec<Setpoint>), String> {
+        let plan_at = |pitch: f64| -> Result<PushPlan, String> {
             let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
             let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
             let corner = Corner { q: above, pose: pose(start, self.approach_mm), end: pose(start, 0.0) };
@@ -431,11 +429,11 @@ impl Planner {
             }
             let pushed = push.last().map_or(down, |s| s.joints);
             let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
-            Ok((to_push, descend_at, push, lift))
+            Ok(PushPlan { from_mm: object.center_mm, to_mm, to_push, descend_at, push, lift })
         };
         for pitch in self.pitches() {
             match plan_at(pitch) {
-                Ok(segments) => return Ok(segments),
+                Ok(plan) => return Ok(plan),
                 Err(why) => last = format!("{why} (at pitch {pitch:.0} deg)"),
             }
         }
