@@ -311,8 +311,8 @@ fn solve_line(
     Ok(samples)
 }
 
-/// Linear interpolation between two poses.
-fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
+/// Linear interpolation between two poses (`s` = 0 at `a`, 1 at `b`).
+pub fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
     Pose {
         position_mm: a.position_mm + (b.position_mm - a.position_mm) * s,
         pitch_rad: a.pitch_rad + (b.pitch_rad - a.pitch_rad) * s,

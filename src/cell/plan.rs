@@ -14,7 +14,7 @@ use crate::config::{Config, GripperConfig};
 use crate::kinematics::{Joints, Kinematics, Pose};
 use crate::sim::fingers::{hand_fingers, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
 use crate::sim::render::Shape;
-use crate::trajectory::{line_path, time_optimal, MotionLimits, Profile, Setpoint, Trajectory};
+use crate::trajectory::{lerp_pose, line_path, time_optimal, MotionLimits, Profile, Setpoint, Trajectory};
 use crate::vision::board::{Pattern, PRINTED_BORDER_SQUARES};
 use crate::vision::detect::Kind;
 use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector4};
@@ -389,22 +389,15 @@ impl Planner {
             let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
             let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
             let corner = Corner { q: above, pose: pose(start, self.approach_mm), end: pose(start, 0.0) };
-            let mut to_push = Err(String::from("not planned"));
-            for round in [true, false] {
-                to_push = self.move_in(from, &corner, round).and_then(|setpoints| {
-                    match self.fingers_meet(&setpoints, closed_mm, &everything) {
-                        Some(o) => Err(format!(
-                            "a finger would meet the object at ({:.1}, {:.1}) mm going down",
-                            o.center_mm.x, o.center_mm.y
-                        )),
-                        None => Ok(setpoints),
-                    }
-                });
-                if to_push.is_ok() {
-                    break;
+            let to_push = self.clear_move_in(from, &corner, closed_mm, &everything).map_err(|b| match b {
+                Blocked::Unreachable(why) => why,
+                Blocked::Finger(o) => {
+                    format!(
+                        "a finger would meet the object at ({:.1}, {:.1}) mm going down",
+                        o.center_mm.x, o.center_mm.y
+                    )
                 }
-            }
-            let to_push = to_push?;
+            })?;
             let down = to_push.last().map_or(above, |s| s.joints);
             let descend_at = to_push.len() - self.low_count(to_push.iter().rev(), z_mm);
             let length_mm = (end - start).norm();
@@ -530,20 +523,10 @@ impl Planner {
         let over_bin =
             self.kin.ik(&Pose::new(d.x, d.y, d.z, 90.0), &above).map_err(|e| Skip::BinUnreachable(e.to_string()))?;
         let corner = Corner { q: above, pose: above_pose, end: grasp_pose };
-        // Rounded where that fits and keeps the fingers off the neighbours; else stopping above the object.
-        let mut to_grasp = Err(Skip::Unreachable("not planned".into()));
-        for round in [true, false] {
-            to_grasp = self.move_in(from, &corner, round).map_err(unreachable).and_then(|setpoints| {
-                match self.fingers_meet(&setpoints, target.opening_mm, neighbours) {
-                    Some(o) => Err(Skip::TooClose { neighbour_mm: o.center_mm }),
-                    None => Ok(setpoints),
-                }
-            });
-            if to_grasp.is_ok() {
-                break;
-            }
-        }
-        let to_grasp = to_grasp?;
+        let to_grasp = self.clear_move_in(from, &corner, target.opening_mm, neighbours).map_err(|b| match b {
+            Blocked::Unreachable(why) => Skip::Unreachable(why),
+            Blocked::Finger(o) => Skip::TooClose { neighbour_mm: o.center_mm },
+        })?;
         let grasp = to_grasp.last().map_or(above, |s| s.joints);
         // The way back up and over the bin is the way from the bin down to the grasp, backwards.
         let to_bin = match self.move_out(over_bin, &corner, true) {
@@ -571,6 +554,30 @@ impl Planner {
         self.line(plan.grasp, grasp, above)
     }
 
+    /// The move from `from` into `corner`'s line with no finger, `opening_mm` apart, meeting any of `obstacles`:
+    /// rounded where that fits and keeps them off, else stopping at the corner; or why not (the unrounded move's).
+    fn clear_move_in<'o>(
+        &self,
+        from: Joints,
+        corner: &Corner,
+        opening_mm: f64,
+        obstacles: &'o [Obstacle],
+    ) -> Result<Vec<Setpoint>, Blocked<'o>> {
+        let mut result = Err(Blocked::Unreachable("not planned".into()));
+        for round in [true, false] {
+            result = self.move_in(from, corner, round).map_err(Blocked::Unreachable).and_then(|setpoints| {
+                match self.fingers_meet(&setpoints, opening_mm, obstacles) {
+                    Some(o) => Err(Blocked::Finger(o)),
+                    None => Ok(setpoints),
+                }
+            });
+            if result.is_ok() {
+                break;
+            }
+        }
+        result
+    }
+
     /// A checked move from `from` (at rest) to the end of `corner`'s line (at rest), rounded (`round`) or not.
     fn move_in(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
         self.timed_pieces(from, &self.pieces(from, corner, round)?)
@@ -590,10 +597,7 @@ impl Planner {
     fn pieces(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Vec<Joints>>, String> {
         let (a, b) = (corner.pose, corner.end);
         let f = (STRAIGHT_MM / (a.position_mm - b.position_mm).norm()).min(1.0);
-        let top_pose = Pose {
-            position_mm: b.position_mm + (a.position_mm - b.position_mm) * f,
-            pitch_rad: b.pitch_rad + (a.pitch_rad - b.pitch_rad) * f,
-        };
+        let top_pose = lerp_pose(&b, &a, f);
         let line =
             |start, from: &Pose, to: &Pose, n| line_path(&self.kin, start, from, to, n).map_err(|e| e.to_string());
         let mut down = line(corner.q, &a, &top_pose, JOINT_SAMPLES)?;
@@ -676,6 +680,12 @@ impl Planner {
     pub fn grasp_point(&self, q: &Joints) -> Point3<f64> {
         Point3::from(self.kin.fk(q).position_mm)
     }
+}
+
+/// Why a move into a corner's line cannot be made: out of reach or limits, or a finger would meet this obstacle.
+enum Blocked<'o> {
+    Unreachable(String),
+    Finger(&'o Obstacle),
 }
 
 /// A corner of a pick's path: the configuration `q` at `pose`, above the grasp, from which the grasp point goes
