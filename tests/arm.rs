@@ -8,6 +8,7 @@ use common::{config, connect, memory_bus, ready, settle};
 use sorter::arm::{check_setpoints, Arm, ArmError, ArmSpec};
 use sorter::dynamixel::control_table as ct;
 use sorter::dynamixel::Error as BusError;
+use sorter::dynamixel::{Client, ClientConfig};
 use sorter::kinematics::{Joints, Pose};
 use sorter::sim::servos::memory::MemoryBus;
 use sorter::sim::servos::{SimBus, SimHandle};
@@ -281,6 +282,32 @@ fn pty_realtime_a_lost_reply_stops_the_move_naming_the_servo() {
     // Stopped well before the move's end: the servos were not sent the whole plan.
     let sent = sim.lock().goal_log(11).unwrap().len();
     assert!(sent < plan.len(), "{sent} of {} goals sent", plan.len());
+}
+
+/// The simulator's stall is not the controller's silence. With the simulator's server kept off the bus for 300 ms
+/// (the bus locked, as by a thread that gets no core) while a goal goes out every 20 ms, no Bus Watchdog fires; with
+/// nothing sent for as long, it does.
+#[test]
+fn pty_realtime_a_stalled_simulator_fires_no_watchdog_over_goals_sent_in_time() {
+    let sim = SimBus::default().spawn().unwrap();
+    let mut client = Client::new(sim.open(1_000_000).unwrap(), ClientConfig::default());
+    client.write_register(11, &ct::TORQUE_ENABLE, 1).unwrap();
+    client.write_register(11, &ct::BUS_WATCHDOG, 5).unwrap(); // 100 ms
+    let goal = client.read_register(11, &ct::PRESENT_POSITION).unwrap() as i32;
+    let send_goals = |client: &mut Client<serialport::TTYPort>, n: usize| {
+        for _ in 0..n {
+            client.sync_write_i32(ct::GOAL_POSITION.address, &[(11, goal)]).unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    {
+        let _stalled = sim.lock();
+        send_goals(&mut client, 15);
+    }
+    send_goals(&mut client, 3);
+    assert_eq!(client.read_register(11, &ct::BUS_WATCHDOG).unwrap(), 5);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(client.read_register(11, &ct::BUS_WATCHDOG).unwrap(), i64::from(ct::BUS_WATCHDOG_ERROR));
 }
 
 /// Moves planned one after another as the cell plans a pick (each from where the last plan ended, not from a fresh

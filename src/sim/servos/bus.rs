@@ -65,6 +65,9 @@ pub struct SimBus {
     line_baud: Option<u32>,
     /// Whether servos hear only a line at their own Baud Rate ([`SimBus::with_baud_model`]).
     models_baud: bool,
+    /// Bus time up to which the line is known to have been read to its end ([`SimBus::line_read_until`]; None:
+    /// nothing serves the line from a thread, so now).
+    line_read: Option<f64>,
 }
 
 impl Default for SimBus {
@@ -86,6 +89,7 @@ impl SimBus {
             faults: Injector::default(),
             line_baud: None,
             models_baud: false,
+            line_read: None,
         }
     }
 
@@ -188,11 +192,23 @@ impl SimBus {
         }
     }
 
-    /// Runs every servo up to now.
+    /// Runs every servo up to now. A Bus Watchdog fires only where its window ran out before the line was last
+    /// read to its end: an instruction read later may have been waiting on the line while the server thread could
+    /// not run, and a real servo would have heard it when it came.
     pub fn advance(&mut self) {
         let now = self.now();
+        let heard_until = self.line_read.map_or(now, |t| t.min(now));
         for s in &mut self.servos {
-            s.advance(now);
+            s.advance(now, heard_until);
+        }
+    }
+
+    /// Tells the bus that its server read everything on the line `ago` before now (on a manual clock, nothing: its
+    /// time is not the server's). A stalled server (no core for it, the bus locked by the world) thus never fires a
+    /// servo's Bus Watchdog over instructions the controller sent in time; the simulator's timing is its own affair.
+    pub fn line_read_until(&mut self, ago: Duration) {
+        if matches!(self.clock, Clock::Real(_)) {
+            self.line_read = Some((self.now() - ago.as_secs_f64()).max(0.0));
         }
     }
 

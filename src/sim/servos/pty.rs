@@ -5,7 +5,7 @@ use std::io::{self, Read, Write};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serialport::{SerialPort, TTYPort};
 
@@ -67,6 +67,8 @@ fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
                 0
             }
         };
+        // Less than a buffer: the line was read to its end now, whenever this thread next gets the bus.
+        let drained = (n < buf.len()).then(Instant::now);
         if n == 0 && decoder.pending() > 0 {
             // Quiet for a poll with a packet unfinished: a servo drops it.
             decoder.clear();
@@ -80,6 +82,9 @@ fn serve(mut master: TTYPort, bus: &Mutex<SimBus>, stop: &AtomicBool) {
             bus.set_line_baud(line_baud);
         }
         let replies = bus.receive(&mut decoder, &mut inbound);
+        if let Some(at) = drained {
+            bus.line_read_until(at.elapsed());
+        }
         drop(bus);
         // Replies due at once go out in one write, as they would follow each other on a real bus.
         let mut outbound = Vec::new();

@@ -160,12 +160,13 @@ impl Xm430 {
         self.table[usize::from(ct::BUS_WATCHDOG.address)] == ct::BUS_WATCHDOG_ERROR
     }
 
-    /// Runs the model up to `now`, tripping the Bus Watchdog on the way if it expires.
-    pub fn advance(&mut self, now: f64) {
+    /// Runs the model up to `now`, tripping the Bus Watchdog on the way if it expired before `heard_until` (the time
+    /// up to which every instruction on the line has been acted on; at most `now`).
+    pub fn advance(&mut self, now: f64, heard_until: f64) {
         let window = self.get(&ct::BUS_WATCHDOG);
         if self.torque() && (1..=127).contains(&window) {
             let expiry = self.last_instruction + window as f64 * WATCHDOG_UNIT_S;
-            if expiry < now {
+            if expiry < heard_until.min(now) {
                 self.integrate(expiry);
                 self.put(&ct::GOAL_POSITION, self.pos.round() as i64);
                 self.vel = 0.0;
