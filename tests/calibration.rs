@@ -205,21 +205,18 @@ fn fails_with(args: &[&str], message: &str) {
 
 #[test]
 fn bad_input_is_refused_with_what_and_why() {
-    let (dir, _) = render("errors", Lens::Pinhole, 0, 6);
+    let (dir, _) = render("errors", Lens::Pinhole, 0, 3);
     let d = dir.to_str().unwrap();
     let empty = temp_dir("empty");
     fails_with(&["calibrate", "--images", empty.to_str().unwrap()], "no images");
     fails_with(&["calibrate", "--images", "/nonexistent/photos"], "cannot list the folder");
-    // Six good photos of a 10 x 4 board, asked for 9 x 6.
+    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern: nine: expected COLSxROWS");
+    // Three good photos of a 10 x 4 board (a wrong size is searched for long in each), asked for 9 x 6.
     fails_with(
         &["calibrate", "--images", d, "--pattern", "9x6"],
-        "no 9x6 board found in any of the 6 photos; 10x4 found in 6 of 6 photos",
+        "no 9x6 board found in any of the 3 photos; 10x4 found in 3 of 3 photos",
     );
-    fails_with(&["calibrate", "--images", d, "--pattern", "nine"], "--pattern: nine: expected COLSxROWS");
     // Too few views.
-    for k in 3..6 {
-        std::fs::remove_file(dir.join(format!("calib_{k:03}.png"))).unwrap();
-    }
     fails_with(
         &["calibrate", "--images", d, "--out", &format!("{d}/camera.yml")],
         "only 3 usable view(s) (need at least 5)",

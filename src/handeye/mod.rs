@@ -235,6 +235,8 @@ const DISTANCE_RATIO: (f64, f64) = (0.75, 1.33);
 /// not goes by way of a point this much higher than where it starts.
 const MARKER_CLEARANCE_MM: f64 = 40.0;
 const VIA_RISE_MM: f64 = 80.0;
+/// Poses shown with the marker never seen before the calibration gives up (a wrong colour range, no ball held).
+const GIVE_UP_UNSEEN: usize = 4;
 /// The solver's limits besides the config's residuals: sightings needed, outliers, the marker's offset, and how
 /// uncertain the board may be left (one sigma, at a detection noise of at least `NOISE_PX`).
 const MIN_SIGHTINGS: usize = 10;
@@ -541,16 +543,17 @@ fn show<T: Transport>(
             }
         }
         records.push(record);
+        // Not once in the first poses: the colour's range or the ball is wrong, and the rest would not show it either.
+        if sightings.is_empty() && (records.len() == GIVE_UP_UNSEEN || records.len() == planned.len()) {
+            return Err(Refused(format!(
+                "the {color} marker was not seen in any of the first {} photos: check marker_color's HSV range and \
+                 that the ball is between the fingers",
+                records.len()
+            ))
+            .into());
+        }
     }
     operator.progress(planned.len(), planned.len());
-    if sightings.is_empty() {
-        return Err(Refused(format!(
-            "the {color} marker was not seen in any of the {} photos: check marker_color's HSV range and that the ball \
-             is between the fingers",
-            planned.len()
-        ))
-        .into());
-    }
     Ok((records, t0.elapsed().as_secs_f64(), sightings))
 }
 

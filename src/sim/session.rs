@@ -14,8 +14,8 @@ use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::report::RunReport;
 use crate::cell::run::{Cell, Options};
-use crate::config::Config;
 use crate::config::RigidConfig;
+use crate::config::{CameraConfig, Config};
 use crate::handeye::{self, HandEye, Setup};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
@@ -131,11 +131,18 @@ impl FrameSource for Photos<'_> {
     }
 }
 
-/// The cache folder of a config's simulated calibration: keyed by everything that shapes the rendered photos.
+/// The cache folder of a config's simulated calibration: keyed by everything that shapes the rendered photos (not
+/// where the config keeps its own calibration files, which the simulated cell does not use).
 fn cache_dir(config: &Config) -> PathBuf {
     let mut h = std::collections::hash_map::DefaultHasher::new();
     env!("CARGO_PKG_VERSION").hash(&mut h);
-    format!("{:?}{:?}", config.camera, config.board).hash(&mut h);
+    let camera = CameraConfig {
+        calibration: PathBuf::new(),
+        extrinsics: PathBuf::new(),
+        source: String::new(),
+        ..config.camera.clone()
+    };
+    format!("{camera:?}{:?}", config.board).hash(&mut h);
     std::env::temp_dir().join(format!("sorter-sim-calibration-{:016x}", h.finish()))
 }
 
