@@ -4,13 +4,10 @@
 
 use super::feed::Feed;
 use super::observe::Step;
-use super::plan::Obstacle;
 use super::report::{FollowRecord, Outcome, RunReport};
-use super::run::{nearest_within, Cell, Run};
+use super::run::{nearest_within, neighbours_now, Cell, Run};
 use super::track::{find_mover, Follower, Mover, Track};
-use super::tuning::{
-    AT_REST_RAD_S, HAND_LOW_MM, IDLE_FPS, KEEP_S, LOST_S, MATCH_MM, MOVER_KNOWN_MM, SAME_OBJECT_MM, STILL_MM,
-};
+use super::tuning::{AT_REST_RAD_S, HAND_LOW_MM, IDLE_FPS, KEEP_S, LOST_S, MATCH_MM, MOVER_KNOWN_MM, STILL_MM};
 use crate::arm::{ArmError, StreamReport};
 use crate::config::TrackingConfig;
 use crate::dynamixel::Transport;
@@ -43,7 +40,7 @@ impl<T: Transport> Cell<'_, T> {
             return Ok(false);
         }
         if still {
-            let others = self.neighbours_now(run, &last)?;
+            let others = neighbours_now(run, report, &last);
             self.attempt(run, report, id, &others)?;
         }
         Ok(true)
@@ -96,23 +93,6 @@ impl<T: Transport> Cell<'_, T> {
             record.photo_rate_hz
         ));
         Ok((record, last))
-    }
-
-    /// What is beside an object at `at` in the latest photo (a followed one come to rest, or one about to be picked),
-    /// for the fingers to keep off: every other detection there.
-    pub(super) fn neighbours_now(&self, run: &Run<'_>, at: &Point3<f64>) -> Result<Vec<Obstacle>> {
-        Ok(run
-            .feed
-            .latest()?
-            .map(|shot| {
-                shot.frame
-                    .detections
-                    .iter()
-                    .filter_map(|d| d.robot_mm.map(|p| run.planner.obstacle(d.kind, p)))
-                    .filter(|o| (o.center_mm - at).xy().norm() > SAME_OBJECT_MM)
-                    .collect()
-            })
-            .unwrap_or_default())
     }
 
     /// Moves the hand above a moving object and keeps it there, at the configured height, with velocity-level

@@ -55,6 +55,9 @@ pub struct PickTiming {
     pub held: bool,
     /// The gripper's current once closed (mA).
     pub gripper_ma: f64,
+    /// When the gripper began to close on the object, the arm at the grasp (from then on the object may move).
+    #[serde(skip)]
+    pub closing: Option<Instant>,
     /// When the gripper was told to open over the bin, if it got that far holding the object.
     #[serde(skip)]
     pub released: Option<Instant>,

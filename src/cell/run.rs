@@ -13,6 +13,7 @@ use super::report::{
     ControlTiming, DropRecord, ObjectRecord, Outcome, PassRecord, PickTiming, PushRecord, RegionRecord, RunReport,
     TimeBreakdown, Verdict,
 };
+use super::track::Sighting;
 use super::tuning::{
     AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM, SAME_OBJECT_MM, STOP_POLL,
 };
@@ -320,7 +321,7 @@ impl<T: Transport> Cell<'_, T> {
             // What the pass's photo showed, and what the latest photo shows now (a ball rolled in since, or one the
             // arm hid from the pass's photo).
             let mut others = neighbours(&run.planner, report, seen, &record.rejected, id);
-            others.extend(self.neighbours_now(run, &Point3::from(report.objects[id].robot_mm))?);
+            others.extend(neighbours_now(run, report, &Point3::from(report.objects[id].robot_mm)));
             moved |= self.attempt(run, report, id, &others)?;
             record.attempted.push(id);
             // Those its fingers' way was blocked by are tried again in this pass once it has left the board.
@@ -660,7 +661,7 @@ impl<T: Transport> Cell<'_, T> {
         report.objects[pushed].robot_mm = to_mm.coords.into();
         let room: Vec<Obstacle> = neighbours(&run.planner, report, seen, regions, pushed)
             .into_iter()
-            .chain(self.neighbours_now(run, &to_mm)?)
+            .chain(neighbours_now(run, report, &to_mm))
             .map(|o| o.grown(PUSH_LANDING_MM))
             .collect();
         self.attempt(run, report, pushed, &room)?;
@@ -683,7 +684,7 @@ impl<T: Transport> Cell<'_, T> {
                 others.retain(|o| (o.center_mm - Point3::from(seen_at)).xy().norm() > 1e-6);
                 others.push(landing);
             }
-            others.extend(self.neighbours_now(run, &Point3::from(report.objects[id].robot_mm))?);
+            others.extend(neighbours_now(run, report, &Point3::from(report.objects[id].robot_mm)));
             self.attempt(run, report, id, &others)?;
             if let Some(pass) = report.passes.last_mut() {
                 pass.attempted.push(id);
@@ -805,6 +806,7 @@ impl<T: Transport> Cell<'_, T> {
         timing.gripper_s += t.elapsed().as_secs_f64();
         timing.motion_s += self.arm.stream(&plan.to_grasp, self.stop)?.duration_s;
         let t = Instant::now();
+        timing.closing = Some(t);
         let (closed_at, settled) = self.gripper(false)?;
         timing.gripper_s += t.elapsed().as_secs_f64();
         timing.gripper_ma = self.arm.read_state()?.gripper_current_ma;
@@ -890,6 +892,64 @@ fn pickable(o: &ObjectRecord, seen: &[usize]) -> bool {
     o.outcome == Outcome::OnBoard && seen.contains(&o.id)
 }
 
+/// What is beside an object at `at` now, for the fingers to keep off (a ball rolled in since the pass's photo, or
+/// one the arm hid from it): every other detection of the newest photo that shows the board as it is. A photo
+/// taken while the cell was changing the board (an object held over it, a push under way) is passed over, since
+/// a held ball seen from above lands on the board where no ball is; in an older one, what the cell took away or
+/// pushed since is left out.
+pub(super) fn neighbours_now(run: &Run<'_>, report: &RunReport, at: &Point3<f64>) -> Vec<Obstacle> {
+    on_board_now(&run.feed.sightings(), &board_changes(report, run.feed))
+        .into_iter()
+        .map(|(kind, p)| run.planner.obstacle(kind, p))
+        .filter(|o| (o.center_mm - at).xy().norm() > SAME_OBJECT_MM)
+        .collect()
+}
+
+/// What the newest of `sightings` (oldest first) not taken during one of `changes` shows, less what a later change
+/// took away: the objects on the board now, as far as the photos tell.
+fn on_board_now(sightings: &[Sighting], changes: &[BoardChange]) -> Vec<(Kind, Point3<f64>)> {
+    let Some(sighting) = sightings.iter().rev().find(|s| !changes.iter().any(|c| c.during(s.t_s))) else {
+        return Vec::new();
+    };
+    let taken_since = |p: &Point3<f64>| {
+        changes.iter().any(|c| c.from_s > sighting.t_s && (p - c.place_mm).xy().norm() < SAME_OBJECT_MM)
+    };
+    sighting.objects.iter().filter(|(_, _, p)| !taken_since(p)).map(|(_, kind, p)| (*kind, *p)).collect()
+}
+
+/// A stretch of the run (s since its start) during which the cell changed the board at `place_mm`: an object held
+/// from the moment the gripper closed on it until it was let go over its bin (or the run's end), or a push.
+struct BoardChange {
+    from_s: f64,
+    until_s: f64,
+    place_mm: Point3<f64>,
+}
+
+impl BoardChange {
+    fn during(&self, t_s: f64) -> bool {
+        (self.from_s..self.until_s).contains(&t_s)
+    }
+}
+
+/// Every change the cell made to the board so far: each grasp that held, and each push.
+fn board_changes(report: &RunReport, feed: &Feed) -> Vec<BoardChange> {
+    let picks = report.objects.iter().flat_map(|o| {
+        o.attempts.iter().filter(|a| a.held).filter_map(move |a| {
+            Some(BoardChange {
+                from_s: feed.seconds(a.closing?),
+                until_s: a.released.map_or(f64::INFINITY, |t| feed.seconds(t)),
+                place_mm: Point3::from(o.robot_mm),
+            })
+        })
+    });
+    let pushes = report.pushes.iter().map(|p| BoardChange {
+        from_s: p.t_s,
+        until_s: p.t_s + p.duration_s,
+        place_mm: Point3::from(p.from_mm),
+    });
+    picks.chain(pushes).collect()
+}
+
 /// What is beside object `id`, for the fingers to keep off: everything else the pass's photo showed (objects, but
 /// what has been taken away since, and the `regions` not taken for objects).
 fn neighbours(
@@ -960,5 +1020,40 @@ fn ending(clear: bool) -> &'static str {
         "done"
     } else {
         "stopping with things left on the board"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ball(x: f64) -> (String, Kind, Point3<f64>) {
+        ("red".into(), Kind::Ball, Point3::new(x, 0.0, 10.0))
+    }
+
+    fn sighting(t_s: f64, xs: &[f64]) -> Sighting {
+        Sighting { t_s, objects: xs.iter().map(|&x| ball(x)).collect() }
+    }
+
+    fn xs(found: &[(Kind, Point3<f64>)]) -> Vec<f64> {
+        found.iter().map(|(_, p)| p.x).collect()
+    }
+
+    #[test]
+    fn a_photo_taken_while_an_object_was_held_is_passed_over_and_what_was_taken_since_is_left_out() {
+        // The ball at 100 was grasped at 1.0 s and let go over its bin at 2.0 s; photos at 0.8 s (before the grasp),
+        // at 1.5 s (held over the board: seen at 160, where no ball is) and, in one case, at 2.2 s.
+        let changes = [BoardChange { from_s: 1.0, until_s: 2.0, place_mm: Point3::new(100.0, 0.0, 10.0) }];
+        let before = sighting(0.8, &[100.0, 140.0]);
+        let held = sighting(1.5, &[140.0, 160.0]);
+        assert_eq!(xs(&on_board_now(&[before.clone(), held.clone()], &changes)), [140.0]);
+        let after = sighting(2.2, &[140.0, 180.0]);
+        assert_eq!(xs(&on_board_now(&[before, held.clone(), after], &changes)), [140.0, 180.0]);
+        // Only photos taken while it was held: nothing is known beyond the pass's photo.
+        assert!(on_board_now(&[held], &changes).is_empty());
+        // A push from 120 between 3.0 and 4.0 s: a photo during it is passed over; an earlier one leaves 120 out.
+        let push = BoardChange { from_s: 3.0, until_s: 4.0, place_mm: Point3::new(120.0, 0.0, 10.0) };
+        let found = on_board_now(&[sighting(2.5, &[120.0, 140.0]), sighting(3.5, &[125.0, 140.0])], &[push]);
+        assert_eq!(xs(&found), [140.0]);
     }
 }
