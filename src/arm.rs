@@ -637,20 +637,33 @@ impl<T: Transport> Arm<T> {
         open_at: usize,
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
-        self.stream_planned(setpoints, Some(open_at), stop)
+        self.stream_planned(setpoints, Some((open_at, self.spec.gripper_open_rad)), stop)
     }
 
-    /// Checks `setpoints` from where the arm is, then streams them, the gripper told to open with `open_at`.
+    /// [`Arm::stream`], the gripper sent towards `rad` ([`Arm::gripper_to`]) in the same control cycle as setpoint
+    /// `at` is sent, without waiting for it.
+    pub fn stream_gripping(
+        &mut self,
+        setpoints: &[Setpoint],
+        at: usize,
+        rad: f64,
+        stop: &AtomicBool,
+    ) -> Result<StreamReport, ArmError> {
+        self.stream_planned(setpoints, Some((at, rad)), stop)
+    }
+
+    /// Checks `setpoints` from where the arm is, then streams them, the gripper sent to an angle (rad) with the
+    /// setpoint of that index, if given.
     fn stream_planned(
         &mut self,
         setpoints: &[Setpoint],
-        open_at: Option<usize>,
+        grip_at: Option<(usize, f64)>,
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
         let rate = self.spec.control_rate_hz;
         let start_state = self.read_state()?;
         check_setpoints(&self.spec, &start_state.joints, setpoints, rate)?;
-        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), open_at, stop)
+        self.streaming(&mut |k, _, _| Ok(setpoints.get(k).map(|s| s.joints)), grip_at, stop)
     }
 
     /// When the gripper was last told to open, if it was.
@@ -685,15 +698,15 @@ impl<T: Transport> Arm<T> {
     }
 
     /// The streaming loop of `stream` and `follow`, with the Bus Watchdog on for its duration; the gripper told to
-    /// open with goal `open_at`, if given.
+    /// sent to an angle with the goal of an index, if given.
     fn streaming(
         &mut self,
         next: &mut GoalSource<'_>,
-        open_at: Option<usize>,
+        grip_at: Option<(usize, f64)>,
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
         let retries_before = self.client.stats().retries;
-        let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(next, open_at, stop));
+        let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(next, grip_at, stop));
         // Whatever happened (even a watchdog only partly set), leave it off so the idle arm keeps taking goals.
         let off = self.set_watchdog(Duration::ZERO);
         let mut report = result?;
@@ -705,7 +718,7 @@ impl<T: Transport> Arm<T> {
     fn stream_checked(
         &mut self,
         next: &mut GoalSource<'_>,
-        open_at: Option<usize>,
+        grip_at: Option<(usize, f64)>,
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
         let period = Duration::from_secs_f64(1.0 / self.spec.control_rate_hz);
@@ -732,8 +745,8 @@ impl<T: Transport> Arm<T> {
             }
             let Some(goal) = next(k, (period * k as u32).as_secs_f64(), &last_sent)? else { break };
             let state = self.send_goals(&goal)?;
-            if open_at == Some(k) {
-                self.gripper(true)?;
+            if let Some((_, rad)) = grip_at.filter(|(at, _)| *at == k) {
+                self.gripper_to(rad)?;
             }
             report.setpoints += 1;
             last_sent = goal;

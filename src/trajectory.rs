@@ -331,6 +331,26 @@ pub fn lerp_pose(a: &Pose, b: &Pose, s: f64) -> Pose {
 /// `limits` should carry a margin for the grid: the constraints hold exactly at its points only (between them, on
 /// a curved joint path, the acceleration sampled at the control rate was seen up to 6% over).
 pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec<Setpoint> {
+    time_optimal_along(path, limits, rate_hz, &Progress::UNLIMITED)
+}
+
+/// Limits on the progress along a path itself, beyond the joints' own: its speed (path lengths per second) and
+/// acceleration (path lengths per second squared). For a straight line L mm long, v mm/s is v / L.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Progress {
+    pub speed_per_s: f64,
+    pub acceleration_per_s2: f64,
+}
+
+impl Progress {
+    /// No limit but the joints'.
+    pub const UNLIMITED: Progress = Progress { speed_per_s: f64::INFINITY, acceleration_per_s2: f64::INFINITY };
+}
+
+/// [`time_optimal`], the progress along the path also within `along`: where that is what binds, a trapezoid (up at
+/// its acceleration, at its speed, down at its acceleration) instead of a polynomial whose mean speed is about half
+/// its peak.
+pub fn time_optimal_along(path: &[Joints], limits: &MotionLimits, rate_hz: f64, along: &Progress) -> Vec<Setpoint> {
     let n = path.len().saturating_sub(1);
     if n == 0 {
         return path.iter().map(|q| Setpoint { t_s: 0.0, joints: *q, velocity: Joints::default() }).collect();
@@ -354,7 +374,7 @@ pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec
         .collect();
     // The range of s'' the acceleration limits allow at grid point k with x = s'^2 (empty if lo > hi).
     let accel_range = |k: usize, x: f64| -> (f64, f64) {
-        (0..4).fold((f64::NEG_INFINITY, f64::INFINITY), |(lo, hi), j| {
+        (0..4).fold((-along.acceleration_per_s2, along.acceleration_per_s2), |(lo, hi), j| {
             let (a, b, c) = (limits.acceleration_rad_s2[j], d1[k][j], d2[k][j] * x);
             if b.abs() < 1e-12 {
                 return (lo, hi);
@@ -369,7 +389,7 @@ pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec
             let by_speed = (0..4)
                 .filter(|&j| d1[k][j].abs() > 1e-12)
                 .map(|j| (limits.velocity_rad_s[j] / d1[k][j]).powi(2))
-                .fold(f64::INFINITY, f64::min);
+                .fold(along.speed_per_s.powi(2), f64::min);
             let feasible = |x: f64| {
                 let (lo, hi) = accel_range(k, x);
                 lo <= hi

@@ -7,14 +7,14 @@
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
     EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MM,
-    PUSH_MM_S, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
+    PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
 use crate::kinematics::{Joints, Kinematics, Pose};
 use crate::sim::fingers::{hand_fingers, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
 use crate::sim::render::Shape;
-use crate::trajectory::{lerp_pose, line_path, time_optimal, MotionLimits, Profile, Setpoint, Trajectory};
+use crate::trajectory::{lerp_pose, line_path, time_optimal_along, MotionLimits, Progress, Setpoint};
 use crate::vision::board::{Pattern, PRINTED_BORDER_SQUARES};
 use crate::vision::detect::Kind;
 use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector4};
@@ -61,10 +61,15 @@ pub struct PushPlan {
     /// that fits), then from setpoint `descend_at` on the grasp point's straight line down.
     pub to_push: Vec<Setpoint>,
     pub descend_at: usize,
-    /// Straight along the push, at `PUSH_MM_S` at most.
+    /// Straight along the push, at `PUSH_MM_S` and `PUSH_MM_S2` at most.
     pub push: Vec<Setpoint>,
     /// Straight back up.
     pub lift: Vec<Setpoint>,
+    /// The gripper angle (deg) the pushed ball's pick opens the fingers to, and the setpoint of `lift` from which on
+    /// they can be that far open without meeting anything (the ball where it was pushed to, or anything else): the
+    /// gripper is told to open there, so that it is open for the pick before it starts. None if nowhere.
+    pub open_deg: f64,
+    pub open_at: Option<usize>,
 }
 
 impl PushPlan {
@@ -384,6 +389,10 @@ impl Planner {
         let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
         let mut everything = others.to_vec();
         everything.push(*object);
+        // After the push, the fingers open for its pick clear of the ball where it lands and of everything else.
+        let opening_mm = (2.0 * object.radius_mm() + self.grasp_clearance_mm).min(self.full_opening_mm());
+        let mut landed = others.to_vec();
+        landed.push(Obstacle { center_mm: to_mm, ..*object }.grown(PUSH_LANDING_MM));
         let mut last = String::from("no pitch tried");
         let plan_at = |pitch: f64| -> Result<PushPlan, String> {
             let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
@@ -401,19 +410,10 @@ impl Planner {
             let down = to_push.last().map_or(above, |s| s.joints);
             let descend_at = to_push.len() - self.low_count(to_push.iter().rev(), z_mm);
             let length_mm = (end - start).norm();
-            let slow_s = Profile::Quintic.peak_velocity() * length_mm / PUSH_MM_S;
-            let line = Trajectory::line(
-                &self.kin,
-                down,
-                pose(start, 0.0),
-                pose(end, 0.0),
-                Profile::Quintic,
-                &self.limits,
-                slow_s,
-            )
-            .map_err(|e| e.to_string())?;
-            let push = line.sample_at_rate(self.rate_hz);
-            check_setpoints(&self.spec, &down, &push, self.rate_hz).map_err(|e| e.to_string())?;
+            let along = Progress { speed_per_s: PUSH_MM_S / length_mm, acceleration_per_s2: PUSH_MM_S2 / length_mm };
+            let path = line_path(&self.kin, down, &pose(start, 0.0), &pose(end, 0.0), LINE_SAMPLES)
+                .map_err(|e| e.to_string())?;
+            let push = self.timed_along(down, &path, &along)?;
             if let Some(o) = self.fingers_meet(&push, closed_mm, others) {
                 return Err(format!(
                     "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
@@ -422,7 +422,9 @@ impl Planner {
             }
             let pushed = push.last().map_or(down, |s| s.joints);
             let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
-            Ok(PushPlan { from_mm: object.center_mm, to_mm, to_push, descend_at, push, lift })
+            let open_at = (0..lift.len()).find(|&k| self.fingers_meet(&lift[k..], opening_mm, &landed).is_none());
+            let open_deg = self.gripper.angle_deg(opening_mm);
+            Ok(PushPlan { from_mm: object.center_mm, to_mm, to_push, descend_at, push, lift, open_deg, open_at })
         };
         for pitch in self.pitches() {
             match plan_at(pitch) {
@@ -470,11 +472,16 @@ impl Planner {
     /// The setpoints of a joint path from `start` (q at evenly spaced points of it), time-optimal within the motion
     /// limits less `TIMING_MARGIN`, every one checked.
     fn timed(&self, start: Joints, path: &[Joints]) -> Result<Vec<Setpoint>, String> {
+        self.timed_along(start, path, &Progress::UNLIMITED)
+    }
+
+    /// [`Planner::timed`], the progress along the path also within `along`.
+    fn timed_along(&self, start: Joints, path: &[Joints], along: &Progress) -> Result<Vec<Setpoint>, String> {
         let limits = MotionLimits {
             velocity_rad_s: self.limits.velocity_rad_s.map(|v| v * (1.0 - TIMING_MARGIN)),
             acceleration_rad_s2: self.limits.acceleration_rad_s2.map(|a| a * (1.0 - TIMING_MARGIN)),
         };
-        let setpoints = time_optimal(path, &limits, self.rate_hz);
+        let setpoints = time_optimal_along(path, &limits, self.rate_hz, along);
         check_setpoints(&self.spec, &start, &setpoints, self.rate_hz).map_err(|e| e.to_string())?;
         Ok(setpoints)
     }

@@ -550,12 +550,32 @@ impl<T: Transport> Cell<'_, T> {
         (seen, moved)
     }
 
-    /// When the objects the last photo showed that are left to pick all block each other's fingers: a push that
-    /// moves one of them (the first of those blocked, or what blocks it, that can be pushed and has been pushed fewer
-    /// than `MAX_PUSHES` times) into free space, moved
-    /// with the gripper closed, then everything skipped for a neighbour is looked at again after the next photo.
-    /// Whether the arm pushed anything.
+    /// When the objects the last photo showed that are left to pick all block each other's fingers: pushes that
+    /// separate them, each followed by the picks it freed (see `push_apart`), one after the other while the board is
+    /// as that photo showed it but for what was picked; then everything still skipped for a neighbour is looked at
+    /// again after the next photo. Whether the arm pushed anything.
     fn separate(&mut self, run: &Run<'_>, report: &mut RunReport, seen: &[usize]) -> Result<bool> {
+        let mut pushed = false;
+        while let Some(as_seen) = self.push_apart(run, report, seen)? {
+            pushed = true;
+            if !as_seen {
+                break;
+            }
+        }
+        if pushed {
+            for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::Skipped && o.blocked_by.is_some()) {
+                (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
+            }
+        }
+        Ok(pushed)
+    }
+
+    /// A push that moves one of the objects `seen` that block each other (the first of those blocked, or what blocks
+    /// it, that can be pushed and has been pushed fewer than `MAX_PUSHES` times) into free space, moved with the
+    /// gripper closed; then the pushed ball and those it blocked are picked (`pick_freed`). None if there was nothing
+    /// to push or no push could be planned; else whether the board is still as the photo showed it but for what
+    /// was picked (the pushed ball picked, no grasp that closed on nothing).
+    fn push_apart(&mut self, run: &Run<'_>, report: &mut RunReport, seen: &[usize]) -> Result<Option<bool>> {
         let blocked: Vec<(usize, [f64; 3])> = seen
             .iter()
             .filter_map(|&id| {
@@ -564,7 +584,7 @@ impl<T: Transport> Cell<'_, T> {
             })
             .collect();
         if blocked.is_empty() || !self.config.cell.check_neighbours {
-            return Ok(false);
+            return Ok(None);
         }
         let regions = report.passes.last().map(|p| p.rejected.clone()).unwrap_or_default();
         let here = self.arm.read_state()?.joints;
@@ -600,16 +620,20 @@ impl<T: Transport> Cell<'_, T> {
                 blocked.len(),
                 why.join("; ")
             ));
-            return Ok(false);
+            return Ok(None);
         };
         let segments = plan.segments();
         run.tell(Event::Planned { what: "push", object: Some(object), segments: &segments });
         let started = Instant::now();
         // The fingers close during the approach, and are closed before they go down.
         self.fingers_during(self.config.gripper.closed_deg, plan.approach_s())?;
-        for part in [&plan.to_push, &plan.push, &plan.lift] {
-            self.arm.stream(part, self.stop)?;
-        }
+        self.arm.stream(&plan.to_push, self.stop)?;
+        self.arm.stream(&plan.push, self.stop)?;
+        // The fingers open for the pushed ball's pick on the way up, once they are clear of everything.
+        match plan.open_at {
+            Some(k) => self.arm.stream_gripping(&plan.lift, k, plan.open_deg.to_radians(), self.stop)?,
+            None => self.arm.stream(&plan.lift, self.stop)?,
+        };
         let duration_s = started.elapsed().as_secs_f64();
         report.time_s.pushing += duration_s;
         let (from, to) = (plan.from_mm, plan.to_mm);
@@ -631,13 +655,18 @@ impl<T: Transport> Cell<'_, T> {
             t_s: started.saturating_duration_since(run.start).as_secs_f64(),
             duration_s,
         });
-        // The board has changed: whatever was skipped for a neighbour is planned again, first right away.
-        let freed: Vec<usize> = blocked.iter().map(|&(id, _)| id).filter(|&id| id != object).collect();
-        for o in report.objects.iter_mut().filter(|o| o.outcome == Outcome::Skipped && o.blocked_by.is_some()) {
+        // What the pushed ball blocked is planned again right away; what something else blocks still is.
+        let pushed_from = from.xy();
+        let freed: Vec<usize> = blocked
+            .iter()
+            .filter(|&&(id, by)| id != object && (Point3::from(by).xy() - pushed_from).norm() < SAME_OBJECT_MM)
+            .map(|&(id, _)| id)
+            .collect();
+        for &id in &freed {
+            let o = &mut report.objects[id];
             (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
         }
-        self.pick_freed(run, report, seen, &regions, object, to, &freed)?;
-        Ok(true)
+        self.pick_freed(run, report, seen, &regions, object, to, &freed).map(Some)
     }
 
     /// Right after a push, before the next photo: the pushed ball `pushed` is picked where the push was planned to
@@ -645,6 +674,8 @@ impl<T: Transport> Cell<'_, T> {
     /// `PUSH_LANDING_MM` more room than usual from everything else; then each ball of `freed` (skipped for a neighbour,
     /// on the board again) is tried once, with the pushed ball, if still there, kept off as if `PUSH_LANDING_MM`
     /// larger all round. What is not picked is planned again from the next photo, which also judges every drop.
+    /// Whether the board is as the pass's photo showed it but for what was picked: the pushed ball picked, and no
+    /// grasp closed on nothing.
     #[allow(clippy::too_many_arguments, reason = "the pass's view of the board and the push's outcome")]
     fn pick_freed(
         &mut self,
@@ -655,7 +686,7 @@ impl<T: Transport> Cell<'_, T> {
         pushed: usize,
         to_mm: Point3<f64>,
         freed: &[usize],
-    ) -> Result<()> {
+    ) -> Result<bool> {
         let seen_at = report.objects[pushed].robot_mm;
         report.objects[pushed].robot_mm = to_mm.coords.into();
         let room: Vec<Obstacle> = neighbours(&run.planner, report, seen, regions, pushed)
@@ -668,6 +699,7 @@ impl<T: Transport> Cell<'_, T> {
             pass.attempted.push(pushed);
         }
         let o = &mut report.objects[pushed];
+        let mut as_seen = o.outcome.left_in_gripper();
         if o.outcome == Outcome::Skipped {
             (o.robot_mm, o.outcome, o.reason, o.blocked_by) = (seen_at, Outcome::OnBoard, None, None);
         }
@@ -684,19 +716,13 @@ impl<T: Transport> Cell<'_, T> {
                 others.push(landing);
             }
             others.extend(self.neighbours_now(run, &Point3::from(report.objects[id].robot_mm))?);
-            self.attempt(run, report, id, &others)?;
+            let moved = self.attempt(run, report, id, &others)?;
+            as_seen &= !moved || report.objects[id].outcome.left_in_gripper();
             if let Some(pass) = report.passes.last_mut() {
                 pass.attempted.push(id);
             }
         }
-        // Those still blocked wait for the next photo, as after any push.
-        for &id in freed {
-            let o = &mut report.objects[id];
-            if o.outcome == Outcome::Skipped && o.blocked_by.is_some() {
-                (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
-            }
-        }
-        Ok(())
+        Ok(as_seen)
     }
 
     /// One attempt at an object: planned in full, then moved; its outcome recorded.

@@ -108,6 +108,11 @@ pub const PUSH_LANDING_MM: f64 = 3.0;
 pub const MAX_PUSHES: usize = 2;
 /// A push moves the hand no faster than this (mm/s): a ball pushed gently rolls on little once the fingers stop.
 pub const PUSH_MM_S: f64 = 40.0;
+/// ... and speeds up and slows down along its line no harder than this (mm/s^2): at `PUSH_MM_S` after 4.3 mm, about
+/// `PUSH_GAP_MM`, so the fingers meet the ball at that speed; and it brakes no harder than the quintic profile pushes
+/// were first timed with (peaking at `PUSH_MM_S`) braked the shortest of them (14 mm in 0.656 s: 5.77 x 14 / 0.656^2
+/// = 188 mm/s^2), so a ball follows the fingers to rest as it did then.
+pub const PUSH_MM_S2: f64 = 185.0;
 
 /// Pitches tried for a grasp, from straight down (90 deg) to `cell.min_grasp_pitch_deg`, this far apart (deg): a
 /// handful of inverse kinematics solves per pick, and a pitch within 5 deg of the steepest one that reaches.
