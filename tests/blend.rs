@@ -1,14 +1,16 @@
 //! A pick's blended moves, as the planner hands them to the arm: the approach runs into the descent and the lift into
 //! the carry without stopping, the last and first `STRAIGHT_MM` of them the grasp point's straight vertical line, and
-//! every setpoint within the motion limits at the control rate. Pure planning, no simulator: 80 picks in about 0.3 s.
+//! every setpoint within the motion limits at the control rate; and a push's stroke at its speed and the fingers
+//! opening on its way up. Pure planning, no simulator: 80 picks in about 0.3 s.
 
 mod common;
 
 use nalgebra::Point3;
 use sorter::cell::plan::{PickPlan, Planner};
-use sorter::cell::tuning::{ROUND_BELOW_MM, STRAIGHT_MM};
+use sorter::cell::tuning::{FINGER_ROOM_MM, PUSH_LANDING_MM, PUSH_MM_S, PUSH_MM_S2, ROUND_BELOW_MM, STRAIGHT_MM};
 use sorter::config::Config;
 use sorter::kinematics::Joints;
+use sorter::sim::fingers::hand_fingers;
 use sorter::trajectory::Setpoint;
 use sorter::vision::detect::Kind;
 
@@ -117,4 +119,50 @@ fn blended_picks_stop_only_at_the_grasp_and_the_bin_within_the_limits_and_straig
     assert!(peak_v <= 1.0 && peak_a <= 1.0, "{peak_v} {peak_a}");
     assert!(slowest > 0.05, "{slowest}");
     assert!(off_line < 0.05, "{off_line}");
+}
+
+/// The grasp point (robot frame, mm) at each of `s`.
+fn grasp_points(planner: &Planner, s: &[Setpoint]) -> Vec<Point3<f64>> {
+    s.iter().map(|p| planner.grasp_point(&p.joints)).collect()
+}
+
+#[test]
+fn a_push_holds_its_speed_along_the_stroke_and_opens_the_fingers_on_the_way_up_once_clear() {
+    let config = common::config();
+    let planner = Planner::new(&config);
+    let dt = 1.0 / config.motion.control_rate_hz;
+    for at in [[160.0, 20.0, 10.0], [120.0, -60.0, 10.0], [200.0, 90.0, 10.0]] {
+        let ball = planner.obstacle(Kind::Ball, Point3::from(at));
+        // A neighbour touching it across the fingers' closing direction: neither can be picked without a push.
+        let across = Planner::closing_direction(&ball.center_mm) * 20.0;
+        let neighbour = planner.obstacle(Kind::Ball, ball.center_mm + nalgebra::Vector3::new(across.x, across.y, 0.0));
+        let plan = planner.plan_push(planner.park(), &ball, &[neighbour]).expect("a push");
+        // Along the stroke: no faster than PUSH_MM_S and no harder than PUSH_MM_S2 (1% for the joint-space
+        // interpolation between the line's samples; 5% for the acceleration's difference quotient), taking as long
+        // as a trapezoid: at that speed all the way but the ramps.
+        let p = grasp_points(&planner, &plan.push);
+        let v: Vec<f64> = p.windows(2).map(|w| (w[1] - w[0]).norm() / dt).collect();
+        let a: Vec<f64> = v.windows(2).map(|w| (w[1] - w[0]).abs() / dt).collect();
+        let (top_v, top_a) = (v.iter().copied().fold(0.0, f64::max), a.iter().copied().fold(0.0, f64::max));
+        assert!(top_v <= PUSH_MM_S * 1.01 && top_v > PUSH_MM_S * 0.98, "{top_v:.2} mm/s at {at:?}");
+        assert!(top_a <= PUSH_MM_S2 * 1.05, "{top_a:.1} mm/s^2 at {at:?}");
+        let length_mm = (p[p.len() - 1] - p[0]).norm();
+        let took_s = plan.push.last().unwrap().t_s;
+        let trapezoid_s = length_mm / PUSH_MM_S + PUSH_MM_S / PUSH_MM_S2;
+        assert!((took_s - trapezoid_s).abs() < 0.03, "{took_s:.3} s for {length_mm:.1} mm at {at:?}");
+        // The fingers open on the way up for the ball's pick where they are clear of it where it landed (and of the
+        // neighbour), not before: opened at the bottom, a finger would be in it.
+        let k = plan.open_at.expect("the fingers open on the way up");
+        let opening_mm = config.gripper.opening_mm(plan.open_deg);
+        let wanted_mm = 2.0 * config.objects.ball_radius_mm + config.cell.grasp_clearance_mm;
+        assert!((opening_mm - wanted_mm).abs() < 0.5, "{opening_mm:.1} mm");
+        let landed = planner.obstacle(Kind::Ball, plan.to_mm).grown(PUSH_LANDING_MM);
+        let meets = |s: &Setpoint| {
+            hand_fingers(planner.kinematics(), &s.joints, opening_mm)
+                .iter()
+                .any(|f| [landed, neighbour].iter().any(|o| f.grown(FINGER_ROOM_MM).meets(&o.shape, &o.center_mm)))
+        };
+        assert!(k > 0 && meets(&plan.lift[0]), "opened at the bottom the fingers meet nothing at {at:?}");
+        assert!(!plan.lift[k..].iter().any(meets), "a finger opened at setpoint {k} meets the ball at {at:?}");
+    }
 }
