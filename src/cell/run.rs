@@ -919,10 +919,8 @@ fn pickable(o: &ObjectRecord, seen: &[usize]) -> bool {
 }
 
 /// What is beside an object at `at` now, for the fingers to keep off (a ball rolled in since the pass's photo, or
-/// one the arm hid from it): every other detection of the newest photo that shows the board as it is. A photo
-/// taken while the cell was changing the board (an object held over it, a push under way) is passed over, since
-/// a held ball seen from above lands on the board where no ball is; in an older one, what the cell took away or
-/// pushed since is left out.
+/// one the arm hid from it): every other detection of the newest photo, less what the cell changed on the board
+/// (see [`on_board_now`]).
 pub(super) fn neighbours_now(run: &Run<'_>, report: &RunReport, at: &Point3<f64>) -> Vec<Obstacle> {
     on_board_now(&run.feed.sightings(), &board_changes(report, run.feed))
         .into_iter()
@@ -931,24 +929,44 @@ pub(super) fn neighbours_now(run: &Run<'_>, report: &RunReport, at: &Point3<f64>
         .collect()
 }
 
-/// What the newest of `sightings` (oldest first) not taken during one of `changes` shows, less what a later change
-/// took away: the objects on the board now, as far as the photos tell.
+/// What the newest of `sightings` (oldest first) shows on the board now, given the cell's `changes`: a photo taken
+/// during a push is passed over for an older one (the ball was on its way); what a change took away after the photo
+/// is left out; and in a photo taken while an object was held over the board, so is anything of the held object's
+/// colour and kind that the last photo before the grasp did not show (the held ball, seen from above, lands on the
+/// board where no ball is).
 fn on_board_now(sightings: &[Sighting], changes: &[BoardChange]) -> Vec<(Kind, Point3<f64>)> {
-    let Some(sighting) = sightings.iter().rev().find(|s| !changes.iter().any(|c| c.during(s.t_s))) else {
-        return Vec::new();
+    let pushing = |t_s: f64| changes.iter().any(|c| c.held.is_none() && c.during(t_s));
+    let Some(sighting) = sightings.iter().rev().find(|s| !pushing(s.t_s)) else { return Vec::new() };
+    let near = |a: &Point3<f64>, b: &Point3<f64>| (a - b).xy().norm() < SAME_OBJECT_MM;
+    let gone = |color: &str, kind: Kind, p: &Point3<f64>| {
+        changes.iter().any(|c| {
+            let during = c.during(sighting.t_s);
+            // Taken away after the photo, or held when it was taken: no longer where the photo shows it.
+            if (c.from_s > sighting.t_s || during) && near(p, &c.place_mm) {
+                return true;
+            }
+            match &c.held {
+                Some((held_color, held_kind)) if during && (held_color.as_str(), *held_kind) == (color, kind) => {
+                    let before = sightings.iter().rev().find(|s| s.t_s < c.from_s);
+                    !before.is_some_and(|b| {
+                        b.objects.iter().any(|(bc, bk, bp)| (bc.as_str(), *bk) == (color, kind) && near(bp, p))
+                    })
+                }
+                _ => false,
+            }
+        })
     };
-    let taken_since = |p: &Point3<f64>| {
-        changes.iter().any(|c| c.from_s > sighting.t_s && (p - c.place_mm).xy().norm() < SAME_OBJECT_MM)
-    };
-    sighting.objects.iter().filter(|(_, _, p)| !taken_since(p)).map(|(_, kind, p)| (*kind, *p)).collect()
+    sighting.objects.iter().filter(|(c, k, p)| !gone(c, *k, p)).map(|(_, kind, p)| (*kind, *p)).collect()
 }
 
-/// A stretch of the run (s since its start) during which the cell changed the board at `place_mm`: an object held
-/// from the moment the gripper closed on it until it was let go over its bin (or the run's end), or a push.
+/// A stretch of the run (s since its start) during which the cell changed the board at `place_mm`: an object (of
+/// `held`'s colour and kind) held from the moment the gripper closed on it until it was let go over its bin (or the
+/// run's end), or a push (`held` None).
 struct BoardChange {
     from_s: f64,
     until_s: f64,
     place_mm: Point3<f64>,
+    held: Option<(String, Kind)>,
 }
 
 impl BoardChange {
@@ -965,6 +983,7 @@ fn board_changes(report: &RunReport, feed: &Feed) -> Vec<BoardChange> {
                 from_s: feed.seconds(a.closing?),
                 until_s: a.released.map_or(f64::INFINITY, |t| feed.seconds(t)),
                 place_mm: Point3::from(o.robot_mm),
+                held: Some((o.color.clone(), o.kind)),
             })
         })
     });
@@ -972,6 +991,7 @@ fn board_changes(report: &RunReport, feed: &Feed) -> Vec<BoardChange> {
         from_s: p.t_s,
         until_s: p.t_s + p.duration_s,
         place_mm: Point3::from(p.from_mm),
+        held: None,
     });
     picks.chain(pushes).collect()
 }
@@ -1053,12 +1073,12 @@ fn ending(clear: bool) -> &'static str {
 mod tests {
     use super::*;
 
-    fn ball(x: f64) -> (String, Kind, Point3<f64>) {
-        ("red".into(), Kind::Ball, Point3::new(x, 0.0, 10.0))
+    fn ball(color: &str, x: f64) -> (String, Kind, Point3<f64>) {
+        (color.into(), Kind::Ball, Point3::new(x, 0.0, 10.0))
     }
 
     fn sighting(t_s: f64, xs: &[f64]) -> Sighting {
-        Sighting { t_s, objects: xs.iter().map(|&x| ball(x)).collect() }
+        Sighting { t_s, objects: xs.iter().map(|&x| ball("red", x)).collect() }
     }
 
     fn xs(found: &[(Kind, Point3<f64>)]) -> Vec<f64> {
@@ -1066,19 +1086,27 @@ mod tests {
     }
 
     #[test]
-    fn a_photo_taken_while_an_object_was_held_is_passed_over_and_what_was_taken_since_is_left_out() {
-        // The ball at 100 was grasped at 1.0 s and let go over its bin at 2.0 s; photos at 0.8 s (before the grasp),
-        // at 1.5 s (held over the board: seen at 160, where no ball is) and, in one case, at 2.2 s.
-        let changes = [BoardChange { from_s: 1.0, until_s: 2.0, place_mm: Point3::new(100.0, 0.0, 10.0) }];
+    fn a_held_ball_seen_over_the_board_and_what_was_taken_since_are_left_out() {
+        // The red ball at 100 was grasped at 1.0 s and let go over its bin at 2.0 s; photos at 0.8 s (before the
+        // grasp), at 1.5 s (held over the board: seen at 160, where no ball is) and, in one case, at 2.2 s.
+        let changes = [BoardChange {
+            from_s: 1.0,
+            until_s: 2.0,
+            place_mm: Point3::new(100.0, 0.0, 10.0),
+            held: Some(("red".into(), Kind::Ball)),
+        }];
         let before = sighting(0.8, &[100.0, 140.0]);
         let held = sighting(1.5, &[140.0, 160.0]);
         assert_eq!(xs(&on_board_now(&[before.clone(), held.clone()], &changes)), [140.0]);
         let after = sighting(2.2, &[140.0, 180.0]);
         assert_eq!(xs(&on_board_now(&[before, held.clone(), after], &changes)), [140.0, 180.0]);
-        // Only photos taken while it was held: nothing is known beyond the pass's photo.
-        assert!(on_board_now(&[held], &changes).is_empty());
+        // Only photos taken while it was held: nothing of its colour is known beyond the pass's photo; a ball of
+        // another colour rolled in meanwhile is.
+        let mut held_only = held.clone();
+        held_only.objects.push(ball("green", 200.0));
+        assert_eq!(xs(&on_board_now(&[held_only], &changes)), [200.0]);
         // A push from 120 between 3.0 and 4.0 s: a photo during it is passed over; an earlier one leaves 120 out.
-        let push = BoardChange { from_s: 3.0, until_s: 4.0, place_mm: Point3::new(120.0, 0.0, 10.0) };
+        let push = BoardChange { from_s: 3.0, until_s: 4.0, place_mm: Point3::new(120.0, 0.0, 10.0), held: None };
         let found = on_board_now(&[sighting(2.5, &[120.0, 140.0]), sighting(3.5, &[125.0, 140.0])], &[push]);
         assert_eq!(xs(&found), [140.0]);
     }
