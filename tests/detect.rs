@@ -540,3 +540,59 @@ fn object_widths_across_a_direction_are_measured() {
     }
     eprintln!("object widths: worst error {worst:.2} mm");
 }
+
+#[test]
+fn a_ball_hidden_in_a_cluster_is_found_or_an_obstacle() {
+    // Touching balls (1 mm apart, as a handful lands) whose middle one reaches the cluster's outline only in the
+    // notches between its neighbours: the centre of a plus of five, the middle of a row of three with one more on
+    // from each end, a triangle; in several colour mixes and places. Each ball is either found (its colour, within
+    // 1 mm) or inside a rejected region whose footprint the cell keeps its fingers out of.
+    let c = config();
+    let camera = photos::cell_camera(&c, Lens::Pinhole);
+    let d = 21.0;
+    let (s, h) = (d * 10f64.to_radians().sin(), d * 10f64.to_radians().cos());
+    // The row of three at (60, 25) along 10° (as the crowded board's, where the hidden green was first seen), the
+    // two on from its ends at right angles to it.
+    let row = |x: f64, y: f64, [a, b, e, f, g]: [&'static str; 5]| {
+        vec![
+            ball(a, x + h, y + s),
+            ball(b, x, y),
+            ball(e, x - h, y - s),
+            ball(f, x + h - s, y + s + h),
+            ball(g, x - h - s, y - s + h),
+        ]
+    };
+    let plus = |x: f64, y: f64, [a, b, e, f, g]: [&'static str; 5]| {
+        vec![ball(a, x, y), ball(b, x + d, y), ball(e, x - d, y), ball(f, x, y + d), ball(g, x, y - d)]
+    };
+    let triangle = |x: f64, y: f64, [a, b, e]: [&'static str; 3]| {
+        vec![ball(a, x, y), ball(b, x + d, y), ball(e, x + d / 2.0, y + d * 3f64.sqrt() / 2.0)]
+    };
+    let clusters = [
+        ("row of three, red-green-red", row(60.0, 25.0, ["red", "green", "red", "green", "green"])),
+        ("row of three, orange-yellow-orange", row(160.0, 30.0, ["orange", "yellow", "orange", "yellow", "red"])),
+        ("plus, green centre", plus(60.0, 40.0, ["green", "red", "red", "red", "red"])),
+        ("plus, yellow centre", plus(180.0, 40.0, ["yellow", "orange", "green", "orange", "red"])),
+        ("triangle, green", triangle(40.0, 20.0, ["red", "red", "green"])),
+        ("triangle, mixed", triangle(170.0, 50.0, ["orange", "green", "yellow"])),
+    ];
+    let detector = Detector::new(&c, Some(Localizer { camera, ball_radius_mm: 10.0 }), true);
+    let mut missed = Vec::new();
+    for (k, (what, placed)) in clusters.iter().enumerate() {
+        let shot = shoot(&c, camera, CellRenderer::DEFAULT_LIGHT, placed, k as u64);
+        let regions: Vec<_> =
+            shot.frame.rejected.iter().filter(|r| !r.speck).filter_map(|r| detector.region_on_table(r)).collect();
+        for (color, _, p) in &shot.truth {
+            let found = shot.frame.detections.iter().any(|d| {
+                &d.color == color && d.kind == Kind::Ball && d.robot_mm.is_some_and(|q| (q.xy() - p.xy()).norm() <= 1.0)
+            });
+            let obstacle = regions.iter().any(|(center, reach)| (center.xy() - p.xy()).norm() <= *reach);
+            if !(found || obstacle) {
+                missed.push(format!("{what}: the {color} ball at ({:.1}, {:.1})", p.x, p.y));
+            }
+        }
+        // Nothing else is found.
+        assert!(shot.frame.detections.len() <= placed.len(), "{what}: {:?}", shot.frame.detections);
+    }
+    assert!(missed.is_empty(), "neither found nor an obstacle: {missed:?}");
+}
