@@ -168,6 +168,10 @@ const MIN_COVERAGE: f64 = 0.55;
 const MIN_OBJECT_SHARE: f64 = 0.6;
 /// Regions smaller than this share of the smallest ball's disc are specks.
 const SPECK: f64 = 0.25;
+/// What balls leave of their region, in pieces near each other (within a ball's diameter) that together are at
+/// least this share of the smallest ball's disc, is the visible part of a ball they hide (touching balls leave
+/// nothing beside their discs' rims; a ball hidden in their midst, a few slivers of 70 to 140 px² among 25 px balls).
+const HIDDEN: f64 = 0.03;
 /// The board's search margin beyond its border (mm).
 const BOARD_MARGIN_MM: f64 = 15.0;
 
@@ -415,45 +419,59 @@ impl Detector {
         if balls.is_empty() {
             return self.object(masks, contour, (r_lo, r_hi), frame);
         }
+        // What the discs leave of the region is looked at even when they explain its whole outline: a ball among
+        // touching neighbours may reach the outline only in the notches between them. What is left is more balls (a
+        // cluster), an object (a ball against a cube), a rejected region (a piece, or slivers near each other, of a
+        // ball mostly hidden: the cell keeps its fingers off it), or nothing if smaller still; unless a lone circle
+        // explained little of the region, which then is one object whose end looked round (a cap). What the balls
+        // found in a piece leave of it is looked at in turn: a long cluster's rest holds more than one more ball,
+        // and what is not a ball in it must still be accounted for.
         let mut others = Vector::<Vector<Point>>::new();
-        if explained < MIN_EXPLAINED * points.len() as f64 {
-            // Balls touching something else: what the discs leave of the region is that something: more balls
-            // (a cluster), an object (a ball against a cube), or, if too small for either, nothing; unless a lone
-            // circle explained little of the region, which then is one object whose end looked round (a cap).
-            // What the balls found in a piece leave of it is looked at in turn: a long cluster's rest holds more
-            // than one more ball, and what is not a ball in it must still be accounted for.
-            let speck_px2 = SPECK * std::f64::consts::PI * r_lo * r_lo;
-            let mut pieces: Vec<Vector<Point>> = remainder(contour, &discs, offset)?.into_iter().collect();
-            while let Some(rest) = pieces.pop() {
-                let area = imgproc::contour_area(&rest, false)?;
-                if area <= speck_px2 {
-                    continue;
-                }
-                let edge: Vec<Point2<f64>> =
-                    rest.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
-                let (more, more_discs, _) = self.balls(masks, &edge, (r_lo, r_hi))?;
-                if !more.is_empty() {
-                    balls.extend(more);
-                    // Searched again only if the new discs took at least a speck from it (so this ends); else it
-                    // is what it is, an object or a region.
-                    for piece in remainder(&rest, &more_discs, offset)? {
-                        if imgproc::contour_area(&piece, false)? < area - speck_px2 {
-                            pieces.push(piece);
-                        } else {
-                            others.push(piece);
-                        }
-                    }
-                } else if area >= std::f64::consts::PI * r_lo * r_lo {
-                    others.push(rest);
-                } else if balls.len() == 1 && explained < 0.5 * points.len() as f64 {
-                    return self.object(masks, contour, (r_lo, r_hi), frame);
-                } else {
-                    let m = imgproc::moments(&rest, false)?;
-                    let pixel = Point2::new(m.m10 / m.m00, m.m01 / m.m00) + offset;
-                    let reason = format!("a piece of {area:.0} px² beside a ball: neither a ball nor object-sized");
-                    frame.rejected.push(Rejected::region(&rest, offset, pixel, reason));
-                }
+        let disc_px2 = std::f64::consts::PI * r_lo * r_lo;
+        let speck_px2 = SPECK * disc_px2;
+        let mut slivers = Vec::new();
+        let mut pieces: Vec<Vector<Point>> = remainder(contour, &discs, offset)?.into_iter().collect();
+        while let Some(rest) = pieces.pop() {
+            let area = imgproc::contour_area(&rest, false)?;
+            if area <= speck_px2 {
+                slivers.push(rest);
+                continue;
             }
+            let edge: Vec<Point2<f64>> =
+                rest.iter().map(|p| Point2::new(f64::from(p.x), f64::from(p.y)) + offset).collect();
+            let (more, more_discs, _) = self.balls(masks, &edge, (r_lo, r_hi))?;
+            if !more.is_empty() {
+                balls.extend(more);
+                // Searched again only if the new discs took at least a speck from it (so this ends); else it
+                // is what it is, an object or a region.
+                for piece in remainder(&rest, &more_discs, offset)? {
+                    if imgproc::contour_area(&piece, false)? < area - speck_px2 {
+                        pieces.push(piece);
+                    } else {
+                        others.push(piece);
+                    }
+                }
+            } else if area >= std::f64::consts::PI * r_lo * r_lo {
+                others.push(rest);
+            } else if balls.len() == 1 && explained < 0.5 * points.len() as f64 {
+                return self.object(masks, contour, (r_lo, r_hi), frame);
+            } else {
+                let m = imgproc::moments(&rest, false)?;
+                let pixel = Point2::new(m.m10 / m.m00, m.m01 / m.m00) + offset;
+                let reason = format!("a piece of {area:.0} px² beside a ball: neither a ball nor object-sized");
+                frame.rejected.push(Rejected::region(&rest, offset, pixel, reason));
+            }
+        }
+        for group in near_each_other(&slivers, 2.0 * r_hi)? {
+            let area: f64 = group.iter().map(|p| imgproc::contour_area(p, false)).sum::<opencv::Result<f64>>()?;
+            if area < HIDDEN * disc_px2 {
+                continue;
+            }
+            let hull = hull_of(&group)?;
+            let m = imgproc::moments(&hull, false)?;
+            let pixel = Point2::new(m.m10 / m.m00, m.m01 / m.m00) + offset;
+            let reason = format!("{area:.0} px² of colour between balls: a ball mostly hidden by them");
+            frame.rejected.push(Rejected::region(&hull, offset, pixel, reason));
         }
         frame.detections.extend(balls);
         for rest in &others {
@@ -661,6 +679,39 @@ fn remainder(
     let mut rest = Vector::<Vector<Point>>::new();
     imgproc::find_contours(&m, &mut rest, imgproc::RETR_EXTERNAL, imgproc::CHAIN_APPROX_NONE, rect.tl())?;
     Ok(rest)
+}
+
+/// `pieces` (contours) in groups of those whose centroids are within `distance_px` of another of the group's.
+fn near_each_other(pieces: &[Vector<Point>], distance_px: f64) -> Result<Vec<Vec<&Vector<Point>>>> {
+    let mut groups: Vec<Vec<(&Vector<Point>, Point2<f64>)>> = Vec::new();
+    for piece in pieces {
+        let m = imgproc::moments(piece, false)?;
+        let at = if m.m00 > 0.0 {
+            Point2::new(m.m10 / m.m00, m.m01 / m.m00)
+        } else {
+            piece.get(0).map_or(Point2::origin(), |p| Point2::new(f64::from(p.x), f64::from(p.y)))
+        };
+        let near = |g: &Vec<(&Vector<Point>, Point2<f64>)>| g.iter().any(|(_, c)| (c - at).norm() <= distance_px);
+        let mut joined = vec![(piece, at)];
+        groups.retain_mut(|g| {
+            if near(g) {
+                joined.append(g);
+                false
+            } else {
+                true
+            }
+        });
+        groups.push(joined);
+    }
+    Ok(groups.into_iter().map(|g| g.into_iter().map(|(p, _)| p).collect()).collect())
+}
+
+/// The convex hull of contours' points, as a contour.
+fn hull_of(contours: &[&Vector<Point>]) -> Result<Vector<Point>> {
+    let points: Vector<Point> = contours.iter().flat_map(|c| c.iter()).collect();
+    let mut hull = Vector::<Point>::new();
+    imgproc::convex_hull(&points, &mut hull, false, true)?;
+    Ok(hull)
 }
 
 /// The edge of a fitted circle's inliers: half a pixel out from the boundary pixels' centres, where it lies.
