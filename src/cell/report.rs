@@ -22,8 +22,8 @@ pub enum Outcome {
     Missed,
     /// Not seen in the last photo (moved off the board, or taken away).
     Gone,
-    /// Held and let go over its bin, but not confirmed: the photo after showed something else where it was, or no
-    /// photo came after (the reason says which).
+    /// Held and let go over its bin, but not confirmed: the fingers stopped on something of another width than
+    /// its own, the photo after showed something else where it was, or no photo came after (the reason says which).
     Dropped,
     /// In the gripper when the run stopped.
     Held,
@@ -55,6 +55,9 @@ pub struct PickTiming {
     pub held: bool,
     /// The gripper's current once closed (mA).
     pub gripper_ma: f64,
+    /// When held: the fingers' opening where they stopped on what they hold (mm, by the gripper's table).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub held_mm: Option<f64>,
     /// When the gripper was told to open over the bin, if it got that far holding the object.
     #[serde(skip)]
     pub released: Option<Instant>,
@@ -109,7 +112,8 @@ pub enum Verdict {
     Confirmed,
     /// The object is still where it was: something else was carried and let go over the bin.
     StillOnBoard,
-    /// Something else is where the object was, or no photo came after: what was carried is not known.
+    /// The fingers held something of another width than the object, something else is where the object was, or no
+    /// photo came after: what was carried is not known.
     Unconfirmed,
 }
 
@@ -124,7 +128,7 @@ pub struct DropRecord {
     /// Where the object was picked (robot frame, mm).
     pub picked_at_mm: [f64; 3],
     pub verdict: Verdict,
-    /// What the photo after showed, when the drop is not confirmed.
+    /// Why the drop is not confirmed (what the fingers held, or what the photo after showed), when it is not.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
     /// Objects that left the board with it: within the fingers' span in the photo before, not seen after.
@@ -132,6 +136,9 @@ pub struct DropRecord {
     /// The objects within the fingers' span in the photo before.
     #[serde(skip)]
     pub beside: Vec<usize>,
+    /// Why what the fingers held was not the object, if they stopped on something of another width than its own.
+    #[serde(skip)]
+    pub held_other: Option<String>,
 }
 
 /// What the last photo showed on the board: the objects left there, and the regions not taken for objects.

@@ -14,7 +14,8 @@ use super::report::{
     TimeBreakdown, Verdict,
 };
 use super::tuning::{
-    AT_GOAL_RAD, DISPLACED_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM, SAME_OBJECT_MM, STOP_POLL,
+    AT_GOAL_RAD, DISPLACED_MM, HELD_WIDTH_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM, SAME_OBJECT_MM,
+    STOP_POLL,
 };
 use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
@@ -373,9 +374,15 @@ impl<T: Transport> Cell<'_, T> {
         let tries = report.objects[id].attempts.len();
         let picked_at_mm = report.objects[id].robot_mm;
         let beside = within_fingers(report, id, self.config.cell.open_width_mm / 2.0);
+        // Known for a ball (its diameter) and for an object whose outline was measured across the fingers.
+        let width_mm = match report.objects[id].kind {
+            Kind::Ball => Some(2.0 * run.planner.half_width_mm(Kind::Ball)),
+            Kind::Object => report.objects[id].width_across_mm,
+        };
         let result = self.pick(run, &mut report.objects[id], neighbours, &mut report.time_s);
         let object = &report.objects[id];
         if let Some(t) = object.attempts.get(tries).and_then(|a| a.released) {
+            let held_other = held_other(object.attempts[tries].held_mm, width_mm);
             report.drops.push(DropRecord {
                 object: id,
                 bin: object.bin.clone(),
@@ -385,6 +392,7 @@ impl<T: Transport> Cell<'_, T> {
                 reason: None,
                 carried: Vec::new(),
                 beside,
+                held_other,
             });
         }
         result?;
@@ -417,6 +425,8 @@ impl<T: Transport> Cell<'_, T> {
                 .find(|o| o.id != id && !moved.contains(&o.id) && near(&o.robot_mm));
             let (verdict, reason) = if seen.contains(&id) {
                 (Verdict::StillOnBoard, Some("it is still where it was: something else was carried".to_string()))
+            } else if let Some(why) = &d.held_other {
+                (Verdict::Unconfirmed, Some(why.clone()))
             } else if let Some(o) = there {
                 (Verdict::Unconfirmed, Some(format!("the photo after shows a {} {} where it was", o.color, o.kind)))
             } else if let Some(r) = regions.iter().find(|r| r.robot_mm.as_ref().is_some_and(near)) {
@@ -810,6 +820,7 @@ impl<T: Transport> Cell<'_, T> {
         timing.gripper_ma = self.arm.read_state()?.gripper_current_ma;
         // Held: stopped short of closed, pushing. Still closing when the time was up is not confirmed.
         timing.held = self.arm.spec().holds(closed_at, settled, timing.gripper_ma, self.config.cell.holding_margin_deg);
+        timing.held_mm = timing.held.then(|| self.config.gripper.opening_mm(closed_at));
         let (held, gripper_ma) = (timing.held, timing.gripper_ma);
         run.step(Step::Grasp { object: object.id, held, gripper_deg: closed_at, gripper_ma });
         if !timing.held {
@@ -911,6 +922,16 @@ fn neighbours(
     objects.chain(regions).collect()
 }
 
+/// Why what the fingers held, stopped `held_mm` apart, was not the object of `width_mm` across them, if it was not:
+/// they stop on the widest thing between them, so on another width they held something else (an object its region
+/// hid, one they shoved in) or more than it. None if either width is not known.
+fn held_other(held_mm: Option<f64>, width_mm: Option<f64>) -> Option<String> {
+    let (h, w) = held_mm.zip(width_mm).filter(|(h, w)| (h - w).abs() > HELD_WIDTH_MM)?;
+    Some(format!(
+        "the fingers stopped {h:.1} mm apart, on something not {w:.1} mm across as it is: what was carried is not known"
+    ))
+}
+
 /// The item of `candidates` (each with its distance) nearest, if closer than `limit`.
 pub(super) fn nearest_within<I>(candidates: impl Iterator<Item = (I, f64)>, limit: f64) -> Option<I> {
     candidates.filter(|(_, d)| *d < limit).min_by(|a, b| a.1.total_cmp(&b.1)).map(|(item, _)| item)
@@ -960,5 +981,22 @@ fn ending(clear: bool) -> &'static str {
         "done"
     } else {
         "stopping with things left on the board"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fingers_stopped_on_another_width_than_the_objects_leave_what_was_carried_unknown() {
+        // A 20 mm ball held, and a ball of 20 mm a count's worth off: theirs; a ball where a 12 mm object was seen,
+        // or a 27 mm thing where a ball was: something else.
+        assert_eq!(held_other(Some(20.0), Some(20.0)), None);
+        assert_eq!(held_other(Some(19.6), Some(20.0)), None);
+        assert!(held_other(Some(20.0), Some(12.05)).unwrap().contains("stopped 20.0 mm apart, on something not 12.1"));
+        assert!(held_other(Some(27.0), Some(20.0)).is_some());
+        assert_eq!(held_other(None, Some(20.0)), None);
+        assert_eq!(held_other(Some(20.0), None), None);
     }
 }

@@ -78,6 +78,12 @@ pub const MAX_MISSES: usize = 2;
 /// The room (mm) a plan leaves between a finger's solid and anything else seen: twice the location error.
 pub const FINGER_ROOM_MM: f64 = 2.0;
 
+/// Closed on an object, the fingers stop this close (mm) to its width across them (a ball's diameter, an object's
+/// measured width): the gripper table's error and the object's measured width's (its outline located within 1 mm
+/// each side) together, twice over. Further from it, they hold something else: less than half the grasp clearance
+/// (8 mm), the most anything between the open fingers can be wider than the object.
+pub const HELD_WIDTH_MM: f64 = 4.0;
+
 /// A known object of a dropped one's colour that was within this (mm, horizontal) of where it was picked, and is no
 /// longer where it was, is the one a photo after shows at that place: a touching neighbour nudged onto it (the
 /// fingers' reach from the object's centre: half a full opening, 20 mm, and a ball's diameter, 20 mm).
