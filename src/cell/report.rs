@@ -58,6 +58,9 @@ pub struct PickTiming {
     /// When held: the fingers' opening where they stopped on what they hold (mm, by the gripper's table).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub held_mm: Option<f64>,
+    /// When the gripper began to close on the object, the arm at the grasp (from then on the object may move).
+    #[serde(skip)]
+    pub closing: Option<Instant>,
     /// When the gripper was told to open over the bin, if it got that far holding the object.
     #[serde(skip)]
     pub released: Option<Instant>,
