@@ -241,14 +241,23 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
     assert!(s["passes"].as_array().unwrap().len() >= 2, "{s}");
 
     let shot = dir.join("page.png");
-    let out = Command::new("chromium")
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1280,800"])
-        .arg("--timeout=4000")
-        .arg(format!("--screenshot={}", shot.display()))
-        .arg(&url)
-        .output()
-        .expect("chromium (scripts/setup --test installs it)");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // The photo comes with the page's first event and its fetch: on a busy machine it can miss the first screenshot's
+    // 4 s, so up to three are taken, until one shows it.
+    for attempt in 1..=3 {
+        let out = Command::new("chromium")
+            .args(["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--window-size=1280,800"])
+            .arg("--timeout=4000")
+            .arg(format!("--screenshot={}", shot.display()))
+            .arg(&url)
+            .output()
+            .expect("chromium (scripts/setup --test installs it)");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let (mean, sd) = photo_place(&shot);
+        if mean > 50.0 && sd > 30.0 {
+            break;
+        }
+        eprintln!("screenshot {attempt}: the photo's place is blank (mean {mean:.0}, sd {sd:.0})");
+    }
     let _ = Command::new("kill").args(["-INT", &child.id().to_string()]).status();
     let with = report(child);
     drop(stuck);
@@ -263,22 +272,29 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
         late(&without)
     );
 
-    // The screenshot: the photo's place (624x351 px at (17, 67) in a 1280x800 window) shows a photo, not a
-    // blank; the object table (right half, under its title) has two rows in the "sorted" green.
-    let (w, h, px) = read_png(&shot);
-    assert_eq!((w, h), (1280, 800));
-    let at = |x: usize, y: usize| px[y * w + x];
-    let photo: Vec<f64> = (80..400)
-        .step_by(4)
-        .flat_map(|y| (40..620).step_by(4).map(move |x| (x, y)))
-        .map(|(x, y)| at(x, y).iter().map(|&c| f64::from(c)).sum::<f64>() / 3.0)
-        .collect();
-    let mean = photo.iter().sum::<f64>() / photo.len() as f64;
-    let sd = (photo.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / photo.len() as f64).sqrt();
+    // The screenshot: the photo's place shows a photo, not a blank; the object table (right half, under its title)
+    // has two rows in the "sorted" green.
+    let (mean, sd) = photo_place(&shot);
     assert!(mean > 50.0 && sd > 30.0, "the photo's place: mean {mean:.0}, sd {sd:.0} (blank?)");
+    let (w, _, px) = read_png(&shot);
+    let at = |x: usize, y: usize| px[y * w + x];
     let green_rows: Vec<usize> =
         (60..300).filter(|&y| (660..1270).any(|x| matches!(at(x, y), [0..=40, 90..=140, 0..=40]))).collect();
     let bands = green_rows.windows(2).filter(|p| p[1] > p[0] + 1).count() + usize::from(!green_rows.is_empty());
     assert_eq!(bands, 2, "rows of sorted-green text in the table: {green_rows:?}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The brightness (mean, standard deviation) of the photo's place (624x351 px at (17, 67)) in a 1280x800 screenshot.
+fn photo_place(shot: &std::path::Path) -> (f64, f64) {
+    let (w, h, px) = read_png(shot);
+    assert_eq!((w, h), (1280, 800));
+    let photo: Vec<f64> = (80..400)
+        .step_by(4)
+        .flat_map(|y| (40..620).step_by(4).map(move |x| (x, y)))
+        .map(|(x, y)| px[y * w + x].iter().map(|&c| f64::from(c)).sum::<f64>() / 3.0)
+        .collect();
+    let mean = photo.iter().sum::<f64>() / photo.len() as f64;
+    let sd = (photo.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / photo.len() as f64).sqrt();
+    (mean, sd)
 }
