@@ -81,7 +81,7 @@ impl PushPlan {
 
     /// How long the approach takes (s): the part of the move before the straight line down.
     pub fn approach_s(&self) -> f64 {
-        self.descend_at.checked_sub(1).and_then(|i| self.to_push.get(i)).map_or(0.0, |s| s.t_s)
+        time_at(&self.to_push, self.descend_at)
     }
 }
 
@@ -135,11 +135,17 @@ impl PickPlan {
     /// The planned duration of every phase (s): approach, descend, lift, carry. Where a move blends two phases,
     /// the split is where the grasp point enters (or leaves) the straight part.
     pub fn durations_s(&self) -> [f64; 4] {
-        let t = |s: &[Setpoint], k: usize| s.get(k).or(s.last()).map_or(0.0, |p| p.t_s);
+        let t = time_at;
         let (a, b) = (t(&self.to_grasp, self.descend_at), t(&self.to_grasp, self.to_grasp.len()));
         let (c, d) = (t(&self.to_bin, self.carry_at), t(&self.to_bin, self.to_bin.len()));
         [a, b - a, c, d - c]
     }
+}
+
+/// The time (s) of setpoint `k` of a move (its last one's past the end; 0 for no move): where a blended move's
+/// phases meet.
+fn time_at(setpoints: &[Setpoint], k: usize) -> f64 {
+    setpoints.get(k).or(setpoints.last()).map_or(0.0, |p| p.t_s)
 }
 
 /// Why an object is not picked.
