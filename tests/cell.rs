@@ -110,21 +110,50 @@ fn the_default_scenario_is_sorted() {
     let mut lines = stderr.lines();
     assert_eq!(lines.next(), Some("sorter: config config/sorter.toml (in the working directory)"), "{stderr}");
     assert!(lines.next().is_some_and(|l| l.starts_with("sorter: running the simulated cell")), "{stderr}");
-    check(&report, &stderr, &[]);
-    assert_eq!(objects(&report["world"], "objects").len(), 8);
-    // The first pass picks all seven objects its photo shows, whatever their colours (least travel first); the one
-    // put down later is picked after the next photo, and the cell stops after the configured empty photos.
-    let passes = objects(&report, "passes");
-    let attempted = |p: &Value| p["attempted"].as_array().unwrap().len();
-    assert_eq!((attempted(&passes[0]), attempted(&passes[1])), (7, 1), "{stderr}");
-    assert!(passes.iter().all(|p| p["color"].is_null()));
-    assert!(passes.iter().filter(|p| attempted(p) == 0).count() >= 2);
+    check_default(&report, &stderr);
     // The photos after the drops are taken over a bin, out of the board's view; only where the arm starts parks.
+    let passes = objects(&report, "passes");
     let photos = &report["pass_photos"];
     assert_eq!(photos["parked"].as_u64().unwrap() + photos["in_place"].as_u64().unwrap(), passes.len() as u64);
     assert!(photos["in_place"].as_u64().unwrap() >= 2, "{photos}");
     let rate = report["sorted_per_min"].as_f64().unwrap();
     eprintln!("default scenario: {rate:.1} objects/min, time {}, photos {photos}", report["time_s"]);
+}
+
+/// The default scenario sorted, in the passes it takes: the first pass picks all seven objects its photo shows,
+/// whatever their colours (least travel first), none skipped; the one put down later is picked after the next
+/// photo, and the cell stops after the configured empty photos.
+fn check_default(report: &Value, stderr: &str) {
+    check(report, stderr, &[]);
+    assert_eq!(objects(&report["world"], "objects").len(), 8);
+    let passes = objects(report, "passes");
+    let attempted = |p: &Value| p["attempted"].as_array().unwrap().len();
+    assert_eq!((attempted(&passes[0]), attempted(&passes[1])), (7, 1), "{stderr}");
+    assert!(passes.iter().all(|p| p["color"].is_null()));
+    assert!(passes.iter().filter(|p| attempted(p) == 0).count() >= 2);
+    assert!(!stderr.contains(": skipped,"), "{stderr}");
+    // Nothing stands still in it but what the cell picks: every grasp was planned around objects that were there.
+    let xy = |p: &Value| [p[0].as_f64().unwrap(), p[1].as_f64().unwrap()];
+    let seen: Vec<[f64; 2]> = objects(report, "objects").iter().map(|o| xy(&o["robot_mm"])).collect();
+    for o in objects(report, "objects") {
+        for n in o["attempts"].as_array().unwrap().iter().flat_map(|a| a["neighbours_mm"].as_array().unwrap()) {
+            let n = xy(n);
+            let real = seen.iter().any(|p| (p[0] - n[0]).hypot(p[1] - n[1]) < 10.0);
+            assert!(real, "the grasp of {o} was planned around {n:?}, where nothing was\n{stderr}");
+        }
+    }
+}
+
+/// A camera kept waiting 0.3 s between being asked for a photo and taking it (a busy laptop): many photos are of a
+/// ball being carried over the board, which seen from above, partly hidden by the fingers, lands on the board where
+/// no ball is, and not round. None of them is taken for a ball in the way of the next pick.
+#[test]
+fn the_default_scenario_is_sorted_with_a_lagging_camera() {
+    let demo = std::fs::read_to_string("scenarios/demo.toml").unwrap();
+    let scenario = common::temp_dir("cell-lag").file("lagging.toml");
+    std::fs::write(&scenario, format!("camera_lag_s = 0.3\n{demo}")).unwrap();
+    let (report, stderr) = run(&["--scenario", scenario.to_str().unwrap()]);
+    check_default(&report, &stderr);
 }
 
 #[test]

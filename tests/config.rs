@@ -174,6 +174,8 @@ fn scenarios_are_checked_against_the_config() {
     assert!(e.key == "objects[0].path_mm", "{e}");
     let e = check("[[objects]]\ncolor = \"red\"\nkind = \"duck\"\nboard_mm = [0.0, 0.0]\n").unwrap_err();
     assert!(e.key == "objects[0].kind", "{e}");
+    let e = check("camera_lag_s = 2.5\n[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\n").unwrap_err();
+    assert!(e.key == "camera_lag_s" && e.reason.contains("not within 0..=1"), "{e}");
     let s = check("[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\npath_mm = [[0.0, 0.0], [30.0, 40.0]]\nspeed_mm_s = 10.0\nmove_after_s = 1.0\n").unwrap();
     let o = &s.objects[0];
     assert_eq!(o.board_position_at(0.5), Some([0.0, 0.0]));

@@ -79,7 +79,7 @@ impl Feed {
                     .filter_map(|d| d.robot_mm.map(|p| (d.color.clone(), d.kind, p)))
                     .collect();
                 let mut history = self.history.lock().unwrap_or_else(|p| p.into_inner());
-                history.push_back(Sighting { t_s, objects });
+                history.push_back(Sighting { t_s, capture_s: shot.capture_ms / 1e3, objects });
                 while history.front().is_some_and(|h| t_s - h.t_s > HISTORY_S) {
                     history.pop_front();
                 }

@@ -58,12 +58,18 @@ pub struct PickTiming {
     /// When held: the fingers' opening where they stopped on what they hold (mm, by the gripper's table).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub held_mm: Option<f64>,
+    /// Where the objects the grasp was planned around were (x, y in the robot frame, mm): those of the pass's photo
+    /// and of the newest, each place once.
+    pub neighbours_mm: Vec<[f64; 2]>,
     /// When the gripper began to close on the object, the arm at the grasp (from then on the object may move).
     #[serde(skip)]
     pub closing: Option<Instant>,
     /// When the gripper was told to open over the bin, if it got that far holding the object.
     #[serde(skip)]
     pub released: Option<Instant>,
+    /// When the fingers, told to open over the bin, were half open: the object surely let go.
+    #[serde(skip)]
+    pub let_go: Option<Instant>,
 }
 
 /// One object as the controller saw it.

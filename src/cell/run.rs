@@ -776,7 +776,13 @@ impl<T: Transport> Cell<'_, T> {
         });
         let plan_ms = t.elapsed().as_secs_f64() * 1e3;
         time.planning += plan_ms / 1e3;
-        let mut timing = PickTiming { plan_ms, pitch_deg: plan.pitch_deg, ..PickTiming::default() };
+        let mut neighbours_mm: Vec<[f64; 2]> = Vec::new();
+        for p in neighbours.iter().map(|o| [o.center_mm.x, o.center_mm.y]) {
+            if !neighbours_mm.iter().any(|q| (p[0] - q[0]).hypot(p[1] - q[1]) < 1.0) {
+                neighbours_mm.push(p);
+            }
+        }
+        let mut timing = PickTiming { plan_ms, pitch_deg: plan.pitch_deg, neighbours_mm, ..PickTiming::default() };
         let moved = self.execute(run, object, &plan, &mut timing);
         time.motion += timing.motion_s;
         time.gripper += timing.gripper_s;
@@ -872,6 +878,7 @@ impl<T: Transport> Cell<'_, T> {
             // Not half open in time: wait for it to stop, as when it opens standing still.
             self.gripper(true)?;
         }
+        timing.let_go = timing.released.map(|_| Instant::now());
         timing.gripper_s += t.elapsed().as_secs_f64();
         Ok(())
     }
@@ -940,50 +947,44 @@ pub(super) fn neighbours_now(run: &Run<'_>, report: &RunReport, at: &Point3<f64>
         .collect()
 }
 
-/// What the newest of `sightings` (oldest first) shows on the board now, given the cell's `changes`: a photo taken
-/// during a push is passed over for an older one (the ball was on its way); what a change took away after the photo
-/// is left out; and in a photo taken while an object was held over the board, so is anything of the held object's
-/// colour and kind that the last photo before the grasp did not show (the held ball, seen from above, lands on the
-/// board where no ball is).
+/// What the newest of `sightings` (oldest first) shows on the board now, given the cell's `changes`. A photo's scene
+/// lies anywhere between asking for it and its arrival (a busy machine can keep the camera waiting), so: a photo that
+/// may have been taken during a push is passed over for an older one (the ball was on its way); what a change took
+/// away after the photo may have been taken is left out; and in a photo that may have been taken while an object was
+/// held over the board, so is anything of the held object's colour that the last photo surely taken before the
+/// grasp did not show (the held ball, seen from above and partly hidden by the fingers, lands on the board where no
+/// ball is, and not always round).
 fn on_board_now(sightings: &[Sighting], changes: &[BoardChange]) -> Vec<(Kind, Point3<f64>)> {
-    let pushing = |t_s: f64| changes.iter().any(|c| c.held.is_none() && c.during(t_s));
-    let Some(sighting) = sightings.iter().rev().find(|s| !pushing(s.t_s)) else { return Vec::new() };
+    let overlaps = |c: &BoardChange, s: &Sighting| c.from_s < s.arrived_s() && s.t_s < c.until_s;
+    let pushing = |s: &Sighting| changes.iter().any(|c| c.held.is_none() && overlaps(c, s));
+    let Some(sighting) = sightings.iter().rev().find(|s| !pushing(s)) else { return Vec::new() };
     let near = |a: &Point3<f64>, b: &Point3<f64>| (a - b).xy().norm() < SAME_OBJECT_MM;
-    let gone = |color: &str, kind: Kind, p: &Point3<f64>| {
+    let gone = |color: &str, p: &Point3<f64>| {
         changes.iter().any(|c| {
-            let during = c.during(sighting.t_s);
             // Taken away after the photo, or held when it was taken: no longer where the photo shows it.
-            if (c.from_s > sighting.t_s || during) && near(p, &c.place_mm) {
+            if sighting.t_s < c.until_s && near(p, &c.place_mm) {
                 return true;
             }
             match &c.held {
-                Some((held_color, held_kind)) if during && (held_color.as_str(), *held_kind) == (color, kind) => {
-                    let before = sightings.iter().rev().find(|s| s.t_s < c.from_s);
-                    !before.is_some_and(|b| {
-                        b.objects.iter().any(|(bc, bk, bp)| (bc.as_str(), *bk) == (color, kind) && near(bp, p))
-                    })
+                Some((held_color, _)) if held_color == color && overlaps(c, sighting) => {
+                    let before = sightings.iter().rev().find(|s| s.arrived_s() <= c.from_s);
+                    !before.is_some_and(|b| b.objects.iter().any(|(bc, _, bp)| bc == color && near(bp, p)))
                 }
                 _ => false,
             }
         })
     };
-    sighting.objects.iter().filter(|(c, k, p)| !gone(c, *k, p)).map(|(_, kind, p)| (*kind, *p)).collect()
+    sighting.objects.iter().filter(|(c, _, p)| !gone(c, p)).map(|(_, kind, p)| (*kind, *p)).collect()
 }
 
 /// A stretch of the run (s since its start) during which the cell changed the board at `place_mm`: an object (of
-/// `held`'s colour and kind) held from the moment the gripper closed on it until it was let go over its bin (or the
-/// run's end), or a push (`held` None).
+/// `held`'s colour and kind) held from the moment the gripper began to close on it until the fingers had let it go
+/// over its bin (or the run's end), or a push (`held` None).
 struct BoardChange {
     from_s: f64,
     until_s: f64,
     place_mm: Point3<f64>,
     held: Option<(String, Kind)>,
-}
-
-impl BoardChange {
-    fn during(&self, t_s: f64) -> bool {
-        (self.from_s..self.until_s).contains(&t_s)
-    }
 }
 
 /// Every change the cell made to the board so far: each grasp that held, and each push.
@@ -992,7 +993,7 @@ fn board_changes(report: &RunReport, feed: &Feed) -> Vec<BoardChange> {
         o.attempts.iter().filter(|a| a.held).filter_map(move |a| {
             Some(BoardChange {
                 from_s: feed.seconds(a.closing?),
-                until_s: a.released.map_or(f64::INFINITY, |t| feed.seconds(t)),
+                until_s: a.let_go.map_or(f64::INFINITY, |t| feed.seconds(t)),
                 place_mm: Point3::from(o.robot_mm),
                 held: Some((o.color.clone(), o.kind)),
             })
@@ -1099,7 +1100,7 @@ mod tests {
     }
 
     fn sighting(t_s: f64, xs: &[f64]) -> Sighting {
-        Sighting { t_s, objects: xs.iter().map(|&x| ball("red", x)).collect() }
+        Sighting { t_s, capture_s: 0.05, objects: xs.iter().map(|&x| ball("red", x)).collect() }
     }
 
     fn xs(found: &[(Kind, Point3<f64>)]) -> Vec<f64> {
@@ -1120,12 +1121,21 @@ mod tests {
         let held = sighting(1.5, &[140.0, 160.0]);
         assert_eq!(xs(&on_board_now(&[before.clone(), held.clone()], &changes)), [140.0]);
         let after = sighting(2.2, &[140.0, 180.0]);
-        assert_eq!(xs(&on_board_now(&[before, held.clone(), after], &changes)), [140.0, 180.0]);
+        assert_eq!(xs(&on_board_now(&[before.clone(), held.clone(), after], &changes)), [140.0, 180.0]);
         // Only photos taken while it was held: nothing of its colour is known beyond the pass's photo; a ball of
         // another colour rolled in meanwhile is.
         let mut held_only = held.clone();
         held_only.objects.push(ball("green", 200.0));
         assert_eq!(xs(&on_board_now(&[held_only], &changes)), [200.0]);
+        // Partly hidden by the fingers, the held ball is not round: seen as another kind, it is still left out.
+        let mut not_round = held.clone();
+        not_round.objects[1].1 = Kind::Object;
+        assert_eq!(xs(&on_board_now(&[before.clone(), not_round], &changes)), [140.0]);
+        // Asked for at 0.9 s, before the grasp, but arrived at 1.2 s: its scene may be of the held ball.
+        let late = Sighting { capture_s: 0.3, ..sighting(0.9, &[140.0, 160.0]) };
+        assert_eq!(xs(&on_board_now(&[before.clone(), late.clone()], &changes)), [140.0]);
+        // Nor is a photo that arrived after the grasp began one to compare with: nothing red is known then.
+        assert!(on_board_now(&[late, held.clone()], &changes).is_empty());
         // A push from 120 between 3.0 and 4.0 s: a photo during it is passed over; an earlier one leaves 120 out.
         let push = BoardChange { from_s: 3.0, until_s: 4.0, place_mm: Point3::new(120.0, 0.0, 10.0), held: None };
         let found = on_board_now(&[sighting(2.5, &[120.0, 140.0]), sighting(3.5, &[125.0, 140.0])], &[push]);

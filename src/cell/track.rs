@@ -124,11 +124,20 @@ impl Follower {
     }
 }
 
-/// What one photo showed, for finding movers: when, and each object's colour, kind and position (mm).
+/// What one photo showed, for finding movers: when it was asked for (s), how long it took to arrive (s), and each
+/// object's colour, kind and position (mm).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Sighting {
     pub t_s: f64,
+    pub capture_s: f64,
     pub objects: Vec<(String, Kind, Point3<f64>)>,
+}
+
+impl Sighting {
+    /// When the photo arrived (s): its scene lies between [`Sighting::t_s`] and this.
+    pub fn arrived_s(&self) -> f64 {
+        self.t_s + self.capture_s
+    }
 }
 
 /// An object seen moving: its colour, kind and sightings.
@@ -231,7 +240,7 @@ mod tests {
 
     fn sighting(t: f64, objects: &[(&str, f64, f64)]) -> Sighting {
         let objects = objects.iter().map(|&(c, x, y)| (c.to_string(), Kind::Ball, Point3::new(x, y, 10.0))).collect();
-        Sighting { t_s: t, objects }
+        Sighting { t_s: t, capture_s: 0.05, objects }
     }
 
     #[test]

@@ -73,6 +73,8 @@ pub struct SimCell {
     /// core stays with the control loop and the simulated servos.
     renderer: CellRenderer,
     photos: AtomicU64,
+    /// The scenario's `camera_lag_s`.
+    camera_lag: Duration,
 }
 
 impl SimCell {
@@ -127,7 +129,8 @@ impl SimCell {
                 }
             })?
         };
-        Ok(SimCell { shared, stepper: Some(stepper), renderer, photos: AtomicU64::new(0) })
+        let camera_lag = Duration::from_secs_f64(scenario.camera_lag_s);
+        Ok(SimCell { shared, stepper: Some(stepper), renderer, photos: AtomicU64::new(0), camera_lag })
     }
 
     /// The pseudo-terminal the controller opens as its serial port.
@@ -138,6 +141,7 @@ impl SimCell {
     /// A frame of the cell camera now (pinhole lens): the objects on the board or held and the arm, as an 8-bit
     /// BGR Mat, with fresh sensor noise each time.
     pub fn photograph(&self) -> anyhow::Result<opencv::core::Mat> {
+        std::thread::sleep(self.camera_lag);
         let (objects, arm) = {
             // The world as of its last step (every 2 ms, by the stepper at the servos' priority). Stepping it here
             // would hold the servos' lock from the controller's camera thread, which a busy machine can preempt

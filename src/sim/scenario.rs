@@ -22,7 +22,14 @@ pub struct Scenario {
     /// Where the board truly is, against the config's `[board.robot_from_board]`.
     #[serde(default)]
     pub board_error: Option<BoardError>,
+    /// How long after a photo is asked for the simulated camera takes its picture of the cell (s; default 0): a
+    /// busy machine keeping the camera thread waiting, so that the scene lies anywhere between asking and arrival.
+    #[serde(default)]
+    pub camera_lag_s: f64,
 }
+
+/// The longest camera lag a scenario may ask for (s).
+pub const MAX_CAMERA_LAG_S: f64 = 1.0;
 
 /// How far the real board is from where the config puts it: a point of the configured board at robot position p
 /// truly is at o + t + Rz Ry Rx (p - o), o being the configured board origin (rotations about the robot frame's
@@ -222,6 +229,10 @@ impl Scenario {
         }
         if let Some(e) = &scenario.board_error {
             e.check().map_err(|(key, reason)| err(key, reason))?;
+        }
+        if !(0.0..=MAX_CAMERA_LAG_S).contains(&scenario.camera_lag_s) {
+            let lag = scenario.camera_lag_s;
+            return Err(err("camera_lag_s".into(), format!("{lag} s is not within 0..={MAX_CAMERA_LAG_S} s")));
         }
         for (i, o) in scenario.objects.iter().enumerate() {
             if !config.colors.iter().any(|c| c.name == o.color) {
