@@ -338,7 +338,7 @@ fn touching_balls_are_sorted_when_the_fingers_fit_and_pushed_apart_when_not() {
 
 #[test]
 fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
-    // Pairs in both directions and a row of four across the closing direction, on one board.
+    // Pairs in both directions and askew, and a row of four across the closing direction, on one board.
     let (report, stderr) = run(&["--scenario", "scenarios/crowd-groups.toml"]);
     check(&report, &stderr, &[]);
     let pushes = check_pushes(&report, &stderr);

@@ -6,8 +6,8 @@
 
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
-    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MM,
-    PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_FACE_SHIFT_MM, PUSH_GAP_MM,
+    PUSH_LANDING_MM, PUSH_MM, PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
@@ -325,15 +325,22 @@ impl Planner {
         let across = Planner::closing_direction(&a);
         // Each way: the direction, how far ahead of the grasp point the leading face is, and the grasp point's offset
         // across the way (along the reach, one finger's narrow face is centred on the ball, the other finger on either
-        // side of it, so that it can pass beside a neighbour such as a cube; across it, a finger's broad face).
+        // side of it, so that it can pass beside a neighbour such as a cube; across it, a finger's broad face, centred
+        // on the ball or shifted to either side by `PUSH_FACE_SHIFT_MM`).
         let side = across * (closed_mm + FINGER_THICKNESS_MM) / 2.0;
+        let shift = radial * PUSH_FACE_SHIFT_MM;
+        let broad = closed_mm / 2.0 + FINGER_THICKNESS_MM;
         let ways = [
             (radial, FINGER_WIDTH_MM / 2.0, side),
             (radial, FINGER_WIDTH_MM / 2.0, -side),
             (-radial, FINGER_WIDTH_MM / 2.0, side),
             (-radial, FINGER_WIDTH_MM / 2.0, -side),
-            (across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
-            (-across, closed_mm / 2.0 + FINGER_THICKNESS_MM, Vector2::zeros()),
+            (across, broad, Vector2::zeros()),
+            (-across, broad, Vector2::zeros()),
+            (across, broad, shift),
+            (across, broad, -shift),
+            (-across, broad, shift),
+            (-across, broad, -shift),
         ];
         // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo.
         let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();

@@ -602,6 +602,7 @@ impl<T: Transport> Cell<'_, T> {
         let t = Instant::now();
         let mut found: Option<(usize, usize, PushPlan)> = None;
         let mut why = Vec::new();
+        let mut tried = Vec::new();
         'candidates: for &(id, by) in &blocked {
             let blocker = seen
                 .iter()
@@ -610,9 +611,11 @@ impl<T: Transport> Cell<'_, T> {
             for (object, other) in [Some((id, blocker)), blocker.map(|b| (b, Some(id)))].into_iter().flatten() {
                 let o = &report.objects[object];
                 let pushed = report.pushes.iter().filter(|p| p.object == object).count();
-                if o.kind != Kind::Ball || pushed >= MAX_PUSHES {
+                // Two that block each other are each other's blocker: each is tried once.
+                if o.kind != Kind::Ball || pushed >= MAX_PUSHES || tried.contains(&object) {
                     continue;
                 }
+                tried.push(object);
                 let me = run.planner.obstacle(o.kind, Point3::from(o.robot_mm));
                 let others = neighbours(&run.planner, report, seen, &regions, object);
                 match run.planner.plan_push(here, &me, &others) {

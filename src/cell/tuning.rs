@@ -105,6 +105,10 @@ pub const PUSH_ROOM_MM: f64 = 1.0;
 pub const EDGE_ROOM_MM: f64 = 10.0;
 /// The fingers go down this far (mm) from the ball before they push it: more than `FINGER_ROOM_MM`.
 pub const PUSH_GAP_MM: f64 = 4.0;
+/// A push across the reach may also set the fingers' broad face this far (mm) to either side of the ball's line: the
+/// ball still meets the face 4 mm in from its edge and goes straight on, and the fingers pass further from a
+/// neighbour beside the way (a pair lying askew to the reach).
+pub const PUSH_FACE_SHIFT_MM: f64 = 4.0;
 /// A pushed ball may end this far (mm) from where its push was planned to leave it: twice the most measured in the
 /// simulated cell (1.5 mm). A push ends where the ball can be picked with that much more room than usual, and right
 /// after it the ball is picked there, or kept off as if that much larger all round.
