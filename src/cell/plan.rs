@@ -344,10 +344,14 @@ impl Planner {
         ];
         // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo.
         let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();
+        let mut everything = others.to_vec();
+        everything.push(*object);
+        // Whether the closed fingers fit where a way's push starts, at some pitch: the same for every distance.
+        let mut fits: Vec<Option<bool>> = vec![None; ways.len()];
         let mut last = format!("no free place within {PUSH_MM} mm on the board");
         let steps = (PUSH_MM / 5.0).floor() as usize;
         for distance_mm in (2..=steps).map(|k| 5.0 * k as f64) {
-            for (way, lead_mm, offset) in ways {
+            for (i, &(way, lead_mm, offset)) in ways.iter().enumerate() {
                 let to = a.xy() + way * distance_mm;
                 let to_mm = Point3::new(to.x, to.y, a.z);
                 if !self.on_board(to, r + EDGE_ROOM_MM)
@@ -357,6 +361,12 @@ impl Planner {
                     continue;
                 }
                 let start = a.xy() - way * (r + lead_mm + PUSH_GAP_MM) + offset;
+                let at = Point3::new(start.x, start.y, a.z);
+                if !*fits[i].get_or_insert_with(|| self.fingers_fit(from, &at, closed_mm, &everything, self.pitches()))
+                {
+                    last = "the closed fingers would meet a neighbour where the push would start".into();
+                    continue;
+                }
                 let end = start + way * (distance_mm + PUSH_GAP_MM);
                 match self.push_at(from, start, end, to_mm, object, others) {
                     Ok(plan) => return Ok(plan),
@@ -371,10 +381,23 @@ impl Planner {
     /// pitch, where that does not reach) without a finger meeting any of `others`.
     fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
         let opening_mm = (width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
-        [90.0, self.min_pitch_deg].iter().any(|&pitch| {
+        self.fingers_fit(from, at_mm, opening_mm, others, [90.0, self.min_pitch_deg].into_iter())
+    }
+
+    /// Whether the fingers, `opening_mm` apart, with the grasp point at `at_mm` at one of `pitches` (deg, IK from
+    /// `from`), meet none of `obstacles`.
+    fn fingers_fit(
+        &self,
+        from: Joints,
+        at_mm: &Point3<f64>,
+        opening_mm: f64,
+        obstacles: &[Obstacle],
+        mut pitches: impl Iterator<Item = f64>,
+    ) -> bool {
+        pitches.any(|pitch| {
             self.kin.ik(&Pose::new(at_mm.x, at_mm.y, at_mm.z, pitch), &from).is_ok_and(|q| {
                 let at = [Setpoint { t_s: 0.0, joints: q, velocity: Joints::default() }];
-                self.fingers_meet(&at, opening_mm, others).is_none()
+                self.fingers_meet(&at, opening_mm, obstacles).is_none()
             })
         })
     }
