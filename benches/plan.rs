@@ -1,5 +1,6 @@
 //! Planning speed of the cell: a whole pick planned (IK, the straight descent and lift, the carry, every setpoint
-//! checked), the pick order over a board of objects, and whether the arm is in the camera's view of the board.
+//! checked), the pushes that could separate two touching balls, the pick order over a board of objects, and whether
+//! the arm is in the camera's view of the board.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use nalgebra::Point3;
@@ -21,6 +22,19 @@ fn benches(c: &mut Criterion) {
     assert!(planner.plan_object(park, "red", Kind::Ball, grasp, None, &[]).is_ok());
     c.bench_function("plan_pick", |b| {
         b.iter(|| planner.plan_object(black_box(park), "red", Kind::Ball, black_box(grasp), None, &[]))
+    });
+    // A pair lying askew to the reach (scenarios/crowd-groups.toml's): the search for a push of each, as the cell
+    // makes it when both are blocked (one has none).
+    let pair =
+        [Point3::new(162.5, 117.0, 10.0), Point3::new(183.5, 117.0, 10.0)].map(|p| planner.obstacle(Kind::Ball, p));
+    assert!(pair
+        .iter()
+        .any(|me| planner.plan_push(park, me, &pair.iter().filter(|o| *o != me).copied().collect::<Vec<_>>()).is_ok()));
+    c.bench_function("plan_push_askew_pair", |b| {
+        b.iter(|| {
+            let [a, z] = black_box(pair);
+            (planner.plan_push(park, &a, &[z]).is_ok(), planner.plan_push(park, &z, &[a]).is_ok())
+        })
     });
     let bins: Vec<Point3<f64>> = config.bins.values().map(|b| Point3::from(b.position_mm)).collect();
     for n in [8, 12] {
