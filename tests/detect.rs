@@ -43,7 +43,7 @@ struct Shot {
 }
 
 fn shoot(config: &Config, camera: Camera, light: Light, placed: &[Placed], seed: u64) -> Shot {
-    let renderer = CellRenderer::with_light(camera, photos::cell_scene(config), light);
+    let renderer = common::cell_renderer(camera, photos::cell_scene(config), light);
     let rb = config.robot_from_board();
     let mut objects = Vec::new();
     let mut truth = Vec::new();
@@ -302,7 +302,7 @@ fn without_calibration_balls_are_found_in_pixels() {
     let c = config();
     let cam = photos::cell_camera(&c, Lens::Pinhole);
     let placed = layout(&c, &cam, 6, 42);
-    let renderer = CellRenderer::new(cam, photos::cell_scene(&c));
+    let renderer = common::cell_renderer(cam, photos::cell_scene(&c), CellRenderer::DEFAULT_LIGHT);
     let rb = c.robot_from_board();
     let objects: Vec<Object> = placed
         .iter()

@@ -1,15 +1,17 @@
 //! Helpers shared by the test files: the shipped config, the binary as a user runs it, fresh temporary folders,
-//! waiting for a condition in real time, and the simulated arm and world on an in-memory line driven by the bus's
-//! simulated clock. Each test file uses a part of them.
+//! waiting for a condition in real time, the simulated arm and world on an in-memory line driven by the bus's
+//! simulated clock, and cell renderers made once per camera, scene and light. Each test file uses a part of them.
 #![allow(dead_code, reason = "each test file uses a part of these helpers")]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 use sorter::arm::{Arm, ArmError, ArmSpec};
 use sorter::config::Config;
+use sorter::projection::Camera;
+use sorter::sim::render::{CellRenderer, CellScene, Light};
 use sorter::sim::scenario::Scenario;
 use sorter::sim::servos::memory::{MemoryBus, MemoryLink};
 use sorter::sim::world::World;
@@ -130,6 +132,27 @@ pub fn ready(bus: &MemoryBus) -> Arm<MemoryLink> {
 pub fn settle(bus: &MemoryBus) {
     let still = bus.run_until(Duration::from_secs(5), |b| (0..=253).filter_map(|id| b.servo(id)).all(|s| !s.moving()));
     assert!(still, "servos still moving after 5 s of bus time");
+}
+
+/// The cell renderer of `camera`, `scene` and `light`, made on first use and then shared by every test of the
+/// file: making one renders the static scene (about 2 s of CPU at 1280x720), while a frame from it costs a tenth
+/// of that, and its frames depend only on what it was made from and the seed (the same pixels as from a renderer
+/// of its own). Two tests asking for different renderers make them at once.
+pub fn cell_renderer(camera: Camera, scene: CellScene, light: Light) -> Arc<CellRenderer> {
+    type Slot = Arc<OnceLock<Arc<CellRenderer>>>;
+    static MADE: Mutex<Vec<(Camera, CellScene, Light, Slot)>> = Mutex::new(Vec::new());
+    let slot = {
+        let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
+        match made.iter().find(|(c, s, l, _)| (c, s, l) == (&camera, &scene, &light)) {
+            Some((.., slot)) => Arc::clone(slot),
+            None => {
+                let slot = Slot::default();
+                made.push((camera, scene.clone(), light, Arc::clone(&slot)));
+                slot
+            }
+        }
+    };
+    Arc::clone(slot.get_or_init(|| Arc::new(CellRenderer::with_light(camera, scene, light))))
 }
 
 /// How often the world is stepped against the servos (as the running simulated cell does).
