@@ -61,7 +61,9 @@ struct Bench {
 fn bench() -> Bench {
     let config = config();
     let camera = photos::cell_camera(&config, Lens::Pinhole);
-    let renderer = CellRenderer::new(camera, photos::cell_scene(&config));
+    // A copy of the file's one renderer: a test changes its copy's light.
+    let renderer =
+        CellRenderer::clone(&common::cell_renderer(camera, photos::cell_scene(&config), CellRenderer::DEFAULT_LIGHT));
     let park = ArmState { joints: Joints::from_deg(config.motion.park_deg), gripper_opening_mm: 30.0 };
     let localizer = Localizer { camera, ball_radius_mm: config.objects.ball_radius_mm };
     let plain = Detector::new(&config, Some(localizer), true);

@@ -109,7 +109,9 @@ impl Prim {
 }
 
 /// Renders the cell from one fixed camera. Construction unprojects every subsample's ray once and renders the static
-/// scene; [`CellRenderer::render`] then costs little more than the pixels moving things cover, plus noise.
+/// scene; [`CellRenderer::render`] then costs little more than the pixels moving things cover, plus noise. A clone
+/// (to draw under another light, say) copies that work instead of doing it again.
+#[derive(Clone)]
 pub struct CellRenderer {
     camera: Camera,
     scene: CellScene,

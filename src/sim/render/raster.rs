@@ -90,6 +90,7 @@ pub(super) fn par_bands<T: Send>(data: &mut [T], row_len: usize, bands: usize, f
 
 /// Gaussian sensor noise: a table of standard normal samples indexed by random 16-bit numbers, so that a frame's
 /// noise costs one fast random number per pixel. Deterministic for a seed, independent of the thread split.
+#[derive(Clone)]
 pub(super) struct Noise {
     sigma: f32,
     table: Vec<f32>,
