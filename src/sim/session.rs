@@ -26,11 +26,13 @@ use crate::vision::storage::{self, CameraFile, ExtrinsicsFile};
 use crate::vision::white_balance::board_light_of;
 use anyhow::{Context, Result};
 use nalgebra::Point3;
+use nix::errno::Errno;
+use nix::fcntl::{Flock, FlockArg};
 use opencv::core::Mat;
 use serde::Serialize;
 use std::hash::{Hash, Hasher};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// A simulated run: the controller's report and the simulator's own account.
 #[derive(Serialize)]
@@ -157,6 +159,8 @@ pub fn calibration(
     stop: &AtomicBool,
 ) -> Result<(PathBuf, PathBuf)> {
     let dir = cache_dir(config);
+    // Sorters starting at once (parallel tests) make the calibration once: the others wait for it.
+    let _lock = lock_cache(&dir, stop)?;
     let camera_path = dir.join("camera.yml");
     if !camera_path.exists() {
         log(&format!("calibrating the simulated camera (once; cached in {})", dir.display()));
@@ -172,6 +176,25 @@ pub fn calibration(
         register_empty_cell(config, scenario, &dir.join("photos"), &camera_path, &extrinsics_path, stop)?;
     }
     Ok((camera_path, extrinsics_path))
+}
+
+/// The calibration cache `dir` (made if missing) locked for this process alone until the lock is dropped (or the
+/// process ends): waits while another sorter holds it, ending with [`crate::Interrupted`] when `stop` is set.
+fn lock_cache(dir: &Path, stop: &AtomicBool) -> Result<Flock<std::fs::File>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join("lock");
+    let mut file = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+    loop {
+        match Flock::lock(file, FlockArg::LockExclusiveNonblock) {
+            Ok(lock) => return Ok(lock),
+            Err((f, Errno::EWOULDBLOCK)) => file = f,
+            Err((_, e)) => return Err(e).with_context(|| format!("locking {}", path.display())),
+        }
+        if stop.load(Ordering::Relaxed) {
+            return Err(crate::Interrupted.into());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
 }
 
 fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, stop: &AtomicBool) -> Result<()> {
