@@ -6,8 +6,9 @@
 
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
-    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MM,
-    PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM,
+    PUSH_MIN_MM, PUSH_MM, PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, PUSH_STEP_MM, RELEASE_WITHIN_MM, SEPARATE_MM,
+    TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
@@ -63,7 +64,8 @@ pub struct PushPlan {
     pub descend_at: usize,
     /// Straight along the push, at `PUSH_MM_S` and `PUSH_MM_S2` at most.
     pub push: Vec<Setpoint>,
-    /// Straight back up.
+    /// Straight back up, as high as a pick's straight descent starts (`STRAIGHT_MM`, or `cell.approach_mm` if less):
+    /// the pushed ball's pick goes over to it from there.
     pub lift: Vec<Setpoint>,
     /// The gripper angle (deg) the pushed ball's pick opens the fingers to, and the setpoint of `lift` from which on
     /// they can be that far open without meeting anything (the ball where it was pushed to, or anything else): the
@@ -338,8 +340,8 @@ impl Planner {
         // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo.
         let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();
         let mut last = format!("no free place within {PUSH_MM} mm on the board");
-        let steps = (PUSH_MM / 5.0).floor() as usize;
-        for distance_mm in (2..=steps).map(|k| 5.0 * k as f64) {
+        let steps = ((PUSH_MM - PUSH_MIN_MM) / PUSH_STEP_MM).floor() as usize;
+        for distance_mm in (0..=steps).map(|k| PUSH_MIN_MM + PUSH_STEP_MM * k as f64) {
             for (way, lead_mm, offset) in ways {
                 let to = a.xy() + way * distance_mm;
                 let to_mm = Point3::new(to.x, to.y, a.z);
@@ -361,8 +363,8 @@ impl Planner {
     }
 
     /// Whether an object `width_mm` wide at `at_mm` could be picked with the hand straight down (or at the lowest
-    /// pitch, where that does not reach) without a finger meeting any of `others`.
-    fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
+    /// pitch, where that does not reach) without a finger meeting any of `others` at the grasp.
+    pub fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
         let opening_mm = (width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
         [90.0, self.min_pitch_deg].iter().any(|&pitch| {
             self.kin.ik(&Pose::new(at_mm.x, at_mm.y, at_mm.z, pitch), &from).is_ok_and(|q| {
@@ -427,7 +429,7 @@ impl Planner {
                 ));
             }
             let pushed = push.last().map_or(down, |s| s.joints);
-            let lift = self.line(pushed, pose(end, 0.0), pose(end, self.approach_mm))?;
+            let lift = self.line(pushed, pose(end, 0.0), pose(end, STRAIGHT_MM.min(self.approach_mm)))?;
             let open_at = (0..lift.len()).find(|&k| self.fingers_meet(&lift[k..], opening_mm, &landed).is_none());
             let open_deg = self.gripper.angle_deg(opening_mm);
             Ok(PushPlan { from_mm: object.center_mm, to_mm, to_push, descend_at, push, lift, open_deg, open_at })

@@ -15,8 +15,8 @@ use super::report::{
 };
 use super::track::Sighting;
 use super::tuning::{
-    AT_GOAL_RAD, DISPLACED_MM, HELD_WIDTH_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM, SAME_OBJECT_MM,
-    STOP_POLL,
+    AT_GOAL_RAD, DISPLACED_MM, GRIPPER_THERE_DEG, HELD_WIDTH_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM,
+    SAME_OBJECT_MM, STOP_POLL,
 };
 use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
@@ -600,28 +600,40 @@ impl<T: Transport> Cell<'_, T> {
         let regions = report.passes.last().map(|p| p.rejected.clone()).unwrap_or_default();
         let here = self.arm.read_state()?.joints;
         let t = Instant::now();
-        let mut found: Option<(usize, usize, PushPlan)> = None;
-        let mut why = Vec::new();
-        'candidates: for &(id, by) in &blocked {
+        // Each blocked object, and what blocks it, may be pushed (the other named in the log).
+        let mut candidates: Vec<(usize, usize)> = Vec::new();
+        for &(id, by) in &blocked {
             let blocker = seen
                 .iter()
                 .copied()
                 .find(|&n| (Point3::from(report.objects[n].robot_mm) - Point3::from(by)).xy().norm() < SAME_OBJECT_MM);
-            for (object, other) in [Some((id, blocker)), blocker.map(|b| (b, Some(id)))].into_iter().flatten() {
+            for (object, other) in [(id, blocker.unwrap_or(id))].into_iter().chain(blocker.map(|b| (b, id))) {
                 let o = &report.objects[object];
                 let pushed = report.pushes.iter().filter(|p| p.object == object).count();
-                if o.kind != Kind::Ball || pushed >= MAX_PUSHES {
-                    continue;
+                if o.kind == Kind::Ball && pushed < MAX_PUSHES && !candidates.iter().any(|c| c.0 == object) {
+                    candidates.push((object, other));
                 }
-                let me = run.planner.obstacle(o.kind, Point3::from(o.robot_mm));
-                let others = neighbours(&run.planner, report, seen, &regions, object);
-                match run.planner.plan_push(here, &me, &others) {
-                    Ok(plan) => {
-                        found = Some((object, other.unwrap_or(id), plan));
-                        break 'candidates;
-                    }
-                    Err(e) => why.push(format!("object {object}: {e}")),
+            }
+        }
+        // The push that frees the most first (fewer pushes in all): stable, so otherwise in the order found.
+        let freed_by: Vec<usize> = candidates
+            .iter()
+            .map(|&(object, _)| self.freed_by(run, report, seen, &regions, here, &blocked, object))
+            .collect();
+        let mut order: Vec<usize> = (0..candidates.len()).collect();
+        order.sort_by_key(|&k| std::cmp::Reverse(freed_by[k]));
+        let mut found: Option<(usize, usize, PushPlan)> = None;
+        let mut why = Vec::new();
+        for (object, other) in order.into_iter().map(|k| candidates[k]) {
+            let o = &report.objects[object];
+            let me = run.planner.obstacle(o.kind, Point3::from(o.robot_mm));
+            let others = neighbours(&run.planner, report, seen, &regions, object);
+            match run.planner.plan_push(here, &me, &others) {
+                Ok(plan) => {
+                    found = Some((object, other, plan));
+                    break;
                 }
+                Err(e) => why.push(format!("object {object}: {e}")),
             }
         }
         report.time_s.planning += t.elapsed().as_secs_f64();
@@ -678,6 +690,32 @@ impl<T: Transport> Cell<'_, T> {
             (o.outcome, o.reason, o.blocked_by) = (Outcome::OnBoard, None, None);
         }
         self.pick_freed(run, report, seen, &regions, object, to, &freed).map(Some)
+    }
+
+    /// How many of the `blocked` objects (with what blocks them) a push of `object` would free: itself (pushed to
+    /// where it can be picked) and each other that has room for the fingers at its grasp (with the hand from `here`)
+    /// once `object` has left its place. A quick look at the grasp alone, to choose which to push: every pick is still
+    /// planned and checked in full.
+    #[allow(clippy::too_many_arguments, reason = "the pass's view of the board and the objects blocked in it")]
+    fn freed_by(
+        &self,
+        run: &Run<'_>,
+        report: &RunReport,
+        seen: &[usize],
+        regions: &[RegionRecord],
+        here: Joints,
+        blocked: &[(usize, [f64; 3])],
+        object: usize,
+    ) -> usize {
+        let gone = Point3::from(report.objects[object].robot_mm);
+        let others_free = blocked.iter().filter(|&&(id, _)| id != object).filter(|&&(id, _)| {
+            let o = &report.objects[id];
+            let mut others = neighbours(&run.planner, report, seen, regions, id);
+            others.retain(|n| (n.center_mm - gone).xy().norm() > 1e-6);
+            let width_mm = o.width_across_mm.unwrap_or_else(|| 2.0 * run.planner.half_width_mm(o.kind));
+            run.planner.room_to_pick(here, &Point3::from(o.robot_mm), width_mm, &others)
+        });
+        1 + others_free.count()
     }
 
     /// Right after a push, before the next photo: the pushed ball `pushed` is picked where the push was planned to
@@ -885,9 +923,13 @@ impl<T: Transport> Cell<'_, T> {
 
     /// Tells the gripper to go to `deg` during an approach of `approach_s`, so that it is there before the descent:
     /// it gets anywhere within `cell.gripper_s`, so this first waits for what the approach is shorter than that.
+    /// If the fingers are there already (opened on the way up from a push), it does not wait.
     fn fingers_during(&mut self, deg: f64, approach_s: f64) -> Result<()> {
         let within = Duration::from_secs_f64((self.config.cell.gripper_s - approach_s).max(0.0));
-        match within.is_zero() {
+        let there = |arm: &mut Arm<T>| -> Result<bool> {
+            Ok((arm.read_state()?.gripper_rad.to_degrees() - deg).abs() < GRIPPER_THERE_DEG)
+        };
+        match within.is_zero() || there(self.arm)? {
             true => self.arm.gripper_to(deg.to_radians())?,
             false => _ = self.arm.grip_to(deg.to_radians(), within, self.stop)?,
         }

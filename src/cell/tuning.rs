@@ -91,9 +91,13 @@ pub const DISPLACED_MM: f64 = 40.0;
 
 // Separating objects that block each other.
 
-/// A push moves a ball at most this far (mm), in steps of 5 mm from 10 mm: far enough to take it out of a cluster of
-/// touching balls (two diameters and more), short enough to stay near where it was seen.
+/// A push moves a ball at most this far (mm): far enough to take it out of a cluster of touching balls (two diameters
+/// and more), short enough to stay near where it was seen. The shortest push that frees it is taken, tried from
+/// `PUSH_MIN_MM` on in steps of `PUSH_STEP_MM` (mm): twice the location error, so that a push is at most that much
+/// longer than it needs to be (at `PUSH_MM_S`, 50 ms of stroke).
 pub const PUSH_MM: f64 = 60.0;
+pub const PUSH_MIN_MM: f64 = 10.0;
+pub const PUSH_STEP_MM: f64 = 2.0;
 /// A pushed ball ends where it can be picked, and with this gap (mm) to every other object it has not moved away
 /// from: a finger (6 mm) with the grasp clearance's half (4 mm) and `FINGER_ROOM_MM` on each side, so that they can
 /// be picked too.
@@ -131,6 +135,10 @@ pub const PITCH_STEP_DEG: f64 = 5.0;
 /// in. A bin's opening must be wider than this plus an object's radius: the simulated cups' 40 mm radius leaves a
 /// 20 mm ball 30 mm of room, twice this.
 pub const RELEASE_WITHIN_MM: f64 = 15.0;
+
+/// The gripper within this (deg) of an angle it was sent to is there, and a grasp's descent does not wait for it:
+/// under a third of a mm of the fingers' opening (about 0.4 mm a degree), far inside the grasp clearance's 4 mm a side.
+pub const GRIPPER_THERE_DEG: f64 = 1.0;
 
 /// A joint within this (rad) of its goal is there, and no move is planned: under one encoder count (0.0015 rad).
 pub const AT_GOAL_RAD: f64 = 1e-3;
