@@ -6,9 +6,9 @@
 
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
-    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM, PUSH_LANDING_MM,
-    PUSH_MIN_MM, PUSH_MM, PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, PUSH_STEP_MM, RELEASE_WITHIN_MM, SEPARATE_MM,
-    TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LIFT_STEP_MM, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_GAP_MM,
+    PUSH_LANDING_MM, PUSH_MIN_MM, PUSH_MM, PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, PUSH_STEP_MM, RELEASE_WITHIN_MM,
+    SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
@@ -64,8 +64,9 @@ pub struct PushPlan {
     pub descend_at: usize,
     /// Straight along the push, at `PUSH_MM_S` and `PUSH_MM_S2` at most.
     pub push: Vec<Setpoint>,
-    /// Straight back up, as high as a pick's straight descent starts (`STRAIGHT_MM`, or `cell.approach_mm` if less):
-    /// the pushed ball's pick goes over to it from there.
+    /// Straight back up as high as a pick's straight descent starts (`STRAIGHT_MM`, or `cell.approach_mm` if less),
+    /// rounded (as a pick's lift into its carry, where that fits) into the move over to that height above where the
+    /// ball lands: the pushed ball's pick goes straight down from there.
     pub lift: Vec<Setpoint>,
     /// The gripper angle (deg) the pushed ball's pick opens the fingers to, and the setpoint of `lift` from which on
     /// they can be that far open without meeting anything (the ball where it was pushed to, or anything else): the
@@ -367,10 +368,9 @@ impl Planner {
     pub fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
         let opening_mm = (width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
         [90.0, self.min_pitch_deg].iter().any(|&pitch| {
-            self.kin.ik(&Pose::new(at_mm.x, at_mm.y, at_mm.z, pitch), &from).is_ok_and(|q| {
-                let at = [Setpoint { t_s: 0.0, joints: q, velocity: Joints::default() }];
-                self.fingers_meet(&at, opening_mm, others).is_none()
-            })
+            self.kin
+                .ik(&Pose::new(at_mm.x, at_mm.y, at_mm.z, pitch), &from)
+                .is_ok_and(|q| self.fingers_meet(&[at_rest(q)], opening_mm, others).is_none())
         })
     }
 
@@ -405,6 +405,17 @@ impl Planner {
         let plan_at = |pitch: f64| -> Result<PushPlan, String> {
             let pose = |p: Point2<f64>, dz: f64| Pose::new(p.x, p.y, z_mm + dz, pitch);
             let above = self.kin.ik(&pose(start, self.approach_mm), &from).map_err(|e| e.to_string())?;
+            // First a quick look at the fingers where the stroke starts and ends, before anything is timed.
+            let ends = [pose(start, 0.0), pose(end, 0.0)].map(|p| self.kin.ik(&p, &above).map(at_rest));
+            let [Ok(first), Ok(last)] = ends else { return Err("the stroke is out of reach".into()) };
+            if let Some(o) =
+                self.fingers_meet(&[first], closed_mm, &everything).or(self.fingers_meet(&[last], closed_mm, others))
+            {
+                return Err(format!(
+                    "a finger would meet the object at ({:.1}, {:.1}) mm at the stroke's ends",
+                    o.center_mm.x, o.center_mm.y
+                ));
+            }
             let corner = Corner { q: above, pose: pose(start, self.approach_mm), end: pose(start, 0.0) };
             let to_push = self.clear_move_in(from, &corner, closed_mm, &everything).map_err(|b| match b {
                 Blocked::Unreachable(why) => why,
@@ -429,15 +440,79 @@ impl Planner {
                 ));
             }
             let pushed = push.last().map_or(down, |s| s.joints);
-            let lift = self.line(pushed, pose(end, 0.0), pose(end, STRAIGHT_MM.min(self.approach_mm)))?;
-            let open_at = (0..lift.len()).find(|&k| self.fingers_meet(&lift[k..], opening_mm, &landed).is_none());
+            let (lift, open_at) = self.lift_over(pushed, pitch, &pose(end, 0.0), &to_mm, others, &landed)?;
             let open_deg = self.gripper.angle_deg(opening_mm);
-            Ok(PushPlan { from_mm: object.center_mm, to_mm, to_push, descend_at, push, lift, open_deg, open_at })
+            Ok(PushPlan {
+                from_mm: object.center_mm,
+                to_mm,
+                to_push,
+                descend_at,
+                push,
+                lift,
+                open_deg,
+                open_at: Some(open_at),
+            })
         };
         for pitch in self.pitches() {
             match plan_at(pitch) {
                 Ok(plan) => return Ok(plan),
                 Err(why) => last = format!("{why} (at pitch {pitch:.0} deg)"),
+            }
+        }
+        Err(last)
+    }
+
+    /// After a push that ended with the grasp point at `end` (configuration `pushed`), the closed fingers against
+    /// the ball that landed at `to_mm`: straight up, rounded (where that fits) into the move over to as high above the
+    /// ball, at the hand pitch `pitch_deg`; the lowest such height, in steps of `LIFT_STEP_MM` up to `STRAIGHT_MM` (or
+    /// `cell.approach_mm` if less), at which the closed fingers keep off the `others` all the way and off the ball
+    /// (`landed` has it, grown) once they leave its side, and the fingers open for its pick keep off everything in
+    /// `landed` from some setpoint on: the move, and that setpoint (where the gripper is told to open).
+    fn lift_over(
+        &self,
+        pushed: Joints,
+        pitch_deg: f64,
+        end: &Pose,
+        to_mm: &Point3<f64>,
+        others: &[Obstacle],
+        landed: &[Obstacle],
+    ) -> Result<(Vec<Setpoint>, usize), String> {
+        let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
+        let opening_mm = (2.0 * self.ball_radius_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
+        let top_mm = STRAIGHT_MM.min(self.approach_mm);
+        let mut last = format!("no lift within {top_mm} mm clears the ball");
+        let heights = (1..).map(|k| k as f64 * LIFT_STEP_MM).take_while(|h| *h <= top_mm + 1e-6);
+        for up_mm in heights {
+            let at = |x: f64, y: f64| Pose::new(x, y, end.position_mm.z + up_mm, pitch_deg);
+            let ik = |pose: &Pose, near: &Joints| self.kin.ik(pose, near).map_err(|e| e.to_string());
+            let top_pose = at(end.position_mm.x, end.position_mm.y);
+            let top = ik(&top_pose, &pushed)?;
+            let over = ik(&at(to_mm.x, to_mm.y), &top)?;
+            // Where it ends, open or closed, the fingers must be clear (a quick look before anything is timed).
+            let end_clear = |mm: f64| self.fingers_meet(&[at_rest(over)], mm, landed).is_none();
+            if !end_clear(closed_mm) || !end_clear(opening_mm) {
+                last = format!("the fingers {up_mm} mm above where the ball lands would meet it");
+                continue;
+            }
+            let corner = Corner { q: top, pose: top_pose, end: *end };
+            let lift = self.move_out(over, &corner, true).or_else(|_| self.move_out(over, &corner, false))?;
+            // The straight part up: the fingers leave the ball's side.
+            let up = lift
+                .iter()
+                .take_while(|s| (self.grasp_point(&s.joints).coords.xy() - end.position_mm.xy()).norm() < 0.5)
+                .count();
+            if let Some(o) =
+                self.fingers_meet(&lift, closed_mm, others).or(self.fingers_meet(&lift[up..], closed_mm, landed))
+            {
+                last = format!(
+                    "a finger would meet the object at ({:.1}, {:.1}) mm on the way up",
+                    o.center_mm.x, o.center_mm.y
+                );
+                continue;
+            }
+            match (0..lift.len()).find(|&k| self.fingers_meet(&lift[k..], opening_mm, landed).is_none()) {
+                Some(open_at) => return Ok((lift, open_at)),
+                None => last = format!("the fingers cannot open {up_mm} mm above where the ball lands"),
             }
         }
         Err(last)
@@ -531,7 +606,15 @@ impl Planner {
     ) -> Result<PickPlan, Skip> {
         let p = target.grasp_mm;
         let grasp_pose = Pose::new(p.x, p.y, p.z, pitch_deg);
-        let above_pose = Pose::new(p.x, p.y, p.z + self.approach_mm, pitch_deg);
+        // Starting right above the grasp point, lower than `cell.approach_mm` (as a push leaves the hand over the ball
+        // it pushed), the descent starts there.
+        let start = self.grasp_point(&from);
+        let up_mm = start.z - p.z;
+        let approach_mm = match (start - p).xy().norm() < 1.0 && up_mm >= LIFT_STEP_MM - 1e-6 {
+            true => up_mm.min(self.approach_mm),
+            false => self.approach_mm,
+        };
+        let above_pose = Pose::new(p.x, p.y, p.z + approach_mm, pitch_deg);
         let unreachable = |e: String| Skip::Unreachable(e);
         let above = self.kin.ik(&above_pose, &from).map_err(|e| unreachable(e.to_string()))?;
         let d = target.drop_mm;
@@ -615,7 +698,8 @@ impl Planner {
         let top_pose = lerp_pose(&b, &a, f);
         let line =
             |start, from: &Pose, to: &Pose, n| line_path(&self.kin, start, from, to, n).map_err(|e| e.to_string());
-        let mut down = line(corner.q, &a, &top_pose, JOINT_SAMPLES)?;
+        // A corner no higher than the straight part's top is where it starts.
+        let mut down = if f < 1.0 { line(corner.q, &a, &top_pose, JOINT_SAMPLES)? } else { vec![corner.q] };
         let straight = line(down.last().copied().unwrap_or(corner.q), &top_pose, &b, LINE_SAMPLES)?;
         let approach_rad = joint_distance(&from, &corner.q);
         if round && approach_rad > 1e-9 {
@@ -710,6 +794,11 @@ struct Corner {
     q: Joints,
     pose: Pose,
     end: Pose,
+}
+
+/// A configuration as a setpoint at rest (for a check of the fingers there).
+fn at_rest(joints: Joints) -> Setpoint {
+    Setpoint { t_s: 0.0, joints, velocity: Joints::default() }
 }
 
 /// The distance between two configurations in joint space (rad, Euclidean).

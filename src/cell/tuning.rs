@@ -113,6 +113,9 @@ pub const PUSH_GAP_MM: f64 = 4.0;
 /// simulated cell (1.5 mm). A push ends where the ball can be picked with that much more room than usual, and right
 /// after it the ball is picked there, or kept off as if that much larger all round.
 pub const PUSH_LANDING_MM: f64 = 3.0;
+/// After a push the fingers go up beside the ball and over it no higher than they must to clear it: tried this many
+/// mm apart (up to `STRAIGHT_MM`). About a fifth of the 10 mm the fingers must rise from the ball's side to above it.
+pub const LIFT_STEP_MM: f64 = 2.0;
 /// A ball is pushed at most this many times: a push that did not free it (it ended elsewhere than planned, or others
 /// moved) is tried once more, and then the cell goes on without (so a run always ends).
 pub const MAX_PUSHES: usize = 2;
