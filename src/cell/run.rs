@@ -610,6 +610,7 @@ impl<T: Transport> Cell<'_, T> {
             for (object, other) in [(id, blocker.unwrap_or(id))].into_iter().chain(blocker.map(|b| (b, id))) {
                 let o = &report.objects[object];
                 let pushed = report.pushes.iter().filter(|p| p.object == object).count();
+                // Two that block each other are each other's blocker: each is a candidate once.
                 if o.kind == Kind::Ball && pushed < MAX_PUSHES && !candidates.iter().any(|c| c.0 == object) {
                     candidates.push((object, other));
                 }
