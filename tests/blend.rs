@@ -1,7 +1,7 @@
 //! A pick's blended moves, as the planner hands them to the arm: the approach runs into the descent and the lift into
 //! the carry without stopping, the last and first `STRAIGHT_MM` of them the grasp point's straight vertical line, and
-//! every setpoint within the motion limits at the control rate; and a push's stroke at its speed and the fingers
-//! opening on its way up. Pure planning, no simulator: 80 picks in about 0.3 s.
+//! every setpoint within the motion limits at the control rate; and a push's stroke at its speed, the way up from it
+//! over the pushed ball, the fingers opening on it, and that ball's pick straight down from there. Pure planning, no simulator: 80 picks in about 0.3 s.
 
 mod common;
 
@@ -164,5 +164,30 @@ fn a_push_holds_its_speed_along_the_stroke_and_opens_the_fingers_on_the_way_up_o
         };
         assert!(k > 0 && meets(&plan.lift[0]), "opened at the bottom the fingers meet nothing at {at:?}");
         assert!(!plan.lift[k..].iter().any(meets), "a finger opened at setpoint {k} meets the ball at {at:?}");
+        // The way up ends right above where the ball landed, no higher than a pick's straight descent is long, and
+        // once off the ball's side the closed fingers keep off it; its pick goes straight down from there.
+        let up = grasp_points(&planner, &plan.lift);
+        let top = up[up.len() - 1];
+        assert!((top - plan.to_mm).xy().norm() < 0.5, "the lift ends at {top:?}, the ball at {:?}", plan.to_mm);
+        let high_mm = top.z - plan.to_mm.z;
+        assert!(
+            high_mm > 2.0 * config.objects.ball_radius_mm - 1.0 && high_mm <= STRAIGHT_MM + 1e-6,
+            "{high_mm:.1} mm"
+        );
+        let closed_mm = config.gripper.opening_mm(config.gripper.closed_deg);
+        let side = up.iter().take_while(|p| (*p - up[0]).xy().norm() < 0.5).count();
+        let closed_meets = |s: &Setpoint| {
+            hand_fingers(planner.kinematics(), &s.joints, closed_mm)
+                .iter()
+                .any(|f| f.meets(&landed.shape, &landed.center_mm))
+        };
+        assert!(!plan.lift[side..].iter().any(closed_meets), "closed fingers meet the ball over it at {at:?}");
+        let room = [neighbour.grown(PUSH_LANDING_MM)];
+        let pick =
+            planner.plan_object(plan.lift[plan.lift.len() - 1].joints, "red", Kind::Ball, plan.to_mm, None, &room);
+        let pick = pick.expect("the pushed ball's pick");
+        assert_eq!(pick.durations_s()[0], 0.0, "an approach after the push at {at:?}");
+        let down = grasp_points(&planner, &pick.to_grasp);
+        assert!(down.iter().all(|p| (p - plan.to_mm).xy().norm() < 0.5), "not straight down at {at:?}");
     }
 }

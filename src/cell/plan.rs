@@ -423,6 +423,15 @@ impl Planner {
                     o.center_mm.x, o.center_mm.y
                 ));
             }
+            let probe = line_path(&self.kin, first.joints, &pose(start, 0.0), &pose(end, 0.0), LINE_SAMPLES)
+                .map_err(|e| e.to_string())?;
+            let probe: Vec<Setpoint> = probe.into_iter().map(at_rest).collect();
+            if let Some(o) = self.fingers_meet(&probe, closed_mm, others) {
+                return Err(format!(
+                    "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
+                    o.center_mm.x, o.center_mm.y
+                ));
+            }
             let corner = Corner { q: above, pose: pose(start, self.approach_mm), end: pose(start, 0.0) };
             let to_push = self.clear_move_in(from, &corner, closed_mm, &everything).map_err(|b| match b {
                 Blocked::Unreachable(why) => why,
@@ -670,22 +679,21 @@ impl Planner {
     ) -> Result<Vec<Setpoint>, Blocked<'o>> {
         let mut result = Err(Blocked::Unreachable("not planned".into()));
         for round in [true, false] {
-            result = self.move_in(from, corner, round).map_err(Blocked::Unreachable).and_then(|setpoints| {
-                match self.fingers_meet(&setpoints, opening_mm, obstacles) {
-                    Some(o) => Err(Blocked::Finger(o)),
-                    None => Ok(setpoints),
-                }
+            // The path is looked at before it is timed (the timing is the costly part), and what is sent after.
+            let meets = |path: &[Setpoint]| self.fingers_meet(path, opening_mm, obstacles).map(Blocked::Finger);
+            let pieces = self.pieces(from, corner, round).map_err(Blocked::Unreachable).and_then(|pieces| {
+                let path: Vec<Setpoint> = pieces.iter().flatten().copied().map(at_rest).collect();
+                meets(&path).map_or(Ok(pieces), Err)
+            });
+            result = pieces.and_then(|pieces| {
+                let setpoints = self.timed_pieces(from, &pieces).map_err(Blocked::Unreachable)?;
+                meets(&setpoints).map_or(Ok(setpoints), Err)
             });
             if result.is_ok() {
                 break;
             }
         }
         result
-    }
-
-    /// A checked move from `from` (at rest) to the end of `corner`'s line (at rest), rounded (`round`) or not.
-    fn move_in(&self, from: Joints, corner: &Corner, round: bool) -> Result<Vec<Setpoint>, String> {
-        self.timed_pieces(from, &self.pieces(from, corner, round)?)
     }
 
     /// The checked move backwards: from the end of `corner`'s line (at rest) to `to` (at rest).
