@@ -446,9 +446,9 @@ impl Planner {
                     o.center_mm.x, o.center_mm.y
                 ));
             }
-            let probe = line_path(&self.kin, first.joints, &pose(start, 0.0), &pose(end, 0.0), LINE_SAMPLES)
+            let stroke = line_path(&self.kin, first.joints, &pose(start, 0.0), &pose(end, 0.0), LINE_SAMPLES)
                 .map_err(|e| e.to_string())?;
-            let probe: Vec<Setpoint> = probe.into_iter().map(at_rest).collect();
+            let probe: Vec<Setpoint> = stroke.iter().copied().map(at_rest).collect();
             if let Some(o) = self.fingers_meet(&probe, closed_mm, others) {
                 return Err(format!(
                     "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
@@ -469,9 +469,8 @@ impl Planner {
             let descend_at = to_push.len() - self.low_count(to_push.iter().rev(), z_mm);
             let length_mm = (end - start).norm();
             let along = Progress { speed_per_s: PUSH_MM_S / length_mm, acceleration_per_s2: PUSH_MM_S2 / length_mm };
-            let path = line_path(&self.kin, down, &pose(start, 0.0), &pose(end, 0.0), LINE_SAMPLES)
-                .map_err(|e| e.to_string())?;
-            let push = self.timed_along(down, &path, &along)?;
+            // The stroke's line as solved for the quick look (from the same pose the move down ends at).
+            let push = self.timed_along(down, &stroke, &along)?;
             if let Some(o) = self.fingers_meet(&push, closed_mm, others) {
                 return Err(format!(
                     "a finger would meet the object at ({:.1}, {:.1}) mm on the way",
