@@ -152,6 +152,10 @@ pub struct CellConfig {
     /// together), not wider (and never wider than `gripper.open_deg` opens them).
     #[serde(default = "default_grasp_clearance_mm")]
     pub grasp_clearance_mm: f64,
+    /// How hard a push's stroke may slow down (mm/s^2): no harder than a ball rolling on the board slows by itself,
+    /// or the ball rolls on past where the fingers stop (README: measuring it with a ramp).
+    #[serde(default = "default_push_brake_mm_s2")]
+    pub push_brake_mm_s2: f64,
     /// The order objects are picked in (default: the least travel over the whole board).
     #[serde(default)]
     pub order: PickOrder,
@@ -159,6 +163,10 @@ pub struct CellConfig {
 
 fn default_grasp_clearance_mm() -> f64 {
     8.0
+}
+
+fn default_push_brake_mm_s2() -> f64 {
+    185.0
 }
 
 fn checks_neighbours() -> bool {
@@ -642,6 +650,7 @@ impl Config {
             ("cell.approach_mm", c.approach_mm, 200.0, "mm"),
             ("cell.open_width_mm", c.open_width_mm, 100.0, "mm"),
             ("cell.grasp_clearance_mm", c.grasp_clearance_mm, 40.0, "mm"),
+            ("cell.push_brake_mm_s2", c.push_brake_mm_s2, 2000.0, "mm/s^2"),
             ("cell.holding_margin_deg", c.holding_margin_deg, 180.0, "deg"),
             ("cell.gripper_s", c.gripper_s, 10.0, "s"),
             ("cell.empty_wait_s", c.empty_wait_s, 60.0, "s"),

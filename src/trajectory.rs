@@ -334,22 +334,36 @@ pub fn time_optimal(path: &[Joints], limits: &MotionLimits, rate_hz: f64) -> Vec
     time_optimal_along(path, limits, rate_hz, &Progress::UNLIMITED)
 }
 
-/// Limits on the progress along a path itself, beyond the joints' own: its speed (path lengths per second) and
-/// acceleration (path lengths per second squared). For a straight line L mm long, v mm/s is v / L.
+/// Limits on the progress along a path itself, beyond the joints' own, in path lengths (for a straight line L mm long,
+/// v mm/s is v / L): its top speed, and a lower one over its first stretch (a push's fingers meeting the ball); how
+/// hard it may speed up, and how hard it may slow down (a pushed ball rolls on past fingers that stop harder than it
+/// slows by itself).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Progress {
+    /// Top speed (per s).
     pub speed_per_s: f64,
+    /// No faster than `start_speed_per_s` up to this share of the path (0..=1).
+    pub start_until: f64,
+    pub start_speed_per_s: f64,
+    /// Speeding up and slowing down (per s^2).
     pub acceleration_per_s2: f64,
+    pub braking_per_s2: f64,
 }
 
 impl Progress {
     /// No limit but the joints'.
-    pub const UNLIMITED: Progress = Progress { speed_per_s: f64::INFINITY, acceleration_per_s2: f64::INFINITY };
+    pub const UNLIMITED: Progress = Progress {
+        speed_per_s: f64::INFINITY,
+        start_until: 0.0,
+        start_speed_per_s: f64::INFINITY,
+        acceleration_per_s2: f64::INFINITY,
+        braking_per_s2: f64::INFINITY,
+    };
 }
 
 /// [`time_optimal`], the progress along the path also within `along`: where that is what binds, a trapezoid (up at
-/// its acceleration, at its speed, down at its acceleration) instead of a polynomial whose mean speed is about half
-/// its peak.
+/// its acceleration, at its speed, down at its braking) instead of a polynomial whose mean speed is about half its
+/// peak.
 pub fn time_optimal_along(path: &[Joints], limits: &MotionLimits, rate_hz: f64, along: &Progress) -> Vec<Setpoint> {
     let n = path.len().saturating_sub(1);
     if n == 0 {
@@ -374,7 +388,7 @@ pub fn time_optimal_along(path: &[Joints], limits: &MotionLimits, rate_hz: f64, 
         .collect();
     // The range of s'' the acceleration limits allow at grid point k with x = s'^2 (empty if lo > hi).
     let accel_range = |k: usize, x: f64| -> (f64, f64) {
-        (0..4).fold((-along.acceleration_per_s2, along.acceleration_per_s2), |(lo, hi), j| {
+        (0..4).fold((-along.braking_per_s2, along.acceleration_per_s2), |(lo, hi), j| {
             let (a, b, c) = (limits.acceleration_rad_s2[j], d1[k][j], d2[k][j] * x);
             if b.abs() < 1e-12 {
                 return (lo, hi);
@@ -386,10 +400,11 @@ pub fn time_optimal_along(path: &[Joints], limits: &MotionLimits, rate_hz: f64, 
     // The highest x at each point: the speed limits, then as high as the acceleration limits leave s'' a range.
     let x_max: Vec<f64> = (0..=n)
         .map(|k| {
+            let top = if k as f64 * h <= along.start_until { along.start_speed_per_s } else { along.speed_per_s };
             let by_speed = (0..4)
                 .filter(|&j| d1[k][j].abs() > 1e-12)
                 .map(|j| (limits.velocity_rad_s[j] / d1[k][j]).powi(2))
-                .fold(along.speed_per_s.powi(2), f64::min);
+                .fold(along.speed_per_s.min(top).powi(2), f64::min);
             let feasible = |x: f64| {
                 let (lo, hi) = accel_range(k, x);
                 lo <= hi

@@ -7,7 +7,10 @@ mod common;
 
 use nalgebra::Point3;
 use sorter::cell::plan::{PickPlan, Planner};
-use sorter::cell::tuning::{FINGER_ROOM_MM, PUSH_LANDING_MM, PUSH_MM_S, PUSH_MM_S2, ROUND_BELOW_MM, STRAIGHT_MM};
+use sorter::cell::tuning::{
+    FINGER_ROOM_MM, PUSH_CONTACT_MM_S, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_SPEED_UP_MM_S2, PUSH_TOP_MM_S,
+    ROUND_BELOW_MM, STRAIGHT_MM,
+};
 use sorter::config::Config;
 use sorter::kinematics::Joints;
 use sorter::sim::fingers::hand_fingers;
@@ -121,6 +124,20 @@ fn blended_picks_stop_only_at_the_grasp_and_the_bin_within_the_limits_and_straig
     assert!(off_line < 0.05, "{off_line}");
 }
 
+/// The shortest time (s) a stroke `length_mm` long takes at the push's limits, the joints' aside: up to
+/// PUSH_CONTACT_MM_S at PUSH_SPEED_UP_MM_S2, on at that speed to `contact_mm`, then up again at most to PUSH_TOP_MM_S
+/// and down to rest braking at `brake_mm_s2`.
+fn fastest_stroke_s(length_mm: f64, contact_mm: f64, brake_mm_s2: f64) -> f64 {
+    let (vc, up) = (PUSH_CONTACT_MM_S, PUSH_SPEED_UP_MM_S2);
+    let reach_s = vc / up + (contact_mm - vc * vc / (2.0 * up)) / vc;
+    // From vc at contact_mm: up to v and down to rest within the rest of the stroke (capped at the top speed).
+    let rest_mm = length_mm - contact_mm;
+    let peak = ((rest_mm + vc * vc / (2.0 * up)) / (1.0 / (2.0 * up) + 1.0 / (2.0 * brake_mm_s2))).sqrt();
+    let v = peak.min(PUSH_TOP_MM_S);
+    let cruise_mm = rest_mm - (v * v - vc * vc) / (2.0 * up) - v * v / (2.0 * brake_mm_s2);
+    reach_s + (v - vc) / up + cruise_mm / v + v / brake_mm_s2
+}
+
 /// The grasp point (robot frame, mm) at each of `s`.
 fn grasp_points(planner: &Planner, s: &[Setpoint]) -> Vec<Point3<f64>> {
     s.iter().map(|p| planner.grasp_point(&p.joints)).collect()
@@ -137,19 +154,30 @@ fn a_push_holds_its_speed_along_the_stroke_and_opens_the_fingers_on_the_way_up_o
         let across = Planner::closing_direction(&ball.center_mm) * 20.0;
         let neighbour = planner.obstacle(Kind::Ball, ball.center_mm + nalgebra::Vector3::new(across.x, across.y, 0.0));
         let plan = planner.plan_push(planner.park(), &ball, &[neighbour]).expect("a push");
-        // Along the stroke: no faster than PUSH_MM_S and no harder than PUSH_MM_S2 (1% for the joint-space
-        // interpolation between the line's samples; 5% for the acceleration's difference quotient), taking as long
-        // as a trapezoid: at that speed all the way but the ramps.
+        // Along the stroke: meeting the ball no faster than PUSH_CONTACT_MM_S (over its first PUSH_GAP_MM and
+        // FINGER_ROOM_MM), then speeding up no harder than PUSH_SPEED_UP_MM_S2 and braking no harder than
+        // cell.push_brake_mm_s2 (1% for the joint-space interpolation between the line's samples; 5% for the
+        // difference quotients), taking as long as that profile: no longer than the fastest one by 30 ms.
         let p = grasp_points(&planner, &plan.push);
+        let along: Vec<f64> = p.iter().map(|q| (q - p[0]).norm()).collect();
         let v: Vec<f64> = p.windows(2).map(|w| (w[1] - w[0]).norm() / dt).collect();
-        let a: Vec<f64> = v.windows(2).map(|w| (w[1] - w[0]).abs() / dt).collect();
-        let (top_v, top_a) = (v.iter().copied().fold(0.0, f64::max), a.iter().copied().fold(0.0, f64::max));
-        assert!(top_v <= PUSH_MM_S * 1.01 && top_v > PUSH_MM_S * 0.98, "{top_v:.2} mm/s at {at:?}");
-        assert!(top_a <= PUSH_MM_S2 * 1.05, "{top_a:.1} mm/s^2 at {at:?}");
-        let length_mm = (p[p.len() - 1] - p[0]).norm();
+        let contact_mm = PUSH_GAP_MM + FINGER_ROOM_MM;
+        let at_contact =
+            v.iter().zip(&along[1..]).filter(|(_, s)| **s <= contact_mm).map(|(v, _)| *v).fold(0.0, f64::max);
+        assert!(at_contact <= PUSH_CONTACT_MM_S * 1.01, "{at_contact:.2} mm/s meeting the ball at {at:?}");
+        let top_v = v.iter().copied().fold(0.0, f64::max);
+        assert!(top_v <= PUSH_TOP_MM_S * 1.01 && top_v > 1.5 * PUSH_CONTACT_MM_S, "{top_v:.2} mm/s at {at:?}");
+        let dv: Vec<f64> = v.windows(2).map(|w| (w[1] - w[0]) / dt).collect();
+        let (up, brake) = (dv.iter().copied().fold(0.0, f64::max), -dv.iter().copied().fold(0.0, f64::min));
+        assert!(up <= PUSH_SPEED_UP_MM_S2 * 1.05, "{up:.1} mm/s^2 speeding up at {at:?}");
+        assert!(brake <= config.cell.push_brake_mm_s2 * 1.05, "{brake:.1} mm/s^2 braking at {at:?}");
+        let length_mm = along[along.len() - 1];
         let took_s = plan.push.last().unwrap().t_s;
-        let trapezoid_s = length_mm / PUSH_MM_S + PUSH_MM_S / PUSH_MM_S2;
-        assert!((took_s - trapezoid_s).abs() < 0.03, "{took_s:.3} s for {length_mm:.1} mm at {at:?}");
+        let fastest_s = fastest_stroke_s(length_mm, contact_mm, config.cell.push_brake_mm_s2);
+        assert!(
+            took_s >= fastest_s - 0.01 && took_s < fastest_s + 0.03,
+            "{took_s:.3} s, not {fastest_s:.3} s at {at:?}"
+        );
         // The fingers open on the way up for the ball's pick where they are clear of it where it landed (and of the
         // neighbour), not before: opened at the bottom, a finger would be in it.
         let k = plan.open_at.expect("the fingers open on the way up");

@@ -336,6 +336,37 @@ fn touching_balls_are_sorted_when_the_fingers_fit_and_pushed_apart_when_not() {
     assert!(objects(&report, "passes").len() < 10, "the cell kept photographing\n{stderr}");
 }
 
+/// Where each push of the report left its ball against where it was planned to (mm, horizontal).
+fn landing_errors_mm(report: &Value) -> Vec<f64> {
+    let point = |v: &Value| v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap();
+    let world = objects(&report["world"], "pushes");
+    objects(report, "pushes")
+        .iter()
+        .zip(&world)
+        .map(|(p, w)| {
+            let (a, b) = (point(&p["to_mm"]), point(&w["to_mm"]));
+            (a[0] - b[0]).hypot(a[1] - b[1])
+        })
+        .collect()
+}
+
+/// On a slick board (balls slow by themselves at 60 mm/s^2, the simulator's default being 300) the shipped push,
+/// braking at 185 mm/s^2, leaves the pushed ball rolling on past where it was planned to stop; with
+/// `cell.push_brake_mm_s2` set under what the board does, the pushes land where planned and the board is cleared.
+#[test]
+fn on_a_slick_board_pushed_balls_roll_on_unless_the_push_brakes_as_gently_as_the_board() {
+    let crowded = std::fs::read_to_string("scenarios/crowded.toml").unwrap();
+    let slick = common::temp_dir("cell-slick").file("slick.toml");
+    std::fs::write(&slick, format!("roll_decel_mm_s2 = 60.0\n{crowded}")).unwrap();
+    let (report, stderr) = run(&["--scenario", slick.to_str().unwrap()]);
+    let off = landing_errors_mm(&report);
+    assert!(off.iter().any(|&e| e > 5.0), "every push landed within 5 mm of its plan: {off:?}\n{stderr}");
+    let gentle = config_with("gentle", "push_brake_mm_s2 = 185.0", "push_brake_mm_s2 = 36.0");
+    let (report, stderr) = run(&["--config", gentle.to_str().unwrap(), "--scenario", slick.to_str().unwrap()]);
+    check(&report, &stderr, &[]);
+    assert_eq!(check_pushes(&report, &stderr), 1, "{stderr}");
+}
+
 #[test]
 fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
     // Pairs in both directions and askew, and a row of four across the closing direction, on one board.

@@ -10,6 +10,7 @@ use nalgebra::{Point2, Point3, Rotation2, Vector2};
 use opencv::core::{Vec3b, CV_8UC3};
 use opencv::prelude::*;
 use sorter::arm::{Arm, ArmState};
+use sorter::cell::plan::Planner;
 use sorter::kinematics::Pose;
 use sorter::sim::live::SimCell;
 use sorter::sim::photos::{self, Lens};
@@ -19,6 +20,7 @@ use sorter::sim::servos::memory::{MemoryBus, MemoryLink};
 use sorter::sim::servos::Faults;
 use sorter::sim::world::{gripper_angle_rad, gripper_opening_mm, width_across_mm, World};
 use sorter::sim::SimError;
+use sorter::vision::detect::Kind as PlanKind;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
@@ -313,7 +315,8 @@ fn a_finger_landing_on_a_neighbour_pushes_it_away_and_is_counted() {
     let across = (green - red).xy().normalize();
     let out = (moved - red).xy().dot(&across);
     assert!((out - 36.0).abs() < 1.5, "the green's centre {out:.1} mm out, not 26 + 10");
-    assert!((Point3::from(hit.to_mm) - moved).norm() < 1e-6 && (Point3::from(hit.from_mm) - green).norm() < 0.5);
+    // Where the finger left it (it may roll on a hair: the finger went down, hardly sideways).
+    assert!((Point3::from(hit.to_mm) - moved).norm() < 0.01 && (Point3::from(hit.from_mm) - green).norm() < 0.5);
     // The red was between the fingers: untouched, and still grasped.
     assert_eq!(position_mm(&world, 0), Some(red));
     grip(&mut arm, false);
@@ -321,7 +324,7 @@ fn a_finger_landing_on_a_neighbour_pushes_it_away_and_is_counted() {
     // The green no longer moves, and lifting the hand out touches nothing more.
     go(&mut arm, red.x, red.y, red.z + 50.0);
     assert_eq!(world.world().finger_collisions().len(), 1);
-    assert_eq!(position_mm(&world, 1), Some(moved));
+    assert!((position_mm(&world, 1).unwrap() - moved).norm() < 0.01);
 }
 
 #[test]
@@ -342,4 +345,43 @@ fn a_ball_pushed_by_a_finger_escapes_where_there_is_room() {
         assert!((green - other).xy().norm() >= 20.0 - 1e-6, "{green} overlaps {other}");
     }
     assert_eq!((position_mm(&world, 0), position_mm(&world, 2)), (Some(red), Some(yellow)));
+}
+
+/// The planned push of the ball at board (150, 50) away from one touching it across the fingers, streamed through
+/// the arm driver on a world whose balls slow by `roll_decel_mm_s2` when rolling, by a planner whose strokes brake
+/// no harder than `push_brake_mm_s2`: where the push was planned to leave the ball, and where it came to rest.
+fn pushed_to(roll_decel_mm_s2: f64, push_brake_mm_s2: f64) -> (Point3<f64>, Point3<f64>) {
+    let objects = vec![ball("red", [150.0, 50.0]), ball("green", [171.0, 50.0])];
+    let world = SimWorld::start(&Scenario { objects, roll_decel_mm_s2: Some(roll_decel_mm_s2), ..Scenario::default() });
+    let mut arm = ready(&world.bus);
+    grip(&mut arm, false);
+    let mut c = config();
+    c.cell.push_brake_mm_s2 = push_brake_mm_s2;
+    let planner = Planner::new(&c);
+    let [red, green] = [0, 1].map(|id| planner.obstacle(PlanKind::Ball, position_mm(&world, id).unwrap()));
+    let here = arm.read_state().unwrap().joints;
+    let plan = planner.plan_push(here, &red, &[green]).expect("a push");
+    let stop = AtomicBool::new(false);
+    for part in [&plan.to_push, &plan.push] {
+        arm.stream(part, &stop).unwrap();
+    }
+    settle(&world.bus);
+    // Long enough for a ball left rolling at the stroke's top speed to come to rest.
+    world.bus.run_until(Duration::from_secs(2), |_| false);
+    let touched = world.world().finger_collisions().to_vec();
+    assert!(touched.iter().all(|c| c.object == 0 && c.closed && c.shoved.is_empty()), "{touched:?}");
+    (plan.to_mm, position_mm(&world, 0).unwrap())
+}
+
+#[test]
+fn a_pushed_ball_stops_with_the_fingers_when_they_brake_gently_and_rolls_on_when_they_brake_harder() {
+    // The shipped settings on the simulated board: the ball ends where the push was planned to leave it.
+    let (planned, rest) = pushed_to(300.0, 185.0);
+    assert!((rest - planned).norm() < 1.5, "planned {planned}, came to rest at {rest}");
+    // A slicker board (the ball slows at 60 mm/s^2): braking at 185 leaves it rolling on past the fingers...
+    let (planned, rest) = pushed_to(60.0, 185.0);
+    assert!((rest - planned).norm() > 10.0, "planned {planned}, came to rest at {rest}");
+    // ...and braking well under how hard it slows keeps it against them (measured: 0.7, 27.5 and 0.7 mm off).
+    let (planned, rest) = pushed_to(60.0, 36.0);
+    assert!((rest - planned).norm() < 1.5, "planned {planned}, came to rest at {rest}");
 }

@@ -6,9 +6,9 @@
 
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
 use super::tuning::{
-    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LIFT_STEP_MM, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_FACE_SHIFT_MM,
-    PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MIN_MM, PUSH_MM, PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, PUSH_STEP_MM,
-    RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
+    EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LIFT_STEP_MM, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_CONTACT_MM_S,
+    PUSH_FACE_SHIFT_MM, PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MIN_MM, PUSH_MM, PUSH_ROOM_MM, PUSH_SPEED_UP_MM_S2,
+    PUSH_STEP_MM, PUSH_TOP_MM_S, RELEASE_WITHIN_MM, SEPARATE_MM, TIMING_MARGIN,
 };
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
@@ -62,7 +62,8 @@ pub struct PushPlan {
     /// that fits), then from setpoint `descend_at` on the grasp point's straight line down.
     pub to_push: Vec<Setpoint>,
     pub descend_at: usize,
-    /// Straight along the push, at `PUSH_MM_S` and `PUSH_MM_S2` at most.
+    /// Straight along the push: meeting the ball at `PUSH_CONTACT_MM_S` at most, then up to `PUSH_TOP_MM_S`, slowing
+    /// no harder than `cell.push_brake_mm_s2`.
     pub push: Vec<Setpoint>,
     /// Straight back up as high as a pick's straight descent starts (`STRAIGHT_MM`, or `cell.approach_mm` if less),
     /// rounded (as a pick's lift into its carry, where that fits) into the move over to that height above where the
@@ -199,6 +200,8 @@ pub struct Planner {
     /// The gripper's calibrated opening, and the clearance a grasp opens the fingers to beyond the object's width.
     gripper: GripperConfig,
     grasp_clearance_mm: f64,
+    /// How hard a push's stroke may slow down (mm/s^2, `cell.push_brake_mm_s2`).
+    push_brake_mm_s2: f64,
     check_neighbours: bool,
     park: Joints,
     ball_radius_mm: f64,
@@ -222,6 +225,7 @@ impl Planner {
             min_pitch_deg: config.cell.min_grasp_pitch_deg,
             gripper: config.gripper.clone(),
             grasp_clearance_mm: config.cell.grasp_clearance_mm,
+            push_brake_mm_s2: config.cell.push_brake_mm_s2,
             check_neighbours: config.cell.check_neighbours,
             park: Joints::from_deg(config.motion.park_deg),
             ball_radius_mm: config.objects.ball_radius_mm,
@@ -468,7 +472,13 @@ impl Planner {
             let down = to_push.last().map_or(above, |s| s.joints);
             let descend_at = to_push.len() - self.low_count(to_push.iter().rev(), z_mm);
             let length_mm = (end - start).norm();
-            let along = Progress { speed_per_s: PUSH_MM_S / length_mm, acceleration_per_s2: PUSH_MM_S2 / length_mm };
+            let along = Progress {
+                speed_per_s: PUSH_TOP_MM_S / length_mm,
+                start_until: (PUSH_GAP_MM + FINGER_ROOM_MM) / length_mm,
+                start_speed_per_s: PUSH_CONTACT_MM_S / length_mm,
+                acceleration_per_s2: PUSH_SPEED_UP_MM_S2 / length_mm,
+                braking_per_s2: self.push_brake_mm_s2 / length_mm,
+            };
             // The stroke's line as solved for the quick look (from the same pose the move down ends at).
             let push = self.timed_along(down, &stroke, &along)?;
             if let Some(o) = self.fingers_meet(&push, closed_mm, others) {

@@ -94,7 +94,7 @@ pub const DISPLACED_MM: f64 = 40.0;
 /// A push moves a ball at most this far (mm): far enough to take it out of a cluster of touching balls (two diameters
 /// and more), short enough to stay near where it was seen. The shortest push that frees it is taken, tried from
 /// `PUSH_MIN_MM` on in steps of `PUSH_STEP_MM` (mm): twice the location error, so that a push is at most that much
-/// longer than it needs to be (at `PUSH_MM_S`, 50 ms of stroke).
+/// longer than it needs to be.
 pub const PUSH_MM: f64 = 60.0;
 pub const PUSH_MIN_MM: f64 = 10.0;
 pub const PUSH_STEP_MM: f64 = 2.0;
@@ -123,13 +123,15 @@ pub const LIFT_STEP_MM: f64 = 2.0;
 /// A ball is pushed at most this many times: a push that did not free it (it ended elsewhere than planned, or others
 /// moved) is tried once more, and then the cell goes on without (so a run always ends).
 pub const MAX_PUSHES: usize = 2;
-/// A push moves the hand no faster than this (mm/s): a ball pushed gently rolls on little once the fingers stop.
-pub const PUSH_MM_S: f64 = 40.0;
-/// ... and speeds up and slows down along its line no harder than this (mm/s^2): at `PUSH_MM_S` after 4.3 mm, about
-/// `PUSH_GAP_MM`, so the fingers meet the ball at that speed; and it brakes no harder than the quintic profile pushes
-/// were first timed with (peaking at `PUSH_MM_S`) braked the shortest of them (14 mm in 0.656 s: 5.77 x 14 / 0.656^2
-/// = 188 mm/s^2), so a ball follows the fingers to rest as it did then.
-pub const PUSH_MM_S2: f64 = 185.0;
+/// A push's fingers meet the ball no faster than this (mm/s), over the stroke's first `PUSH_GAP_MM` and
+/// `FINGER_ROOM_MM` (where the ball may be, located within 1 mm each way): a ball struck harder bounces ahead of them.
+pub const PUSH_CONTACT_MM_S: f64 = 40.0;
+/// Then, the ball against the fingers' face, the stroke speeds up no harder than this (mm/s^2; a tenth of g: the
+/// ball stays pressed to the face and rolls with it) to at most `PUSH_TOP_MM_S` (the hand's speed while following a
+/// ball, `tracking.max_speed_mm_s`'s default), and slows down no harder than `cell.push_brake_mm_s2`: no harder than
+/// a ball rolling on the board slows by itself, so that it stays against the face and stops where the fingers do.
+pub const PUSH_SPEED_UP_MM_S2: f64 = 1000.0;
+pub const PUSH_TOP_MM_S: f64 = 150.0;
 
 /// Pitches tried for a grasp, from straight down (90 deg) to `cell.min_grasp_pitch_deg`, this far apart (deg): a
 /// handful of inverse kinematics solves per pick, and a pitch within 5 deg of the steepest one that reaches.

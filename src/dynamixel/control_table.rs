@@ -292,7 +292,12 @@ pub const REV_MIN2_PER_ACCEL_UNIT: f64 = 214.577;
 
 /// Radians for a raw position (2048 = 0 rad, 4096 counts a turn).
 pub fn counts_to_rad(counts: i32) -> f64 {
-    f64::from(counts - CENTER_COUNTS) * TAU / COUNTS_PER_REV
+    fractional_counts_to_rad(f64::from(counts))
+}
+
+/// [`counts_to_rad`] of a position between counts (a simulated servo's exact one).
+pub fn fractional_counts_to_rad(counts: f64) -> f64 {
+    (counts - f64::from(CENTER_COUNTS)) * TAU / COUNTS_PER_REV
 }
 
 /// The raw position nearest to `rad`.

@@ -26,10 +26,21 @@ pub struct Scenario {
     /// busy machine keeping the camera thread waiting, so that the scene lies anywhere between asking and arrival.
     #[serde(default)]
     pub camera_lag_s: f64,
+    /// How quickly a ball rolling on the board slows down by itself (mm/s^2; default
+    /// [`DEFAULT_ROLL_DECEL_MM_S2`]): a push's fingers that stop harder leave it rolling on.
+    #[serde(default)]
+    pub roll_decel_mm_s2: Option<f64>,
 }
 
 /// The longest camera lag a scenario may ask for (s).
 pub const MAX_CAMERA_LAG_S: f64 = 1.0;
+
+/// A ball rolling on the simulated board slows down by this much (mm/s^2) unless the scenario says otherwise: a
+/// little more than the shipped config lets a push's stroke brake (`cell.push_brake_mm_s2`, 185), so that a pushed
+/// ball stops with the fingers. A real board and ball may differ either way (README: measuring it).
+pub const DEFAULT_ROLL_DECEL_MM_S2: f64 = 300.0;
+/// The range a scenario may set it in (mm/s^2): from a hard ball on glass to one on felt.
+pub const ROLL_DECEL_RANGE_MM_S2: (f64, f64) = (10.0, 10000.0);
 
 /// How far the real board is from where the config puts it: a point of the configured board at robot position p
 /// truly is at o + t + Rz Ry Rx (p - o), o being the configured board origin (rotations about the robot frame's
@@ -197,6 +208,11 @@ pub const DEMO: &str = include_str!("../../scenarios/demo.toml");
 pub const DEMO_NAME: &str = "the built-in demo scenario";
 
 impl Scenario {
+    /// How quickly a rolling ball slows down on this scenario's board (mm/s^2).
+    pub fn roll_decel_mm_s2(&self) -> f64 {
+        self.roll_decel_mm_s2.unwrap_or(DEFAULT_ROLL_DECEL_MM_S2)
+    }
+
     /// Where the board truly is in the simulated cell: the config's pose, moved by `board_error` if any.
     pub fn robot_from_board(&self, config: &Config) -> Isometry3<f64> {
         let configured = config.robot_from_board();
@@ -233,6 +249,10 @@ impl Scenario {
         if !(0.0..=MAX_CAMERA_LAG_S).contains(&scenario.camera_lag_s) {
             let lag = scenario.camera_lag_s;
             return Err(err("camera_lag_s".into(), format!("{lag} s is not within 0..={MAX_CAMERA_LAG_S} s")));
+        }
+        let (lo, hi) = ROLL_DECEL_RANGE_MM_S2;
+        if let Some(a) = scenario.roll_decel_mm_s2.filter(|a| !(lo..=hi).contains(a)) {
+            return Err(err("roll_decel_mm_s2".into(), format!("{a} mm/s^2 is not within {lo}..={hi} mm/s^2")));
         }
         for (i, o) in scenario.objects.iter().enumerate() {
             if !config.colors.iter().any(|c| c.name == o.color) {

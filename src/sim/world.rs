@@ -4,9 +4,13 @@
 //! The world reads the servos' present positions; it acts on them only through the gripper servo's obstacle (an
 //! object between closing fingers stops them). The fingers are solid (see `fingers`): one that meets an object on the
 //! board other than the one between them pushes it out of its way (and that object pushes any it then overlaps),
-//! or stops on a flat top, and every such contact is counted. Not modelled: the rest of the arm meeting objects,
-//! bins or the board (a link sweeping through an object leaves it where it is), a finger stopped on a top holding
-//! the arm up (the contact is counted, the arm goes on), objects rolling on by themselves or bouncing when dropped.
+//! or stops on a flat top, and every such contact is counted. A ball a finger pushes rolls: it leaves with the
+//! finger's speed along the contact and slows by itself at the scenario's `roll_decel_mm_s2`, so fingers that stop
+//! harder than that leave it rolling on; it stops against another object (shoving it out of the way) and falls off
+//! the board's edge. Not modelled: the rest of the arm meeting objects, bins or the board (a link sweeping through
+//! an object leaves it where it is), a finger stopped on a top holding the arm up (the contact is counted, the arm
+//! goes on), a struck ball bouncing ahead of the finger (contact is inelastic), a shoved object moving on (it stops
+//! where it was shoved to), cubes and cylinders sliding on (they stop with the finger), objects bouncing when dropped.
 
 use super::fingers::{hand_fingers, shove, touching_mm, Contact, Finger};
 use super::photos::{board, render_color, shape};
@@ -19,6 +23,7 @@ use crate::dynamixel::control_table as ct;
 use crate::kinematics::{Joints, Kinematics};
 use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector3};
 use serde::Serialize;
+use std::collections::VecDeque;
 use std::f64::consts::FRAC_PI_2;
 
 /// The simulated gripper's opening (mm between the fingers' inner faces) against its servo angle (deg): its own
@@ -35,6 +40,9 @@ const GRASP_REACH_Z_MM: f64 = 8.0;
 const CONTACT_GAP_S: f64 = 0.5;
 /// Fingers at most this much (mm) wider apart than fully closed are closed: what they touch, they push.
 const CLOSED_SLACK_MM: f64 = 0.5;
+/// A pushed ball's velocity is its mean over this long (s): five of the controller's setpoints at 100 per second, so
+/// that the simulated servos' small steps between them do not show as jolts that send it rolling ahead.
+const TRACK_S: f64 = 0.05;
 /// A held object drops once the fingers are this much wider than it.
 const RELEASE_SLACK_MM: f64 = 2.0;
 
@@ -105,6 +113,13 @@ struct Thing {
     was_held: bool,
     /// Pushed by a finger (or by an object a finger pushed): it no longer follows its scenario path either.
     pushed: bool,
+    /// Rolling on the board (mm/s, horizontal; zero at rest): only a ball a finger pushed rolls.
+    velocity_mm_s: Vector2<f64>,
+    /// The finger contact that last pushed it (index into the world's collisions): what it rolls into is shoved by
+    /// that contact.
+    pushed_by: Option<usize>,
+    /// Its horizontal centre (mm) at the steps of the last `TRACK_S` on the board (bus time, s).
+    track: VecDeque<(f64, Point2<f64>)>,
     /// Bus time it fell into a bin.
     binned_at_s: Option<f64>,
     /// The hand-eye marker, not one of the scenario's objects: where its centre sits in the tool frame when held.
@@ -141,7 +156,8 @@ pub struct FingerCollision {
     pub color: String,
     /// Bus time (s) of the first touch.
     pub t_s: f64,
-    /// Robot-frame centre (mm) when first touched, and when last touched (where the finger left it).
+    /// Robot-frame centre (mm) when first touched, and where the contact left it: where the finger last touched it, or,
+    /// if it rolled on from there, where it came to rest (or is now, still rolling).
     pub from_mm: [f64; 3],
     pub to_mm: [f64; 3],
     /// Whether the finger came to rest on its top (it was not pushed then).
@@ -153,6 +169,17 @@ pub struct FingerCollision {
     /// Whether the fingers were closed (on nothing) at the first touch: a push with the closed gripper, not a finger
     /// landing where it should not.
     pub closed: bool,
+}
+
+impl FingerCollision {
+    /// Notes objects moved in turn by this contact (once each).
+    fn note_shoved(&mut self, shoved: Vec<usize>) {
+        for s in shoved {
+            if !self.shoved.contains(&s) {
+                self.shoved.push(s);
+            }
+        }
+    }
 }
 
 /// The physical state of the simulated cell's objects, advanced by [`World::step`] against the simulated bus.
@@ -181,6 +208,12 @@ pub struct World {
     touching: Vec<(usize, usize, f64)>,
     /// The finger opening (mm) with the gripper closed as far as the config's `closed_deg`.
     closed_mm: f64,
+    /// How quickly a rolling ball slows down (mm/s^2).
+    roll_decel_mm_s2: f64,
+    /// Bus time (s) of the last step.
+    stepped_s: Option<f64>,
+    /// The grasp point's horizontal positions (mm) at the steps of the last `TRACK_S` (bus time, s).
+    hand_track: VecDeque<(f64, Point2<f64>)>,
 }
 
 impl World {
@@ -205,6 +238,9 @@ impl World {
                     place: Place::Pending,
                     was_held: false,
                     pushed: false,
+                    velocity_mm_s: Vector2::zeros(),
+                    pushed_by: None,
+                    track: VecDeque::new(),
                     binned_at_s: None,
                     marker: None,
                 })
@@ -233,6 +269,9 @@ impl World {
             collisions: Vec::new(),
             touching: Vec::new(),
             closed_mm: gripper_opening_mm(config.gripper.closed_deg.to_radians()),
+            roll_decel_mm_s2: scenario.roll_decel_mm_s2(),
+            stepped_s: None,
+            hand_track: VecDeque::new(),
         })
     }
 
@@ -249,6 +288,9 @@ impl World {
                 thing.place = Place::Board((self.robot_from_board * Point3::new(x, y, 0.0)).xy());
             }
         }
+        let dt_s = self.stepped_s.map_or(0.0, |t| (t_s - t).max(0.0));
+        self.stepped_s = Some(t_s);
+        self.roll(dt_s);
         let positions: Option<Vec<f64>> =
             self.joint_ids.iter().map(|&id| bus.servo(id).map(|s| s.position())).collect();
         let (Some(positions), Some(gripper)) = (positions, bus.gripper()) else { return };
@@ -256,7 +298,16 @@ impl World {
         let opening_mm = gripper_opening_mm(ct::counts_to_rad(gripper.position.round() as i32));
         self.arm = ArmState { joints, gripper_opening_mm: opening_mm };
         self.grasp_mm = Point3::from(self.kinematics.fk(&joints).position_mm);
+        // The grasp point's horizontal track, from the servos' exact positions (not the encoder's steps).
+        let exact = Joints(std::array::from_fn(|j| ct::fractional_counts_to_rad(positions[j])));
+        note(&mut self.hand_track, t_s, self.kinematics.fk(&exact).position_mm.xy().into());
         self.fingers_meet(t_s);
+        for thing in &mut self.things {
+            match thing.place {
+                Place::Board(at) => note(&mut thing.track, t_s, at),
+                _ => thing.track.clear(),
+            }
+        }
         // The fingers close along the pitch axis: horizontal, square to the arm's vertical plane through the base.
         let closing_rad = joints.0[0] + FRAC_PI_2;
         if let Some((id, yaw_vs_closing_rad)) = self.held() {
@@ -272,6 +323,7 @@ impl World {
                 };
                 let thing = &mut self.things[id];
                 thing.place = Place::Gripper { yaw_vs_closing_rad };
+                thing.velocity_mm_s = Vector2::zeros();
                 thing.was_held = true;
                 self.closing_on = None;
                 return;
@@ -309,6 +361,7 @@ impl World {
     /// from its first step to its last.
     fn fingers_meet(&mut self, t_s: f64) {
         let fingers = self.fingers();
+        let hand_mm_s = mean_velocity(&self.hand_track, None);
         // The object the hand is centred over, at any height: the one being grasped.
         let grasping = (0..self.things.len())
             .filter(|&id| matches!(self.things[id].place, Place::Board(_)))
@@ -336,8 +389,18 @@ impl World {
                     Some(Contact::Stop) => (met, stopped) = (true, true),
                     Some(Contact::Push(m)) => {
                         met = true;
-                        self.things[id].place = Place::Board(at + m);
-                        self.things[id].pushed = true;
+                        let thing = &mut self.things[id];
+                        thing.place = Place::Board(at + m);
+                        thing.pushed = true;
+                        // A ball goes on along the contact as fast as the finger moves along it, and no faster than
+                        // it has been moving the ball (an inelastic push; each a mean over the last `TRACK_S`): a
+                        // finger squeezing a ball aside as it comes down gives it no speed.
+                        if let (Shape::Ball { .. }, Some(n)) = (thing.shape, m.try_normalize(1e-12)) {
+                            let ball_mm_s = mean_velocity(&thing.track, Some((t_s, at + m)));
+                            let speed = hand_mm_s.dot(&n).min(ball_mm_s.dot(&n));
+                            let faster = speed - thing.velocity_mm_s.dot(&n);
+                            thing.velocity_mm_s += n * faster.max(0.0);
+                        }
                         shoved.extend(self.shove_from(id));
                     }
                 }
@@ -375,12 +438,47 @@ impl World {
                     self.collisions.len() - 1
                 }
             };
+            self.things[id].pushed_by = Some(k);
             let c = &mut self.collisions[k];
             c.to_mm = here;
             c.stopped |= stopped;
-            for s in shoved {
-                if !c.shoved.contains(&s) {
-                    c.shoved.push(s);
+            c.note_shoved(shoved);
+        }
+    }
+
+    /// Balls rolling on the board go on for `dt_s`, slowing by `roll_decel_mm_s2` until they stop; one that meets
+    /// another object stops against it (shoving it out of the way, counted with the contact that pushed the ball);
+    /// one that leaves the board falls to the floor.
+    fn roll(&mut self, dt_s: f64) {
+        for id in 0..self.things.len() {
+            let thing = &mut self.things[id];
+            let (Place::Board(at), Some(dir)) = (&thing.place, thing.velocity_mm_s.try_normalize(1e-9)) else {
+                thing.velocity_mm_s = Vector2::zeros();
+                continue;
+            };
+            let speed = thing.velocity_mm_s.norm();
+            let stop_s = speed / self.roll_decel_mm_s2;
+            let t = dt_s.min(stop_s);
+            let to = at + dir * (speed * t - self.roll_decel_mm_s2 * t * t / 2.0);
+            thing.velocity_mm_s = dir * (speed - self.roll_decel_mm_s2 * t);
+            if t >= stop_s {
+                thing.velocity_mm_s = Vector2::zeros();
+            }
+            if self.board_height_mm(to).is_none() {
+                let thing = &mut self.things[id];
+                (thing.place, thing.velocity_mm_s) = (Place::Floor, Vector2::zeros());
+                continue;
+            }
+            self.things[id].place = Place::Board(to);
+            let here = self.position_mm(id).map(|p| p.coords.into());
+            if let (Some(c), Some(here)) = (self.things[id].pushed_by.and_then(|k| self.collisions.get_mut(k)), here) {
+                c.to_mm = here;
+            }
+            if !self.clear_at(id, to) {
+                self.things[id].velocity_mm_s = Vector2::zeros();
+                let shoved = self.shove_from(id);
+                if let Some(c) = self.things[id].pushed_by.and_then(|k| self.collisions.get_mut(k)) {
+                    c.note_shoved(shoved);
                 }
             }
         }
@@ -518,6 +616,9 @@ impl World {
             place: Place::Offered,
             was_held: false,
             pushed: false,
+            velocity_mm_s: Vector2::zeros(),
+            pushed_by: None,
+            track: VecDeque::new(),
             binned_at_s: None,
             marker: Some(offset_mm),
         });
@@ -601,6 +702,22 @@ impl World {
             Place::Gripper { .. } | Place::Offered => Some(t.marker.as_ref().map_or(self.grasp_mm, held)),
             _ => None,
         }
+    }
+}
+
+/// Adds where something is at bus time `t_s` to its track, keeping the last `TRACK_S` of it.
+fn note(track: &mut VecDeque<(f64, Point2<f64>)>, t_s: f64, at: Point2<f64>) {
+    track.push_back((t_s, at));
+    while track.len() > 2 && track[1].0 <= t_s - TRACK_S {
+        track.pop_front();
+    }
+}
+
+/// The mean velocity (mm/s) over a track, up to `now` (bus time, place) if given, else to its last point.
+fn mean_velocity(track: &VecDeque<(f64, Point2<f64>)>, now: Option<(f64, Point2<f64>)>) -> Vector2<f64> {
+    match (track.front(), now.or(track.back().copied())) {
+        (Some(&(t0, p0)), Some((t1, p1))) if t1 - t0 > 1e-6 => (p1 - p0) / (t1 - t0),
+        _ => Vector2::zeros(),
     }
 }
 
