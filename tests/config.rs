@@ -176,6 +176,8 @@ fn scenarios_are_checked_against_the_config() {
     assert!(e.key == "objects[0].kind", "{e}");
     let e = check("camera_lag_s = 2.5\n[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\n").unwrap_err();
     assert!(e.key == "camera_lag_s" && e.reason.contains("not within 0..=1"), "{e}");
+    let e = check("roll_decel_mm_s2 = 0.0\n[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\n").unwrap_err();
+    assert!(e.key == "roll_decel_mm_s2" && e.reason.contains("not within 10..=10000"), "{e}");
     let s = check("[[objects]]\ncolor = \"red\"\nboard_mm = [0.0, 0.0]\npath_mm = [[0.0, 0.0], [30.0, 40.0]]\nspeed_mm_s = 10.0\nmove_after_s = 1.0\n").unwrap();
     let o = &s.objects[0];
     assert_eq!(o.board_position_at(0.5), Some([0.0, 0.0]));
@@ -189,6 +191,8 @@ fn scenarios_are_checked_against_the_config() {
 fn cell_and_tracking_settings_are_checked() {
     let e = refused(|v| *at(v, &["cell", "approach_mm"]) = Value::Float(-5.0));
     assert_names(&e, "cell.approach_mm", "must be above 0 and at most 200 mm, got -5");
+    let e = refused(|v| *at(v, &["cell", "push_brake_mm_s2"]) = Value::Float(0.0));
+    assert_names(&e, "cell.push_brake_mm_s2", "must be above 0 and at most 2000 mm/s^2, got 0");
     let e = refused(|v| *at(v, &["tracking", "still_s"]) = Value::Float(0.0));
     assert_names(&e, "tracking.still_s", "must be above 0 and at most 60 s, got 0");
     let e = refused(|v| *at(v, &["cell", "min_grasp_pitch_deg"]) = Value::Float(120.0));
