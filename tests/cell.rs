@@ -69,6 +69,14 @@ fn config_with(name: &str, from: &str, to: &str) -> common::TempFile {
     path
 }
 
+/// The shipped scenario `name` with `line` put before its tables, in a folder `folder` of its own.
+fn scenario_with(folder: &str, name: &str, line: &str) -> common::TempFile {
+    let text = std::fs::read_to_string(format!("scenarios/{name}.toml")).unwrap();
+    let path = common::temp_dir(folder).file(&format!("{name}.toml"));
+    std::fs::write(&path, format!("{line}\n{text}")).unwrap();
+    path
+}
+
 /// The config with one colour per photo (`cell.order = "color"`), in a folder `name` of its own.
 fn by_color(name: &str) -> common::TempFile {
     config_with(name, "order = \"travel\"", "order = \"color\"")
@@ -149,9 +157,7 @@ fn check_default(report: &Value, stderr: &str) {
 /// no ball is, and not round. None of them is taken for a ball in the way of the next pick.
 #[test]
 fn the_default_scenario_is_sorted_with_a_lagging_camera() {
-    let demo = std::fs::read_to_string("scenarios/demo.toml").unwrap();
-    let scenario = common::temp_dir("cell-lag").file("lagging.toml");
-    std::fs::write(&scenario, format!("camera_lag_s = 0.3\n{demo}")).unwrap();
+    let scenario = scenario_with("cell-lag", "demo", "camera_lag_s = 0.3");
     let (report, stderr) = run(&["--scenario", scenario.to_str().unwrap()]);
     check_default(&report, &stderr);
 }
@@ -303,6 +309,16 @@ fn grabbing_without_the_crowding_check_makes_the_fingers_hit_neighbours() {
     assert!(grasping.is_some_and(|g| g <= 1 && Some(g) != first), "{}", hits[0]);
 }
 
+/// A report's point (mm), horizontally.
+fn point(v: &Value) -> [f64; 2] {
+    v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap()
+}
+
+/// The horizontal distance (mm) between two points.
+fn apart(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
 /// The cell's pushes against the simulator's: each push of the report is one contact of the closed fingers with
 /// that ball in the world, which moved no other object and left the ball within 3 mm of where the push was planned
 /// to leave it (the room the cell keeps when it picks the ball right after the push); the photo after, if it came
@@ -311,8 +327,6 @@ fn check_pushes(report: &Value, stderr: &str) -> usize {
     let pushes = objects(report, "pushes");
     let world = objects(&report["world"], "pushes");
     assert_eq!(pushes.len(), world.len(), "the cell's pushes against the world's\n{world:?}\n{stderr}");
-    let point = |v: &Value| v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap();
-    let apart = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
     for (p, w) in pushes.iter().zip(&world) {
         assert_eq!(w["shoved"].as_array().map(Vec::len), Some(0), "a push moved another object: {w}");
         let to = point(&p["to_mm"]);
@@ -338,16 +352,8 @@ fn touching_balls_are_sorted_when_the_fingers_fit_and_pushed_apart_when_not() {
 
 /// Where each push of the report left its ball against where it was planned to (mm, horizontal).
 fn landing_errors_mm(report: &Value) -> Vec<f64> {
-    let point = |v: &Value| v.as_array().map(|a| [0, 1].map(|k| a[k].as_f64().unwrap())).unwrap();
     let world = objects(&report["world"], "pushes");
-    objects(report, "pushes")
-        .iter()
-        .zip(&world)
-        .map(|(p, w)| {
-            let (a, b) = (point(&p["to_mm"]), point(&w["to_mm"]));
-            (a[0] - b[0]).hypot(a[1] - b[1])
-        })
-        .collect()
+    objects(report, "pushes").iter().zip(&world).map(|(p, w)| apart(point(&p["to_mm"]), point(&w["to_mm"]))).collect()
 }
 
 /// On a slick board (balls slow by themselves at 60 mm/s^2, the simulator's default being 300) the shipped push,
@@ -355,9 +361,7 @@ fn landing_errors_mm(report: &Value) -> Vec<f64> {
 /// `cell.push_brake_mm_s2` set under what the board does, the pushes land where planned and the board is cleared.
 #[test]
 fn on_a_slick_board_pushed_balls_roll_on_unless_the_push_brakes_as_gently_as_the_board() {
-    let crowded = std::fs::read_to_string("scenarios/crowded.toml").unwrap();
-    let slick = common::temp_dir("cell-slick").file("slick.toml");
-    std::fs::write(&slick, format!("roll_decel_mm_s2 = 60.0\n{crowded}")).unwrap();
+    let slick = scenario_with("cell-slick", "crowded", "roll_decel_mm_s2 = 60.0");
     let (report, stderr) = run(&["--scenario", slick.to_str().unwrap()]);
     let off = landing_errors_mm(&report);
     assert!(off.iter().any(|&e| e > 5.0), "every push landed within 5 mm of its plan: {off:?}\n{stderr}");
