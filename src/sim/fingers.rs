@@ -118,6 +118,9 @@ impl Finger {
         if (self.center - center).norm() > self.bounding_radius_mm() + reach_mm(shape) {
             return None;
         }
+        if let Some(contact) = self.ball_on_side(shape, center, &free) {
+            return contact;
+        }
         let offsets: Vec<Vector3<f64>> = self.samples().map(|p| p - center).collect();
         let is_inside =
             |d: &Vector3<f64>| inside_along(shape, d, &Vector2::x()).is_some_and(|(lo, hi)| lo < 0.0 && hi > 0.0);
@@ -143,6 +146,48 @@ impl Finger {
         };
         // Just past touching, so that the finger and the object then no longer meet despite rounding.
         Some(if from_above < push { Contact::Stop } else { Contact::Push(along * (push + 1e-6)) })
+    }
+}
+
+impl Finger {
+    /// The point of the finger nearest to `p`.
+    fn nearest(&self, p: &Point3<f64>) -> Point3<f64> {
+        let local = self.axes.transpose() * (p - self.center);
+        self.center + self.axes * local.zip_map(&self.half, |x, h| x.clamp(-h, h))
+    }
+
+    /// A ball met on its side (the finger's point nearest its centre mostly beside it, not above): the exact least
+    /// move straight away from that point that clears it, if `free` allows it; None if the ball is not met on its
+    /// side (then the sampled search of [`Finger::contact`] decides). Some(None) if it is not met at all. Exact,
+    /// so that a finger's face pushes a ball straight on: the sampled search, a step of `SAMPLE_MM` across a narrow
+    /// face, turned it up to 5 degrees aside.
+    fn ball_on_side(
+        &self,
+        shape: &Shape,
+        center: &Point3<f64>,
+        free: &impl Fn(Vector2<f64>) -> bool,
+    ) -> Option<Option<Contact>> {
+        let Shape::Ball { radius_mm: r } = *shape else { return None };
+        let out = center - self.nearest(center);
+        if out.norm() >= r {
+            return Some(None);
+        }
+        let dir = out.xy().try_normalize(1e-9).filter(|_| out.xy().norm() >= 0.5 * out.norm())?;
+        // Moving away from the finger's convex solid along `dir`, the distance to it only grows: bisect for r.
+        let clear = |t: f64| {
+            let moved = center + Vector3::new(dir.x, dir.y, 0.0) * t;
+            (moved - self.nearest(&moved)).norm() >= r
+        };
+        let (mut lo, mut hi) = (0.0, 2.0 * r);
+        while hi - lo > 1e-4 {
+            let mid = (lo + hi) / 2.0;
+            if clear(mid) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        free(dir * hi).then_some(Some(Contact::Push(dir * (hi + 1e-6))))
     }
 }
 
