@@ -7,8 +7,9 @@
 //! the present opening from the grasp point. An object meets a finger where a point of the finger (sampled every
 //! 2 mm or finer over its volume) lies inside the object's solid (a sphere, an upright cube turned about the vertical,
 //! an upright cylinder). The object cannot sink into the table, so it escapes sideways: it is moved horizontally by
-//! the least that takes the deepest such point out of it (a ball rolls away along the contact's horizontal
-//! direction; a cube or cylinder slides straight away from the finger's face). A flat top met from above (a cube's,
+//! the least that takes the deepest such point out of it (a cube or cylinder slides straight away from the finger's
+//! face); a ball met on its side (the finger's point nearest its centre beside it rather than above) is moved
+//! exactly as far as it must go straight away from that point, along the contact's horizontal direction. A flat top met from above (a cube's,
 //! a cylinder's) when that is shallower than the way out sideways does not move: the finger stops on it.
 
 use super::render::Shape;
