@@ -381,7 +381,7 @@ fn a_pushed_ball_stops_with_the_fingers_when_they_brake_gently_and_rolls_on_when
     // A slicker board (the ball slows at 60 mm/s^2): braking at 185 leaves it rolling on past the fingers...
     let (planned, rest) = pushed_to(60.0, 185.0);
     assert!((rest - planned).norm() > 10.0, "planned {planned}, came to rest at {rest}");
-    // ...and braking well under how hard it slows keeps it against them (measured: 0.7, 27.5 and 0.7 mm off).
+    // ...and braking well under how hard it slows keeps it against them (measured: 0.5, 27.4 and 0.6 mm off).
     let (planned, rest) = pushed_to(60.0, 36.0);
     assert!((rest - planned).norm() < 1.5, "planned {planned}, came to rest at {rest}");
 }
