@@ -5,6 +5,7 @@
 //! Pure: no I/O.
 
 use super::tuning::{BLEND_RAD, FINGER_CHECK_MM, ROUND_BELOW_MM, STRAIGHT_MM};
+use super::tuning::{CLOSING_ROOM_MM, GRASP_SHIFT_MM, GRASP_SHIFT_STEP_MM, OPENING_STEP_MM};
 use super::tuning::{
     EDGE_ROOM_MM, FINGER_ROOM_MM, JOINT_SAMPLES, LIFT_STEP_MM, LINE_SAMPLES, PITCH_STEP_DEG, PUSH_FACE_SHIFT_MM,
     PUSH_GAP_MM, PUSH_LANDING_MM, PUSH_MIN_MM, PUSH_MM, PUSH_MM_S, PUSH_MM_S2, PUSH_ROOM_MM, PUSH_STEP_MM,
@@ -13,7 +14,7 @@ use super::tuning::{
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
 use crate::kinematics::{Joints, Kinematics, Pose};
-use crate::sim::fingers::{hand_fingers, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
+use crate::sim::fingers::{hand_closing, hand_fingers, Finger, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
 use crate::sim::render::Shape;
 use crate::trajectory::{lerp_pose, line_path, time_optimal_along, MotionLimits, Progress, Setpoint};
 use crate::vision::board::{Pattern, PRINTED_BORDER_SQUARES};
@@ -95,7 +96,13 @@ struct Target {
     drop_mm: Point3<f64>,
     /// Half its width across the gripper's closing direction (mm).
     half_width_mm: f64,
-    /// How far the fingers open for it (mm).
+}
+
+/// How a grasp holds an object: the grasp point this far (mm) from where it is grasped along the arm's reach
+/// (outwards positive), and the fingers opened this far (mm).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Grasp {
+    shift_mm: f64,
     opening_mm: f64,
 }
 
@@ -106,8 +113,12 @@ struct Target {
 pub struct PickPlan {
     /// Hand pitch used for the grasp (deg; 90 = straight down).
     pub pitch_deg: f64,
-    /// The gripper angle (deg) to descend with: the fingers open to the object's width plus the clearance.
+    /// The gripper angle (deg) to descend with: the fingers open to the object's width plus the clearance, or wider
+    /// where that keeps them off a neighbour.
     pub open_deg: f64,
+    /// How far (mm) the grasp point is from the object's centre along the arm's reach (outwards positive): 0 unless
+    /// that keeps the fingers off a neighbour.
+    pub shift_mm: f64,
     /// The configuration `cell.approach_mm` above the grasp point (the corner the blended moves round).
     pub above: Joints,
     pub grasp: Joints,
@@ -282,8 +293,7 @@ impl Planner {
         let drop_mm = self.drop_point(color).ok_or_else(|| Skip::NoBin(color.into()))?;
         let half_width_mm = width_across_mm.map_or_else(|| self.half_width_mm(kind), |w| w / 2.0);
         let full_mm = self.full_opening_mm();
-        let opening_mm = (2.0 * half_width_mm + self.grasp_clearance_mm).min(full_mm);
-        let target = Target { grasp_mm, drop_mm, half_width_mm, opening_mm };
+        let target = Target { grasp_mm, drop_mm, half_width_mm };
         if 2.0 * (target.half_width_mm + FINGER_ROOM_MM) > full_mm {
             return Err(Skip::TooWide { width_mm: 2.0 * target.half_width_mm, open_mm: full_mm });
         }
@@ -312,7 +322,7 @@ impl Planner {
             .chain(path.last());
         checked
             .map(|s| hand_fingers(&self.kin, &s.joints, opening_mm).map(|f| f.grown(FINGER_ROOM_MM)))
-            .find_map(|fingers| obstacles.iter().find(|o| fingers.iter().any(|f| f.meets(&o.shape, &o.center_mm))))
+            .find_map(|fingers| meets_any(&fingers, obstacles))
     }
 
     /// A push of the ball `object` that separates it from the `others`: the fingers closed and set down beside it, then
@@ -381,10 +391,55 @@ impl Planner {
     }
 
     /// Whether an object `width_mm` wide at `at_mm` could be picked with the hand straight down (or at the lowest
-    /// pitch, where that does not reach) without a finger meeting any of `others` at the grasp.
+    /// pitch, where that does not reach) by one of its grasps ([`Planner::grasp_that_fits`]).
     pub fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
-        let opening_mm = (width_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
-        self.fingers_fit(from, at_mm, opening_mm, others, [90.0, self.min_pitch_deg].into_iter())
+        self.grasp_that_fits(from, at_mm, width_mm, others, [90.0, self.min_pitch_deg].into_iter()).is_some()
+    }
+
+    /// The openings (mm) a grasp of an object `width_mm` wide is tried with, in order: its width plus
+    /// `cell.grasp_clearance_mm` (the usual one), then wider by `OPENING_STEP_MM` at a time up to fully open.
+    fn openings(&self, width_mm: f64) -> impl Iterator<Item = f64> {
+        let full_mm = self.full_opening_mm();
+        let usual_mm = self.usual_opening_mm(width_mm);
+        let wider = ((full_mm - usual_mm) / OPENING_STEP_MM).ceil() as usize;
+        (0..=wider).map(move |k| (usual_mm + OPENING_STEP_MM * k as f64).min(full_mm))
+    }
+
+    /// The usual opening (mm) for an object `width_mm` wide: its width plus `cell.grasp_clearance_mm`, at most fully
+    /// open.
+    fn usual_opening_mm(&self, width_mm: f64) -> f64 {
+        (width_mm + self.grasp_clearance_mm).min(self.full_opening_mm())
+    }
+
+    /// The first grasp, in order, with which an object `width_mm` wide at `at_mm` is held at one of `pitches` (deg,
+    /// IK from `from`) with the open fingers meeting none of `obstacles` (nor within `FINGER_ROOM_MM` of one) and,
+    /// closing on it, passing none nearer than `CLOSING_ROOM_MM`: the grasp point at its centre, then ever farther
+    /// along the reach (inwards first) by `GRASP_SHIFT_STEP_MM` up to `GRASP_SHIFT_MM`; at each, the narrowest of
+    /// its openings that fits. None if none does.
+    fn grasp_that_fits(
+        &self,
+        from: Joints,
+        at_mm: &Point3<f64>,
+        width_mm: f64,
+        obstacles: &[Obstacle],
+        pitches: impl Iterator<Item = f64> + Clone,
+    ) -> Option<Grasp> {
+        let steps = (GRASP_SHIFT_MM / GRASP_SHIFT_STEP_MM).round() as usize;
+        let shifts =
+            (0..=2 * steps).map(|k| GRASP_SHIFT_STEP_MM * k.div_ceil(2) as f64 * if k % 2 == 1 { -1.0 } else { 1.0 });
+        let fits = |q: &Joints, opening_mm: f64| {
+            meets_any(&hand_fingers(&self.kin, q, opening_mm).map(|f| f.grown(FINGER_ROOM_MM)), obstacles).is_none()
+                && meets_any(
+                    &hand_closing(&self.kin, q, opening_mm, width_mm).map(|f| f.grown(CLOSING_ROOM_MM)),
+                    obstacles,
+                )
+                .is_none()
+        };
+        shifts.flat_map(|shift_mm| pitches.clone().map(move |pitch| (shift_mm, pitch))).find_map(|(shift_mm, pitch)| {
+            let p = along_reach(at_mm, shift_mm);
+            let q = self.kin.ik(&Pose::new(p.x, p.y, p.z, pitch), &from).ok()?;
+            self.openings(width_mm).find(|&o| fits(&q, o)).map(|opening_mm| Grasp { shift_mm, opening_mm })
+        })
     }
 
     /// Whether the fingers, `opening_mm` apart, with the grasp point at `at_mm` at one of `pitches` (deg, IK from
@@ -642,7 +697,14 @@ impl Planner {
         pitch_deg: f64,
         neighbours: &[Obstacle],
     ) -> Result<PickPlan, Skip> {
-        let p = target.grasp_mm;
+        // The first grasp that fits where it holds the object; if none does, the usual one (the check of its move
+        // says what is in the way).
+        let width_mm = 2.0 * target.half_width_mm;
+        let usual = Grasp { shift_mm: 0.0, opening_mm: self.usual_opening_mm(width_mm) };
+        let grasp = self
+            .grasp_that_fits(from, &target.grasp_mm, width_mm, neighbours, std::iter::once(pitch_deg))
+            .unwrap_or(usual);
+        let p = along_reach(&target.grasp_mm, grasp.shift_mm);
         let grasp_pose = Pose::new(p.x, p.y, p.z, pitch_deg);
         // Starting right above the grasp point, lower than `cell.approach_mm` (as a push leaves the hand over the ball
         // it pushed), the descent starts there.
@@ -659,11 +721,10 @@ impl Planner {
         let over_bin =
             self.kin.ik(&Pose::new(d.x, d.y, d.z, 90.0), &above).map_err(|e| Skip::BinUnreachable(e.to_string()))?;
         let corner = Corner { q: above, pose: above_pose, end: grasp_pose };
-        let to_grasp = self.clear_move_in(from, &corner, target.opening_mm, neighbours).map_err(|b| match b {
+        let to_grasp = self.clear_move_in(from, &corner, grasp.opening_mm, neighbours).map_err(|b| match b {
             Blocked::Unreachable(why) => Skip::Unreachable(why),
             Blocked::Finger(o) => Skip::TooClose { neighbour_mm: o.center_mm },
         })?;
-        let grasp = to_grasp.last().map_or(above, |s| s.joints);
         // The way back up and over the bin is the way from the bin down to the grasp, backwards.
         let to_bin = match self.move_out(over_bin, &corner, true) {
             Ok(setpoints) => setpoints,
@@ -671,9 +732,23 @@ impl Planner {
         };
         let descend_at = to_grasp.len() - self.low_count(to_grasp.iter().rev(), p.z);
         let carry_at = self.low_count(to_bin.iter(), p.z);
-        let open_deg = self.gripper.angle_deg(target.opening_mm);
+        let open_deg = self.gripper.angle_deg(grasp.opening_mm);
+        let shift_mm = grasp.shift_mm;
         let release_at = self.release_at(&to_bin, &d);
-        Ok(PickPlan { pitch_deg, open_deg, above, grasp, over_bin, to_grasp, descend_at, to_bin, carry_at, release_at })
+        let grasp = to_grasp.last().map_or(above, |s| s.joints);
+        Ok(PickPlan {
+            pitch_deg,
+            open_deg,
+            shift_mm,
+            above,
+            grasp,
+            over_bin,
+            to_grasp,
+            descend_at,
+            to_bin,
+            carry_at,
+            release_at,
+        })
     }
 
     /// How many `setpoints` in a row, from the first, have the grasp point no higher than the top of the straight
@@ -864,6 +939,17 @@ fn evenly_spaced(path: &[Joints], n: usize) -> Vec<Joints> {
         .collect()
 }
 
+/// The point `shift_mm` from `at_mm` along the arm's reach (outwards positive, horizontal).
+fn along_reach(at_mm: &Point3<f64>, shift_mm: f64) -> Point3<f64> {
+    let radial = at_mm.xy().coords.try_normalize(1e-9).unwrap_or(Vector2::x());
+    at_mm + (radial * shift_mm).push(0.0)
+}
+
+/// The first of `obstacles` that one of `fingers` meets.
+fn meets_any<'o>(fingers: &[Finger; 2], obstacles: &'o [Obstacle]) -> Option<&'o Obstacle> {
+    obstacles.iter().find(|o| fingers.iter().any(|f| f.meets(&o.shape, &o.center_mm)))
+}
+
 /// Whether a ball of radius `r_mm` moved straight from `from` to `to` passes none of `others` closer than it
 /// already is to it or than `PUSH_ROOM_MM`, and ends no closer to any than `SEPARATE_MM` unless it was so already
 /// and now is farther.
@@ -887,4 +973,106 @@ pub fn nearest(hand: &Point3<f64>, places: &[(usize, Point3<f64>)]) -> Option<us
         .map(|(i, (_, p))| (i, (p - hand).xy().norm()))
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map(|(i, _)| i)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn planner() -> Planner {
+        let path = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/config/sorter.toml"));
+        Planner::new(&Config::load(path).unwrap())
+    }
+
+    /// Balls (robot frame, mm, at a ball's centre height) as the planner keeps off them.
+    fn balls(planner: &Planner, at: &[[f64; 2]]) -> Vec<Obstacle> {
+        at.iter().map(|p| planner.obstacle(Kind::Ball, Point3::new(p[0], p[1], 10.0))).collect()
+    }
+
+    /// Three touching balls (1 mm apart) around `center`, one of them `turn_deg` from straight out along the reach.
+    fn triangle(center: [f64; 2], turn_deg: f64) -> Vec<[f64; 2]> {
+        let reach = Vector2::from(center).normalize();
+        let r = 21.0 / 3f64.sqrt();
+        (0..3)
+            .map(|k| {
+                let d = nalgebra::Rotation2::new((turn_deg + 120.0 * k as f64).to_radians()) * reach * r;
+                [center[0] + d.x, center[1] + d.y]
+            })
+            .collect()
+    }
+
+    /// The pick of a red ball at `at` among `others` from park.
+    fn pick(planner: &Planner, at: &Obstacle, others: &[Obstacle]) -> Result<PickPlan, Skip> {
+        planner.plan_object(planner.park(), "red", Kind::Ball, at.center_mm, None, others)
+    }
+
+    #[test]
+    fn a_diagonal_neighbour_is_cleared_with_the_fingers_wider_or_the_grasp_point_along_the_reach() {
+        let p = planner();
+        let target = Point3::new(180.0, 0.0, 10.0);
+        let usual_mm = 2.0 * p.ball_radius_mm + p.grasp_clearance_mm;
+        let down = std::iter::once(90.0);
+        for (deg, opening_mm, shift_mm) in [(24.0, 30.0, 0.0), (30.0, usual_mm, 2.0), (35.0, 36.0, 2.0)] {
+            // Touching (1 mm apart), `deg` off the reach, behind the ball or ahead of it: the grasp point moves away.
+            for side in [-1.0f64, 1.0] {
+                let a = f64::to_radians(deg);
+                let others = balls(&p, &[[180.0 + side * 21.0 * a.cos(), 21.0 * a.sin()]]);
+                assert!(!p.fingers_fit(p.park(), &target, usual_mm, &others, down.clone()), "{deg} {side}");
+                let plan = pick(&p, &p.obstacle(Kind::Ball, target), &others).unwrap();
+                let opened_mm = p.gripper.opening_mm(plan.open_deg);
+                assert!((opened_mm - opening_mm).abs() < 1e-6, "{deg} {side}: {opened_mm}");
+                assert_eq!(plan.shift_mm, -side * shift_mm, "{deg} {side}");
+                let at = p.grasp_point(&plan.grasp);
+                assert!((at - along_reach(&target, plan.shift_mm)).norm() < 0.1, "{deg} {side}: {at}");
+                // The fingers as sent keep off the neighbour over the whole move down.
+                assert!(p.fingers_meet(&plan.to_grasp, opened_mm, &others).is_none());
+            }
+        }
+        // Fully open (40 mm) at the ball's centre, the fingers clear a neighbour 30 deg off the reach; but closing,
+        // one passes within 0.2 mm of it: the grasp point moves instead.
+        let a = f64::to_radians(30.0);
+        let others = balls(&p, &[[180.0 + 21.0 * a.cos(), 21.0 * a.sin()]]);
+        assert!(p.fingers_fit(p.park(), &target, 40.0, &others, down.clone()));
+        let q = p.kin.ik(&Pose::new(target.x, target.y, target.z, 90.0), &p.park()).unwrap();
+        let closing = hand_closing(&p.kin, &q, 40.0, 20.0).map(|f| f.grown(CLOSING_ROOM_MM));
+        assert!(meets_any(&closing, &others).is_some());
+    }
+
+    #[test]
+    fn of_a_triangle_with_a_corner_along_the_reach_that_ball_is_picked_then_the_other_two_pushed_apart() {
+        let p = planner();
+        // The corner out from the base, or towards it, up to 10 deg off.
+        for turn_deg in [0.0, 5.0, 10.0, 50.0, 55.0, 60.0] {
+            let obstacles = balls(&p, &triangle([190.0, 0.0], turn_deg));
+            let others = |i: usize| -> Vec<Obstacle> { (0..3).filter(|&j| j != i).map(|j| obstacles[j]).collect() };
+            let picked: Vec<usize> = (0..3).filter(|&i| pick(&p, &obstacles[i], &others(i)).is_ok()).collect();
+            assert_eq!(picked.len(), 1, "{turn_deg} deg: {picked:?}");
+            let corner = picked[0];
+            let at = obstacles[corner].center_mm;
+            assert!(p.room_to_pick(p.park(), &at, 20.0, &others(corner)), "{turn_deg} deg");
+            // Then the two left lie across the closing direction: each blocks the other, and one is pushed apart.
+            let pair: Vec<Obstacle> = others(corner);
+            for (i, j) in [(0, 1), (1, 0)] {
+                assert!(matches!(pick(&p, &pair[i], &pair[j..=j]), Err(Skip::TooClose { .. })), "{turn_deg} deg");
+            }
+            assert!(p.plan_push(p.park(), &pair[0], &pair[1..]).is_ok(), "{turn_deg} deg");
+        }
+    }
+
+    #[test]
+    fn a_triangle_with_no_corner_along_the_reach_is_left_for_no_ball_can_be_picked_or_pushed() {
+        let p = planner();
+        for turn_deg in [20.0, 30.0, 40.0, 90.0] {
+            let obstacles = balls(&p, &triangle([190.0, 0.0], turn_deg));
+            for i in 0..3 {
+                let others: Vec<Obstacle> = (0..3).filter(|&j| j != i).map(|j| obstacles[j]).collect();
+                let skip = pick(&p, &obstacles[i], &others).unwrap_err();
+                assert!(matches!(skip, Skip::TooClose { .. }), "{turn_deg} deg, ball {i}: {skip}");
+                assert!(!p.room_to_pick(p.park(), &obstacles[i].center_mm, 20.0, &others));
+                let push = p.plan_push(p.park(), &obstacles[i], &others);
+                assert!(push.is_err(), "{turn_deg} deg, ball {i}: pushed to {:?}", push.map(|q| q.to_mm));
+            }
+        }
+    }
 }

@@ -78,6 +78,21 @@ pub const MAX_MISSES: usize = 2;
 /// The room (mm) a plan leaves between a finger's solid and anything else seen: twice the location error.
 pub const FINGER_ROOM_MM: f64 = 2.0;
 
+/// A grasp whose fingers, opened to the object's width plus `cell.grasp_clearance_mm`, would meet a neighbour is
+/// tried with them wider, this much (mm) at a time up to fully open: twice the location error. Wider, a finger may
+/// sit beyond a neighbour lying diagonally to the reach instead of on it.
+pub const OPENING_STEP_MM: f64 = 2.0;
+/// ... and with the grasp point up to this far (mm) from the object's centre along the arm's reach, either way, in
+/// steps of `GRASP_SHIFT_STEP_MM`: the fingers' 16 mm wide faces still meet a ball 4 mm in from their edges (as a
+/// push's broad face does, `PUSH_FACE_SHIFT_MM`), and their edges keep that much farther from a neighbour lying
+/// diagonally behind or ahead of it.
+pub const GRASP_SHIFT_MM: f64 = 4.0;
+pub const GRASP_SHIFT_STEP_MM: f64 = 2.0;
+/// Closing on the object, each finger passes this far (mm) or farther from everything else seen: the location error.
+/// A grasp opened to a ball's width plus the clearance and keeping `FINGER_ROOM_MM` from touching balls keeps 1.4 mm
+/// or more as its fingers close; opened wider, a finger closes past a neighbour it did not meet open.
+pub const CLOSING_ROOM_MM: f64 = 1.0;
+
 /// Closed on an object, the fingers stop this close (mm) to its width across them (a ball's diameter, an object's
 /// measured width): the gripper table's error and the object's measured width's (its outline located within 1 mm
 /// each side) together, twice over. Further from it, they hold something else: less than half the grasp clearance

@@ -72,7 +72,18 @@ pub fn hand_fingers(kin: &Kinematics, q: &Joints, opening_mm: f64) -> [Finger; 2
     fingers(tool, column(&f[5], 0), column(&f[2], 2), opening_mm)
 }
 
+/// The room the two fingers of the arm at joints `q` pass through as they close from `open_mm` apart to `closed_mm`
+/// (or open from one to the other): each finger's box stretched along the closing direction over its whole way.
+pub fn hand_closing(kin: &Kinematics, q: &Joints, open_mm: f64, closed_mm: f64) -> [Finger; 2] {
+    hand_fingers(kin, q, (open_mm + closed_mm) / 2.0).map(|f| f.thickened((open_mm - closed_mm).abs() / 4.0))
+}
+
 impl Finger {
+    /// The finger `mm` thicker on each side along the closing direction.
+    fn thickened(&self, mm: f64) -> Finger {
+        Finger { half: self.half + Vector3::new(0.0, mm, 0.0), ..*self }
+    }
+
     /// The finger grown by `margin_mm` on every side: the room a plan keeps between a finger and what it must not
     /// touch.
     pub fn grown(&self, margin_mm: f64) -> Finger {
@@ -293,6 +304,22 @@ mod tests {
             panic!("no push")
         };
         assert!(m.x.abs() < 1e-6 && (m.y - 3.0).abs() < 0.3, "{m}");
+    }
+
+    #[test]
+    fn closing_fingers_sweep_the_room_between_where_they_start_and_end() {
+        let ball = Point3::new(0.0, 0.0, 10.0);
+        // The way of fingers closing from 40 mm to 20 mm (a finger from 20..26 to 10..16 mm from the grasp point): a
+        // neighbour 18 mm beside the ball's centre and 17.9 mm behind it meets neither end but the way between.
+        let neighbour = Point3::new(17.9, 18.0, 10.0);
+        for opening_mm in [40.0, 20.0] {
+            assert!(down(ball, opening_mm).iter().all(|f| !f.meets(&BALL, &neighbour)), "{opening_mm}");
+        }
+        let way = down(ball, 30.0).map(|f| f.thickened(5.0));
+        assert!(way.iter().any(|f| f.meets(&BALL, &neighbour)));
+        // It spans the two ends and no more.
+        let (inner, outer) = (way[1].center.y - way[1].half.y, way[1].center.y + way[1].half.y);
+        assert!((inner - 10.0).abs() < 1e-9 && (outer - 26.0).abs() < 1e-9, "{inner} {outer}");
     }
 
     #[test]
