@@ -346,6 +346,25 @@ fn groups_of_touching_balls_are_cleared_with_no_finger_touching_a_neighbour() {
 }
 
 #[test]
+fn triangles_of_touching_balls_with_a_corner_along_the_reach_are_cleared() {
+    let (report, stderr) = run(&["--scenario", "scenarios/triangle.toml"]);
+    check(&report, &stderr, &[]);
+    // Each corner ball is picked with its grasp point moved 2 mm out of the triangle along the reach; of the pair
+    // left, one is pushed away from the other, which is then picked at its centre.
+    assert_eq!(check_pushes(&report, &stderr), 2, "{stderr}");
+    let pushed: Vec<u64> = objects(&report, "pushes").iter().map(|p| p["object"].as_u64().unwrap()).collect();
+    let objects = objects(&report, "objects");
+    assert!(objects.iter().all(|o| o["attempts"].as_array().map(Vec::len) == Some(1)), "{stderr}");
+    let mut shifts: Vec<f64> = objects
+        .iter()
+        .filter(|o| !pushed.contains(&o["id"].as_u64().unwrap()))
+        .map(|o| o["attempts"][0]["shift_mm"].as_f64().unwrap())
+        .collect();
+    shifts.sort_by(f64::total_cmp);
+    assert_eq!(shifts, [-2.0, 0.0, 0.0, 2.0], "{stderr}");
+}
+
+#[test]
 fn a_cluster_of_five_a_ball_against_a_cube_and_a_ball_pushed_against_another_are_cleared() {
     // With the crowding check off, the fingers hit a neighbour in each of these groups (measured: five contacts).
     let (report, stderr) = run(&["--scenario", "scenarios/crowd-shapes.toml"]);

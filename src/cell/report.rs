@@ -52,6 +52,11 @@ pub struct PickTiming {
     pub gripper_s: f64,
     pub total_s: f64,
     pub pitch_deg: f64,
+    /// The fingers' opening the grasp went down with (mm, by the gripper's table), and how far its grasp point was
+    /// from the object's centre along the arm's reach (mm, outwards positive): wider than the object plus the grasp
+    /// clearance, or off its centre, only where that kept the fingers off a neighbour.
+    pub opening_mm: f64,
+    pub shift_mm: f64,
     pub held: bool,
     /// The gripper's current once closed (mA).
     pub gripper_ma: f64,

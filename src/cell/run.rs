@@ -821,7 +821,15 @@ impl<T: Transport> Cell<'_, T> {
                 neighbours_mm.push(p);
             }
         }
-        let mut timing = PickTiming { plan_ms, pitch_deg: plan.pitch_deg, neighbours_mm, ..PickTiming::default() };
+        let (opening_mm, shift_mm) = (self.config.gripper.opening_mm(plan.open_deg), plan.shift_mm);
+        let mut timing = PickTiming {
+            plan_ms,
+            pitch_deg: plan.pitch_deg,
+            opening_mm,
+            shift_mm,
+            neighbours_mm,
+            ..PickTiming::default()
+        };
         let moved = self.execute(run, object, &plan, &mut timing);
         time.motion += timing.motion_s;
         time.gripper += timing.gripper_s;
@@ -841,8 +849,19 @@ impl<T: Transport> Cell<'_, T> {
         match timing.held {
             true => {
                 (self.log)(&format!(
-                    "  {what} -> bin {}: dropped in {:.2} s (motion {:.2} s, gripper {:.2} s, plan {:.1} ms, pitch {:.0})",
-                    object.bin, timing.total_s, timing.motion_s, timing.gripper_s, timing.plan_ms, timing.pitch_deg
+                    "  {what} -> bin {}: dropped in {:.2} s (motion {:.2} s, gripper {:.2} s, plan {:.1} ms, pitch {:.0}, \
+                     open {:.0} mm{})",
+                    object.bin,
+                    timing.total_s,
+                    timing.motion_s,
+                    timing.gripper_s,
+                    timing.plan_ms,
+                    timing.pitch_deg,
+                    timing.opening_mm,
+                    match timing.shift_mm.abs() < 1e-9 {
+                        true => String::new(),
+                        false => format!(", {:+.0} mm along the reach", timing.shift_mm),
+                    }
                 ));
                 // Sorted once the next photo shows its place clear.
                 object.outcome = Outcome::Dropped;
