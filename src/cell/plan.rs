@@ -98,7 +98,7 @@ struct Target {
     half_width_mm: f64,
 }
 
-/// How a grasp holds an object: the grasp point this far (mm) from where it is grasped along the arm's reach
+/// How a grasp holds an object: the grasp point this far (mm) from the object's centre along the arm's reach
 /// (outwards positive), and the fingers opened this far (mm).
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Grasp {
@@ -355,8 +355,13 @@ impl Planner {
             (-across, broad, shift),
             (-across, broad, -shift),
         ];
-        // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo.
+        // Where it ends, it can be picked with `PUSH_LANDING_MM` more room than usual: right away, before a photo. By
+        // the usual grasp, at its centre: the pick goes straight down from where the way up leaves the fingers, over
+        // it and opened that far (a grasp off its centre would start with a move at that height, slower than a
+        // longer push, and blocked where the fingers pass low beside a neighbour).
         let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();
+        let landing_opening_mm = self.usual_opening_mm(2.0 * r);
+        let pick_pitches = [90.0, self.min_pitch_deg];
         let mut everything = others.to_vec();
         everything.push(*object);
         // Whether the closed fingers fit where a way's push starts, at some pitch: the same for every distance.
@@ -369,7 +374,7 @@ impl Planner {
                 let to_mm = Point3::new(to.x, to.y, a.z);
                 if !self.on_board(to, r + EDGE_ROOM_MM)
                     || !clear_path(&a.xy(), &to, r, others)
-                    || !self.room_to_pick(from, &to_mm, 2.0 * r, &landing_room)
+                    || !self.fingers_fit(from, &to_mm, landing_opening_mm, &landing_room, pick_pitches.into_iter())
                 {
                     continue;
                 }
@@ -391,7 +396,8 @@ impl Planner {
     }
 
     /// Whether an object `width_mm` wide at `at_mm` could be picked with the hand straight down (or at the lowest
-    /// pitch, where that does not reach) by one of its grasps ([`Planner::grasp_that_fits`]).
+    /// pitch, where that does not reach) by one of its grasps ([`Planner::grasp_that_fits`]): whether it is free once
+    /// what blocks it is gone.
     pub fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
         self.grasp_that_fits(from, at_mm, width_mm, others, [90.0, self.min_pitch_deg].into_iter()).is_some()
     }
@@ -1044,7 +1050,7 @@ mod tests {
         let p = planner();
         // The corner out from the base, or towards it, up to 10 deg off.
         for turn_deg in [0.0, 5.0, 10.0, 50.0, 55.0, 60.0] {
-            let obstacles = balls(&p, &triangle([190.0, 0.0], turn_deg));
+            let obstacles = balls(&p, &triangle([160.0, 0.0], turn_deg));
             let others = |i: usize| -> Vec<Obstacle> { (0..3).filter(|&j| j != i).map(|j| obstacles[j]).collect() };
             let picked: Vec<usize> = (0..3).filter(|&i| pick(&p, &obstacles[i], &others(i)).is_ok()).collect();
             assert_eq!(picked.len(), 1, "{turn_deg} deg: {picked:?}");
@@ -1056,7 +1062,8 @@ mod tests {
             for (i, j) in [(0, 1), (1, 0)] {
                 assert!(matches!(pick(&p, &pair[i], &pair[j..=j]), Err(Skip::TooClose { .. })), "{turn_deg} deg");
             }
-            assert!(p.plan_push(p.park(), &pair[0], &pair[1..]).is_ok(), "{turn_deg} deg");
+            let pushed = [(0, 1), (1, 0)].map(|(i, j)| p.plan_push(p.park(), &pair[i], &pair[j..=j]).map(|q| q.to_mm));
+            assert!(pushed.iter().any(Result::is_ok), "{turn_deg} deg {pair:?} {pushed:?}");
         }
     }
 
@@ -1064,7 +1071,7 @@ mod tests {
     fn a_triangle_with_no_corner_along_the_reach_is_left_for_no_ball_can_be_picked_or_pushed() {
         let p = planner();
         for turn_deg in [20.0, 30.0, 40.0, 90.0] {
-            let obstacles = balls(&p, &triangle([190.0, 0.0], turn_deg));
+            let obstacles = balls(&p, &triangle([160.0, 0.0], turn_deg));
             for i in 0..3 {
                 let others: Vec<Obstacle> = (0..3).filter(|&j| j != i).map(|j| obstacles[j]).collect();
                 let skip = pick(&p, &obstacles[i], &others).unwrap_err();
