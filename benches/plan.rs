@@ -1,5 +1,5 @@
 //! Planning speed of the cell: a whole pick planned (IK, the straight descent and lift, the carry, every setpoint
-//! checked), the pushes that could separate two touching balls, the pick order over a board of objects, and whether
+//! checked), a pick no grasp of which fits among its neighbours, the pushes that could separate two touching balls, the pick order over a board of objects, and whether
 //! the arm is in the camera's view of the board.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
@@ -22,6 +22,14 @@ fn benches(c: &mut Criterion) {
     assert!(planner.plan_object(park, "red", Kind::Ball, grasp, None, &[]).is_ok());
     c.bench_function("plan_pick", |b| {
         b.iter(|| planner.plan_object(black_box(park), "red", Kind::Ball, black_box(grasp), None, &[]))
+    });
+    // A ball of a triangle of touching balls with a corner pointing across the reach: every grasp is tried at every
+    // pitch and none fits (the cell skips it, too close).
+    let triangle = [[170.5, 6.06], [149.5, 6.06], [160.0, -12.12]]
+        .map(|[x, y]| planner.obstacle(Kind::Ball, Point3::new(x, y, 10.0)));
+    assert!(planner.plan_object(park, "red", Kind::Ball, triangle[0].center_mm, None, &triangle[1..]).is_err());
+    c.bench_function("plan_pick_blocked", |b| {
+        b.iter(|| planner.plan_object(black_box(park), "red", Kind::Ball, triangle[0].center_mm, None, &triangle[1..]))
     });
     // A pair lying askew to the reach (scenarios/crowd-groups.toml's): the search for a push of each, as the cell
     // makes it when both are blocked (one has none).

@@ -96,6 +96,22 @@ impl Finger {
         if (self.center - center).norm() > self.bounding_radius_mm() + reach_mm(shape) {
             return false;
         }
+        // A ball is met or not by its distance from the box where that decides it: no sample is inside a ball the box
+        // does not reach into, and one is wherever the box reaches in deeper than a sample can be from its nearest.
+        if let Shape::Ball { radius_mm } = *shape {
+            let local = self.axes.transpose() * (center - self.center);
+            let distance_mm = (local.abs() - self.half).map(|v| v.max(0.0)).norm();
+            let counts = self.sample_counts();
+            let farthest_mm = (0..3).map(|k| self.half[k] / counts[k] as f64).fold(0.0, |a, h| a + h * h).sqrt();
+            if distance_mm >= radius_mm || distance_mm < radius_mm - farthest_mm {
+                return distance_mm < radius_mm;
+            }
+        }
+        self.sampled_meets(shape, center)
+    }
+
+    /// Whether one of the finger's samples is inside an object of `shape` whose centre is at `center`.
+    fn sampled_meets(&self, shape: &Shape, center: &Point3<f64>) -> bool {
         self.samples()
             .any(|p| inside_along(shape, &(p - center), &Vector2::x()).is_some_and(|(lo, hi)| lo < 0.0 && hi > 0.0))
     }
@@ -110,9 +126,14 @@ impl Finger {
         self.half.norm()
     }
 
+    /// How many steps apart the samples are along each axis: at most `SAMPLE_MM` each.
+    fn sample_counts(&self) -> Vector3<usize> {
+        self.half.map(|h| (2.0 * h / SAMPLE_MM).ceil().max(1.0) as usize)
+    }
+
     /// Sample points over the finger's volume, at most `SAMPLE_MM` apart along each axis.
     fn samples(&self) -> impl Iterator<Item = Point3<f64>> + '_ {
-        let n = self.half.map(|h| (2.0 * h / SAMPLE_MM).ceil().max(1.0) as usize);
+        let n = self.sample_counts();
         let along = move |k: usize, i: usize| -self.half[k] + 2.0 * self.half[k] * i as f64 / n[k] as f64;
         (0..=n[0]).flat_map(move |i| {
             (0..=n[1]).flat_map(move |j| {
@@ -320,6 +341,21 @@ mod tests {
         // It spans the two ends and no more.
         let (inner, outer) = (way[1].center.y - way[1].half.y, way[1].center.y + way[1].half.y);
         assert!((inner - 10.0).abs() < 1e-9 && (outer - 26.0).abs() < 1e-9, "{inner} {outer}");
+    }
+
+    #[test]
+    fn a_ball_is_met_as_the_samples_say() {
+        // A finger of a hand tilted 30 degrees from straight down, grown as a plan grows it; balls all round it.
+        let hand = Vector3::new(0.5, 0.0, -(0.75f64).sqrt());
+        let finger = fingers(Point3::new(0.0, 0.0, 10.0), hand, Vector3::y(), 28.0)[1].grown(2.0);
+        let mut met = [0, 0];
+        for (x, y, z) in (0..41).flat_map(|i| (0..41).flat_map(move |j| (0..9).map(move |k| (i, j, k)))) {
+            let center = Point3::new(-40.0 + 2.03 * x as f64, -20.0 + 1.51 * y as f64, -10.0 + 7.1 * z as f64);
+            let meets = finger.meets(&BALL, &center);
+            assert_eq!(meets, finger.sampled_meets(&BALL, &center), "{center}");
+            met[usize::from(meets)] += 1;
+        }
+        assert!(met[0] > 1000 && met[1] > 1000, "{met:?}");
     }
 
     #[test]
