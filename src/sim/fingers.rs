@@ -100,8 +100,7 @@ impl Finger {
         // A ball is met or not by its distance from the box where that decides it: no sample is inside a ball the box
         // does not reach into, and one is wherever the box reaches in deeper than a sample can be from its nearest.
         if let Shape::Ball { radius_mm } = *shape {
-            let local = self.axes.transpose() * (center - self.center);
-            let distance_mm = (local.abs() - self.half).map(|v| v.max(0.0)).norm();
+            let distance_mm = (center - self.nearest(center)).norm();
             let counts = self.sample_counts();
             let farthest_mm = (0..3).map(|k| self.half[k] / counts[k] as f64).fold(0.0, |a, h| a + h * h).sqrt();
             if distance_mm >= radius_mm || distance_mm < radius_mm - farthest_mm {
@@ -180,9 +179,7 @@ impl Finger {
         // Just past touching, so that the finger and the object then no longer meet despite rounding.
         Some(if from_above < push { Contact::Stop } else { Contact::Push(along * (push + 1e-6)) })
     }
-}
 
-impl Finger {
     /// The point of the finger nearest to `p`.
     fn nearest(&self, p: &Point3<f64>) -> Point3<f64> {
         let local = self.axes.transpose() * (p - self.center);
