@@ -720,7 +720,7 @@ impl<T: Transport> Cell<'_, T> {
     }
 
     /// Right after a push, before the next photo: the pushed ball `pushed` is picked where the push was planned to
-    /// leave it (`to_mm`; the next photo finds pushed balls within about 1.5 mm of there) if the fingers keep
+    /// leave it (`to_mm`; the next photo finds pushed balls within about 2 mm of there) if the fingers keep
     /// `PUSH_LANDING_MM` more room than usual from everything else; then each ball of `freed` (skipped for a neighbour,
     /// on the board again) is tried once, with the pushed ball, if still there, kept off as if `PUSH_LANDING_MM`
     /// larger all round. What is not picked is planned again from the next photo, which also judges every drop.

@@ -128,8 +128,8 @@ pub const PUSH_GAP_MM: f64 = 4.0;
 /// ball still meets the face 4 mm in from its edge and goes straight on, and the fingers pass further from a
 /// neighbour beside the way (a pair lying askew to the reach).
 pub const PUSH_FACE_SHIFT_MM: f64 = 4.0;
-/// A pushed ball may end this far (mm) from where its push was planned to leave it: twice the most measured in the
-/// simulated cell (1.5 mm). A push ends where the ball can be picked with that much more room than usual, and right
+/// A pushed ball may end this far (mm) from where its push was planned to leave it: nearly twice the most measured in
+/// the simulated cell with pushed balls rolling on (1.7 mm over 20 pushes; 1.5 mm before they rolled). A push ends where the ball can be picked with that much more room than usual, and right
 /// after it the ball is picked there, or kept off as if that much larger all round.
 pub const PUSH_LANDING_MM: f64 = 3.0;
 /// After a push the fingers go up beside the ball and over it no higher than they must to clear it: tried this many
