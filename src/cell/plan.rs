@@ -493,7 +493,7 @@ impl Planner {
         let mut everything = others.to_vec();
         everything.push(*object);
         // After the push, the fingers open for its pick clear of the ball where it lands and of everything else.
-        let opening_mm = (2.0 * object.radius_mm() + self.grasp_clearance_mm).min(self.full_opening_mm());
+        let opening_mm = self.usual_opening_mm(2.0 * object.radius_mm());
         let mut landed = others.to_vec();
         landed.push(Obstacle { center_mm: to_mm, ..*object }.grown(PUSH_LANDING_MM));
         let mut last = String::from("no pitch tried");
@@ -587,7 +587,7 @@ impl Planner {
         landed: &[Obstacle],
     ) -> Result<(Vec<Setpoint>, usize), String> {
         let closed_mm = self.gripper.opening_mm(self.gripper.closed_deg);
-        let opening_mm = (2.0 * self.ball_radius_mm + self.grasp_clearance_mm).min(self.full_opening_mm());
+        let opening_mm = self.usual_opening_mm(2.0 * self.ball_radius_mm);
         let top_mm = STRAIGHT_MM.min(self.approach_mm);
         let mut last = format!("no lift within {top_mm} mm clears the ball");
         let heights = (1..).map(|k| k as f64 * LIFT_STEP_MM).take_while(|h| *h <= top_mm + 1e-6);
@@ -1027,7 +1027,7 @@ mod tests {
     fn a_diagonal_neighbour_is_cleared_with_the_fingers_wider_or_the_grasp_point_along_the_reach() {
         let p = planner();
         let target = Point3::new(180.0, 0.0, 10.0);
-        let usual_mm = 2.0 * p.ball_radius_mm + p.grasp_clearance_mm;
+        let usual_mm = p.usual_opening_mm(2.0 * p.ball_radius_mm);
         let down = std::iter::once(90.0);
         for (deg, opening_mm, shift_mm) in [(24.0, 30.0, 0.0), (30.0, usual_mm, 2.0), (35.0, 36.0, 2.0)] {
             // Touching (1 mm apart), `deg` off the reach, behind the ball or ahead of it: the grasp point moves away.

@@ -14,6 +14,7 @@ use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::report::RunReport;
 use crate::cell::run::{Cell, Options};
+use crate::cell::tuning::STOP_POLL;
 use crate::config::RigidConfig;
 use crate::config::{CameraConfig, Config};
 use crate::handeye::{self, HandEye, Setup};
@@ -193,7 +194,7 @@ fn lock_cache(dir: &Path, stop: &AtomicBool) -> Result<Flock<std::fs::File>> {
         if stop.load(Ordering::Relaxed) {
             return Err(crate::Interrupted.into());
         }
-        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::thread::sleep(STOP_POLL);
     }
 }
 
