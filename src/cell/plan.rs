@@ -365,7 +365,6 @@ impl Planner {
         // longer push, and blocked where the fingers pass low beside a neighbour).
         let landing_room: Vec<Obstacle> = others.iter().map(|o| o.grown(PUSH_LANDING_MM)).collect();
         let landing_opening_mm = self.usual_opening_mm(2.0 * r);
-        let pick_pitches = [90.0, self.min_pitch_deg];
         let mut everything = others.to_vec();
         everything.push(*object);
         // Whether the closed fingers fit where a way's push starts, at some pitch: the same for every distance.
@@ -378,7 +377,7 @@ impl Planner {
                 let to_mm = Point3::new(to.x, to.y, a.z);
                 if !self.on_board(to, r + EDGE_ROOM_MM)
                     || !clear_path(&a.xy(), &to, r, others)
-                    || !self.fingers_fit(from, &to_mm, landing_opening_mm, &landing_room, pick_pitches.into_iter())
+                    || !self.fingers_fit(from, &to_mm, landing_opening_mm, &landing_room, self.quick_pitches())
                 {
                     continue;
                 }
@@ -403,7 +402,7 @@ impl Planner {
     /// pitch, where that does not reach) by one of its grasps ([`Planner::grasp_that_fits`]): whether it is free once
     /// what blocks it is gone.
     pub fn room_to_pick(&self, from: Joints, at_mm: &Point3<f64>, width_mm: f64, others: &[Obstacle]) -> bool {
-        self.grasp_that_fits(from, at_mm, width_mm, others, [90.0, self.min_pitch_deg].into_iter()).is_some()
+        self.grasp_that_fits(from, at_mm, width_mm, others, self.quick_pitches()).is_some()
     }
 
     /// The openings (mm) a grasp of an object `width_mm` wide is tried with, in order: its width plus
@@ -682,6 +681,12 @@ impl Planner {
     pub fn closing_direction(target_mm: &Point3<f64>) -> Vector2<f64> {
         let radial = target_mm.xy().coords.try_normalize(1e-9).unwrap_or(Vector2::x());
         Vector2::new(-radial.y, radial.x)
+    }
+
+    /// The pitches (deg) a quick look at whether a grasp fits tries: straight down, else the lowest allowed (where
+    /// straight down does not reach).
+    fn quick_pitches(&self) -> std::array::IntoIter<f64, 2> {
+        [90.0, self.min_pitch_deg].into_iter()
     }
 
     /// The hand pitches a grasp or a push is tried at, steepest first (deg): 90, 85, ... and the lowest allowed
