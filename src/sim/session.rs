@@ -135,7 +135,8 @@ impl FrameSource for Photos<'_> {
 }
 
 /// The cache folder of a config's simulated calibration: keyed by everything that shapes the rendered photos (not
-/// where the config keeps its own calibration files, which the simulated cell does not use).
+/// where the config keeps its own calibration files, which the simulated cell does not use), one per user (the
+/// temporary folder is shared, and another user's cache cannot be written: its lock could not be taken).
 fn cache_dir(config: &Config) -> PathBuf {
     let mut h = std::collections::hash_map::DefaultHasher::new();
     env!("CARGO_PKG_VERSION").hash(&mut h);
@@ -146,7 +147,9 @@ fn cache_dir(config: &Config) -> PathBuf {
         ..config.camera.clone()
     };
     format!("{camera:?}{:?}", config.board).hash(&mut h);
-    std::env::temp_dir().join(format!("sorter-sim-calibration-{:016x}", h.finish()))
+    // /proc/self belongs to the user the process runs as.
+    let uid = std::fs::metadata("/proc/self").map_or(0, |m| std::os::unix::fs::MetadataExt::uid(&m));
+    std::env::temp_dir().join(format!("sorter-sim-calibration-{uid}-{:016x}", h.finish()))
 }
 
 /// The controller's calibration of the simulated camera, as a user would make it: 18 rendered photos of a hand-held
