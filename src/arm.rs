@@ -15,6 +15,7 @@ use crate::config::Config;
 use crate::dynamixel::control_table::{self as ct, Area, HardwareErrors, Register};
 use crate::dynamixel::{Client, ClientConfig, Error as BusError, Transport};
 use crate::kinematics::{Joints, Kinematics, Refusal};
+use crate::priority::{self, Raised, Standing};
 use crate::trajectory::{Profile, Setpoint, Trajectory};
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -350,35 +351,52 @@ pub struct Arm<T: Transport> {
     /// Told of every control cycle, if set ([`Arm::on_cycle`]).
     cycle_hook: Option<CycleHook>,
     timing: CycleTiming,
+    /// Where the streaming thread stood while it last streamed (None before the first stream).
+    standing: Option<Standing>,
 }
 
-/// Told of each control cycle: the goal sent (None while the gripper is polled) and the state read back. It runs
-/// inside the control loop, so it must return at once (hand the data on, never wait).
-pub type CycleHook = Box<dyn FnMut(Option<&Joints>, &ArmState) + Send>;
+/// Told of each control cycle: the goal sent (None while the gripper is polled), the state read back, and for a
+/// streamed cycle how late it started against its schedule. It runs inside the control loop, so it must return at
+/// once (hand the data on, never wait).
+pub type CycleHook = Box<dyn FnMut(Option<&Joints>, &ArmState, Option<Duration>) + Send>;
 
 /// How late the streaming cycles started against their schedule: a histogram in 0.1 ms steps up to 100 ms (later
-/// ones in the last bin), so any number of cycles costs the same memory.
+/// ones in the last bin), so any number of cycles costs the same memory; and the count of cycles later than an
+/// alarm (a quarter of the Bus Watchdog window: four of those in a row and the servos stop).
 #[derive(Clone, Debug)]
 pub struct CycleTiming {
     bins: Vec<u64>,
     max: Duration,
+    alarm: Duration,
+    over_alarm: u64,
 }
 
 /// The histogram's step and its number of bins.
 const TIMING_STEP: Duration = Duration::from_micros(100);
 const TIMING_BINS: usize = 1000;
 
-impl Default for CycleTiming {
-    fn default() -> Self {
-        CycleTiming { bins: vec![0; TIMING_BINS], max: Duration::ZERO }
-    }
-}
-
 impl CycleTiming {
-    fn add(&mut self, late: Duration) {
+    /// No cycles yet; those later than `alarm` counted apart.
+    pub fn new(alarm: Duration) -> Self {
+        CycleTiming { bins: vec![0; TIMING_BINS], max: Duration::ZERO, alarm, over_alarm: 0 }
+    }
+
+    /// Counts a cycle that started `late`.
+    pub fn add(&mut self, late: Duration) {
         let k = ((late.as_nanos() / TIMING_STEP.as_nanos()) as usize).min(TIMING_BINS - 1);
         self.bins[k] += 1;
         self.max = self.max.max(late);
+        self.over_alarm += u64::from(late > self.alarm);
+    }
+
+    /// The alarm: lateness counted apart.
+    pub fn alarm(&self) -> Duration {
+        self.alarm
+    }
+
+    /// Cycles that started later than the alarm.
+    pub fn over_alarm(&self) -> u64 {
+        self.over_alarm
     }
 
     /// Cycles timed.
@@ -445,7 +463,8 @@ impl<T: Transport> Arm<T> {
         if !missing.is_empty() {
             return Err(ArmError::Silent { missing, found, baud: spec.baud });
         }
-        Ok(Arm { client, spec, opened_at: None, cycle_hook: None, timing: CycleTiming::default() })
+        let timing = CycleTiming::new(spec.watchdog / 4);
+        Ok(Arm { client, spec, opened_at: None, cycle_hook: None, timing, standing: None })
     }
 
     /// Sets (or with None, removes) the hook told of every control cycle.
@@ -456,6 +475,12 @@ impl<T: Transport> Arm<T> {
     /// How late the streaming cycles have started, over every stream since the arm was connected.
     pub fn cycle_timing(&self) -> &CycleTiming {
         &self.timing
+    }
+
+    /// Where the streaming thread stood while it last streamed: real-time where the system permits (see
+    /// [`crate::priority`]); None before the first stream.
+    pub fn standing(&self) -> Option<Standing> {
+        self.standing
     }
 
     /// The spec the arm was connected with.
@@ -706,6 +731,9 @@ impl<T: Transport> Arm<T> {
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
         let retries_before = self.client.stats().retries;
+        // Above ordinary work for the stream's duration: a busy machine must not starve the servos' watchdog.
+        let raised = Raised::new(priority::CONTROL_FIFO);
+        self.standing = Some(raised.standing());
         let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(next, grip_at, stop));
         // Whatever happened (even a watchdog only partly set), leave it off so the idle arm keeps taking goals.
         let off = self.set_watchdog(Duration::ZERO);
@@ -727,6 +755,7 @@ impl<T: Transport> Arm<T> {
         let mut last_goal: Option<Joints> = None;
         let mut last_sent = self.read_state()?.joints;
         for k in 0.. {
+            let late;
             if stop.load(Ordering::Relaxed) {
                 self.hold()?;
                 return Err(ArmError::Interrupted);
@@ -735,16 +764,17 @@ impl<T: Transport> Arm<T> {
             let now = self.client.now();
             if now < due {
                 self.client.sleep_until(due);
-                self.timing.add(self.client.now().saturating_duration_since(due));
+                late = self.client.now().saturating_duration_since(due);
             } else {
-                self.timing.add(now - due);
+                late = now - due;
                 // Late: the schedule slides so the next setpoint still comes a full period after this one (sending
                 // the backlog at once would step faster than planned).
                 report.max_late = report.max_late.max(now - due);
                 t0 += now - due;
             }
+            self.timing.add(late);
             let Some(goal) = next(k, (period * k as u32).as_secs_f64(), &last_sent)? else { break };
-            let state = self.send_goals(&goal)?;
+            let state = self.send_goals(&goal, Some(late))?;
             if let Some((_, rad)) = grip_at.filter(|(at, _)| *at == k) {
                 self.gripper_to(rad)?;
             }
@@ -781,14 +811,14 @@ impl<T: Transport> Arm<T> {
         Ok(report)
     }
 
-    /// Sends the goals ([`GOAL_COPIES`] times) and reads the state.
-    fn send_goals(&mut self, goal: &Joints) -> Result<ArmState, ArmError> {
+    /// Sends the goals ([`GOAL_COPIES`] times) and reads the state; `late`, how late a scheduled cycle started.
+    fn send_goals(&mut self, goal: &Joints, late: Option<Duration>) -> Result<ArmState, ArmError> {
         for _ in 0..GOAL_COPIES {
             self.write_goals(goal)?;
         }
         let state = self.read_state()?;
         if let Some(hook) = &mut self.cycle_hook {
-            hook(Some(goal), &state);
+            hook(Some(goal), &state, late);
         }
         Ok(state)
     }
@@ -799,7 +829,7 @@ impl<T: Transport> Arm<T> {
     fn arrive(&mut self, goal: &Joints, period: Duration, stop: &AtomicBool) -> Result<(), ArmError> {
         let give_up = self.client.now() + ARRIVE_WITHIN;
         loop {
-            let state = self.send_goals(goal)?;
+            let state = self.send_goals(goal, None)?;
             if state.joints.max_abs_diff(goal) <= ARRIVED_RAD {
                 return Ok(());
             }
@@ -884,7 +914,7 @@ impl<T: Transport> Arm<T> {
             self.client.sleep_until(next);
             let state = self.read_state()?;
             if let Some(hook) = &mut self.cycle_hook {
-                hook(None, &state);
+                hook(None, &state, None);
             }
             let now = state.gripper_rad.to_degrees();
             still = if (now - last).abs() < GRIPPER_SETTLED_DEG { still + 1 } else { 0 };

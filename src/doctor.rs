@@ -8,6 +8,7 @@ use crate::cell::startup::{check_registration, Registration, RegistrationRefused
 use crate::config::{CameraConfig, Config, ServoConfig};
 use crate::dynamixel::control_table::BAUD_RATES;
 use crate::dynamixel::{Client, ClientConfig, PingInfo};
+use crate::priority::{self, Standing};
 use crate::vision::storage;
 use serde::Serialize;
 use std::os::unix::fs::FileTypeExt;
@@ -41,6 +42,37 @@ impl Check {
     fn problem(what: impl Into<String>, fix: impl Into<String>) -> Check {
         Check { status: Status::Problem, what: what.into(), fix: Some(fix.into()) }
     }
+}
+
+/// The control loop's footing on this machine: whether this user may run it at a real-time priority (without one a
+/// busy machine can stall it past the servos' Bus Watchdog), and a `powersave` CPU frequency governor (slow cores
+/// while lightly loaded: every cycle takes longer).
+pub fn scheduling() -> Vec<Check> {
+    let mut checks = vec![match priority::control_standing() {
+        s @ Standing::Fifo(_) => Check::ok(format!("the control loop may run at a real-time priority: {s}")),
+        s @ Standing::Nice(_) => Check::warning(
+            format!(
+                "this user may not use a real-time priority: the control loop runs at {s}, and on a busy machine \
+                 (a build, a browser, a video call) it can stall past the servos' Bus Watchdog, which stops the arm"
+            ),
+            priority::how_to_grant(),
+        ),
+    }];
+    let governors = priority::governors();
+    if governors.iter().any(|g| g == "powersave") {
+        checks.push(Check::warning(
+            format!(
+                "the CPU frequency governor is {} (on a laptop, often the battery's): the cores run slow until \
+                     they are busy, and every control cycle takes longer",
+                governors.join(", ")
+            ),
+            "while the arm works: `sudo cpupower frequency-set -g performance` (Debian package linux-cpupower), or \
+             `echo performance | sudo tee /sys/devices/system/cpu/cpu*/cpufreq/scaling_governor`",
+        ));
+    } else if !governors.is_empty() {
+        checks.push(Check::ok(format!("the CPU frequency governor is {}", governors.join(", "))));
+    }
+    checks
 }
 
 /// The port: it exists, is a character device, this user may open it for reading and writing, and no other

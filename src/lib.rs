@@ -18,6 +18,7 @@ pub mod files;
 pub mod gripper;
 pub mod handeye;
 pub mod kinematics;
+pub mod priority;
 pub mod progress;
 pub mod projection;
 pub mod sim;

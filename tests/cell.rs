@@ -19,7 +19,7 @@ enum Load {
     Shared,
     /// Alone.
     Alone,
-    /// Alone, with a busy loop on every core.
+    /// Alone, on a busy machine (`scripts/busy`: two busy loops a core, 2 GB kept touched, a file written).
     Busy,
 }
 
@@ -27,33 +27,17 @@ fn run(args: &[&str]) -> (Value, String) {
     run_loaded(args, Load::Shared)
 }
 
-/// A busy loop on every core (as many as the machine has), running until dropped.
-struct Busy(Vec<std::process::Child>);
-
-impl Busy {
-    fn start() -> Busy {
-        let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-        let spin =
-            || std::process::Command::new("sh").args(["-c", "while :; do :; done"]).spawn().expect("spawn a loop");
-        Busy((0..cores).map(|_| spin()).collect())
-    }
-}
-
-impl Drop for Busy {
-    fn drop(&mut self) {
-        for child in &mut self.0 {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
-}
-
 /// `sorter run --json` with `args`, sharing the machine as `load` says.
 fn run_loaded(args: &[&str], load: Load) -> (Value, String) {
     let _alone = (load != Load::Shared).then(|| CORES.write().unwrap_or_else(|p| p.into_inner()));
     let _shared = (load == Load::Shared).then(|| CORES.read().unwrap_or_else(|p| p.into_inner()));
-    let _busy = (load == Load::Busy).then(Busy::start);
-    let out = common::sorter_command().args(["run", "--json"]).args(args).output().expect("run sorter");
+    let mut command = common::sorter_command();
+    if load == Load::Busy {
+        let sorter = command.get_program().to_owned();
+        command = std::process::Command::new("scripts/busy");
+        command.current_dir(env!("CARGO_MANIFEST_DIR")).env_remove("SORTER_CONFIG").arg(sorter);
+    }
+    let out = command.args(["run", "--json"]).args(args).output().expect("run sorter");
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(out.status.success(), "{args:?}: {stderr}");
     (serde_json::from_slice(&out.stdout).expect("one JSON document"), stderr)
@@ -229,13 +213,21 @@ fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
     assert!(faults["dropped"].as_u64().unwrap() > 1000 && faults["corrupted"].as_u64().unwrap() > 1000, "{faults}");
 }
 
-/// A busy loop on every core while the default scenario is sorted: the servos' replies come late, the cell asks
-/// again, and it still sorts everything with no violation.
+/// On a busy machine (two busy loops a core, 2 GB kept touched, a file written continuously) the default scenario
+/// is sorted with no violation, the control loop on time where it may use a real-time priority: no cycle later than
+/// a quarter of the Bus Watchdog window, and 99% within README's 2 ms.
 #[test]
-fn realtime_the_default_scenario_is_sorted_while_every_core_is_busy() {
+fn realtime_the_default_scenario_is_sorted_on_a_busy_machine() {
     let (report, stderr) = run_loaded(&[], Load::Busy);
     check(&report, &stderr, &[]);
     assert_eq!(objects(&report["world"], "objects").len(), 8);
+    let control = &report["control"];
+    if control["priority"].as_str().is_some_and(|p| p.starts_with("real-time")) {
+        assert_eq!(control["late_over_alarm"], 0, "{control}");
+        assert!(control["late_p99_ms"].as_f64().unwrap() < 2.0, "{control}");
+    } else {
+        assert!(stderr.contains("warning: no real-time priority here"), "{stderr}");
+    }
 }
 
 #[test]

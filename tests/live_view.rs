@@ -64,7 +64,7 @@ fn try_state(port: u16) -> Option<Value> {
 /// Bad requests get 4xx and the server goes on; connections beyond its bound get 503 at once.
 #[test]
 fn bad_requests_get_4xx_and_connections_are_bounded() {
-    let view = LiveView::start("127.0.0.1:0".parse().unwrap(), &config().colors).unwrap();
+    let view = LiveView::start("127.0.0.1:0".parse().unwrap(), &config().colors, Duration::from_millis(25)).unwrap();
     let port: u16 = view.url().trim_end_matches('/').rsplit(':').next().unwrap().parse().unwrap();
     assert_eq!(get(port, "/nope").0, "HTTP/1.1 404 Not Found");
     assert_eq!(get(port, "/api/../etc/passwd").0, "HTTP/1.1 404 Not Found");
@@ -239,6 +239,12 @@ fn a_stuck_client_costs_nothing_and_the_page_shows_the_run() {
     assert_eq!(objects.len(), 2, "{s}");
     assert!(objects.iter().all(|o| o["state"] == "sorted"), "{s}");
     assert!(s["passes"].as_array().unwrap().len() >= 2, "{s}");
+    // The loop's lateness, from the streamed cycles it was told of (a quarter of the default 100 ms watchdog).
+    let control = &s["control"];
+    assert!(control["cycles"].as_u64().unwrap() > 100, "{control}");
+    assert_eq!(control["alarm_ms"], 25.0, "{control}");
+    let late = |k: &str| control[k].as_f64().unwrap();
+    assert!(late("late_p50_ms") <= late("late_p99_ms") && late("late_p99_ms") <= late("late_max_ms"), "{control}");
 
     let shot = dir.join("page.png");
     // The photo comes with the page's first event and its fetch: on a busy machine it can miss the first screenshot's

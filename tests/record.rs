@@ -240,7 +240,7 @@ fn every_message_is_written_or_counted_dropped() {
     };
     let pushed = 30_000;
     for _ in 0..pushed {
-        recorder.observe(&Event::Cycle { goal: None, state: &state });
+        recorder.observe(&Event::Cycle { goal: None, state: &state, late: None });
     }
     let stats = recorder.finish();
     assert_eq!(stats.error, None);

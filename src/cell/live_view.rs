@@ -8,8 +8,10 @@
 use super::feed::Shot;
 use super::observe::{Event, Observer, Step};
 use super::record_writer::encode_jpeg_preview;
-use crate::arm::ArmState;
+use super::report::ControlTiming;
+use crate::arm::{ArmState, CycleTiming};
 use crate::config::ColorConfig;
+use crate::priority;
 use crate::vision::annotate::annotate;
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -63,7 +65,8 @@ pub fn parse_addr(text: &str, public: bool) -> Result<SocketAddr, String> {
 /// One thing the view's thread is told of.
 enum Update {
     Photo(Arc<Shot>),
-    Cycle(ArmState),
+    /// The state read back, and how late a streamed cycle started.
+    Cycle(ArmState, Option<Duration>),
     Step(Step),
 }
 
@@ -89,8 +92,8 @@ pub struct LiveView {
 
 impl LiveView {
     /// Serves the view on `addr` (the listening socket is bound here, so a port in use is an error before anything
-    /// moves), with the photos annotated in `colors`.
-    pub fn start(addr: SocketAddr, colors: &[ColorConfig]) -> Result<Arc<LiveView>> {
+    /// moves), with the photos annotated in `colors`, control cycles later than `alarm` counted apart.
+    pub fn start(addr: SocketAddr, colors: &[ColorConfig], alarm: Duration) -> Result<Arc<LiveView>> {
         let listener = TcpListener::bind(addr).with_context(|| format!("serving the live view on {addr}"))?;
         let addr = listener.local_addr()?;
         let shared = Arc::new(Shared {
@@ -107,12 +110,14 @@ impl LiveView {
         std::thread::Builder::new()
             .name("view".into())
             .spawn(move || {
-                keep_state(&updates, &keeping);
+                priority::lower();
+                keep_state(&updates, &keeping, alarm);
             })
             .context("starting the live view's thread")?;
         std::thread::Builder::new()
             .name("view-server".into())
             .spawn(move || {
+                priority::lower();
                 serve(&listener, &shared);
             })
             .context("starting the live view's server")?;
@@ -134,7 +139,7 @@ impl Observer for LiveView {
     fn observe(&self, event: &Event<'_>) {
         match event {
             Event::Photo(shot) => self.push(Update::Photo(Arc::clone(shot))),
-            Event::Cycle { state, .. } => self.push(Update::Cycle(**state)),
+            Event::Cycle { state, late, .. } => self.push(Update::Cycle(**state, *late)),
             Event::Planned { .. } => {}
             Event::Step(step) => self.push(Update::Step((*step).clone())),
         }
@@ -153,6 +158,8 @@ struct ViewState {
     /// The newest photo's count and what was found in it.
     photo: Option<PhotoView>,
     counters: Counters,
+    /// How late the streamed control cycles have started.
+    control: ControlTiming,
 }
 
 #[derive(Clone, Serialize)]
@@ -290,8 +297,9 @@ impl ViewState {
 
 /// The view's thread: applies what it is told to the state and publishes the state as JSON, at most every
 /// `PUBLISH_EVERY`, until the run is over (then once more, marked so).
-fn keep_state(updates: &Receiver<Update>, shared: &Shared) {
+fn keep_state(updates: &Receiver<Update>, shared: &Shared, alarm: Duration) {
     let start = Instant::now();
+    let mut timing = CycleTiming::new(alarm);
     let mut state = ViewState { running: true, ..ViewState::default() };
     let mut sampled: Option<Instant> = None;
     let mut changed = true;
@@ -311,8 +319,12 @@ fn keep_state(updates: &Receiver<Update>, shared: &Shared) {
                 });
                 *shared.photo.lock().unwrap_or_else(|p| p.into_inner()) = Some(shot);
             }
-            Ok(Update::Cycle(s)) => {
+            Ok(Update::Cycle(s, late)) => {
                 state.counters.cycles += 1;
+                if let Some(late) = late {
+                    timing.add(late);
+                    state.control = ControlTiming::of(&timing, None);
+                }
                 state.arm.joints_deg = s.joints.0.map(f64::to_degrees);
                 state.arm.gripper_deg = s.gripper_rad.to_degrees();
                 if sampled.is_none_or(|t| now.duration_since(t) >= SAMPLE_EVERY) {

@@ -9,13 +9,15 @@ use crate::trajectory::Setpoint;
 use crate::vision::detect::Kind;
 use serde::Serialize;
 use std::sync::Arc;
+use std::time::Duration;
 
 /// One thing the cell did or saw.
 pub enum Event<'e> {
     /// A photo taken and searched by the camera thread (every one, not only those a pass starts from).
     Photo(&'e Arc<Shot>),
-    /// One control cycle: the goal sent (None while the gripper is polled) and the state read back.
-    Cycle { goal: Option<&'e Joints>, state: &'e ArmState },
+    /// One control cycle: the goal sent (None while the gripper is polled), the state read back, and for a streamed
+    /// cycle how late it started against its schedule.
+    Cycle { goal: Option<&'e Joints>, state: &'e ArmState, late: Option<Duration> },
     /// A move planned before the arm moves: what it is for, and its segments by name.
     Planned { what: &'e str, object: Option<usize>, segments: &'e [(&'e str, &'e [Setpoint])] },
     /// A step of the sorting loop.

@@ -106,7 +106,10 @@ impl Recorder {
         };
         let progress = std::thread::Builder::new()
             .name("recording-progress".into())
-            .spawn(move || lines.map_while(|l| l.ok()).fold(first, |last, l| serde_json::from_str(&l).unwrap_or(last)))
+            .spawn(move || {
+                crate::priority::lower();
+                lines.map_while(|l| l.ok()).fold(first, |last, l| serde_json::from_str(&l).unwrap_or(last))
+            })
             .context("starting the recording's threads")?;
         let unix_ns = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
         let (queue, queued) = std::sync::mpsc::sync_channel(MAX_QUEUED_MESSAGES + MAX_QUEUED_PHOTOS);
@@ -122,7 +125,10 @@ impl Recorder {
         let sending = Arc::clone(&recorder);
         let sender = std::thread::Builder::new()
             .name("recording-sender".into())
-            .spawn(move || sending.send_all(&queued, pipe))
+            .spawn(move || {
+                crate::priority::lower();
+                sending.send_all(&queued, pipe)
+            })
             .context("starting the recording's threads")?;
         *recorder.writing.lock().unwrap_or_else(|p| p.into_inner()) = Some(Writing { child, sender, progress });
         Ok(recorder)
@@ -271,7 +277,7 @@ impl Observer for Recorder {
     fn observe(&self, event: &Event<'_>) {
         match event {
             Event::Photo(shot) => self.push(Queued::Photo(Arc::clone(shot))),
-            Event::Cycle { goal, state } => {
+            Event::Cycle { goal, state, .. } => {
                 if let Some(g) = goal {
                     self.push(Queued::Goal(**g));
                 }

@@ -2,6 +2,7 @@
 //! the time went), and how the run ended.
 
 use crate::arm::{ArmError, CycleTiming};
+use crate::priority::Standing;
 use crate::vision::detect::Kind;
 use crate::vision::white_balance::WhiteBalance;
 use anyhow::Result;
@@ -233,23 +234,31 @@ pub struct RunReport {
     pub control: ControlTiming,
 }
 
-/// How late the control cycles of a run started against their schedule (ms, to 0.1 ms): the jitter of the loop.
+/// How late the control cycles of a run started against their schedule (ms, to 0.1 ms): the jitter of the loop;
+/// the cycles later than a quarter of the Bus Watchdog window (four such in a row stop the servos); and where the
+/// loop's thread stood while it streamed ("real-time (FIFO 10)", or a nice value where none was permitted).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ControlTiming {
     pub cycles: u64,
     pub late_p50_ms: f64,
     pub late_p99_ms: f64,
     pub late_max_ms: f64,
+    pub alarm_ms: f64,
+    pub late_over_alarm: u64,
+    pub priority: Option<String>,
 }
 
 impl ControlTiming {
-    /// The figures of an arm's cycle timing.
-    pub fn of(t: &CycleTiming) -> ControlTiming {
+    /// The figures of an arm's cycle timing, and where its loop stood.
+    pub fn of(t: &CycleTiming, standing: Option<Standing>) -> ControlTiming {
         ControlTiming {
             cycles: t.cycles(),
             late_p50_ms: t.quantile_ms(0.5),
             late_p99_ms: t.quantile_ms(0.99),
             late_max_ms: t.max_ms(),
+            alarm_ms: t.alarm().as_secs_f64() * 1e3,
+            late_over_alarm: t.over_alarm(),
+            priority: standing.map(|s| s.to_string()),
         }
     }
 }

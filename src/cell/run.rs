@@ -24,6 +24,7 @@ use crate::camera::FrameSource;
 use crate::config::{Config, PickOrder};
 use crate::dynamixel::Transport;
 use crate::kinematics::Joints;
+use crate::priority;
 use crate::vision::annotate::annotate;
 use crate::vision::detect::{Detection, Detector, Kind};
 use crate::vision::storage::write_png;
@@ -90,7 +91,7 @@ impl<T: Transport> Cell<'_, T> {
         let observer = options.observer.as_deref();
         if let Some(o) = &options.observer {
             let o = Arc::clone(o);
-            self.arm.on_cycle(Some(Box::new(move |goal, state| o.observe(&Event::Cycle { goal, state }))));
+            self.arm.on_cycle(Some(Box::new(move |goal, state, late| o.observe(&Event::Cycle { goal, state, late }))));
         }
         // The servos set up before the camera thread starts taking the cores' time.
         let ready = self.prepare();
@@ -98,7 +99,10 @@ impl<T: Transport> Cell<'_, T> {
             std::thread::scope(|s| {
                 let camera_thread = std::thread::Builder::new()
                     .name("camera".into())
-                    .spawn_scoped(s, || feed.run(camera, detector, observer))
+                    .spawn_scoped(s, || {
+                        priority::lower();
+                        feed.run(camera, detector, observer)
+                    })
                     .map_err(anyhow::Error::from);
                 let view = detector.camera().zip(detector.search_region_px()).map(|(camera, region)| {
                     ArmView::new(camera, self.config.kinematics(), region, self.config.cell.open_width_mm)
@@ -112,7 +116,7 @@ impl<T: Transport> Cell<'_, T> {
         self.arm.on_cycle(None);
         let bus_retries = self.arm.client_mut().stats().retries;
         report.finish(&result, start, bus_retries);
-        report.control = ControlTiming::of(self.arm.cycle_timing());
+        report.control = ControlTiming::of(self.arm.cycle_timing(), self.arm.standing());
         (report, result)
     }
 

@@ -25,6 +25,7 @@ pub fn run(config: &Config, a: DoctorArgs) -> Result<()> {
             spinner.finish_and_clear();
         }
     }
+    sections.push(("priority", doctor::scheduling()));
     sections.push(("calibration", doctor::calibration(&config.camera)));
     if !a.no_camera {
         let source = a.camera.clone().unwrap_or_else(|| config.camera.source.clone());

@@ -5,9 +5,6 @@
 
 use crate::cli::args::RecordWriterArgs;
 use anyhow::Result;
-use thread_priority::{
-    set_thread_priority_and_policy, thread_native_id, NormalThreadSchedulePolicy, ThreadPriority, ThreadSchedulePolicy,
-};
 
 pub fn run(a: &RecordWriterArgs) -> Result<()> {
     if let Err(e) = nix::unistd::setsid() {
@@ -15,9 +12,8 @@ pub fn run(a: &RecordWriterArgs) -> Result<()> {
     }
     // At idle priority in its own session: its session still has an ordinary share of a busy machine's CPU (so it
     // keeps up), but a thread of the cell that wakes on its core takes the core at once.
-    let idle = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle);
-    if let Err(e) = set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Min, idle) {
-        eprintln!("warning: the recording's writer runs at ordinary priority ({e:?})");
+    if let Err(e) = sorter::priority::idle() {
+        eprintln!("warning: the recording's writer runs at ordinary priority ({e})");
     }
     sorter::cell::record_writer::serve(&a.dir, &mut std::io::stdin().lock(), &mut std::io::stdout().lock())
 }

@@ -17,6 +17,7 @@ use sorter::cell::startup::Registration;
 use sorter::config::{Config, ConfigSource};
 use sorter::files;
 use sorter::handeye::{self, HandEye};
+use sorter::priority;
 use sorter::sim::session::{self, Measure, SimReport};
 use sorter::vision::detect::Detector;
 use sorter::vision::localize::Localizer;
@@ -45,6 +46,14 @@ struct Hardware {
 /// With `--record`, the recording's files are written once the run has ended: the inputs it used, the report.
 pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
     eprintln!("sorter: {}", source.describe());
+    let standing = priority::control_standing();
+    if !standing.is_realtime() {
+        eprintln!(
+            "sorter: warning: no real-time priority here: the control loop runs at {standing}, and on a busy machine \
+             it can stall until the servos' Bus Watchdog stops the arm; to grant one, {}",
+            priority::how_to_grant()
+        );
+    }
     let json = a.json;
     let record = a.record.clone();
     let (report, result, recorder) = match start(config, a) {
@@ -116,7 +125,8 @@ fn recording(options: &RunOptions, dir: Option<&Path>) -> Result<(RunOptions, Op
 fn live_view(config: &Config, addr: Option<&str>, public: bool) -> Result<Option<Arc<dyn Observer>>> {
     let Some(text) = addr else { return Ok(None) };
     let addr = live_view::parse_addr(text, public).map_err(|e| BadArgument::new("--view", e))?;
-    let live = LiveView::start(addr, &config.colors).map_err(|e| BadArgument::new("--view", format!("{e:#}")))?;
+    let live = LiveView::start(addr, &config.colors, std::time::Duration::from_millis(config.servos.watchdog_ms) / 4)
+        .map_err(|e| BadArgument::new("--view", format!("{e:#}")))?;
     eprintln!("sorter: live view at {}", live.url());
     Ok(Some(live))
 }

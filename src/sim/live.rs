@@ -102,7 +102,7 @@ impl SimCell {
             std::thread::Builder::new().name("sim-world".into()).spawn(move || {
                 // The world steps against the servos under their lock: at the servos' priority, so that a busy
                 // machine cannot hold the lock, and with it the servos' answers, behind other processes.
-                super::servos::raise_priority();
+                crate::priority::raise(crate::priority::SIMULATOR_FIFO);
                 let mut k = 0u32;
                 while !shared.stop.load(Ordering::Relaxed) {
                     let world = shared.world_now();

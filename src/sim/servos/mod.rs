@@ -30,6 +30,5 @@ mod xm430;
 pub use bus::{GripperState, Reply, SimBus, GOAL_LOG_CAPACITY, LINE_QUIET};
 pub use faults::{FaultSpecError, FaultStats, Faults};
 pub use monitor::{GoalCheck, GoalSample, JointLimit, Monitor, MonitorConfig, Violation, ViolationKind};
-pub(crate) use pty::raise_priority;
 pub use pty::SimHandle;
 pub use xm430::Xm430;

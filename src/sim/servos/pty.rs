@@ -11,6 +11,7 @@ use serialport::{SerialPort, TTYPort};
 
 use super::bus::{SimBus, LINE_QUIET};
 use crate::dynamixel::packet::Decoder;
+use crate::priority;
 
 impl SimBus {
     /// Serves this bus on a new pseudo-terminal from a background thread.
@@ -22,28 +23,13 @@ impl SimBus {
         let thread = {
             let (bus, stop) = (Arc::clone(&bus), Arc::clone(&stop));
             std::thread::Builder::new().name("sim-servos".into()).spawn(move || {
-                raise_priority();
+                // Real servos answer on time however busy the controller's computer is, so the simulated ones
+                // must not wait for a core behind other processes.
+                priority::raise(priority::SIMULATOR_FIFO);
                 serve(master, &bus, &stop)
             })?
         };
         Ok(SimHandle { bus, stop, thread: Some(thread), path, _slave: slave })
-    }
-}
-
-/// Puts the calling thread above ordinary work where the system permits: real-time (FIFO, a low real-time
-/// priority), else the highest nice value allowed; unprivileged, it stays as it was. Real servos answer on time
-/// however busy the controller's computer is, so the simulated ones must not wait for a core behind other processes
-/// (the controller's retries are for its own delays, not the simulator's).
-pub(crate) fn raise_priority() {
-    use thread_priority::{
-        set_current_thread_priority, set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy,
-        ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
-    };
-    let low = ThreadPriorityValue::try_from(10u8).expect("10 is a valid priority");
-    let fifo = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
-    if set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Crossplatform(low), fifo).is_err() {
-        // Refused (no privilege): the best nice value allowed, or none.
-        let _ = set_current_thread_priority(ThreadPriority::Max);
     }
 }
 
