@@ -22,7 +22,7 @@ fn registration(c: &mut Criterion) {
         let bgr = CellRenderer::new(camera, photos::cell_scene(&config)).render(&[], None, 1).to_mat().unwrap();
         let mut gray = Mat::default();
         imgproc::cvt_color(&bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
-        let pattern = photos::board(&config).pattern();
+        let pattern = sorter::sim::board(&config).pattern();
         let found = board::find_corners(&gray, &pattern).unwrap().unwrap();
         let (rb, hint) = (config.robot_from_board(), Point3::from(config.camera.position_hint_mm));
         let intrinsics = camera.intrinsics;

@@ -7,7 +7,8 @@ use nalgebra::Point3;
 use sorter::config::Config;
 use sorter::kinematics::{Joints, Pose};
 use sorter::sim::photos;
-use sorter::sim::render::{default_cell_camera, ArmState, CellRenderer, NamedColor, Object, Shape};
+use sorter::sim::render::{default_cell_camera, ArmState, CellRenderer, NamedColor, Object};
+use sorter::solids::Shape;
 use std::path::Path;
 
 fn config() -> Config {

@@ -3,12 +3,14 @@
 
 use crate::config::BUILT_IN;
 use crate::files::FileError;
-use crate::sim::scenario::DEMO;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// What goes into `calib/` and how it is made, written there as README.md.
 pub const CALIB_README: &str = include_str!("../calib/README.md");
+
+/// The demo scenario, as the simulated cell runs it without `--scenario`.
+const DEMO: &str = include_str!("../scenarios/demo.toml");
 
 /// The files of a new cell folder: path inside it, and contents.
 pub const FILES: [(&str, &str); 3] =

@@ -22,6 +22,8 @@ pub mod priority;
 pub mod progress;
 pub mod projection;
 pub mod sim;
+pub mod simulated_cell;
+pub mod solids;
 pub mod trajectory;
 pub mod vision;
 

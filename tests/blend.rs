@@ -13,7 +13,7 @@ use sorter::cell::tuning::{
 };
 use sorter::config::Config;
 use sorter::kinematics::Joints;
-use sorter::sim::fingers::hand_fingers;
+use sorter::solids::fingers::hand_fingers;
 use sorter::trajectory::Setpoint;
 use sorter::vision::detect::Kind;
 

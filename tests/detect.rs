@@ -7,7 +7,8 @@ use sorter::config::Config;
 use sorter::kinematics::Joints;
 use sorter::projection::Camera;
 use sorter::sim::photos::{self, Lens};
-use sorter::sim::render::{ArmState, CellRenderer, Light, Object, Shape};
+use sorter::sim::render::{ArmState, CellRenderer, Light, Object};
+use sorter::solids::Shape;
 use sorter::vision::detect::{Detection, Detector, Frame, Kind};
 use sorter::vision::localize::Localizer;
 use std::path::Path;
@@ -33,7 +34,7 @@ fn camera(config: &Config, lens: Lens, offset_board_mm: [f64; 3]) -> Camera {
     let rb = config.robot_from_board();
     let eye_board = Vector3::from(sorter::sim::render::DEFAULT_CAMERA_EYE_BOARD_MM) + Vector3::from(offset_board_mm);
     let eye = rb * Point3::from(eye_board);
-    let target = rb * photos::board(config).center();
+    let target = rb * sorter::sim::board(config).center();
     Camera::look_at(base.intrinsics, &eye, &target, &Vector3::z())
 }
 

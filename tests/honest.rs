@@ -146,7 +146,7 @@ fn overlapping_objects_are_refused_in_files_and_never_claimed_sorted() {
     let stop = AtomicBool::new(false);
     let mut log = |line: &str| eprintln!("{line}");
     let (report, result) =
-        sorter::sim::session::run(&config, &scenario, Default::default(), &Default::default(), None, &stop, &mut log)
+        sorter::simulated_cell::run(&config, &scenario, Default::default(), &Default::default(), None, &stop, &mut log)
             .unwrap();
     result.unwrap();
     let report = serde_json::to_value(&report).unwrap();

@@ -11,8 +11,9 @@ use sorter::projection::{Distortion, Intrinsics};
 use sorter::sim::photos;
 use sorter::sim::render::{
     calibration_poses, default_cell_camera, ArmState, Board, BoardViewRenderer, CellRenderer, CellScene, Image,
-    NamedColor, Object, Shape,
+    NamedColor, Object,
 };
+use sorter::solids::Shape;
 use std::path::PathBuf;
 
 /// The cell of config/sorter.toml: robot_from_board, the board, the bins, and each colour's HSV ranges.

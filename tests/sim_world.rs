@@ -175,7 +175,7 @@ fn a_turned_cube_stops_the_fingers_at_its_width_across_them() {
     let q1 = closed.joints.0[0];
 
     let closing_rad = q1 + std::f64::consts::FRAC_PI_2;
-    let width = width_across_mm(&sorter::sim::render::Shape::cube(0.35), closing_rad);
+    let width = width_across_mm(&sorter::solids::Shape::cube(0.35), closing_rad);
     // Independently: the span of the cube's four corners along the fingers' closing direction (the pitch axis).
     let across = Vector2::new(-q1.sin(), q1.cos());
     let spans: Vec<f64> = [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)]

@@ -1,29 +1,16 @@
 //! Photos taken continuously by a thread beside the motion, each searched as soon as it is taken: the sorting loop
 //! takes the first one after the arm has parked, and watches the stream for objects that move.
 
-use super::observe::{Event, Observer};
+use super::observe::{Event, Observer, Shot};
 use super::track::Sighting;
 use super::tuning::HISTORY_S;
 use crate::camera::FrameSource;
-use crate::vision::detect::{Detector, Frame};
+use crate::vision::detect::Detector;
 use anyhow::Result;
-use opencv::core::Mat;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
-
-/// One photo and what was found in it.
-pub struct Shot {
-    /// When the photo was asked for (the scene is as it was then, give or take the exposure).
-    pub taken: Instant,
-    pub photo: Mat,
-    pub frame: Frame,
-    /// Counts photos from 1.
-    pub index: u64,
-    pub capture_ms: f64,
-    pub detect_ms: f64,
-}
 
 /// The newest photo, shared between the camera thread and the loop.
 pub struct Feed {

@@ -5,7 +5,7 @@
 //! connection has its own thread with read and write time limits, and there are at most `MAX_CLIENTS` of them, so
 //! a slow or stuck browser costs the cell nothing and memory stays bounded.
 
-use super::feed::Shot;
+use super::observe::Shot;
 use super::observe::{Event, Observer, Step};
 use super::record_writer::encode_jpeg_preview;
 use super::report::ControlTiming;

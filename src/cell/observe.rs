@@ -2,14 +2,27 @@
 //! planned and what happened, each as it happens. An observer is called from the control loop and the camera
 //! thread, so it must return at once: hand the event on, never wait for a disk or a network.
 
-use super::feed::Shot;
 use crate::arm::ArmState;
 use crate::kinematics::Joints;
 use crate::trajectory::Setpoint;
+use crate::vision::detect::Frame;
 use crate::vision::detect::Kind;
+use opencv::core::Mat;
 use serde::Serialize;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+/// One photo and what was found in it.
+pub struct Shot {
+    /// When the photo was asked for (the scene is as it was then, give or take the exposure).
+    pub taken: Instant,
+    pub photo: Mat,
+    pub frame: Frame,
+    /// Counts photos from 1.
+    pub index: u64,
+    pub capture_ms: f64,
+    pub detect_ms: f64,
+}
 
 /// One thing the cell did or saw.
 pub enum Event<'e> {

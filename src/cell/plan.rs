@@ -14,8 +14,8 @@ use super::tuning::{
 use crate::arm::{check_setpoints, ArmSpec};
 use crate::config::{Config, GripperConfig};
 use crate::kinematics::{Joints, Kinematics, Pose};
-use crate::sim::fingers::{hand_closing, hand_fingers, Finger, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
-use crate::sim::render::Shape;
+use crate::solids::fingers::{hand_closing, hand_fingers, Finger, FINGER_THICKNESS_MM, FINGER_WIDTH_MM};
+use crate::solids::Shape;
 use crate::trajectory::{lerp_pose, line_path, time_optimal_along, MotionLimits, Progress, Setpoint};
 use crate::vision::board::{Pattern, PRINTED_BORDER_SQUARES};
 use crate::vision::detect::Kind;

@@ -10,16 +10,17 @@
 //! run (the pipe closes, it finishes the MCAP file), and with the sorter if it dies; if the writer dies or falls
 //! silent, the run goes on unrecorded and its report says so.
 
-use super::feed::Shot;
+use super::observe::Shot;
 use super::observe::{Event, Observer};
 pub use super::record_writer::{RecordStats, WriterTime, MCAP_FILE, PHOTOS_DIR};
 use super::record_writer::{ThreadClock, EVENTS, PLAN};
 use crate::arm::ArmState;
 use crate::config::Config;
-use crate::handeye::HandEye;
 use crate::kinematics::Joints;
 use crate::vision::detect::Detection;
+use crate::vision::storage::ExtrinsicsFile;
 use anyhow::{Context, Result};
+use nalgebra::Isometry3;
 use serde_json::{json, Value};
 use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -328,22 +329,29 @@ pub fn discard(dir: &Path) {
     let _ = std::fs::remove_dir_all(dir.join(PHOTOS_DIR));
 }
 
+/// What a run measured before sorting (`--handeye`) and sorted with: the board's pose in the robot frame, and the
+/// registration it was measured through, if any.
+pub struct Measured<'a> {
+    pub board: &'a Isometry3<f64>,
+    pub extrinsics: Option<&'a ExtrinsicsFile>,
+}
+
 /// Writes what the run used into the recording: the config file (the built-in one's text without one), the
-/// calibration and the registration; with `measured` (`--handeye`), what the run sorted with instead of what it was
-/// given: the config with the measured board pose, and the registration measured through.
+/// calibration and the registration; with `measured`, what the run sorted with instead of what it was given: the
+/// config with the measured board pose, and the registration measured through.
 pub fn save_inputs(
     dir: &Path,
     config: Option<&Path>,
     calibration: &Path,
     extrinsics: &Path,
-    measured: Option<&HandEye>,
+    measured: Option<Measured<'_>>,
 ) -> Result<()> {
     let text = match config {
         Some(from) => crate::files::read_text(from)?,
         None => crate::config::BUILT_IN.to_string(),
     };
     let text = match measured {
-        Some(m) => Config::with_board_pose(&text, config.unwrap_or(Path::new("the built-in config")), &m.board)?,
+        Some(ref m) => Config::with_board_pose(&text, config.unwrap_or(Path::new("the built-in config")), m.board)?,
         None => text,
     };
     let config_to = dir.join(CONFIG_FILE);
@@ -352,7 +360,7 @@ pub fn save_inputs(
     std::fs::copy(calibration, &calibration_to)
         .with_context(|| format!("copying {} into {}", calibration.display(), calibration_to.display()))?;
     let extrinsics_to = dir.join(EXTRINSICS_FILE);
-    match measured.and_then(|m| m.extrinsics.as_ref()) {
+    match measured.and_then(|m| m.extrinsics) {
         Some(e) => crate::vision::storage::save_extrinsics(&extrinsics_to, e)?,
         None => std::fs::copy(extrinsics, &extrinsics_to)
             .map(drop)

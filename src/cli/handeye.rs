@@ -9,7 +9,7 @@ use anyhow::Result;
 use serde_json::json;
 use sorter::config::Config;
 use sorter::handeye;
-use sorter::sim::session::{self, Measure};
+use sorter::simulated_cell::{self, Measure};
 use sorter::vision::storage;
 use std::path::{Path, PathBuf};
 
@@ -70,7 +70,7 @@ fn measure_and_print(
                 "sorter: measuring the board on the simulated cell ({name}): simulated servos on a pseudo-terminal, \
                  rendered camera"
             );
-            let m = session::handeye(config, &scenario, measure, &STOP, &mut log)?;
+            let m = simulated_cell::handeye(config, &scenario, measure, &STOP, &mut log)?;
             (m.handeye, Some(m.simulator))
         }
         HandeyeCell::Hardware { port, camera } => {

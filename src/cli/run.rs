@@ -18,7 +18,7 @@ use sorter::config::{Config, ConfigSource};
 use sorter::files;
 use sorter::handeye::{self, HandEye};
 use sorter::priority;
-use sorter::sim::session::{self, Measure, SimReport};
+use sorter::simulated_cell::{self, Measure, SimReport};
 use sorter::vision::detect::Detector;
 use sorter::vision::localize::Localizer;
 use sorter::vision::storage;
@@ -91,6 +91,7 @@ pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
         if let Some(e) = &stats.error {
             eprintln!("warning: the recording stopped early: {e}");
         }
+        let measured = measured.map(|m| record::Measured { board: &m.board, extrinsics: m.extrinsics.as_ref() });
         record::save_inputs(dir, source.file(), calibration, extrinsics, measured)?;
         record::save_report(dir, doc.clone().unwrap_or_default(), &stats)?;
     }
@@ -215,7 +216,7 @@ fn simulated(
     );
     let mut log = |line: &str| eprintln!("{line}");
     let (options, recorder) = recording(options, record)?;
-    match session::run(config, &scenario, faults, &options, measure, &STOP, &mut log) {
+    match simulated_cell::run(config, &scenario, faults, &options, measure, &STOP, &mut log) {
         Ok((report, result)) => Ok((report, result, recorder)),
         Err(e) => {
             // Failed before the cell started (its calibration): nothing worth keeping was recorded.

@@ -2,7 +2,7 @@
 //! squares (cubes, the arm's base); whether two overlap, and how far one lies outside a rectangle. Pure geometry, for
 //! checking scenarios.
 
-use super::render::Shape;
+use crate::solids::Shape;
 use nalgebra::{Isometry3, Point2, Point3, Rotation2, Vector2};
 
 /// Overlaps shallower than this (mm) are touching, not overlapping: scenario positions are written to 0.1 mm.

@@ -1,16 +1,14 @@
 //! The simulated cell: servos behind a pseudo-terminal (with fault injection and an independent safety monitor),
 //! the world of objects the gripper moves, the renderer that stands in for the camera, the running cell that ties
-//! them together, `sorter run`'s simulated session, scenarios, and rendered photos with their ground truth.
+//! them together, scenarios, and rendered photos with their ground truth. It knows nothing of the controller: the
+//! session that runs the controller against it is `simulated_cell`.
 
-pub mod fingers;
 pub mod footprint;
 pub mod live;
-pub mod operator;
 pub mod photos;
 pub mod render;
 pub mod scenario;
 pub mod servos;
-pub mod session;
 pub mod world;
 
 use crate::config::Config;
@@ -42,6 +40,15 @@ impl fmt::Display for SimError {
 }
 
 impl std::error::Error for SimError {}
+
+/// The config's board as the renderer draws it.
+pub fn board(config: &Config) -> render::Board {
+    render::Board {
+        inner_corners: config.board.inner_corners,
+        square_mm: config.board.square_mm,
+        border_squares: crate::vision::board::PRINTED_BORDER_SQUARES,
+    }
+}
 
 /// The simulated OpenManipulator-X bus a config describes: its five servos, joints at the init pose (q = 0) and
 /// the gripper open, watched by a monitor that knows the config's joint limits and hard speed limit, and checks

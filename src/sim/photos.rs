@@ -2,11 +2,11 @@
 //! photos of a hand-held board for `calibrate`, with a `truth.json` that says exactly what each one shows.
 
 use super::render::{
-    calibration_poses, default_cell_camera, ArmState, Bin, Board, BoardViewRenderer, CellRenderer, CellScene,
-    NamedColor, Object, Shape,
+    calibration_poses, default_cell_camera, ArmState, Bin, BoardViewRenderer, CellRenderer, CellScene, NamedColor,
+    Object,
 };
-use super::scenario::{Kind, Scenario, ScenarioObject, CUBE_MM};
-use super::SimError;
+use super::scenario::Scenario;
+use super::{board, SimError};
 use crate::config::Config;
 use crate::kinematics::Joints;
 use crate::projection::{Camera, Distortion, Intrinsics};
@@ -39,15 +39,6 @@ pub fn cell_camera(config: &Config, lens: Lens) -> Camera {
     }
 }
 
-/// The config's board as the renderer draws it.
-pub fn board(config: &Config) -> Board {
-    Board {
-        inner_corners: config.board.inner_corners,
-        square_mm: config.board.square_mm,
-        border_squares: crate::vision::board::PRINTED_BORDER_SQUARES,
-    }
-}
-
 /// The static cell of a config: its board, its bins, its arm (a scenario may put the board elsewhere: see
 /// [`Scenario::robot_from_board`]).
 pub fn cell_scene(config: &Config) -> CellScene {
@@ -66,16 +57,6 @@ pub fn render_color(name: &str) -> Result<NamedColor, SimError> {
         color: name.to_string(),
         known: NamedColor::ALL.iter().map(|c| c.name().to_string()).collect(),
     })
-}
-
-/// The shape of a scenario's object, with the config's ball radius.
-pub fn shape(object: &ScenarioObject, ball_radius_mm: f64, id: usize) -> Shape {
-    match object.kind {
-        Kind::Ball => Shape::Ball { radius_mm: ball_radius_mm },
-        // Cubes lie at assorted angles, as dropped ones do.
-        Kind::Cube => Shape::Cube { size_mm: object.size_mm.unwrap_or(CUBE_MM), yaw_rad: 0.35 * id as f64 },
-        Kind::Cylinder => Shape::CYLINDER,
-    }
 }
 
 fn matrix_rows(m: &Isometry3<f64>) -> Vec<Vec<f64>> {
@@ -175,7 +156,7 @@ fn render_into(
             let mut truth = Vec::new();
             for (id, (o, color)) in scenario.objects.iter().zip(&colors).enumerate() {
                 let Some(b) = o.board_position_at(t) else { continue };
-                let s = shape(o, config.objects.ball_radius_mm, id);
+                let s = o.shape(config.objects.ball_radius_mm, id);
                 let on_board = robot_from_board * Point3::new(b[0], b[1], 0.0);
                 let mut object = Object::on_table(s, color.rgb(), on_board.x, on_board.y);
                 object.center_mm.z += on_board.z;

@@ -2,10 +2,11 @@
 //! board position, optionally appearing later or pushed along a path; optionally the board lying elsewhere than the
 //! config says; and the light the camera sees them under.
 
+use super::board;
 use super::footprint::Footprint;
-use super::photos::{board, shape};
 use super::render::{Bin, Illuminant, BASE_HALF_MM};
 use crate::config::{Config, ConfigError};
+use crate::solids::{Shape, CUBE_MM};
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::{de, Deserialize, Deserializer};
 use std::path::Path;
@@ -174,10 +175,16 @@ fn points<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<[f64; 2]>, D::Error> {
     Ok(Vec::<Position>::deserialize(d)?.into_iter().map(|p| p.0).collect())
 }
 
-/// The scenarios' cube: 20 mm.
-pub const CUBE_MM: f64 = 20.0;
-
 impl ScenarioObject {
+    /// Its shape, with the config's ball radius; `id`, its index (cubes lie at assorted angles, as dropped ones do).
+    pub fn shape(&self, ball_radius_mm: f64, id: usize) -> Shape {
+        match self.kind {
+            Kind::Ball => Shape::Ball { radius_mm: ball_radius_mm },
+            Kind::Cube => Shape::Cube { size_mm: self.size_mm.unwrap_or(CUBE_MM), yaw_rad: 0.35 * id as f64 },
+            Kind::Cylinder => Shape::CYLINDER,
+        }
+    }
+
     /// Where the object is on the board at time `t_s`, or None before it appears.
     pub fn board_position_at(&self, t_s: f64) -> Option<[f64; 2]> {
         if t_s < self.appear_after_s {
@@ -331,7 +338,7 @@ impl Scenario {
         let footprints: Vec<Footprint> = (0..self.objects.len())
             .map(|i| {
                 let o = &self.objects[i];
-                Footprint::of(&shape(o, config.objects.ball_radius_mm, i), on_table(o.board_mm))
+                Footprint::of(&o.shape(config.objects.ball_radius_mm, i), on_table(o.board_mm))
             })
             .collect();
         for (i, o) in self.objects.iter().enumerate() {

@@ -12,15 +12,17 @@
 //! goes on), a struck ball bouncing ahead of the finger (contact is inelastic), a shoved object moving on (it stops
 //! where it was shoved to), cubes and cylinders sliding on (they stop with the finger), objects bouncing when dropped.
 
-use super::fingers::{hand_fingers, shove, touching_mm, Contact, Finger};
-use super::photos::{board, render_color, shape};
-use super::render::{ArmState, Bin, Board, Object, Rgb, Shape};
+use super::board;
+use super::photos::render_color;
+use super::render::{ArmState, Bin, Board, Object, Rgb};
 use super::scenario::{Scenario, ScenarioObject};
 use super::servos::{GripperState, SimBus};
 use super::SimError;
 use crate::config::Config;
 use crate::dynamixel::control_table as ct;
 use crate::kinematics::{Joints, Kinematics};
+use crate::solids::fingers::{hand_fingers, shove, touching_mm, Contact, Finger};
+use crate::solids::Shape;
 use nalgebra::{Isometry3, Point2, Point3, Vector2, Vector3};
 use serde::Serialize;
 use std::collections::VecDeque;
@@ -233,7 +235,7 @@ impl World {
                 Ok(Thing {
                     source: o.clone(),
                     color,
-                    shape: shape(o, config.objects.ball_radius_mm, id),
+                    shape: o.shape(config.objects.ball_radius_mm, id),
                     expected_bin,
                     place: Place::Pending,
                     was_held: false,

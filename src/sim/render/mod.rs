@@ -23,7 +23,7 @@ pub use board_view::{calibration_poses, BoardViewRenderer};
 pub use cell_view::{default_cell_camera, CellRenderer, CellScene, DEFAULT_CAMERA_EYE_BOARD_MM};
 pub use illuminant::Illuminant;
 pub use raster::Image;
-pub use scene::{ArmState, Bin, Board, Light, NamedColor, Object, Rgb, Shape, BASE_HALF_MM};
+pub use scene::{ArmState, Bin, Board, Light, NamedColor, Object, Rgb, BASE_HALF_MM};
 
 /// Standard deviation of the sensor noise, in 8-bit levels.
 pub const NOISE_SIGMA: f32 = 2.0;

@@ -2,7 +2,8 @@
 
 use super::geometry::Solid;
 use crate::kinematics::{Joints, Kinematics};
-use crate::sim::fingers::{fingers, FINGER_BACK_MM, FINGER_THICKNESS_MM};
+use crate::solids::fingers::{fingers, FINGER_BACK_MM, FINGER_THICKNESS_MM};
+use crate::solids::Shape;
 use crate::vision::board::Pattern;
 use nalgebra::{Matrix4, Point2, Point3, Vector3};
 
@@ -113,43 +114,6 @@ impl Board {
 
 const BOARD_BLACK: [f32; 3] = [26.0, 26.0, 28.0];
 const BOARD_WHITE: [f32; 3] = [226.0, 226.0, 221.0];
-
-/// The shape of an object on (or above) the table.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Shape {
-    Ball {
-        radius_mm: f64,
-    },
-    /// A cube standing on a face, turned by `yaw_rad` about the vertical.
-    Cube {
-        size_mm: f64,
-        yaw_rad: f64,
-    },
-    /// An upright cylinder (a marker cap).
-    Cylinder {
-        diameter_mm: f64,
-        height_mm: f64,
-    },
-}
-
-impl Shape {
-    /// The scenarios' cube (`CUBE_MM`).
-    pub fn cube(yaw_rad: f64) -> Shape {
-        Shape::Cube { size_mm: crate::sim::scenario::CUBE_MM, yaw_rad }
-    }
-
-    /// The scenario's cylinder: a marker cap 16 mm across and 20 mm tall.
-    pub const CYLINDER: Shape = Shape::Cylinder { diameter_mm: 16.0, height_mm: 20.0 };
-
-    /// Half the object's height: its centre's height when it rests on the table.
-    pub fn half_height_mm(&self) -> f64 {
-        match *self {
-            Shape::Ball { radius_mm } => radius_mm,
-            Shape::Cube { size_mm, .. } => size_mm / 2.0,
-            Shape::Cylinder { height_mm, .. } => height_mm / 2.0,
-        }
-    }
-}
 
 /// An object: shape, colour and the position of its centre in the robot frame (mm).
 #[derive(Clone, Copy, Debug, PartialEq)]

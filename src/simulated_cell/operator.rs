@@ -2,11 +2,11 @@
 //! takes it back, and for touch-off guides the limp arm so that the fingertips touch each corner of the board where
 //! the board truly is (the scenario's `board_error` included), the way a careful person would.
 
-use super::live::SimCell;
-use super::photos::render_color;
 use crate::config::Config;
 use crate::handeye::Operator;
 use crate::kinematics::{Joints, Pose};
+use crate::sim::live::SimCell;
+use crate::sim::photos::render_color;
 use anyhow::Result;
 use nalgebra::{Isometry3, Point3, Vector3};
 use std::time::Duration;

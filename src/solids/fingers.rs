@@ -1,6 +1,6 @@
 //! The gripper's two fingers as solids, and what a finger does to an object on the table that it meets: pushes it
-//! sideways out of its way, or stops on its top. Pure geometry (robot frame, mm), shared by the renderer (which
-//! draws the fingers) and the world (which moves what they push).
+//! sideways out of its way, or stops on its top. Pure geometry (robot frame, mm), shared by the planner (which
+//! keeps them clear), the renderer (which draws them) and the world (which moves what they push).
 //!
 //! The model: each finger is a box along the hand from the palm (38 mm back from the grasp point) to 6 mm past it,
 //! 6 mm thick along the pitch axis (the fingers' closing direction) and 16 mm wide across it, its inner face at half
@@ -12,7 +12,7 @@
 //! exactly as far as it must go straight away from that point, along the contact's horizontal direction. A flat top met from above (a cube's,
 //! a cylinder's) when that is shallower than the way out sideways does not move: the finger stops on it.
 
-use super::render::Shape;
+use super::Shape;
 use crate::kinematics::{Joints, Kinematics};
 use nalgebra::{Matrix3, Point2, Point3, Vector2, Vector3};
 

@@ -2,14 +2,10 @@
 //! real cell: a serial device (the simulated servos behind a pseudo-terminal), photos (rendered from the simulator's
 //! world), and a calibration it made itself by running calibration and registration on rendered photos. The
 //! simulator's truth (where every object ended up, the monitor's violations) is read only afterwards, for the report.
+//! Above both the controller (`cell`, `handeye`) and the simulator (`sim`), which know nothing of each other.
 
-use super::live::{SimCell, Tracking};
-use super::operator::{SimOperator, MARKER_OFFSET_MM};
-use super::photos::{self, Lens, PhotoRequest};
-use super::render::Illuminant;
-use super::scenario::Scenario;
-use super::servos::{FaultStats, Faults};
-use super::world::{FingerCollision, WorldObject};
+pub mod operator;
+
 use crate::arm::{self, Arm, ArmSpec};
 use crate::camera::FrameSource;
 use crate::cell::report::RunReport;
@@ -18,6 +14,12 @@ use crate::cell::tuning::STOP_POLL;
 use crate::config::RigidConfig;
 use crate::config::{CameraConfig, Config};
 use crate::handeye::{self, HandEye, Setup};
+use crate::sim::live::{SimCell, Tracking};
+use crate::sim::photos::{self, Lens, PhotoRequest};
+use crate::sim::render::Illuminant;
+use crate::sim::scenario::Scenario;
+use crate::sim::servos::{FaultStats, Faults};
+use crate::sim::world::{FingerCollision, WorldObject};
 use crate::vision::calibration::{self, Model};
 use crate::vision::detect::Detector;
 use crate::vision::localize::Localizer;
@@ -30,6 +32,7 @@ use nalgebra::Point3;
 use nix::errno::Errno;
 use nix::fcntl::{Flock, FlockArg};
 use opencv::core::Mat;
+use operator::{SimOperator, MARKER_OFFSET_MM};
 use serde::Serialize;
 use std::hash::{Hash, Hasher};
 use std::path::{Path, PathBuf};
@@ -212,7 +215,7 @@ fn make_calibration(config: &Config, photos_dir: &Path, camera_path: &Path, stop
             .filter(|f| f.file_name().is_some_and(|n| n.to_string_lossy().starts_with("calib_")))
             .collect::<Vec<PathBuf>>())
     });
-    let pattern = photos::board(config).pattern();
+    let pattern = crate::sim::board(config).pattern();
     let cal = views.and_then(|views| {
         let detection = calibration::detect(&views, &pattern, |_, _| {}, stop)?;
         Ok(calibration::calibrate(detection, &pattern, Model::Pinhole, stop)?)
@@ -246,7 +249,7 @@ fn register_empty_cell(
     opencv::imgproc::cvt_color(&photo, &mut gray, opencv::imgproc::COLOR_BGR2GRAY, 0)?;
     let camera = storage::load_camera(camera_path)?;
     let hint = Point3::from(config.camera.position_hint_mm);
-    let pattern = photos::board(config).pattern();
+    let pattern = crate::sim::board(config).pattern();
     let reg = registration::register(&gray, &camera.intrinsics, &pattern, &config.robot_from_board(), &hint)
         .context("registering the simulated camera")?;
     let board_light = board_light_of(&photo, &camera.intrinsics, &reg.camera_from_board, &pattern)?;
@@ -289,7 +292,7 @@ fn measure_on<T: crate::dynamixel::Transport>(
         Measure::Touch => handeye::touch_off(arm, config, Some(&stored), &mut operator, stop)?,
     };
     let d = truth.inverse() * measured.board;
-    let pattern = photos::board(config).pattern();
+    let pattern = crate::sim::board(config).pattern();
     let corner_error_mm =
         handeye::corners(&pattern).iter().map(|(_, c)| (measured.board * c - truth * c).norm()).fold(0.0, f64::max);
     let camera = photos::cell_camera(config, Lens::Pinhole).center();
