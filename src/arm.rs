@@ -24,6 +24,10 @@ use std::time::{Duration, Instant};
 /// Model number of the XM430-W350.
 pub const XM430_W350: u16 = 1020;
 
+/// A joint within this (rad) of its goal is there, and a move to it sends nothing: under one encoder count
+/// (0.0015 rad).
+pub const AT_GOAL_RAD: f64 = 1e-3;
+
 /// Oldest firmware with the Bus Watchdog (e-manual).
 pub const MIN_FIRMWARE: u8 = 38;
 
@@ -862,8 +866,45 @@ impl<T: Transport> Arm<T> {
         }
     }
 
-    /// Plans and streams a quintic from where the arm is to `target` at the motion limits (at least
-    /// `min_duration_s`), torque on first.
+    /// Configures the servos, holds the joints where they are and turns torque on: ready to move, nothing moved.
+    pub fn prepare(&mut self) -> Result<(), ArmError> {
+        self.configure()?;
+        self.hold()?;
+        self.torque(true)
+    }
+
+    /// The one checked move, which every command that moves the arm makes: from where the arm is to `to`. Nothing
+    /// is sent if every joint is within [`AT_GOAL_RAD`] of it already; else `plan(here)` gives the move's legs, all
+    /// of them are checked (joint limits, the table, speed; each leg from where the one before ends) before the
+    /// first is sent, torque comes on, and each is streamed, the last ending only once the arm is at its goal. The
+    /// streams' reports, one per leg (none when the arm was there).
+    pub fn go<E: From<ArmError>>(
+        &mut self,
+        to: Joints,
+        plan: impl FnOnce(Joints) -> Result<Vec<Vec<Setpoint>>, E>,
+        stop: &AtomicBool,
+    ) -> Result<Vec<StreamReport>, E> {
+        let here = self.read_state()?.joints;
+        if here.max_abs_diff(&to) < AT_GOAL_RAD {
+            return Ok(Vec::new());
+        }
+        let legs = plan(here)?;
+        let rate = self.spec.control_rate_hz;
+        let mut start = here;
+        for leg in &legs {
+            check_setpoints(&self.spec, &start, leg, rate)?;
+            start = leg.last().map_or(start, |s| s.joints);
+        }
+        self.torque(true)?;
+        let mut reports = Vec::with_capacity(legs.len());
+        for leg in &legs {
+            reports.push(self.stream(leg, stop)?);
+        }
+        Ok(reports)
+    }
+
+    /// [`Arm::go`] to `target` by a quintic at the motion limits (at least `min_duration_s`); its report (an
+    /// empty one if the arm was there).
     pub fn move_to(
         &mut self,
         target: Joints,
@@ -871,12 +912,13 @@ impl<T: Transport> Arm<T> {
         min_duration_s: f64,
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
-        let here = self.read_state()?.joints;
-        let plan = Trajectory::joint(here, target, Profile::Quintic, limits, min_duration_s);
-        let setpoints = plan.sample_at_rate(self.spec.control_rate_hz);
-        check_setpoints(&self.spec, &here, &setpoints, self.spec.control_rate_hz)?;
-        self.torque(true)?;
-        self.stream(&setpoints, stop)
+        let rate = self.spec.control_rate_hz;
+        let plan = |here| {
+            Ok::<_, ArmError>(vec![
+                Trajectory::joint(here, target, Profile::Quintic, limits, min_duration_s).sample_at_rate(rate)
+            ])
+        };
+        Ok(self.go(target, plan, stop)?.pop().unwrap_or_default())
     }
 
     /// Opens or closes the gripper (current-based position: it stops on an object at the current limit).

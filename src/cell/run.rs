@@ -15,8 +15,8 @@ use super::report::{
 };
 use super::track::Sighting;
 use super::tuning::{
-    AT_GOAL_RAD, DISPLACED_MM, GRIPPER_THERE_DEG, HELD_WIDTH_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM,
-    SAME_OBJECT_MM, STOP_POLL,
+    DISPLACED_MM, GRIPPER_THERE_DEG, HELD_WIDTH_MM, IDLE_FPS, MAX_PUSHES, MOVED_MM, PUSH_LANDING_MM, SAME_OBJECT_MM,
+    STOP_POLL,
 };
 use super::view::ArmView;
 use crate::arm::{Arm, ArmError};
@@ -490,10 +490,7 @@ impl<T: Transport> Cell<'_, T> {
 
     /// Configures the servos, holds the joints where they are and turns torque on (so nothing moves), opens the gripper.
     fn prepare(&mut self) -> Result<()> {
-        self.arm.configure()?;
-        // Goals where the joints are, so that torque coming on moves nothing.
-        self.arm.hold()?;
-        self.arm.torque(true)?;
+        self.arm.prepare()?;
         self.gripper(true)?;
         Ok(())
     }
@@ -968,13 +965,12 @@ impl<T: Transport> Cell<'_, T> {
 
     /// A checked joint move from where the arm is to `to`.
     fn go(&mut self, run: &Run<'_>, to: Joints) -> Result<()> {
-        let here = self.arm.read_state()?.joints;
-        if here.max_abs_diff(&to) < AT_GOAL_RAD {
-            return Ok(());
-        }
-        let setpoints = run.planner.joint_move(here, to).map_err(|e| anyhow::anyhow!("moving to park: {e}"))?;
-        run.tell(Event::Planned { what: "park", object: None, segments: &[("park", &setpoints)] });
-        self.arm.stream(&setpoints, self.stop)?;
+        let plan = |here| {
+            let setpoints = run.planner.joint_move(here, to).map_err(|e| anyhow::anyhow!("moving to park: {e}"))?;
+            run.tell(Event::Planned { what: "park", object: None, segments: &[("park", &setpoints)] });
+            Ok::<_, anyhow::Error>(vec![setpoints])
+        };
+        self.arm.go(to, plan, self.stop)?;
         Ok(())
     }
 

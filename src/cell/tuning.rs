@@ -164,9 +164,6 @@ pub const RELEASE_WITHIN_MM: f64 = 15.0;
 /// under a third of a mm of the fingers' opening (about 0.4 mm a degree), far inside the grasp clearance's 4 mm a side.
 pub const GRIPPER_THERE_DEG: f64 = 1.0;
 
-/// A joint within this (rad) of its goal is there, and no move is planned: under one encoder count (0.0015 rad).
-pub const AT_GOAL_RAD: f64 = 1e-3;
-
 /// While waiting, Ctrl-C is looked at this often: a stop is felt at once.
 pub const STOP_POLL: Duration = Duration::from_millis(20);
 

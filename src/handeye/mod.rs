@@ -15,7 +15,7 @@
 pub mod poses;
 pub mod solve;
 
-use crate::arm::{Arm, ArmError};
+use crate::arm::Arm;
 use crate::camera::FrameSource;
 use crate::cell::plan::Planner;
 use crate::cell::tuning::{AGREE_DEG, AGREE_MM};
@@ -257,31 +257,18 @@ pub struct Setup<'a> {
     pub stop: &'a AtomicBool,
 }
 
-/// Configures the servos, holds the joints where they are and turns torque on (so nothing moves).
-fn prepare<T: Transport>(arm: &mut Arm<T>) -> Result<(), ArmError> {
-    arm.configure()?;
-    arm.hold()?;
-    arm.torque(true)
-}
-
 /// A checked joint move to `to` (nothing is sent if any setpoint breaks a limit); with the marker held, one that
 /// keeps it at least `MARKER_CLEARANCE_MM` above the table, by way of a point above where it starts, or the park
 /// pose, if the direct move would dip lower. The time it took (s).
 fn go<T: Transport>(arm: &mut Arm<T>, planner: &Planner, to: Joints, holding: bool, stop: &AtomicBool) -> Result<f64> {
-    let here = arm.read_state()?.joints;
-    if here.max_abs_diff(&to) < 1e-4 {
-        return Ok(0.0);
-    }
-    let legs = if holding {
-        clear_path(planner, here, to)?
-    } else {
-        vec![planner.joint_move(here, to).map_err(|e| Refused(format!("a planned move is refused: {e}")))?]
+    let plan = |here| -> Result<Vec<Vec<Setpoint>>> {
+        if holding {
+            clear_path(planner, here, to)
+        } else {
+            Ok(vec![planner.joint_move(here, to).map_err(|e| Refused(format!("a planned move is refused: {e}")))?])
+        }
     };
-    let mut t = 0.0;
-    for leg in legs {
-        t += arm.stream(&leg, stop)?.duration_s;
-    }
-    Ok(t)
+    Ok(arm.go(to, plan, stop)?.iter().map(|r| r.duration_s).sum())
 }
 
 /// The lowest the grasp point goes along setpoints (mm).
@@ -390,7 +377,7 @@ pub fn calibrate<T: Transport>(
     let config = setup.config;
     let planner = Planner::new(config);
     let color = config.marker_color().to_string();
-    prepare(arm)?;
+    arm.prepare()?;
     arm.grip(true, Duration::from_secs_f64(GRIP_S), setup.stop)?;
     go(arm, &planner, planner.park(), false, setup.stop)?;
     let photo = camera.grab().with_context(|| format!("photographing with {}", camera.describe()))?;
@@ -622,7 +609,7 @@ pub fn touch_off<T: Transport>(
     let started = Instant::now();
     let planner = Planner::new(config);
     let kin = config.kinematics();
-    prepare(arm)?;
+    arm.prepare()?;
     arm.grip(false, Duration::from_secs_f64(GRIP_S), stop)?;
     if !operator.confirm("Torque goes off now: the arm will hang limp and may drop. Hold it, then go on?")? {
         return Err(Refused("touch-off stopped before torque went off".into()).into());
