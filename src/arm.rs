@@ -366,7 +366,8 @@ pub type CycleHook = Box<dyn FnMut(Option<&Joints>, &ArmState, Option<Duration>)
 
 /// How late the streaming cycles started against their schedule: a histogram in 0.1 ms steps up to 100 ms (later
 /// ones in the last bin), so any number of cycles costs the same memory; and the count of cycles later than an
-/// alarm (a quarter of the Bus Watchdog window: four of those in a row and the servos stop).
+/// alarm (a quarter of the Bus Watchdog window: a cycle that late has spent a quarter of the time before the servos
+/// stop).
 #[derive(Clone, Debug)]
 pub struct CycleTiming {
     bins: Vec<u64>,
@@ -874,10 +875,12 @@ impl<T: Transport> Arm<T> {
     }
 
     /// The one checked move, which every command that moves the arm makes: from where the arm is to `to`. Nothing
-    /// is sent if every joint is within [`AT_GOAL_RAD`] of it already; else `plan(here)` gives the move's legs, all
+    /// is sent if every joint is within [`AT_GOAL_RAD`] of it already; else `plan(from)` gives the move's legs, all
     /// of them are checked (joint limits, the table, speed; each leg from where the one before ends) before the
     /// first is sent, torque comes on, and each is streamed, the last ending only once the arm is at its goal. The
-    /// streams' reports, one per leg (none when the arm was there).
+    /// streams' reports, one per leg (none when the arm was there). `from` is where the arm is, brought within the
+    /// joint limits: an arm resting a few encoder counts past one (a goal at the limit read back one count past it,
+    /// sag, a push) moves back inside, its first goal a step of those few counts.
     pub fn go<E: From<ArmError>>(
         &mut self,
         to: Joints,
@@ -888,7 +891,9 @@ impl<T: Transport> Arm<T> {
         if here.max_abs_diff(&to) < AT_GOAL_RAD {
             return Ok(Vec::new());
         }
-        let legs = plan(here)?;
+        let limits = &self.spec.kinematics.limits;
+        let from = Joints(std::array::from_fn(|j| here.0[j].clamp(limits.min.0[j], limits.max.0[j])));
+        let legs = plan(from)?;
         let rate = self.spec.control_rate_hz;
         let mut start = here;
         for leg in &legs {

@@ -17,6 +17,30 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+/// A goal at a joint limit is read back one encoder count past it (179.9 deg is read as 179.912): from there the
+/// arm still moves back inside (a move to park), and no goal sent is outside the limits.
+#[test]
+fn an_arm_resting_a_count_past_a_limit_moves_back_inside() {
+    let sim = memory_bus("");
+    let mut arm = ready(&sim);
+    let c = config();
+    let stop = AtomicBool::new(false);
+    let max = c.kinematics().limits.max.0;
+    for j in [0, 2, 3] {
+        let mut edge = Joints::from_deg([0.0, -60.0, 60.0, 0.0]);
+        edge.0[j] = max[j];
+        arm.move_to(edge, &c.motion_limits(), 0.0, &stop).unwrap();
+        settle(&sim);
+        let past = arm.read_state().unwrap().joints.0[j] - max[j];
+        assert!(past > 0.0, "joint {j} reads {past:e} rad from its limit, not past it: the case is not made");
+        let park = Joints::from_deg(c.motion.park_deg);
+        arm.move_to(park, &c.motion_limits(), 0.0, &stop).unwrap();
+        settle(&sim);
+        assert!(arm.read_state().unwrap().joints.max_abs_diff(&park) < 0.01);
+    }
+    assert!(sim.lock().violations().is_empty(), "{:?}", sim.lock().violations());
+}
+
 #[test]
 fn configure_sets_the_servos_up_and_a_move_reaches_its_target() {
     let sim = memory_bus("");

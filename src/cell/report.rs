@@ -235,8 +235,9 @@ pub struct RunReport {
 }
 
 /// How late the control cycles of a run started against their schedule (ms, to 0.1 ms): the jitter of the loop;
-/// the cycles later than a quarter of the Bus Watchdog window (four such in a row stop the servos); and where the
-/// loop's thread stood while it streamed ("real-time (FIFO 10)", or a nice value where none was permitted).
+/// the cycles later than a quarter of the Bus Watchdog window (a cycle that late has spent a quarter of the time
+/// before the servos stop); and where the loop's thread stood while it streamed ("real-time (FIFO 10)", or a nice
+/// value where none was permitted).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct ControlTiming {
     pub cycles: u64,
