@@ -52,6 +52,8 @@ pub struct ArmSpec {
     /// Retries of a read whose reply was lost or corrupted.
     pub read_retries: u32,
     pub control_rate_hz: f64,
+    /// Stream at a real-time priority where the system permits (`servos.realtime`).
+    pub realtime: bool,
 }
 
 impl ArmSpec {
@@ -71,6 +73,7 @@ impl ArmSpec {
             reply_margin: Duration::from_secs_f64(c.servos.reply_margin_ms / 1e3),
             read_retries: c.servos.read_retries,
             control_rate_hz: c.motion.control_rate_hz,
+            realtime: c.servos.realtime,
         }
     }
 
@@ -736,9 +739,11 @@ impl<T: Transport> Arm<T> {
         stop: &AtomicBool,
     ) -> Result<StreamReport, ArmError> {
         let retries_before = self.client.stats().retries;
-        // Above ordinary work for the stream's duration: a busy machine must not starve the servos' watchdog.
-        let raised = Raised::new(priority::CONTROL_FIFO);
-        self.standing = Some(raised.standing());
+        // Above ordinary work for the stream's duration: a busy machine must not starve the servos' watchdog. Not on
+        // a simulated line, whose waits never sleep: a real-time thread there would hold its core throughout.
+        let raise = self.spec.realtime && self.client.transport().real_time();
+        let raised = raise.then(|| Raised::new(priority::CONTROL_FIFO));
+        self.standing = raised.as_ref().map(Raised::standing).or(self.standing);
         let result = self.set_watchdog(self.spec.watchdog).and_then(|()| self.stream_checked(next, grip_at, stop));
         // Whatever happened (even a watchdog only partly set), leave it off so the idle arm keeps taking goals.
         let off = self.set_watchdog(Duration::ZERO);
@@ -875,7 +880,7 @@ impl<T: Transport> Arm<T> {
     }
 
     /// The one checked move, which every command that moves the arm makes: from where the arm is to `to`. Nothing
-    /// is sent if every joint is within [`AT_GOAL_RAD`] of it already; else `plan(from)` gives the move's legs, all
+    /// but torque (holding where the arm is) is sent if every joint is within [`AT_GOAL_RAD`] of it already; else `plan(from)` gives the move's legs, all
     /// of them are checked (joint limits, the table, speed; each leg from where the one before ends) before the
     /// first is sent, torque comes on, and each is streamed, the last ending only once the arm is at its goal. The
     /// streams' reports, one per leg (none when the arm was there). `from` is where the arm is, brought within the
@@ -889,6 +894,9 @@ impl<T: Transport> Arm<T> {
     ) -> Result<Vec<StreamReport>, E> {
         let here = self.read_state()?.joints;
         if here.max_abs_diff(&to) < AT_GOAL_RAD {
+            // There already; torque on all the same (holding where it is), as after any move.
+            self.hold()?;
+            self.torque(true)?;
             return Ok(Vec::new());
         }
         let limits = &self.spec.kinematics.limits;

@@ -213,6 +213,10 @@ pub struct ServoConfig {
     /// timeout, so all of them must fit in the watchdog window).
     #[serde(default = "default_read_retries")]
     pub read_retries: u32,
+    /// The control loop at a real-time priority while it streams (FIFO 10, where the system permits), and the
+    /// camera thread below ordinary work; off, both run at ordinary priority.
+    #[serde(default)]
+    pub realtime: bool,
 }
 
 fn default_read_retries() -> u32 {

@@ -214,8 +214,8 @@ fn realtime_the_default_scenario_is_sorted_through_a_noisy_bus() {
 }
 
 /// On a busy machine (two busy loops a core, 2 GB kept touched, a file written continuously) the default scenario
-/// is sorted with no violation, the control loop on time where it may use a real-time priority: no cycle later than
-/// a quarter of the Bus Watchdog window, and 99% within README's 5 ms (measured 1.2-2.6 ms; without one, 30-36).
+/// is sorted with no violation (the default config: the loop at ordinary priority); with `servos.realtime` on and a
+/// real-time priority permitted, no cycle later than a quarter of the Bus Watchdog window and 99% within 5 ms.
 #[test]
 fn realtime_the_default_scenario_is_sorted_on_a_busy_machine() {
     let (report, stderr) = run_loaded(&[], Load::Busy);
@@ -225,8 +225,6 @@ fn realtime_the_default_scenario_is_sorted_on_a_busy_machine() {
     if control["priority"].as_str().is_some_and(|p| p.starts_with("real-time")) {
         assert_eq!(control["late_over_alarm"], 0, "{control}");
         assert!(control["late_p99_ms"].as_f64().unwrap() <= 5.0, "{control}");
-    } else {
-        assert!(stderr.contains("warning: no real-time priority here"), "{stderr}");
     }
 }
 

@@ -76,7 +76,11 @@ impl Feed {
             if let (Ok(shot), Some(o)) = (&shot, observer) {
                 o.observe(&Event::Photo(shot));
             }
-            *self.latest.lock().unwrap_or_else(|p| p.into_inner()) = shot.map(Some).map_err(|e| format!("{e:#}"));
+            let shot = shot.map(Some).map_err(|e| format!("{e:#}"));
+            // Only the swap under the lock, which the control loop takes while following: the photo it replaces
+            // is freed after.
+            let old = std::mem::replace(&mut *self.latest.lock().unwrap_or_else(|p| p.into_inner()), shot);
+            drop(old);
             self.fresh.notify_all();
             if failed {
                 return;

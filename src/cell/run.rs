@@ -100,7 +100,9 @@ impl<T: Transport> Cell<'_, T> {
                 let camera_thread = std::thread::Builder::new()
                     .name("camera".into())
                     .spawn_scoped(s, || {
-                        priority::lower();
+                        if self.config.servos.realtime {
+                            priority::lower();
+                        }
                         feed.run(camera, detector, observer)
                     })
                     .map_err(anyhow::Error::from);

@@ -47,7 +47,7 @@ struct Hardware {
 pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
     eprintln!("sorter: {}", source.describe());
     let standing = priority::control_standing();
-    if !standing.is_realtime() {
+    if config.servos.realtime && !standing.is_realtime() {
         eprintln!(
             "sorter: warning: no real-time priority here: the control loop runs at {standing}, and on a busy machine \
              it can stall until the servos' Bus Watchdog stops the arm; to grant one, {}",

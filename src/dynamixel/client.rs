@@ -511,6 +511,11 @@ impl<T: Transport> Client<T> {
     }
 
     /// The transport.
+    pub fn transport(&self) -> &T {
+        &self.port
+    }
+
+    /// The transport, to change.
     pub fn transport_mut(&mut self) -> &mut T {
         &mut self.port
     }

@@ -26,6 +26,11 @@ pub trait Transport: Send {
     fn sleep_until(&mut self, t: Instant) {
         std::thread::sleep(t.saturating_duration_since(Instant::now()));
     }
+    /// Whether this line keeps the machine's time, so that waiting on it gives the core away (a simulated line
+    /// only moves its clock: a real-time thread streaming on it would never sleep).
+    fn real_time(&self) -> bool {
+        true
+    }
 }
 
 /// Implements [`Transport`] for serial-port types through their `SerialPort` methods.

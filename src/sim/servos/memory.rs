@@ -263,4 +263,8 @@ impl Transport for MemoryLink {
         let t_s = self.bus_time(t);
         self.bus.shared().run_to(t_s);
     }
+
+    fn real_time(&self) -> bool {
+        false
+    }
 }
