@@ -323,7 +323,6 @@ fn keep_state(updates: &Receiver<Update>, shared: &Shared, alarm: Duration) {
                 state.counters.cycles += 1;
                 if let Some(late) = late {
                     timing.add(late);
-                    state.control = ControlTiming::of(&timing, None);
                 }
                 state.arm.joints_deg = s.joints.0.map(f64::to_degrees);
                 state.arm.gripper_deg = s.gripper_rad.to_degrees();
@@ -343,6 +342,7 @@ fn keep_state(updates: &Receiver<Update>, shared: &Shared, alarm: Duration) {
         }
         if changed && (published.elapsed() >= PUBLISH_EVERY || !state.running) {
             state.elapsed_s = t_s;
+            state.control = ControlTiming::of(&timing, None);
             let json = serde_json::to_string(&state).unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"));
             let mut s = shared.state.lock().unwrap_or_else(|p| p.into_inner());
             *s = (s.0 + 1, Arc::new(json));

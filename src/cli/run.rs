@@ -46,8 +46,8 @@ struct Hardware {
 /// With `--record`, the recording's files are written once the run has ended: the inputs it used, the report.
 pub fn run(config: &Config, source: &ConfigSource, a: RunArgs) -> Result<()> {
     eprintln!("sorter: {}", source.describe());
-    let standing = priority::control_standing();
-    if config.servos.realtime && !standing.is_realtime() {
+    let standing = config.servos.realtime.then(priority::control_standing);
+    if let Some(standing) = standing.filter(|s| !s.is_realtime()) {
         eprintln!(
             "sorter: warning: no real-time priority here: the control loop runs at {standing}, and on a busy machine \
              it can stall until the servos' Bus Watchdog stops the arm; to grant one, {}",
